@@ -1,0 +1,58 @@
+"""ehstune: gain tuning for robust sliding-mode control of electro-hydraulic servo actuators.
+
+The public API is listed in ``__all__``; everything else is private.
+"""
+
+from __future__ import annotations
+
+from .controllers import (
+    CONTROLLERS,
+    GAIN_NAMES,
+    PAPER_GAINS,
+    BsmcGains,
+    Gains,
+    StabcGains,
+    make_gains,
+    paper_gains,
+)
+from .errors import ConfigError, EhstuneError
+from .gainsio import resolve_gains
+from .objectives import METRIC_NAMES, aggregate
+from .plant import PlantParams
+from .reference import Reference
+from .scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+from .simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
+from .study import Study, load_study, parse_study
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CONTROLLERS",
+    "GAIN_NAMES",
+    "METRIC_NAMES",
+    "PAPER_GAINS",
+    "BatchResult",
+    "BsmcGains",
+    "ConfigError",
+    "EhstuneError",
+    "FixedScenario",
+    "Gains",
+    "PlantParams",
+    "Reference",
+    "ScenarioSet",
+    "Simulation",
+    "SimulationResult",
+    "StabcGains",
+    "Study",
+    "Uncertainty",
+    "__version__",
+    "aggregate",
+    "load_study",
+    "make_gains",
+    "paper_gains",
+    "parse_study",
+    "resolve_gains",
+    "run_batch",
+    "sample_scenarios",
+    "simulate_study",
+]

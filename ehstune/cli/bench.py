@@ -1,0 +1,33 @@
+"""``ehstune bench``: kernel throughput in closed-loop scenario-steps per second."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..bench import benchmark
+
+HELP = "measure the batch kernel's throughput (scenario-steps per second)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenarios", type=int, default=256, help="number of scenarios (default 256)")
+    p.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
+    p.add_argument("--controller", choices=("bsmc", "stabc"), default="stabc")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.scenarios < 1 or not args.duration > 0:
+        print("ehstune bench: error: --scenarios must be >= 1 and --duration > 0")
+        return 2
+    r = benchmark(args.scenarios, args.duration, args.controller)
+    if args.json:
+        print(json.dumps(r.to_dict()))
+    else:
+        print(
+            f"scenario_steps_per_s {r.scenario_steps_per_s:.4g}\nscenarios {r.scenarios}\n"
+            f"steps {r.steps}\nthreads {r.threads}\ncompile_s {r.compile_s:.3f}\n"
+            f"best_s {r.best_s:.4f}\ncontroller {r.controller}"
+        )
+    return 0

@@ -1,0 +1,42 @@
+"""``ehstune simulate``: one gain set over a study's scenario set."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..gainsio import resolve_gains
+from ..simulation import simulate_study
+from ..study import load_study
+
+HELP = "simulate one controller and gain set over a study's scenarios"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study TOML file")
+    p.add_argument("--controller", choices=("bsmc", "stabc"), required=True)
+    p.add_argument(
+        "--gains", default="paper", help="'paper' (default) or a JSON file {name: value}"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override one gain (repeatable)",
+    )
+    p.add_argument("--json", action="store_true", help="print the SPEC §8 JSON object")
+    p.add_argument("--plot", metavar="OUT.png", help="draw Figs. 3-5 for the first scenario")
+
+
+def run(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    gains = resolve_gains(args.controller, args.gains, args.set, study.cross_term())
+    result = simulate_study(study, args.controller, gains, trace_first=bool(args.plot))
+    print(result.to_json() if args.json else result.to_table())
+    if args.plot:
+        from ..plotting import plot_response
+
+        plot_response(result.trace_frame(), args.plot, title=f"{study.name} — {args.controller}")
+        if not args.json:
+            print(f"figure written to {args.plot}")
+    return 0

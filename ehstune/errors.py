@@ -1,0 +1,30 @@
+"""Error types shared by the whole package."""
+
+from __future__ import annotations
+
+
+class EhstuneError(Exception):
+    """Base class of every error ehstune raises on purpose."""
+
+
+class ConfigError(EhstuneError):
+    """A configuration value is missing, mistyped or out of range.
+
+    ``key`` is the dotted key path (``simulation.sample_time``); ``source`` the file, if any.
+    The CLI prints ``str(err)`` as one line and exits with status 2.
+    """
+
+    def __init__(self, key: str, message: str, source: str | None = None) -> None:
+        self.key = key
+        self.message = message
+        self.source = source
+        super().__init__(self._render())
+
+    def _render(self) -> str:
+        where = f"{self.source}: " if self.source else ""
+        key = f"{self.key}: " if self.key else ""
+        return f"{where}{key}{self.message}"
+
+    def with_source(self, source: str) -> ConfigError:
+        """Return a copy that names the file the value came from."""
+        return ConfigError(self.key, self.message, source)

@@ -1,0 +1,129 @@
+"""The electro-hydraulic rotary actuator (SPEC §1): parameters and right-hand side.
+
+State ``x = (theta, omega, P1, P2)`` in rad, rad/s, Pa, Pa. Everything is SI.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class PlantParams(BaseModel):
+    """Nominal plant parameters (SPEC §1 table; ``A`` corrected to 1.2e-4 m³/rad)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    A: float = Field(1.2e-4, gt=0.0, allow_inf_nan=False)  # m³/rad, radian displacement
+    I: float = Field(0.327, gt=0.0, allow_inf_nan=False)  # kg·m², load inertia
+    B: float = Field(40.0, ge=0.0, allow_inf_nan=False)  # N·m·s/rad, viscous friction
+    V01: float = Field(1.15e-4, gt=0.0, allow_inf_nan=False)  # m³, chamber 1 volume at theta = 0
+    V02: float = Field(1.15e-4, gt=0.0, allow_inf_nan=False)  # m³, chamber 2 volume at theta = 0
+    Ps: float = Field(100e5, gt=0.0, allow_inf_nan=False)  # Pa, supply pressure
+    Pr: float = Field(3e5, ge=0.0, allow_inf_nan=False)  # Pa, return (tank) pressure
+    kt: float = Field(2.16e-8, gt=0.0, allow_inf_nan=False)  # m³/s/V/√Pa, valve flow gain
+    beta: float = Field(1.25e9, gt=0.0, allow_inf_nan=False)  # Pa, bulk modulus
+    c1: float = Field(-7.6952e-20, allow_inf_nan=False)  # m³/s/Pa², leakage
+    c2: float = Field(2.7594e-12, allow_inf_nan=False)  # m³/s/Pa, leakage
+    c3: float = Field(-0.2e-5, allow_inf_nan=False)  # m³/s, leakage
+    u_max: float = Field(10.0, gt=0.0, allow_inf_nan=False)  # V, valve command limit
+
+    @model_validator(mode="after")
+    def _check_pressures(self) -> PlantParams:
+        if not self.Pr < self.Ps:
+            raise ValueError("Pr must be below Ps")
+        return self
+
+    @property
+    def theta_limit(self) -> float:
+        """Divergence limit on |theta| [rad]: 0.9·V01/A (SPEC §1)."""
+        return 0.9 * self.V01 / self.A
+
+    def to_array(self) -> np.ndarray:
+        """Parameters packed for the kernel, in the order of :data:`PLANT_FIELDS`, shape (13,)."""
+        return np.array([getattr(self, k) for k in PLANT_FIELDS], dtype=np.float64)
+
+    def hydraulic_frequency_hz(self) -> float:
+        """Undamped hydraulic natural frequency at mid-stroke [Hz]."""
+        k_h = self.beta * self.A**2 * (1.0 / self.V01 + 1.0 / self.V02)
+        return math.sqrt(k_h / self.I) / (2.0 * math.pi)
+
+
+PLANT_FIELDS: tuple[str, ...] = (
+    "A",
+    "I",
+    "B",
+    "V01",
+    "V02",
+    "Ps",
+    "Pr",
+    "kt",
+    "beta",
+    "c1",
+    "c2",
+    "c3",
+    "u_max",
+)
+
+#: Relative parametric errors of the true plant that a scenario may carry (SPEC §1).
+RELATIVE_FIELDS: tuple[str, ...] = ("beta", "kt", "I", "B", "V0")
+
+
+def initial_state(p: PlantParams) -> np.ndarray:
+    """Initial state (SPEC §1): theta = omega = 0, both pressures at (Ps + Pr)/2. Shape (4,)."""
+    pm = 0.5 * (p.Ps + p.Pr)
+    return np.array([0.0, 0.0, pm, pm])
+
+
+@nb.njit(cache=True, inline="always")
+def sgn(x: float) -> float:
+    """Sign with sgn(0) = 0, branch-free."""
+    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
+
+
+@nb.njit(cache=True, inline="always")
+def plant_rhs(
+    theta: float,
+    omega: float,
+    p1: float,
+    p2: float,
+    u: float,
+    one_plus_df: float,
+    leak: float,
+    friction: float,
+    A: float,
+    I: float,
+    B: float,
+    V01: float,
+    V02: float,
+    Ps: float,
+    Pr: float,
+    kt: float,
+    beta: float,
+    c1: float,
+    c2: float,
+    c3: float,
+) -> tuple[float, float, float, float]:
+    """Time derivative of the true plant (SPEC §1), branch-free so that it vectorises.
+
+    ``u`` is the applied (clipped) valve command [V], ``one_plus_df`` = 1 + δ_f, ``leak`` the
+    leakage scale κ_L, ``friction`` the Coulomb level F_c [rad/s²]. Returns
+    (dθ/dt, dω/dt, dP1/dt, dP2/dt) in rad/s, rad/s², Pa/s, Pa/s.
+    """
+    pos = u >= 0.0
+    dp1 = (Ps - p1) if pos else (p1 - Pr)
+    dp2 = (p2 - Pr) if pos else (Ps - p2)
+    q1 = kt * u * math.sqrt(max(dp1, 0.0))
+    q2 = kt * u * math.sqrt(max(dp2, 0.0))
+    pl = p1 - p2
+    q_li = leak * (c1 * pl * pl + c2 * p2 + c3)
+    v1 = V01 + A * theta
+    v2 = V02 - A * theta
+    disp = one_plus_df * A * omega
+    domega = (A * pl - B * omega) / I - friction * sgn(omega)
+    dp1dt = beta / v1 * (q1 - disp - q_li)
+    dp2dt = beta / v2 * (-q2 + disp + q_li)
+    return omega, domega, dp1dt, dp2dt

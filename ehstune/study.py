@@ -1,0 +1,276 @@
+"""Study files (SPEC §7): one schema, validated on load, with errors that name file and key.
+
+A study file is TOML. Every section is optional except ``[study].name``; unknown keys are
+errors. :func:`load_study` returns a frozen :class:`Study` or raises :class:`ConfigError`.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+
+from .controllers import CONTROLLERS, GAIN_NAMES, Controller
+from .errors import ConfigError
+from .objectives import METRIC_NAMES, parse_aggregate
+from .plant import PlantParams
+from .reference import Reference
+from .scenarios import ScenarioSet, Uncertainty, sample_scenarios
+from .simulation import Simulation
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+Sampler = Literal["nsga2", "tpe", "random", "gp"]
+
+
+class StudyMeta(BaseModel):
+    """The ``[study]`` section."""
+
+    model_config = _FROZEN
+
+    name: str
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    trials: int = Field(64, ge=1, le=1_000_000)  # total target per controller
+    sampler: Sampler = "nsga2"
+    population: int = Field(32, ge=2, le=4096)  # trials asked and evaluated per kernel call
+    controllers: list[Controller] = Field(default_factory=lambda: list(CONTROLLERS), min_length=1)
+    storage: str | None = None  # optuna RDB URL; default SQLite in results/<name>/study.db
+    description: str = ""
+
+    @model_validator(mode="after")
+    def _check(self) -> StudyMeta:
+        if not NAME_RE.match(self.name):
+            raise ValueError("name must be 1-64 characters of letters, digits, '_', '.', '-'")
+        if len(set(self.controllers)) != len(self.controllers):
+            raise ValueError("controllers must not repeat")
+        return self
+
+
+class Objectives(BaseModel):
+    """The ``[objectives]`` section: metrics to minimise and their aggregation."""
+
+    model_config = _FROZEN
+
+    names: list[Literal[METRIC_NAMES]] = Field(  # type: ignore[valid-type]
+        default_factory=lambda: ["rms_error_deg", "chattering", "saturation"], min_length=1
+    )
+    aggregate: str = "max"
+
+    @model_validator(mode="after")
+    def _check(self) -> Objectives:
+        parse_aggregate(self.aggregate)
+        if len(set(self.names)) != len(self.names):
+            raise ValueError("names must not repeat")
+        return self
+
+
+Bound = float | Literal["auto"]
+
+
+class StabilityConfig(BaseModel):
+    """The ``[stability]`` section: constraint mode and perturbation bounds (SPEC §6)."""
+
+    model_config = _FROZEN
+
+    constraint: Literal["paper", "lmi", "both", "off"] = "lmi"
+    delta0: Bound = "auto"  # rad/s², bound on |d1|
+    delta1: Bound = 0.0  # rad^½/s^(3/2)·…, |d21| ≤ δ1·|s2|^½
+    delta2: Bound = "auto"  # rad/s⁴, bound on |ḋ22|
+    D2: Bound = "auto"  # rad/s³, bound on |d2|
+    safety: float = Field(1.5, ge=1.0, le=100.0, allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _check(self) -> StabilityConfig:
+        for k in ("delta0", "delta1", "delta2", "D2"):
+            v = getattr(self, k)
+            if v != "auto" and not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"{k} must be 'auto' or a finite number >= 0")
+        return self
+
+
+def _as_range(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise ValueError("expected a number or [low, high] or [low, high, 'log']")
+    if isinstance(v, int | float):
+        return {"low": float(v), "high": float(v), "log": False}
+    if isinstance(v, list) and len(v) in (2, 3):
+        if len(v) == 3 and v[2] != "log":
+            raise ValueError("the third element of a range must be 'log'")
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v[:2]):
+            raise ValueError("range bounds must be numbers")
+        return {"low": float(v[0]), "high": float(v[1]), "log": len(v) == 3}
+    raise ValueError("expected a number or [low, high] or [low, high, 'log']")
+
+
+class GainRange(BaseModel):
+    """A search range; ``low == high`` is a fixed value."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    low: float
+    high: float
+    log: bool = False
+
+    @model_validator(mode="after")
+    def _check(self) -> GainRange:
+        if not (math.isfinite(self.low) and math.isfinite(self.high)):
+            raise ValueError("range bounds must be finite")
+        if self.low > self.high:
+            raise ValueError("low must not exceed high")
+        if self.log and self.low <= 0.0:
+            raise ValueError("a log range needs low > 0")
+        return self
+
+    @property
+    def fixed(self) -> bool:
+        return self.low == self.high
+
+
+RangeField = Annotated[GainRange, BeforeValidator(_as_range)]
+
+
+def _r(lo: float, hi: float, log: bool = True) -> GainRange:
+    return GainRange(low=lo, high=hi, log=log)
+
+
+class StabcSearch(BaseModel):
+    """``[search.stabc]``: ranges of c, k1, η1, η2, η3, λ (ε derived) and the cross term."""
+
+    model_config = _FROZEN
+
+    c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
+    k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
+    eta1: RangeField = Field(default_factory=lambda: _r(1.0, 300.0))
+    eta2: RangeField = Field(default_factory=lambda: _r(1e3, 1e7))
+    eta3: RangeField = Field(default_factory=lambda: _r(1e4, 1e9))
+    lambda_: RangeField = Field(default_factory=lambda: _r(0.5, 4.0, False), alias="lambda")
+    cross_term: Literal["paper", "none"] = "paper"
+
+
+class BsmcSearch(BaseModel):
+    """``[search.bsmc]``: ranges of c, k1, η1, η2, k2."""
+
+    model_config = _FROZEN
+
+    c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
+    k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
+    eta1: RangeField = Field(default_factory=lambda: _r(1.0, 300.0))
+    eta2: RangeField = Field(default_factory=lambda: _r(1e2, 1e7))
+    k2: RangeField = Field(default_factory=lambda: _r(0.0, 0.0, False))
+
+
+class Search(BaseModel):
+    """The ``[search.*]`` sections."""
+
+    model_config = _FROZEN
+
+    stabc: StabcSearch = Field(default_factory=StabcSearch)
+    bsmc: BsmcSearch = Field(default_factory=BsmcSearch)
+
+    def ranges(self, controller: Controller) -> dict[str, GainRange]:
+        """Gain name (SPEC §3.4) → range for ``controller``."""
+        sec = getattr(self, controller)
+        return {n: getattr(sec, "lambda_" if n == "lambda" else n) for n in GAIN_NAMES[controller]}
+
+
+class ReportConfig(BaseModel):
+    """The ``[report]`` section: how the recommended point of each front is chosen."""
+
+    model_config = _FROZEN
+
+    decision: Literal["knee", "high_tradeoff", "pseudo_weights"] = "knee"
+    weights: list[float] | None = None  # for pseudo_weights, one per objective
+
+    @model_validator(mode="after")
+    def _check(self) -> ReportConfig:
+        if self.weights is not None and (
+            not self.weights or any(not (math.isfinite(w) and w >= 0) for w in self.weights)
+        ):
+            raise ValueError("weights must be finite and >= 0")
+        return self
+
+
+class Study(BaseModel):
+    """A whole validated study file."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True, populate_by_name=True)
+
+    study: StudyMeta
+    simulation: Simulation = Field(default_factory=Simulation)
+    reference: Reference = Field(default_factory=Reference)
+    plant: PlantParams = Field(default_factory=PlantParams)
+    uncertainty: Uncertainty = Field(default_factory=Uncertainty)
+    objectives: Objectives = Field(default_factory=Objectives)
+    stability: StabilityConfig = Field(default_factory=StabilityConfig)
+    search: Search = Field(default_factory=Search)
+    report: ReportConfig = Field(default_factory=ReportConfig)
+
+    @property
+    def name(self) -> str:
+        return self.study.name
+
+    def scenario_set(self) -> ScenarioSet:
+        """The study's scenario set, seeded by ``[study].seed`` (common random numbers)."""
+        return sample_scenarios(self.uncertainty, self.study.seed)
+
+    def cross_term(self) -> str:
+        return self.search.stabc.cross_term
+
+
+def _key_path(loc: tuple[int | str, ...]) -> str:
+    parts: list[str] = []
+    for p in loc:
+        if isinstance(p, int):
+            parts.append(f"[{p}]")
+        elif p in ("function-after", "function-before") or "[" in p:
+            continue
+        else:
+            parts.append(("." if parts else "") + ("lambda" if p == "lambda_" else p))
+    return "".join(parts)
+
+
+def config_error(err: ValidationError, source: str | None = None) -> ConfigError:
+    """Turn the first pydantic error into a one-line :class:`ConfigError` naming the key."""
+    first = err.errors()[0]
+    key = _key_path(tuple(first["loc"]))
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif first["type"] == "missing":
+        msg = "required key is missing"
+    msg = msg.removeprefix("Value error, ")
+    if first["type"] not in ("extra_forbidden", "missing") and not isinstance(
+        first.get("input"), dict | list | type(None)
+    ):
+        shown = repr(first["input"])
+        msg += f" (got {shown[:60]})"
+    return ConfigError(key, " ".join(msg.split()), source)
+
+
+def parse_study(data: dict[str, Any], source: str | None = None) -> Study:
+    """Validate a study mapping (as read from TOML); raises :class:`ConfigError`."""
+    try:
+        return Study.model_validate(data)
+    except ValidationError as err:
+        raise config_error(err, source) from None
+
+
+def load_study(path: str | Path) -> Study:
+    """Read and validate a study TOML file; raises :class:`ConfigError` with file and key."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(
+            "", f"cannot read study file ({err.__class__.__name__}: {err})", str(p)
+        ) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError("", f"invalid TOML: {' '.join(str(err).split())}", str(p)) from None
+    return parse_study(data, str(p))
