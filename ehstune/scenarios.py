@@ -32,7 +32,7 @@ class FixedScenario(BaseModel):
     friction: float = Field(0.0, ge=0.0, le=1e4, allow_inf_nan=False)  # rad/s²
     delta_f_before: float = Field(0.0, gt=-1.0, le=10.0, allow_inf_nan=False)
     delta_f_after: float = Field(0.0, gt=-1.0, le=10.0, allow_inf_nan=False)
-    switch_time: float = Field(math.inf, ge=0.0)  # s
+    switch_time: float | None = Field(None, ge=0.0, allow_inf_nan=False)  # s; None = constant δ_f
     relative: dict[Literal["beta", "kt", "I", "B", "V0"], float] = Field(default_factory=dict)
 
     @model_validator(mode="after")
@@ -191,7 +191,7 @@ def _rows_from_fixed(items: list[FixedScenario], source: str) -> list[tuple[list
                     f.friction,
                     f.delta_f_before,
                     f.delta_f_after,
-                    f.switch_time,
+                    math.inf if f.switch_time is None else f.switch_time,
                     *rel,
                 ],
                 source,

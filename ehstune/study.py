@@ -12,7 +12,15 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    model_serializer,
+    model_validator,
+)
 
 from .controllers import CONTROLLERS, GAIN_NAMES, Controller
 from .errors import ConfigError
@@ -94,6 +102,8 @@ class StabilityConfig(BaseModel):
 
 
 def _as_range(v: Any) -> Any:
+    if isinstance(v, GainRange | dict):
+        return v
     if isinstance(v, bool):
         raise ValueError("expected a number or [low, high] or [low, high, 'log']")
     if isinstance(v, int | float):
@@ -129,6 +139,13 @@ class GainRange(BaseModel):
     @property
     def fixed(self) -> bool:
         return self.low == self.high
+
+    @model_serializer
+    def _dump(self) -> float | list[float | str]:
+        """Serialise in the study-file form: a number, [low, high] or [low, high, "log"]."""
+        if self.fixed:
+            return self.low
+        return [self.low, self.high, "log"] if self.log else [self.low, self.high]
 
 
 RangeField = Annotated[GainRange, BeforeValidator(_as_range)]
