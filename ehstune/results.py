@@ -72,5 +72,72 @@ def load_results(path: str | Path) -> Results:
     meta = json.loads((p / "study.json").read_text(encoding="utf-8"))
     study = parse_study(meta["config"], str(p / "study.json"))
     trials = pd.read_parquet(p / "trials.parquet")
-    scen = ScenarioSet.from_frame(pd.read_parquet(p / "scenarios.parquet"), int(meta.get("seed", 0)))
+    scen = ScenarioSet.from_frame(
+        pd.read_parquet(p / "scenarios.parquet"), int(meta.get("seed", 0))
+    )
     return Results(p, study, meta, trials, scen)
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        )  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of ehstune and of the libraries that shape its numbers."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("ehstune", "numpy", "scipy", "numba", "optuna", "pandas", "cvxpy", "casadi"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) -> dict[str, Any]:
+    """The ``study.json`` content (see the module docstring)."""
+    from datetime import UTC, datetime
+
+    return {
+        "name": study.name,
+        "config": study.model_dump(mode="json", by_alias=True),
+        "seed": study.study.seed,
+        "scenario_digest": scenarios.digest(),
+        "n_scenarios": len(scenarios),
+        "bounds": bounds.to_dict(),
+        "storage": storage,
+        "controllers": list(study.study.controllers),
+        "versions": package_versions(),
+        "git_commit": _git_commit(),
+        "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def write_results(
+    out: Path, study: Study, trials: pd.DataFrame, scenarios: ScenarioSet, meta: dict[str, Any]
+) -> list[Path]:
+    """Write ``trials.parquet``/``.csv``, ``scenarios.parquet`` and ``study.json`` atomically."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+
+    def _atomic(name: str, write: Any) -> None:
+        tmp = out / f".{name}.tmp"
+        write(tmp)
+        tmp.replace(out / name)
+        files.append(out / name)
+
+    _atomic("trials.parquet", lambda p: trials.to_parquet(p, index=False))
+    _atomic("trials.csv", lambda p: trials.to_csv(p, index=False))
+    _atomic("scenarios.parquet", lambda p: scenarios.to_frame().to_parquet(p))
+    _atomic("study.json", lambda p: p.write_text(json.dumps(meta, indent=2, allow_nan=False)))
+    return files

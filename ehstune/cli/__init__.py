@@ -17,6 +17,8 @@ from ..errors import EhstuneError
 COMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "report": "report",
+    "tune": "tune",
 }
 
 

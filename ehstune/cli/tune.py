@@ -1,0 +1,30 @@
+"""``ehstune tune``: run or resume a tuning study (both controllers) on optuna."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..study import load_study
+from ..tuning import TuneOptions, tune
+
+HELP = "run or resume a tuning study; --trials is the total target per controller"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study TOML file")
+    p.add_argument("--trials", type=int, help="total COMPLETE trials per controller")
+    p.add_argument("--storage", help="optuna RDB URL (default sqlite:///results/<name>/study.db)")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--seed", type=int, help="override [study].seed (samplers and scenarios)")
+    p.add_argument("--results", default="results", help="results root directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    opts = TuneOptions(
+        trials=args.trials, storage=args.storage, seed=args.seed, results_root=args.results
+    )
+    summary = tune(study, opts, workers=args.workers, quiet=args.quiet)
+    print(summary.to_text())
+    return 0

@@ -1,0 +1,92 @@
+"""Batch evaluation of candidate gain sets: one kernel call, then objectives and constraints.
+
+This is the bridge between the simulator and the optimizer. It knows nothing of optuna:
+given G gain sets of one controller it returns G :class:`Evaluation` records with the
+aggregated metrics, the study's objective values, every stability margin and the optuna-style
+constraint values (≤ 0 feasible).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from .controllers import Controller, Gains
+from .objectives import METRIC_NAMES, aggregate
+from .scenarios import ScenarioSet
+from .simulation import run_batch
+from .stability import PerturbationBounds, check_all, constraint_values
+from .study import Study
+
+#: Objective value told to the optimizer for a diverged run (optuna stores no NaN/inf here).
+DIVERGED_PENALTY = 1e12
+
+
+class Evaluation(NamedTuple):
+    """The outcome of one gain set over the scenario set."""
+
+    metrics: dict[str, float]  # metric → aggregate over scenarios (+inf when diverged)
+    values: list[float]  # the study's objectives, finite (penalty when diverged)
+    constraints: dict[str, float]  # name → value, ≤ 0 feasible; includes "divergence"
+    margins: dict[str, float]  # check name → margin (positive when it holds)
+    feasible: bool
+    diverged: bool
+    reason: str  # "" when feasible
+    duration_s: float  # this gain set's share of the batch wall time
+
+
+def _reason(diverged: bool, n_div: int, n_s: int, names: list[str], cons: list[float]) -> str:
+    parts = [f"diverged in {n_div}/{n_s} scenarios"] if diverged else []
+    parts += [
+        f"{n} constraint violated ({c:+.3g})" for n, c in zip(names, cons, strict=True) if c > 0
+    ]
+    return "; ".join(parts)
+
+
+def evaluate_batch(
+    study: Study,
+    controller: Controller,
+    gains: Sequence[Gains],
+    scenarios: ScenarioSet,
+    bounds: PerturbationBounds,
+) -> list[Evaluation]:
+    """Simulate every gain set against every scenario in one kernel call and score them."""
+    if not gains:
+        return []
+    mode = study.stability.constraint
+    t0 = time.perf_counter()
+    res = run_batch(study.plant, gains, scenarios, study.simulation, study.reference)
+    share = (time.perf_counter() - t0) / len(gains)
+    agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
+    out = []
+    for i, g in enumerate(gains):
+        checks = check_all(controller, g, bounds)
+        margins = {k: float(c.margin) for k, c in checks.items()}
+        cons = [float(c) for c in constraint_values(controller, g, bounds, mode)]
+        n_div = int(res.diverged[i].sum())
+        diverged = n_div > 0
+        names = constraint_names(controller, mode)
+        cons_all = dict(zip(names, cons, strict=True))
+        cons_all["divergence"] = 1.0 if diverged else -1.0
+        metrics = {n: float(agg[i, j]) for j, n in enumerate(METRIC_NAMES)}
+        values = [
+            metrics[n] if math.isfinite(metrics[n]) else DIVERGED_PENALTY
+            for n in study.objectives.names
+        ]
+        feasible = all(c <= 0.0 for c in cons_all.values())
+        reason = _reason(diverged, n_div, len(scenarios), names, cons)
+        out.append(
+            Evaluation(metrics, values, cons_all, margins, feasible, diverged, reason, share)
+        )
+    return out
+
+
+def constraint_names(controller: Controller, mode: str) -> list[str]:
+    """Names of the entries of ``constraint_values`` (without the divergence entry)."""
+    from .stability import constraint_names as _names
+
+    return list(_names(controller, mode))

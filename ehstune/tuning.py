@@ -1,0 +1,392 @@
+"""Tuning studies on optuna: batch ask → one kernel call → tell, resumable and distributable.
+
+One multi-objective optuna study per controller, named ``<study>/<controller>``, both in the
+same storage (SQLite at ``results/<name>/study.db`` by default, any optuna RDB URL
+otherwise). ``trials`` is the total target of COMPLETE trials: re-running after a crash
+completes the missing ones. Trials left RUNNING by a dead worker are failed through optuna's
+heartbeat and retried with the same parameters.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import optuna
+import pandas as pd
+from optuna.samplers import BaseSampler
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback, fail_stale_trials
+from optuna.trial import FrozenTrial, Trial, TrialState
+
+from .controllers import GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
+from .errors import ConfigError
+from .evaluation import DIVERGED_PENALTY, Evaluation, evaluate_batch
+from .objectives import METRIC_NAMES
+from .progress import TuneProgress
+from .results import ALL_GAIN_COLUMNS, TRIAL_BASE_COLUMNS, build_meta, write_results
+from .scenarios import ScenarioSet
+from .stability import PerturbationBounds, estimate_study_bounds
+from .study import Study
+from .workers import run_processes
+
+HEARTBEAT_S = 2  # worker heartbeat interval [s]
+GRACE_S = 10  # a RUNNING trial without heartbeat for this long is failed and retried [s]
+MAX_RETRY = 3
+
+
+@dataclass(frozen=True)
+class TuneOptions:
+    """Options of one ``tune`` run (command-line overrides of the study file)."""
+
+    trials: int | None = None  # total target per controller; None = [study].trials
+    storage: str | None = None  # optuna RDB URL; None = [study].storage or SQLite default
+    seed: int | None = None  # None = [study].seed
+    results_root: str = "results"
+
+    def __post_init__(self) -> None:
+        if self.trials is not None and self.trials < 1:
+            raise ConfigError("--trials", "must be >= 1")
+        if self.seed is not None and not 0 <= self.seed < 2**32:
+            raise ConfigError("--seed", "must be in [0, 2^32)")
+
+
+def study_name(study: Study, controller: Controller) -> str:
+    """Name of the optuna study of ``controller``: ``<study>/<controller>``."""
+    return f"{study.name}/{controller}"
+
+
+def storage_url(study: Study, opts: TuneOptions) -> str:
+    """The storage URL: command line, then study file, then ``results/<name>/study.db``."""
+    url = opts.storage or study.study.storage
+    if url:
+        return url
+    path = Path(opts.results_root) / study.name / "study.db"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{path}"
+
+
+def open_storage(url: str) -> RDBStorage:
+    """An RDB storage with heartbeat-based stale-trial failure and retry."""
+    kwargs: dict[str, Any] = {"pool_pre_ping": True}
+    if url.startswith("sqlite"):
+        kwargs["connect_args"] = {"timeout": 120}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            storage = RDBStorage(
+                url,
+                engine_kwargs=kwargs,
+                heartbeat_interval=HEARTBEAT_S,
+                grace_period=GRACE_S,
+                heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
+                    max_retry=MAX_RETRY
+                ),
+            )
+    except Exception as err:  # sqlalchemy raises many kinds; report them as one line
+        msg = " ".join(str(err).split())[:200]
+        raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
+    if url.startswith("sqlite"):
+        _fast_sqlite(storage)
+    return storage
+
+
+def _fast_sqlite(storage: RDBStorage) -> None:
+    """WAL journal with synchronous=NORMAL: a commit costs microseconds instead of an fsync.
+
+    Committed trials still survive a killed process (the WAL is replayed on the next open);
+    only an OS crash or power loss may drop the last commits.
+    """
+    from sqlalchemy import event
+
+    def _pragmas(dbapi_conn: Any, _record: Any) -> None:
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    event.listen(storage.engine, "connect", _pragmas)
+    storage.engine.dispose()
+
+
+def trial_info(t: FrozenTrial) -> dict[str, Any]:
+    """ehstune's record of a trial (metrics, margins, gains, feasibility, reason)."""
+    return dict(t.user_attrs.get("ehstune") or {})
+
+
+def make_sampler(study: Study, controller: Controller, seed: int) -> BaseSampler:
+    """The study's sampler, seeded per controller; constraints come from the trial's attrs."""
+    s = seed + (0 if controller == "bsmc" else 1)
+    kind = study.study.sampler
+    if kind == "nsga2":
+        return optuna.samplers.NSGAIISampler(population_size=study.study.population, seed=s)
+    if kind == "tpe":
+        return optuna.samplers.TPESampler(seed=s, multivariate=True, constant_liar=True)
+    if kind == "random":
+        return optuna.samplers.RandomSampler(seed=s)
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise ConfigError(
+            "study.sampler", "'gp' needs PyTorch: pip install 'ehstune[gp]'"
+        ) from None
+    return optuna.samplers.GPSampler(seed=s)
+
+
+def suggest_gains(trial: Trial, study: Study, controller: Controller) -> Gains:
+    """Suggest the free gains of ``controller`` from its ``[search]`` ranges (ε derived)."""
+    values = {}
+    for name, r in study.search.ranges(controller).items():
+        fixed = r.fixed
+        values[name] = r.low if fixed else trial.suggest_float(name, r.low, r.high, log=r.log)
+    return make_gains(controller, values, study.cross_term())
+
+
+def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna.Study]:
+    """Create (or load) one optuna study per controller; enqueue the paper's gains first."""
+    out: dict[Controller, optuna.Study] = {}
+    directions = ["minimize"] * len(study.objectives.names)
+    for c in study.study.controllers:
+        s = optuna.create_study(
+            storage=storage, study_name=study_name(study, c), directions=directions,
+            load_if_exists=True,
+        )  # fmt: skip
+        if not s.trials:
+            free = {n for n, r in study.search.ranges(c).items() if not r.fixed}
+            params = {k: v for k, v in PAPER_GAINS[c].items() if k in free}
+            s.enqueue_trial(params, user_attrs={"is_paper": True}, skip_if_exists=True)
+            s.set_user_attr("objectives", list(study.objectives.names))
+            s.set_user_attr("gain_names", list(GAIN_NAMES[c]))
+        out[c] = s
+    return out
+
+
+def _counts(s: optuna.Study) -> tuple[int, int, int]:
+    """(complete, running, feasible) trial counts."""
+    trials = s.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.RUNNING))
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    feas = sum(1 for t in done if trial_info(t).get("feasible"))
+    return len(done), len(trials) - len(done), feas
+
+
+def _finite(d: dict[str, float]) -> dict[str, float | None]:
+    return {k: (v if math.isfinite(v) else None) for k, v in d.items()}
+
+
+def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
+    """Store constraints (optuna's ``set_constraint``), one info record, then the values."""
+    for name, value in ev.constraints.items():
+        trial.set_constraint(name, value)
+    info = {
+        "metrics": _finite(ev.metrics), "margins": _finite(ev.margins), "gains": gains.to_dict(),
+        "feasible": ev.feasible, "diverged": ev.diverged, "reason": ev.reason,
+        "duration_s": ev.duration_s,
+    }  # fmt: skip
+    trial.set_user_attr("ehstune", info)
+    s.tell(trial, ev.values)
+
+
+class BatchHeartbeat:
+    """Record optuna heartbeats for a whole batch of RUNNING trials from a background thread.
+
+    Optuna's ask-and-tell interface sends no heartbeats by itself; the kernel releases the GIL
+    (``nogil=True``) so this thread keeps beating during a long batch.
+    """
+
+    def __init__(self, storage: RDBStorage, trial_ids: list[int]) -> None:
+        self._storage, self._ids = storage, trial_ids
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        while True:
+            for tid in self._ids:
+                self._storage.record_heartbeat(tid)
+            if self._stop.wait(HEARTBEAT_S):
+                return
+
+    def __enter__(self) -> BatchHeartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+Progress = Callable[[Controller, int, int, int, optuna.Study], None]
+
+
+def run_worker(
+    study: Study,
+    url: str,
+    target: int,
+    seed: int,
+    scenarios: ScenarioSet,
+    bounds: PerturbationBounds,
+    progress: Progress | None = None,
+) -> None:
+    """Work on every controller's study until each has ``target`` COMPLETE trials.
+
+    Each round asks up to one population of trials, evaluates them in one kernel call and
+    tells them. Several workers (processes or machines) may share ``url``.
+    """
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    logging.getLogger("optuna").setLevel(logging.WARNING)
+    storage = open_storage(url)
+    for c in study.study.controllers:
+        s = optuna.load_study(
+            study_name=study_name(study, c), storage=storage,
+            sampler=make_sampler(study, c, seed),
+        )  # fmt: skip
+        while True:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                fail_stale_trials(s)
+            done, running, feas = _counts(s)
+            if progress:
+                progress(c, done, target, feas, s)
+            if done >= target:
+                break
+            k = min(study.study.population, target - done - running)
+            if k <= 0:  # the rest is being worked on elsewhere (or is about to go stale)
+                time.sleep(HEARTBEAT_S)
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # enqueued paper gains may lie outside ranges
+                asked = [s.ask() for _ in range(k)]
+                gains, bad = [], []
+                for t in asked:
+                    try:
+                        gains.append(suggest_gains(t, study, c))
+                    except ValueError as err:  # e.g. a non-positive cross-term denominator
+                        bad.append((t, str(err).splitlines()[-1]))
+            ok = [t for t in asked if t not in {b[0] for b in bad}]
+            with BatchHeartbeat(storage, [t._trial_id for t in asked]):
+                evals = evaluate_batch(study, c, gains, scenarios, bounds)
+            for t, ev, g in zip(ok, evals, gains, strict=True):
+                _tell(s, t, ev, g)
+            n_obj = len(study.objectives.names)
+            for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
+                t.set_constraint("invalid_gains", 1.0)
+                info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
+                t.set_user_attr("ehstune", info)
+                s.tell(t, [DIVERGED_PENALTY] * n_obj)
+
+
+def trials_frame(studies: dict[Controller, optuna.Study], objectives: list[str]) -> pd.DataFrame:
+    """All trials of every controller as one table (the ``trials.parquet`` contract)."""
+    rows = []
+    for c, s in studies.items():
+        for t in s.get_trials(deepcopy=False):
+            ua = trial_info(t)
+            row: dict[str, Any] = {
+                "controller": c, "trial": t.number, "state": t.state.name,
+                "feasible": bool(ua.get("feasible", False)) and t.state == TrialState.COMPLETE,
+                "diverged": bool(ua.get("diverged", False)), "reason": str(ua.get("reason", "")),
+                "is_paper": bool(t.user_attrs.get("is_paper", False)),
+                "duration_s": float(ua.get("duration_s", math.nan)),
+            }  # fmt: skip
+            gains = ua.get("gains") or {}
+            for g in ALL_GAIN_COLUMNS:
+                row[g] = float(gains[g]) if g in gains else float(t.params.get(g, math.nan))
+            metrics = ua.get("metrics") or {}
+            for m in METRIC_NAMES:
+                v = metrics.get(m, math.nan) if t.state == TrialState.COMPLETE else math.nan
+                row[m] = math.inf if (m in metrics and v is None) else float(v)
+            for k, v in (ua.get("margins") or {}).items():
+                row[f"margin_{k}"] = float(v) if v is not None else math.nan
+            cons = t.constraints
+            row["constraint_max"] = float(max(cons.values())) if cons else math.nan
+            rows.append(row)
+    cols = [*TRIAL_BASE_COLUMNS, *ALL_GAIN_COLUMNS, *METRIC_NAMES]
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return pd.DataFrame(columns=cols)
+    margin_cols = sorted(c for c in df.columns if c.startswith("margin_"))
+    return df[[*cols, *margin_cols, "constraint_max"]]
+
+
+class TuneSummary(NamedTuple):
+    """What a ``tune`` run produced."""
+
+    results_dir: Path
+    storage: str
+    counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
+    wall_s: float
+    files: list[Path]
+
+    def to_text(self) -> str:
+        lines = [f"storage: {self.storage}"]
+        for c, (done, feas) in self.counts.items():
+            note = "" if feas else "  — no trial is feasible under the enforced constraints"
+            lines.append(f"{c}: {done} complete trials, {feas} feasible{note}")
+        lines.append(f"wall time: {self.wall_s:.1f} s")
+        lines.append(f"results in {self.results_dir}/:")
+        lines += [f"  {p.name}" for p in self.files]
+        return "\n".join(lines)
+
+
+def resolve_study(study: Study, opts: TuneOptions) -> Study:
+    """The study with the command-line overrides (``--trials``, ``--seed``) applied."""
+    meta = study.study.model_copy(
+        update={
+            "trials": opts.trials if opts.trials is not None else study.study.trials,
+            "seed": opts.seed if opts.seed is not None else study.study.seed,
+        }
+    )
+    return study.model_copy(update={"study": meta})
+
+
+def _check_same_scenarios(studies: dict[Controller, optuna.Study], digest: str) -> None:
+    for c, s in studies.items():
+        old = s.user_attrs.get("scenario_digest")
+        if old is None:
+            s.set_user_attr("scenario_digest", digest)
+        elif old != digest:
+            raise ConfigError(
+                "study", f"storage already holds {s.study_name!r} with a different scenario set "
+                "(changed seed or [uncertainty]); use a new study name or storage",
+            )  # fmt: skip
+
+
+def tune(
+    study: Study, opts: TuneOptions = TuneOptions(), workers: int = 1, quiet: bool = False
+) -> TuneSummary:
+    """Run (or resume) the study until every controller has ``trials`` COMPLETE trials.
+
+    ``workers`` > 1 starts that many local worker processes sharing the storage. Results are
+    written to ``<results_root>/<name>/`` at the end (also after an interruption).
+    """
+    if workers < 1:
+        raise ConfigError("--workers", "must be >= 1")
+    study = resolve_study(study, opts)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    t0 = time.perf_counter()
+    url = storage_url(study, opts)
+    storage = open_storage(url)
+    scenarios = study.scenario_set()
+    bounds = estimate_study_bounds(study)
+    studies = create_studies(study, storage)
+    _check_same_scenarios(studies, scenarios.digest())
+    target, seed = study.study.trials, study.study.seed
+    out_dir = Path(opts.results_root) / study.name
+    try:
+        with TuneProgress(study, target, quiet) as bar:
+            if workers == 1:
+                run_worker(study, url, target, seed, scenarios, bounds, bar.update)
+            else:
+                run_processes(study, url, target, seed, bounds, workers, studies, bar)
+    finally:
+        files = write_results(
+            out_dir, study, trials_frame(studies, list(study.objectives.names)), scenarios,
+            build_meta(study, url, scenarios, bounds),
+        )  # fmt: skip
+    counts = {c: _counts(s)[::2] for c, s in studies.items()}
+    return TuneSummary(out_dir, url, counts, time.perf_counter() - t0, files)

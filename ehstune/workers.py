@@ -1,0 +1,79 @@
+"""Local worker processes for ``ehstune tune --workers K`` (they share one RDB storage)."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from typing import TYPE_CHECKING, Any
+
+import numba
+
+from .errors import EhstuneError
+
+if TYPE_CHECKING:
+    import optuna
+
+    from .controllers import Controller
+    from .progress import TuneProgress
+    from .stability import PerturbationBounds
+    from .study import Study
+
+
+def _worker_main(payload: dict[str, Any]) -> None:  # pragma: no cover - runs in a subprocess
+    from .stability import estimate_study_bounds
+    from .study import parse_study
+    from .tuning import run_worker
+
+    numba.set_num_threads(payload["threads"])
+    study = parse_study(payload["config"])
+    run_worker(
+        study, payload["url"], payload["target"], payload["seed"], study.scenario_set(),
+        estimate_study_bounds(study),
+    )  # fmt: skip
+
+
+def run_processes(
+    study: Study,
+    url: str,
+    target: int,
+    seed: int,
+    bounds: PerturbationBounds,
+    workers: int,
+    studies: dict[Controller, optuna.Study],
+    bar: TuneProgress,
+) -> None:
+    """Start ``workers`` processes on ``url`` and poll the storage for progress until done.
+
+    Each worker gets ``max(1, threads // workers)`` kernel threads. Raises EhstuneError if a
+    worker fails (the trials it completed stay in the storage).
+    """
+    from .tuning import _counts
+
+    del bounds  # each worker re-derives the same bounds from the study (deterministic)
+    ctx = mp.get_context("spawn")
+    payload = {
+        "config": study.model_dump(mode="json", by_alias=True), "url": url, "target": target,
+        "seed": seed, "threads": max(1, numba.config.NUMBA_NUM_THREADS // workers),
+    }  # fmt: skip
+    procs = [
+        ctx.Process(target=_worker_main, args=(payload,), daemon=False) for _ in range(workers)
+    ]
+    for p in procs:
+        p.start()
+    try:
+        while any(p.is_alive() for p in procs):
+            for c, s in studies.items():
+                done, _, feas = _counts(s)
+                bar.update(c, done, target, feas, s)
+            time.sleep(1.0)
+    except BaseException:
+        for p in procs:
+            p.terminate()
+        raise
+    finally:
+        for p in procs:
+            p.join()
+    bad = [p.exitcode for p in procs if p.exitcode != 0]
+    if bad:
+        raise EhstuneError(f"{len(bad)} of {workers} workers failed (exit codes {bad}); "
+                           "completed trials are kept — re-run the same command to finish")  # fmt: skip

@@ -1,0 +1,180 @@
+"""Tuning studies: resume after SIGKILL, determinism, constraints, distributed PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import pytest
+
+from ehstune.results import load_results
+from ehstune.study import load_study
+from ehstune.tuning import TuneOptions, tune
+
+TINY = """
+[study]
+name = "{name}"
+seed = {seed}
+trials = {trials}
+population = {population}
+controllers = {controllers}
+
+[simulation]
+duration = {duration}
+t_skip = 0.05
+
+[uncertainty]
+scenarios = {scenarios}
+delta_f = [{df_lo}, {df_hi}]
+
+[stability]
+constraint = "{constraint}"
+"""
+
+
+def write_tiny(tmp: Path, **kw: object) -> Path:
+    opts: dict[str, object] = {
+        "name": "tiny", "seed": 3, "trials": 12, "population": 4,
+        "controllers": '["bsmc", "stabc"]', "duration": 0.2, "scenarios": 2,
+        "df_lo": -0.3, "df_hi": 0.3, "constraint": "lmi",
+    }  # fmt: skip
+    opts.update(kw)
+    path = tmp / f"{opts['name']}.toml"
+    path.write_text(TINY.format(**opts))
+    return path
+
+
+def states(url: str, name: str) -> dict[str, list[optuna.trial.FrozenTrial]]:
+    s = optuna.load_study(study_name=name, storage=url)
+    out: dict[str, list[optuna.trial.FrozenTrial]] = {}
+    for t in s.get_trials(deepcopy=False):
+        out.setdefault(t.state.name, []).append(t)
+    return out
+
+
+def ehstune_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "ehstune.cli", *args]
+
+
+def test_determinism_same_seed(tmp_path: Path) -> None:
+    path = write_tiny(tmp_path, trials=10)
+    frames = []
+    for run in ("a", "b"):
+        s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / run)), quiet=True)
+        assert s.counts == {"bsmc": s.counts["bsmc"], "stabc": s.counts["stabc"]}
+        frames.append(load_results(tmp_path / run / "tiny").trials)
+    cols = ["controller", "trial", "c", "k1", "eta1", "eta2", "eta3", "lambda", "rms_error_deg",
+            "chattering", "saturation", "feasible"]  # fmt: skip
+    a, b = (f[cols].sort_values(["controller", "trial"]).reset_index(drop=True) for f in frames)
+    pd.testing.assert_frame_equal(a, b)
+    assert len(a) == 20  # exactly the target per controller
+    assert a.loc[a["trial"] == 0, "eta2"].tolist() == [5e10, 1e9]  # paper gains enqueued first
+
+
+def test_results_files_and_target_is_total(tmp_path: Path) -> None:
+    path = write_tiny(tmp_path, trials=6)
+    root = str(tmp_path / "res")
+    tune(load_study(path), TuneOptions(results_root=root), quiet=True)
+    s2 = tune(load_study(path), TuneOptions(results_root=root), quiet=True)  # nothing to add
+    assert {c: n for c, (n, _) in s2.counts.items()} == {"bsmc": 6, "stabc": 6}
+    res = load_results(Path(root) / "tiny")
+    assert len(res.trials) == 12
+    assert set(res.meta) >= {"config", "seed", "scenario_digest", "versions", "bounds"}
+    assert res.meta["scenario_digest"] == res.scenarios.digest()
+    for f in ("trials.parquet", "trials.csv", "scenarios.parquet", "study.json", "study.db"):
+        assert (Path(root) / "tiny" / f).is_file()
+
+
+def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
+    """±50 % Δf makes the paper's inequality demand η2 ~ 1e15: nothing within η2 ≤ 1e10 passes."""
+    path = write_tiny(tmp_path, trials=8, controllers='["stabc"]', df_lo=-0.5, df_hi=0.5,
+                      constraint="paper")  # fmt: skip
+    text = path.read_text() + '\n[search.stabc]\neta2 = [1e3, 1e10, "log"]\n'
+    path.write_text(text)
+    root = tmp_path / "res"
+    proc = subprocess.run(
+        ehstune_cmd("tune", str(path), "--results", str(root), "--quiet"),
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "stabc: 8 complete trials, 0 feasible" in proc.stdout
+    assert "no trial is feasible" in proc.stdout
+    res = load_results(root / "tiny")
+    assert not res.trials["feasible"].any()
+    assert (res.trials["margin_paper"] < 0).all()
+
+
+def test_lmi_constraint_has_feasible_front(tmp_path: Path) -> None:
+    path = write_tiny(tmp_path, trials=24, population=8, controllers='["stabc"]', df_lo=-0.5,
+                      df_hi=0.5, constraint="lmi")  # fmt: skip
+    s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
+    assert s.counts["stabc"][1] > 0
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume(tmp_path: Path) -> None:
+    path = write_tiny(tmp_path, trials=40, population=4, duration=0.3)
+    root = tmp_path / "res"
+    url = f"sqlite:///{root / 'tiny' / 'study.db'}"
+    cmd = ehstune_cmd("tune", str(path), "--results", str(root), "--quiet")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    before: dict[int, tuple[float, ...]] = {}
+    while time.monotonic() < deadline:
+        time.sleep(0.3)
+        if proc.poll() is not None:
+            pytest.fail(f"tune finished before it could be killed: {proc.stderr.read()!r}")
+        try:
+            done = states(url, "tiny/bsmc").get("COMPLETE", [])
+        except Exception:  # storage not created yet
+            continue
+        if len(done) >= 8:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc").get("COMPLETE", [])}
+    assert 8 <= len(before) < 40, "the kill must land mid-way"
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    for name in ("tiny/bsmc", "tiny/stabc"):
+        st = states(url, name)
+        assert len(st["COMPLETE"]) == 40
+        assert "RUNNING" not in st and "WAITING" not in st
+    after = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc")["COMPLETE"]}
+    assert all(after[n] == v for n, v in before.items())  # nothing completed was lost
+    res = load_results(root / "tiny")
+    assert (res.trials["state"] == "COMPLETE").sum() == 80
+
+
+@pytest.mark.slow
+def test_four_workers_on_postgresql(tmp_path: Path) -> None:
+    url = os.environ.get("EHSTUNE_TEST_PG_URL")
+    if not url:
+        pytest.skip("EHSTUNE_TEST_PG_URL is not set (.ci/run sets it to the local PostgreSQL)")
+    name = f"pgtest_{uuid.uuid4().hex[:10]}"
+    path = write_tiny(tmp_path, name=name, trials=24, population=3)
+    try:
+        proc = subprocess.run(
+            ehstune_cmd("tune", str(path), "--storage", url, "--workers", "4",
+                        "--results", str(tmp_path / "res"), "--quiet"),
+            capture_output=True, text=True, timeout=900,
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        for c in ("bsmc", "stabc"):
+            st = states(url, f"{name}/{c}")
+            assert len(st["COMPLETE"]) == 24
+            assert set(st) <= {"COMPLETE", "FAIL"}
+            assert len({t.number for t in st["COMPLETE"]}) == 24
+    finally:
+        for c in ("bsmc", "stabc"):
+            try:
+                optuna.delete_study(study_name=f"{name}/{c}", storage=url)
+            except KeyError:
+                pass
