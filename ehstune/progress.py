@@ -33,10 +33,14 @@ class TuneProgress:
         self.target = target
         self.quiet = quiet
         self._progress = Progress(
-            TextColumn("[bold]{task.description:>6}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("feasible {task.fields[feasible]}"), TextColumn("{task.fields[best]}"),
-            TimeRemainingColumn(), disable=quiet,
-        )  # fmt: skip
+            TextColumn("[bold]{task.description:>6}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("feasible {task.fields[feasible]}"),
+            TextColumn("{task.fields[best]}"),
+            TimeRemainingColumn(),
+            disable=quiet,
+        )
         self._tasks = {
             c: self._progress.add_task(c, total=target, feasible=0, best="")
             for c in study.study.controllers

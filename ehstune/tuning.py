@@ -154,9 +154,11 @@ def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna
     directions = ["minimize"] * len(study.objectives.names)
     for c in study.study.controllers:
         s = optuna.create_study(
-            storage=storage, study_name=study_name(study, c), directions=directions,
+            storage=storage,
+            study_name=study_name(study, c),
+            directions=directions,
             load_if_exists=True,
-        )  # fmt: skip
+        )
         if not s.trials:
             free = {n for n, r in study.search.ranges(c).items() if not r.fixed}
             params = {k: v for k, v in PAPER_GAINS[c].items() if k in free}
@@ -184,10 +186,14 @@ def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
     for name, value in ev.constraints.items():
         trial.set_constraint(name, value)
     info = {
-        "metrics": _finite(ev.metrics), "margins": _finite(ev.margins), "gains": gains.to_dict(),
-        "feasible": ev.feasible, "diverged": ev.diverged, "reason": ev.reason,
+        "metrics": _finite(ev.metrics),
+        "margins": _finite(ev.margins),
+        "gains": gains.to_dict(),
+        "feasible": ev.feasible,
+        "diverged": ev.diverged,
+        "reason": ev.reason,
         "duration_s": ev.duration_s,
-    }  # fmt: skip
+    }
     trial.set_user_attr("ehstune", info)
     s.tell(trial, ev.values)
 
@@ -242,9 +248,10 @@ def run_worker(
     storage = open_storage(url)
     for c in study.study.controllers:
         s = optuna.load_study(
-            study_name=study_name(study, c), storage=storage,
+            study_name=study_name(study, c),
+            storage=storage,
             sampler=make_sampler(study, c, seed),
-        )  # fmt: skip
+        )
         while True:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -287,12 +294,15 @@ def trials_frame(studies: dict[Controller, optuna.Study], objectives: list[str])
         for t in s.get_trials(deepcopy=False):
             ua = trial_info(t)
             row: dict[str, Any] = {
-                "controller": c, "trial": t.number, "state": t.state.name,
+                "controller": c,
+                "trial": t.number,
+                "state": t.state.name,
                 "feasible": bool(ua.get("feasible", False)) and t.state == TrialState.COMPLETE,
-                "diverged": bool(ua.get("diverged", False)), "reason": str(ua.get("reason", "")),
+                "diverged": bool(ua.get("diverged", False)),
+                "reason": str(ua.get("reason", "")),
                 "is_paper": bool(t.user_attrs.get("is_paper", False)),
                 "duration_s": float(ua.get("duration_s", math.nan)),
-            }  # fmt: skip
+            }
             gains = ua.get("gains") or {}
             for g in ALL_GAIN_COLUMNS:
                 row[g] = float(gains[g]) if g in gains else float(t.params.get(g, math.nan))
@@ -345,15 +355,16 @@ def resolve_study(study: Study, opts: TuneOptions) -> Study:
 
 
 def _check_same_scenarios(studies: dict[Controller, optuna.Study], digest: str) -> None:
-    for c, s in studies.items():
+    for s in studies.values():
         old = s.user_attrs.get("scenario_digest")
         if old is None:
             s.set_user_attr("scenario_digest", digest)
         elif old != digest:
             raise ConfigError(
-                "study", f"storage already holds {s.study_name!r} with a different scenario set "
+                "study",
+                f"storage already holds {s.study_name!r} with a different scenario set "
                 "(changed seed or [uncertainty]); use a new study name or storage",
-            )  # fmt: skip
+            )
 
 
 def tune(
@@ -385,8 +396,11 @@ def tune(
                 run_processes(study, url, target, seed, bounds, workers, studies, bar)
     finally:
         files = write_results(
-            out_dir, study, trials_frame(studies, list(study.objectives.names)), scenarios,
+            out_dir,
+            study,
+            trials_frame(studies, list(study.objectives.names)),
+            scenarios,
             build_meta(study, url, scenarios, bounds),
-        )  # fmt: skip
+        )
     counts = {c: _counts(s)[::2] for c, s in studies.items()}
     return TuneSummary(out_dir, url, counts, time.perf_counter() - t0, files)

@@ -27,9 +27,13 @@ def _worker_main(payload: dict[str, Any]) -> None:  # pragma: no cover - runs in
     numba.set_num_threads(payload["threads"])
     study = parse_study(payload["config"])
     run_worker(
-        study, payload["url"], payload["target"], payload["seed"], study.scenario_set(),
+        study,
+        payload["url"],
+        payload["target"],
+        payload["seed"],
+        study.scenario_set(),
         estimate_study_bounds(study),
-    )  # fmt: skip
+    )
 
 
 def run_processes(
@@ -52,9 +56,12 @@ def run_processes(
     del bounds  # each worker re-derives the same bounds from the study (deterministic)
     ctx = mp.get_context("spawn")
     payload = {
-        "config": study.model_dump(mode="json", by_alias=True), "url": url, "target": target,
-        "seed": seed, "threads": max(1, numba.config.NUMBA_NUM_THREADS // workers),
-    }  # fmt: skip
+        "config": study.model_dump(mode="json", by_alias=True),
+        "url": url,
+        "target": target,
+        "seed": seed,
+        "threads": max(1, numba.config.NUMBA_NUM_THREADS // workers),
+    }
     procs = [
         ctx.Process(target=_worker_main, args=(payload,), daemon=False) for _ in range(workers)
     ]
@@ -75,5 +82,7 @@ def run_processes(
             p.join()
     bad = [p.exitcode for p in procs if p.exitcode != 0]
     if bad:
-        raise EhstuneError(f"{len(bad)} of {workers} workers failed (exit codes {bad}); "
-                           "completed trials are kept — re-run the same command to finish")  # fmt: skip
+        raise EhstuneError(
+            f"{len(bad)} of {workers} workers failed (exit codes {bad}); "
+            "completed trials are kept — re-run the same command to finish"
+        )

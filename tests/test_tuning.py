@@ -41,10 +41,17 @@ constraint = "{constraint}"
 
 def write_tiny(tmp: Path, **kw: object) -> Path:
     opts: dict[str, object] = {
-        "name": "tiny", "seed": 3, "trials": 12, "population": 4,
-        "controllers": '["bsmc", "stabc"]', "duration": 0.2, "scenarios": 2,
-        "df_lo": -0.3, "df_hi": 0.3, "constraint": "lmi",
-    }  # fmt: skip
+        "name": "tiny",
+        "seed": 3,
+        "trials": 12,
+        "population": 4,
+        "controllers": '["bsmc", "stabc"]',
+        "duration": 0.2,
+        "scenarios": 2,
+        "df_lo": -0.3,
+        "df_hi": 0.3,
+        "constraint": "lmi",
+    }
     opts.update(kw)
     path = tmp / f"{opts['name']}.toml"
     path.write_text(TINY.format(**opts))
@@ -70,8 +77,20 @@ def test_determinism_same_seed(tmp_path: Path) -> None:
         s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / run)), quiet=True)
         assert s.counts == {"bsmc": s.counts["bsmc"], "stabc": s.counts["stabc"]}
         frames.append(load_results(tmp_path / run / "tiny").trials)
-    cols = ["controller", "trial", "c", "k1", "eta1", "eta2", "eta3", "lambda", "rms_error_deg",
-            "chattering", "saturation", "feasible"]  # fmt: skip
+    cols = [
+        "controller",
+        "trial",
+        "c",
+        "k1",
+        "eta1",
+        "eta2",
+        "eta3",
+        "lambda",
+        "rms_error_deg",
+        "chattering",
+        "saturation",
+        "feasible",
+    ]
     a, b = (f[cols].sort_values(["controller", "trial"]).reset_index(drop=True) for f in frames)
     pd.testing.assert_frame_equal(a, b)
     assert len(a) == 20  # exactly the target per controller
@@ -94,15 +113,18 @@ def test_results_files_and_target_is_total(tmp_path: Path) -> None:
 
 def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
     """±50 % Δf makes the paper's inequality demand η2 ~ 1e15: nothing within η2 ≤ 1e10 passes."""
-    path = write_tiny(tmp_path, trials=8, controllers='["stabc"]', df_lo=-0.5, df_hi=0.5,
-                      constraint="paper")  # fmt: skip
+    path = write_tiny(
+        tmp_path, trials=8, controllers='["stabc"]', df_lo=-0.5, df_hi=0.5, constraint="paper"
+    )
     text = path.read_text() + '\n[search.stabc]\neta2 = [1e3, 1e10, "log"]\n'
     path.write_text(text)
     root = tmp_path / "res"
     proc = subprocess.run(
         ehstune_cmd("tune", str(path), "--results", str(root), "--quiet"),
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "stabc: 8 complete trials, 0 feasible" in proc.stdout
     assert "no trial is feasible" in proc.stdout
@@ -112,8 +134,15 @@ def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
 
 
 def test_lmi_constraint_has_feasible_front(tmp_path: Path) -> None:
-    path = write_tiny(tmp_path, trials=24, population=8, controllers='["stabc"]', df_lo=-0.5,
-                      df_hi=0.5, constraint="lmi")  # fmt: skip
+    path = write_tiny(
+        tmp_path,
+        trials=24,
+        population=8,
+        controllers='["stabc"]',
+        df_lo=-0.5,
+        df_hi=0.5,
+        constraint="lmi",
+    )
     s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
     assert s.counts["stabc"][1] > 0
 
@@ -162,10 +191,21 @@ def test_four_workers_on_postgresql(tmp_path: Path) -> None:
     path = write_tiny(tmp_path, name=name, trials=24, population=3)
     try:
         proc = subprocess.run(
-            ehstune_cmd("tune", str(path), "--storage", url, "--workers", "4",
-                        "--results", str(tmp_path / "res"), "--quiet"),
-            capture_output=True, text=True, timeout=900,
-        )  # fmt: skip
+            ehstune_cmd(
+                "tune",
+                str(path),
+                "--storage",
+                url,
+                "--workers",
+                "4",
+                "--results",
+                str(tmp_path / "res"),
+                "--quiet",
+            ),
+            capture_output=True,
+            text=True,
+            timeout=900,
+        )
         assert proc.returncode == 0, proc.stderr
         for c in ("bsmc", "stabc"):
             st = states(url, f"{name}/{c}")
