@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/ehstune simulate studies/paper.toml --controller stabc --plot results/paper/simulate_stabc.png
+	$(BIN)/ehstune tune studies/quickstart.toml
+	$(BIN)/ehstune report results/quickstart
 
 lint: $(STAMP)
 	$(BIN)/ruff check ehstune tests
