@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -22,7 +21,8 @@ from typing import Any, NamedTuple
 import optuna
 import pandas as pd
 from optuna.samplers import BaseSampler
-from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback, fail_stale_trials
+from optuna.storages import RDBStorage, fail_stale_trials
+from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from .controllers import GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
@@ -33,12 +33,9 @@ from .progress import TuneProgress
 from .results import ALL_GAIN_COLUMNS, TRIAL_BASE_COLUMNS, build_meta, write_results
 from .scenarios import ScenarioSet
 from .stability import PerturbationBounds, estimate_study_bounds
+from .storage import HEARTBEAT_S, BatchHeartbeat, open_storage, storage_url
 from .study import Study
 from .workers import run_processes
-
-HEARTBEAT_S = 2  # worker heartbeat interval [s]
-GRACE_S = 10  # a RUNNING trial without heartbeat for this long is failed and retried [s]
-MAX_RETRY = 3
 
 
 @dataclass(frozen=True)
@@ -60,59 +57,6 @@ class TuneOptions:
 def study_name(study: Study, controller: Controller) -> str:
     """Name of the optuna study of ``controller``: ``<study>/<controller>``."""
     return f"{study.name}/{controller}"
-
-
-def storage_url(study: Study, opts: TuneOptions) -> str:
-    """The storage URL: command line, then study file, then ``results/<name>/study.db``."""
-    url = opts.storage or study.study.storage
-    if url:
-        return url
-    path = Path(opts.results_root) / study.name / "study.db"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return f"sqlite:///{path}"
-
-
-def open_storage(url: str) -> RDBStorage:
-    """An RDB storage with heartbeat-based stale-trial failure and retry."""
-    kwargs: dict[str, Any] = {"pool_pre_ping": True}
-    if url.startswith("sqlite"):
-        kwargs["connect_args"] = {"timeout": 120}
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            storage = RDBStorage(
-                url,
-                engine_kwargs=kwargs,
-                heartbeat_interval=HEARTBEAT_S,
-                grace_period=GRACE_S,
-                heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
-                    max_retry=MAX_RETRY
-                ),
-            )
-    except Exception as err:  # sqlalchemy raises many kinds; report them as one line
-        msg = " ".join(str(err).split())[:200]
-        raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
-    if url.startswith("sqlite"):
-        _fast_sqlite(storage)
-    return storage
-
-
-def _fast_sqlite(storage: RDBStorage) -> None:
-    """WAL journal with synchronous=NORMAL: a commit costs microseconds instead of an fsync.
-
-    Committed trials still survive a killed process (the WAL is replayed on the next open);
-    only an OS crash or power loss may drop the last commits.
-    """
-    from sqlalchemy import event
-
-    def _pragmas(dbapi_conn: Any, _record: Any) -> None:
-        cur = dbapi_conn.cursor()
-        cur.execute("PRAGMA journal_mode=WAL")
-        cur.execute("PRAGMA synchronous=NORMAL")
-        cur.close()
-
-    event.listen(storage.engine, "connect", _pragmas)
-    storage.engine.dispose()
 
 
 def trial_info(t: FrozenTrial) -> dict[str, Any]:
@@ -151,7 +95,7 @@ def suggest_gains(trial: Trial, study: Study, controller: Controller) -> Gains:
 def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna.Study]:
     """Create (or load) one optuna study per controller; enqueue the paper's gains first."""
     out: dict[Controller, optuna.Study] = {}
-    directions = ["minimize"] * len(study.objectives.names)
+    directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
     for c in study.study.controllers:
         s = optuna.create_study(
             storage=storage,
@@ -198,34 +142,6 @@ def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
     s.tell(trial, ev.values)
 
 
-class BatchHeartbeat:
-    """Record optuna heartbeats for a whole batch of RUNNING trials from a background thread.
-
-    Optuna's ask-and-tell interface sends no heartbeats by itself; the kernel releases the GIL
-    (``nogil=True``) so this thread keeps beating during a long batch.
-    """
-
-    def __init__(self, storage: RDBStorage, trial_ids: list[int]) -> None:
-        self._storage, self._ids = storage, trial_ids
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._beat, daemon=True)
-
-    def _beat(self) -> None:
-        while True:
-            for tid in self._ids:
-                self._storage.record_heartbeat(tid)
-            if self._stop.wait(HEARTBEAT_S):
-                return
-
-    def __enter__(self) -> BatchHeartbeat:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join()
-
-
 Progress = Callable[[Controller, int, int, int, optuna.Study], None]
 
 
@@ -265,26 +181,55 @@ def run_worker(
             if k <= 0:  # the rest is being worked on elsewhere (or is about to go stale)
                 time.sleep(HEARTBEAT_S)
                 continue
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # enqueued paper gains may lie outside ranges
-                asked = [s.ask() for _ in range(k)]
-                gains, bad = [], []
-                for t in asked:
-                    try:
-                        gains.append(suggest_gains(t, study, c))
-                    except ValueError as err:  # e.g. a non-positive cross-term denominator
-                        bad.append((t, str(err).splitlines()[-1]))
-            ok = [t for t in asked if t not in {b[0] for b in bad}]
-            with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-                evals = evaluate_batch(study, c, gains, scenarios, bounds)
-            for t, ev, g in zip(ok, evals, gains, strict=True):
-                _tell(s, t, ev, g)
-            n_obj = len(study.objectives.names)
-            for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
-                t.set_constraint("invalid_gains", 1.0)
-                info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
-                t.set_user_attr("ehstune", info)
-                s.tell(t, [DIVERGED_PENALTY] * n_obj)
+            _round(s, storage, study, c, k, scenarios, bounds)
+
+
+def _round(
+    s: optuna.Study,
+    storage: RDBStorage,
+    study: Study,
+    c: Controller,
+    k: int,
+    scenarios: ScenarioSet,
+    bounds: PerturbationBounds,
+) -> None:
+    """Ask ``k`` trials, evaluate them in one kernel call, tell them.
+
+    On an interruption the trials of this round that are not told yet are marked FAIL, so
+    that a later run asks new ones at once instead of waiting for them to go stale.
+    """
+    asked: list[Trial] = []
+    told: set[int] = set()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # enqueued paper gains may lie outside ranges
+            gains, ok, bad = [], [], []
+            for _ in range(k):
+                t = s.ask()
+                storage.record_heartbeat(t._trial_id)  # stale detection from the first moment
+                asked.append(t)
+                try:
+                    gains.append(suggest_gains(t, study, c))
+                    ok.append(t)
+                except ValueError as err:  # e.g. a non-positive cross-term denominator
+                    bad.append((t, str(err).splitlines()[-1]))
+        with BatchHeartbeat(storage, [t._trial_id for t in asked]):
+            evals = evaluate_batch(study, c, gains, scenarios, bounds)
+        for t, ev, g in zip(ok, evals, gains, strict=True):
+            _tell(s, t, ev, g)
+            told.add(t.number)
+        n_obj = len(study.objectives.names)
+        for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
+            t.set_constraint("invalid_gains", 1.0)
+            info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
+            t.set_user_attr("ehstune", info)
+            s.tell(t, [DIVERGED_PENALTY] * n_obj)
+            told.add(t.number)
+    except BaseException:
+        for t in asked:
+            if t.number not in told:
+                s.tell(t, state=TrialState.FAIL)
+        raise
 
 
 def trials_frame(studies: dict[Controller, optuna.Study], objectives: list[str]) -> pd.DataFrame:
@@ -328,7 +273,7 @@ class TuneSummary(NamedTuple):
 
     results_dir: Path
     storage: str
-    counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
+    counts: dict[Controller, tuple[int, int]]  # controller → (complete, feasible)
     wall_s: float
     files: list[Path]
 

@@ -60,7 +60,7 @@ def run_processes(
         "url": url,
         "target": target,
         "seed": seed,
-        "threads": max(1, numba.config.NUMBA_NUM_THREADS // workers),
+        "threads": max(1, numba.get_num_threads() // workers),
     }
     procs = [
         ctx.Process(target=_worker_main, args=(payload,), daemon=False) for _ in range(workers)
