@@ -34,8 +34,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 from pymoo.indicators.hv import HV
-from pymoo.mcdm.high_tradeoff import HighTradeoffPoints
-from pymoo.mcdm.pseudo_weights import PseudoWeights
 from pymoo.util.nds.non_dominated_sorting import NonDominatedSorting
 from scipy import stats
 
@@ -174,16 +172,26 @@ def choose(F: np.ndarray, config: ReportConfig) -> tuple[int, str]:
             )
         if weights.sum() <= 0.0:
             raise ConfigError("report.weights", "at least one weight must be positive")
-        weights = weights / weights.sum()
-        with np.errstate(invalid="ignore", divide="ignore"):
-            # Constant objectives give 0/0 pseudo-weights; pymoo then picks by the others.
-            pw = PseudoWeights(weights)
-            i = int(pw.do(np.where(np.isfinite(Fn), Fn, 0.0)))
-        return i, "pymoo PseudoWeights, weights " + ", ".join(f"{w:.3g}" for w in weights)
+        note = "pymoo PseudoWeights, weights " + ", ".join(
+            f"{w:.3g}" for w in weights / weights.sum()
+        )
+        # An objective constant on the front has no pseudo-weight (0/0): drop it and its weight.
+        keep = Fn.max(axis=0) > Fn.min(axis=0)
+        if not (weights[keep] > 0.0).any():
+            return knee_index(F), "knee (the weighted objectives are constant on the front)"
+        with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
+            warnings.simplefilter("ignore", DeprecationWarning)  # pymoo imports scipy's ckdtree
+            from pymoo.mcdm.pseudo_weights import PseudoWeights
+
+            w = weights[keep] / weights[keep].sum()
+            i = int(PseudoWeights(w).do(Fn[:, keep]))
+        return i, note
     if config.decision == "high_tradeoff" and m >= 2 and n >= 3:
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             # pymoo calls warnings.filterwarnings("ignore") inside; catch_warnings restores it.
-            warnings.simplefilter("ignore")
+            warnings.simplefilter("ignore")  # also pymoo's scipy.spatial.ckdtree deprecation
+            from pymoo.mcdm.high_tradeoff import HighTradeoffPoints
+
             found = HighTradeoffPoints().do(Fn)
         if found is not None and len(np.atleast_1d(found)) > 0:
             cand = np.atleast_1d(np.asarray(found, dtype=np.int64))

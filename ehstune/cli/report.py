@@ -1,0 +1,36 @@
+"""``ehstune report``: the Pareto report of a results directory (HTML, Markdown, PNG, CSV)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..errors import ConfigError
+
+HELP = "write the Pareto report (report.html, report.md, figures, fronts.csv) of a tuning study"
+FORMATS = ("html", "md")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results", metavar="RESULTS_DIR", help="results directory of `ehstune tune`")
+    p.add_argument("--out", metavar="DIR", help="output directory (default: RESULTS_DIR)")
+    p.add_argument(
+        "--format", default="html,md", help="comma-separated subset of html,md (default both)"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    formats = [f.strip() for f in args.format.split(",") if f.strip()]
+    bad = sorted(set(formats) - set(FORMATS))
+    if bad or not formats:
+        raise ConfigError(
+            "--format", f"expected a comma-separated subset of html,md, got {args.format!r}"
+        )
+    from ..report_render import write_report
+
+    written = write_report(args.results, args.out, formats)
+    for name in ("fronts.csv", "report.md"):
+        if name in written:
+            print(f"{name}: {written[name]}")
+    main = written.get("report.html") or written["report.md"]
+    print(f"report: {main}")
+    return 0
