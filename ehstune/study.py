@@ -87,7 +87,7 @@ class StabilityConfig(BaseModel):
 
     constraint: Literal["paper", "lmi", "both", "off"] = "lmi"
     delta0: Bound = "auto"  # rad/s², bound on |d1|
-    delta1: Bound = 0.0  # rad^½/s^(3/2)·…, |d21| ≤ δ1·|s2|^½
+    delta1: Bound = "auto"  # rad^½/s², |d21| ≤ δ1·|s2|^½; "auto" = 0 (s2 = 0 on the reference)
     delta2: Bound = "auto"  # rad/s⁴, bound on |ḋ22|
     D2: Bound = "auto"  # rad/s³, bound on |d2|
     safety: float = Field(1.5, ge=1.0, le=100.0, allow_inf_nan=False)

@@ -17,6 +17,7 @@ from ..errors import EhstuneError
 COMMANDS: dict[str, str] = {
     "simulate": "simulate",
     "bench": "bench",
+    "bounds": "bounds",
     "report": "report",
     "tune": "tune",
 }
