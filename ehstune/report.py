@@ -85,6 +85,7 @@ class StabilityRow:
     label: str  # "recommended" | "paper gains"
     margins: dict[str, float]
     source: str  # "stored" (trials.parquet) | "computed" | "unavailable"
+    enforced: tuple[str, ...] = ()  # checks the study's [stability] mode enforces
 
 
 @dataclass(frozen=True)
@@ -255,7 +256,13 @@ def _resimulate(
         wanted.append(("paper_case", f"paper's case (scenario {ip}{also})", scen, ip))
     else:
         extra = sample_scenarios(Uncertainty(scenarios=0, paper_case=True), 0)
-        wanted.append(("paper_case", "paper's case (not in the study's set)", extra, 0))
+        late = (
+            PAPER_CASE.switch_time is not None and PAPER_CASE.switch_time >= st.simulation.duration
+        )
+        beyond = (
+            f"; its switch lies beyond the {st.simulation.duration:g} s horizon" if late else ""
+        )
+        wanted.append(("paper_case", f"paper's case (not in the study's set{beyond})", extra, 0))
     for i, names in worst_of.items():
         if i != ip:
             key = "worst_" + "_".join(n.lower() for n in names)
@@ -273,9 +280,19 @@ def _resimulate(
     return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)
 
 
+def _enforced(controller: Controller, mode: str) -> tuple[str, ...]:
+    try:
+        from .stability import constraint_names
+    except ImportError:
+        return ()
+    return tuple(constraint_names(controller, mode))
+
+
 def _stability_rows(res: Results, reps: dict[str, ControllerReport]) -> list[StabilityRow]:
     rows = []
-    for c, rep in reps.items():
+    for rep in reps.values():
+        c = rep.controller
+        enforced = _enforced(c, res.study.stability.constraint)
         for label, row in (("recommended", rep.recommended), ("paper gains", rep.paper)):
             if row is not None:
                 m = {
@@ -283,9 +300,9 @@ def _stability_rows(res: Results, reps: dict[str, ControllerReport]) -> list[Sta
                     for k in row.index
                     if k.startswith("margin_") and pd.notna(row[k])
                 }
-                rows.append(StabilityRow(c, label, m, "stored"))
+                rows.append(StabilityRow(c, label, m, "stored", enforced))
             elif label == "paper gains":
-                rows.append(_computed_paper_margins(res, c))  # type: ignore[arg-type]
+                rows.append(replace(_computed_paper_margins(res, c), enforced=enforced))
     return rows
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 from .controllers import GAIN_NAMES
 from .objectives import METRIC_NAMES, METRICS
 from .pareto import HV_REFERENCE
-from .report import ReportData
+from .report import ReportData, StabilityRow
 from .verdict import fmt, fmt_p, pct
 
 
@@ -268,39 +268,73 @@ def _time_domain(d: ReportData) -> list[Block]:
     return out
 
 
-def _stability(d: ReportData) -> list[Block]:
-    out = [_h("Stability")]
-    if d.bounds:
-        out.append(
-            _p(
-                "Perturbation bounds used: "
-                + ", ".join(f"{html.escape(str(k))} = {_value(v)}" for k, v in d.bounds.items())
-                + "."
+BOUND_KEYS = ("delta0", "delta1", "delta2", "D2")
+
+
+def _bounds(b: dict[str, object]) -> list[Block]:
+    """The stored perturbation bounds (SPEC §6) as a table, plus their excluded events."""
+    if not b:
+        return [_p("No perturbation bounds were stored with the results.")]
+
+    def sub(key: str, name: str) -> str:
+        v = b.get(key)
+        return _value(v.get(name, "")) if isinstance(v, dict) else ""
+
+    rows = [
+        (k, _value(b[k]), sub("units", k), sub("origin", k), sub("estimated", k))
+        for k in BOUND_KEYS
+        if k in b
+    ]
+    out = [
+        _p("Perturbation bounds used by the stability checks:"),
+        _table(("bound", "value", "unit", "origin", "estimate before safety factor"), rows),
+    ]
+    extra = [
+        f"{html.escape(k)} = {_value(v)}"
+        for k, v in b.items()
+        if k not in BOUND_KEYS and isinstance(v, int | float | str) and not isinstance(v, bool)
+    ]
+    events = b.get("events")
+    if isinstance(events, list) and events:
+        extra.append(
+            "events excluded from δ2: "
+            + "; ".join(
+                html.escape(
+                    f"{e.get('kind', '?')} in scenario {e.get('scenario', '?')} at "
+                    f"{fmt(float(e.get('time_s', math.nan)), 's')} (jump "
+                    f"{fmt(float(e.get('jump_rad_s3', math.nan)), 'rad/s³')}, "
+                    f"{e.get('count', 1)}×)"
+                )
+                for e in events
+                if isinstance(e, dict)
             )
         )
-    else:
-        out.append(_p("No perturbation bounds were stored with the results."))
+    if extra:
+        out.append(_p("; ".join(extra) + "."))
+    return out
+
+
+def _stability(d: ReportData) -> list[Block]:
+    out = [_h("Stability"), *_bounds(d.bounds)]
     checks = sorted({k for r in d.stability for k in r.margins})
+
+    def cell(r: StabilityRow, k: str) -> str:
+        if k not in r.margins:
+            return "n/a"
+        mark = " ✓" if r.margins[k] > 0 else " ✗"
+        return fmt(r.margins[k]) + mark + (" (enforced)" if k in r.enforced else "")
+
     rows = [
-        (
-            r.controller.upper(),
-            r.label,
-            r.source,
-            *(
-                fmt(r.margins[k]) + (" ✓" if r.margins[k] > 0 else " ✗")
-                if k in r.margins
-                else "n/a"
-                for k in checks
-            ),
-        )
+        (r.controller.upper(), r.label, r.source, *(cell(r, k) for k in checks))
         for r in d.stability
     ]
     if rows:
         out.append(_table(("controller", "gains", "source", *checks), rows))
         out.append(
             _p(
-                "A margin is positive when the check holds (✓). A failed LMI does not "
-                "prove instability (SPEC §6)."
+                'A margin is positive when the check holds (✓); "enforced" marks the checks '
+                f"that the study's <code>{d.study.stability.constraint}</code> mode makes "
+                "constraints of the optimizer. A failed LMI does not prove instability (SPEC §6)."
             )
         )
     return out

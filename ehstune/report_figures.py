@@ -110,13 +110,13 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             ax.scatter(
                 [p[x]],
                 [p[y]],
-                s=200,
+                s=380 if c == "stabc" else 170,  # both visible where they coincide
                 marker="*",
                 color=col,
                 edgecolors="black",
                 lw=0.8,
-                zorder=6,
-                label=f"{c.upper()} paper gains",
+                zorder=6 if c == "stabc" else 7,
+                label=f"{c.upper()} paper gains" + ("" if bool(p["feasible"]) else " (infeasible)"),
             )
     if data.limit and "rms_error_deg" in data.limit:
         lim = float(data.limit["rms_error_deg"])

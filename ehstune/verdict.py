@@ -213,7 +213,10 @@ def _stability(d: ReportData) -> list[str]:
         s = f"Recommended {_name(row.controller)}: "
         s += ("checks that hold: " + ", ".join(held)) if held else "no stability check holds"
         if failed:
-            s += "; checks that fail: " + ", ".join(failed)
+            s += "; checks that fail: " + ", ".join(
+                k + ("" if k in row.enforced or not row.enforced else " (not enforced)")
+                for k in failed
+            )
         out.append(s + ".")
     return out
 
