@@ -32,6 +32,10 @@ class Block:
     key: str = ""  # figure key for "img"
 
 
+#: Largest number of front points listed per controller (all of them are in fronts.csv).
+MAX_FRONT_ROWS = 20
+
+
 def _h(t: str) -> Block:
     return Block("h2", t)
 
@@ -167,6 +171,7 @@ def _recommended(d: ReportData) -> list[Block]:
         )
     if rows:
         out.append(_table(("controller", "trial", "rule", "gains", *METRIC_NAMES), rows))
+    out += _front_tables(d)
     for c, r in d.controllers.items():
         if r.counts["feasible"] > 0:
             continue
@@ -184,8 +189,14 @@ def _recommended(d: ReportData) -> list[Block]:
             )
         )
         if len(r.least_infeasible):
-            mcols = [m for m in r.least_infeasible.columns if m.startswith("margin_")]
-            out.append(_p(f"Least-infeasible {c.upper()} trials (fewest violations first):"))
+            li = r.least_infeasible
+            mcols = [m for m in li.columns if m.startswith("margin_") and li[m].notna().any()]
+            out.append(
+                _p(
+                    f"Least-infeasible {c.upper()} trials (not diverged first, then by the "
+                    "largest constraint violation):"
+                )
+            )
             out.append(
                 _table(
                     ("trial", "reason", *d.objectives, *mcols),
@@ -200,6 +211,34 @@ def _recommended(d: ReportData) -> list[Block]:
                     ],
                 )
             )
+    return out
+
+
+def _front_tables(d: ReportData) -> list[Block]:
+    """Every feasible front point (up to ``MAX_FRONT_ROWS`` per controller)."""
+    out = []
+    for c, r in d.controllers.items():
+        if len(r.front) < 2:
+            continue
+        rec = -1 if r.recommended is None else int(r.recommended["trial"])
+        shown = r.front.iloc[:MAX_FRONT_ROWS]
+        more = f" (first {MAX_FRONT_ROWS} of {len(r.front)}; all in fronts.csv)"
+        out.append(
+            _p(
+                f"{c.upper()} front, sorted by {d.objectives[0]}"
+                + (more if len(r.front) > MAX_FRONT_ROWS else "")
+                + "; ◆ marks the recommended point:"
+            )
+        )
+        rows = [
+            (
+                ("◆ " if int(t["trial"]) == rec else "") + str(int(t["trial"])),
+                *(_metric(t, m) for m in d.objectives),
+                _gain_cells(t, c),
+            )
+            for _, t in shown.iterrows()
+        ]
+        out.append(_table(("trial", *d.objectives, "gains"), rows))
     return out
 
 

@@ -50,16 +50,17 @@ def _name(c: str) -> str:
 def _fronts(d: ReportData) -> list[str]:
     reps = d.controllers
     ok = [c for c, r in reps.items() if r.counts["feasible"] > 0]
+    binding = [
+        f"{_name(c)}: the binding constraint is '{r.binding[0][0]}', violated in "
+        f"{r.binding[0][1]} of {r.counts['complete']} completed trials."
+        for c, r in reps.items()
+        if r.counts["feasible"] == 0 and r.binding
+    ]
     if not ok:
-        lines = ["Neither controller has a feasible trial, so no gains can be recommended."]
-        for c, r in reps.items():
-            if r.binding:
-                top, n = r.binding[0]
-                lines.append(
-                    f"{_name(c)}: the binding constraint is '{top}', violated in {n} of "
-                    f"{r.counts['complete']} completed trials."
-                )
-        return lines
+        return [
+            "Neither controller has a feasible trial, so no gains can be recommended.",
+            *binding,
+        ]
     if len(ok) == 1 or d.pair() is None:
         c = ok[0]
         other = [k for k in ("stabc", "bsmc") if k != c]
@@ -70,7 +71,8 @@ def _fronts(d: ReportData) -> list[str]:
         )
         return [
             f"Only {_name(c)} has feasible trials ({reps[c].counts['feasible']} of "
-            f"{reps[c].counts['complete']}); {_name(other[0])} {why}, so there is no comparison."
+            f"{reps[c].counts['complete']}); {_name(other[0])} {why}, so there is no comparison.",
+            *binding,
         ]
     s_of_b = d.dominance[("stabc", "bsmc")]
     b_of_s = d.dominance[("bsmc", "stabc")]
