@@ -85,7 +85,7 @@ class StabilityRow:
     label: str  # "recommended" | "paper gains"
     margins: dict[str, float]
     source: str  # "stored" (trials.parquet) | "computed" | "unavailable"
-    enforced: tuple[str, ...] = ()  # checks the study's [stability] mode enforces
+    enforced: tuple[str, ...] | None = None  # checks the [stability] mode enforces; None unknown
 
 
 @dataclass(frozen=True)
@@ -280,11 +280,11 @@ def _resimulate(
     return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)
 
 
-def _enforced(controller: Controller, mode: str) -> tuple[str, ...]:
+def _enforced(controller: Controller, mode: str) -> tuple[str, ...] | None:
     try:
         from .stability import constraint_names
     except ImportError:
-        return ()
+        return None
     return tuple(constraint_names(controller, mode))
 
 

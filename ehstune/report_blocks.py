@@ -361,7 +361,7 @@ def _stability(d: ReportData) -> list[Block]:
         if k not in r.margins:
             return "n/a"
         mark = " ✓" if r.margins[k] > 0 else " ✗"
-        return fmt(r.margins[k]) + mark + (" (enforced)" if k in r.enforced else "")
+        return fmt(r.margins[k]) + mark + (" (enforced)" if k in (r.enforced or ()) else "")
 
     rows = [
         (r.controller.upper(), r.label, r.source, *(cell(r, k) for k in checks))

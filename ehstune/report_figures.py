@@ -275,7 +275,7 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
     ax[-1].set_xlabel("time [s]")
     for a in ax:
         a.grid(True, alpha=0.3, lw=0.4)
-    fig.suptitle(f"{case.label}: {_scenario_title(case.scenario)}", fontsize=10)
+    fig.suptitle(f"{case.label}\n{_scenario_title(case.scenario)}", fontsize=10)
     return _save(fig, path)
 
 

@@ -216,7 +216,7 @@ def _stability(d: ReportData) -> list[str]:
         s += ("checks that hold: " + ", ".join(held)) if held else "no stability check holds"
         if failed:
             s += "; checks that fail: " + ", ".join(
-                k + ("" if k in row.enforced or not row.enforced else " (not enforced)")
+                k + ("" if row.enforced is None or k in row.enforced else " (not enforced)")
                 for k in failed
             )
         out.append(s + ".")

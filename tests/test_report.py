@@ -110,6 +110,36 @@ def make_results(
 
 
 @pytest.fixture(scope="module")
+def tuned_report(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A tiny real study run by ``ehstune.tuning.tune`` (16 trials per controller), reported."""
+    from ehstune.tuning import TuneOptions, tune
+
+    study = parse_study(
+        {
+            "study": {"name": "tinytune", "seed": 2, "trials": 16, "population": 16},
+            "simulation": {"duration": 0.4, "sample_time": 1e-4},
+            "uncertainty": {"scenarios": 5, "paper_case": True, "delta_f": [-0.3, 0.3]},
+            "stability": {"constraint": "off"},
+        }
+    )
+    root = tmp_path_factory.mktemp("tuned")
+    summary = tune(study, TuneOptions(results_root=str(root)), quiet=True)
+    return write_report(summary.results_dir)
+
+
+def test_report_of_a_tuned_study(tuned_report: dict[str, Path]) -> None:
+    d = build_report_data(tuned_report["report.html"].parent)
+    assert {c: r.counts["complete"] for c, r in d.controllers.items()} == {"stabc": 16, "bsmc": 16}
+    assert all(r.recommended is not None for r in d.controllers.values())
+    assert d.resim is not None
+    for c, stored in d.resim.stored.items():  # the report re-simulates what tuning stored
+        for m, v in stored.items():
+            assert d.resim.recomputed[c][m] == pytest.approx(v, rel=1e-12), (c, m)
+    assert {r.label for r in d.stability} == {"recommended", "paper gains"}
+    assert all(r.enforced == () for r in d.stability)  # constraint = "off"
+
+
+@pytest.fixture(scope="module")
 def both(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return make_results(tmp_path_factory.mktemp("both") / "tiny")
 
@@ -279,8 +309,8 @@ CHROMIUM = shutil.which("chromium")
 @pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
 )
-def test_report_in_headless_chromium(both_report: dict[str, Path], tmp_path: Path) -> None:
-    page = both_report["report.html"].resolve().as_uri()
+def test_report_in_headless_chromium(tuned_report: dict[str, Path], tmp_path: Path) -> None:
+    page = tuned_report["report.html"].resolve().as_uri()
     base = [
         str(CHROMIUM),
         "--headless",
@@ -312,7 +342,7 @@ def test_report_in_headless_chromium(both_report: dict[str, Path], tmp_path: Pat
         timeout=120,
     )
     assert dom.returncode == 0, dom.stderr[-2000:]
-    n_png = len(list(both_report["report.html"].parent.glob("*.png")))
+    n_png = len(list(tuned_report["report.html"].parent.glob("*.png")))
     # set by the report's inline check script after the load event
     assert f'data-images="{n_png}"' in dom.stdout
     assert 'data-images-ok="true"' in dom.stdout
