@@ -94,7 +94,8 @@ def along_reference(
         + k1 * A * om
         + k * A * al
     )
-    d1 = al - A * pl / p.I + p.B / p.I * om
+    # d1 = θ̈d − A·PL/I + (B/I)·θ̇d, written without the cancellation of the nominal case
+    d1 = al * (1.0 - i_t / p.I) - i_t / p.I * fc * sg + (p.B - b_t) / p.I * om
     # valve command: g_t·u = ẋ3r + K_t·((1+δ_f)·A·ω + Q_LI), ΔP = (Ps − Pr − sgn(u)·PL)/2
     k_t = A * beta_t * ht / p.I
     flow = x3r1 + k_t * disp
