@@ -20,6 +20,8 @@ COMMANDS: dict[str, str] = {
     "bounds": "bounds",
     "report": "report",
     "tune": "tune",
+    "export": "export",
+    "verify": "verify",
 }
 
 

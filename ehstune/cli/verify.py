@@ -1,0 +1,26 @@
+"""``ehstune verify``: check an export directory against the simulator (exit 0 pass, 1 fail)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..verify import DEFAULT_SAMPLES, verify_export
+
+HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dir", metavar="DIR", help="export directory (from `ehstune export`)")
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=DEFAULT_SAMPLES,
+        help=f"length of the closed-loop trace compared (default {DEFAULT_SAMPLES})",
+    )
+    p.add_argument("--build-dir", metavar="DIR", help="keep the compiled objects here")
+
+
+def run(args: argparse.Namespace) -> int:
+    report = verify_export(args.dir, args.samples, args.build_dir)
+    print(report.to_text())
+    return 0 if report.ok else 1

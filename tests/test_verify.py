@@ -1,0 +1,136 @@
+"""``ehstune verify``: passes on a fresh export, fails on tampered gains, code or scenarios."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from ehstune.cli import main
+from ehstune.verify import verify_export
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
+
+STUDY_TOML = """
+[study]
+name = "vfy"
+seed = 1
+[simulation]
+duration = 1.2
+t_skip = 0.1
+[uncertainty]
+scenarios = 3
+paper_case = true
+"""
+GAINS = {"c": 200.0, "k1": 200.0, "eta1": 80.0, "eta2": 2e5, "eta3": 2e7, "lambda": 1.5}
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("vfy")
+    (tmp / "study.toml").write_text(STUDY_TOML)
+    (tmp / "g.json").write_text(json.dumps(GAINS))
+    out = tmp / "export"
+    args = ["export", "--gains", str(tmp / "g.json"), "--controller", "stabc"]
+    assert main([*args, "--study", str(tmp / "study.toml"), "--out", str(out)]) == 0
+    return out
+
+
+def _copy(src: Path, tmp: Path) -> Path:
+    dst = tmp / "copy"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _statuses(text: str) -> dict[str, str]:
+    """Check name → status from the summary lines ``  PASS  name   detail``."""
+    out = {}
+    for line in text.splitlines()[1:-1]:
+        status, rest = line.split(maxsplit=1)
+        out[rest[:15].strip()] = status
+    return out
+
+
+def test_fresh_export_passes(fresh: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["verify", str(fresh), "--samples", "12000"]) == 0
+    text = capsys.readouterr().out
+    st = _statuses(text)
+    assert st == {
+        "gains file": "PASS", "scenario set": "PASS", "sources": "PASS", "compile": "PASS",
+        "header gains": "PASS", "objectives": "PASS", "recorder": "PASS", "C code": "PASS",
+        "Python runtime": "PASS",
+    }  # fmt: skip
+    assert text.rstrip().endswith("result: PASS")
+    assert "12000 samples" in text
+
+
+def test_trace_uses_the_most_saturated_scenario(fresh: Path) -> None:
+    report = verify_export(fresh, 10_000)
+    c_line = next(c.detail for c in report.checks if c.name == "C code")
+    n_sat = int(c_line.split("(")[1].split()[0])
+    assert n_sat > 0  # the paper case saturates: the clip is exercised
+
+
+def test_tampered_gains_fail(
+    fresh: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    d = _copy(fresh, tmp_path)
+    data = json.loads((d / "gains.json").read_text())
+    data["gains"]["eta1"] = 81.0
+    (d / "gains.json").write_text(json.dumps(data, indent=2))
+    assert main(["verify", str(d)]) == 1
+    text = capsys.readouterr().out
+    assert "checksum mismatch" in text and _statuses(text)["gains file"] == "FAIL"
+    assert "result: FAIL" in text
+
+
+def test_tampered_header_gains_fail(fresh: Path, tmp_path: Path) -> None:
+    d = _copy(fresh, tmp_path)
+    h = d / "ehs_controller.h"
+    h.write_text(h.read_text().replace("    .eta1 = 80.0,", "    .eta1 = 81.0,"))
+    report = verify_export(d, 10_000)
+    st = {c.name: c.status for c in report.checks}
+    assert not report.ok
+    assert st["header gains"] == "FAIL" and st["C code"] == "FAIL" and st["sources"] == "WARN"
+    assert st["Python runtime"] == "PASS" and st["objectives"] == "PASS"
+
+
+def test_tampered_law_fails(fresh: Path, tmp_path: Path) -> None:
+    d = _copy(fresh, tmp_path)
+    c = d / "ehs_law.c"
+    text = c.read_text()
+    assert text.count("return fmin(x, y);") == 1
+    c.write_text(text.replace("return fmin(x, y);", "return fmax(x, y);"))  # break the clip
+    report = verify_export(d, 10_000)
+    st = {x.name: x.status for x in report.checks}
+    assert st["C code"] == "FAIL" and st["compile"] == "PASS" and not report.ok
+
+
+def test_code_that_does_not_compile_fails(fresh: Path, tmp_path: Path) -> None:
+    d = _copy(fresh, tmp_path)
+    c = d / "ehs_controller.c"
+    c.write_text(
+        c.read_text().replace("    double u = 0.0;", "    double u = 0.0;\n    int unused;")
+    )
+    report = verify_export(d, 10_000)
+    st = {x.name: x.status for x in report.checks}
+    assert st["compile"] == "FAIL" and "C code" not in st and st["Python runtime"] == "PASS"
+
+
+def test_tampered_scenarios_fail(fresh: Path, tmp_path: Path) -> None:
+    d = _copy(fresh, tmp_path)
+    df = pd.read_parquet(d / "scenarios.parquet")
+    df.loc[0, "friction"] = 10.0
+    df.to_parquet(d / "scenarios.parquet")
+    report = verify_export(d)
+    assert [(c.name, c.status) for c in report.checks][-1] == ("scenario set", "FAIL")
+
+
+def test_missing_directory_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["verify", str(tmp_path / "nope")]) == 2
+    assert "not an export directory" in capsys.readouterr().err
