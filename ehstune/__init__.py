@@ -22,6 +22,16 @@ from .plant import PlantParams
 from .reference import Reference
 from .scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
 from .simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
+from .stability import (
+    CheckResult,
+    LmiResult,
+    PerturbationBounds,
+    check_all,
+    check_lmi,
+    constraint_values,
+    estimate_bounds,
+    estimate_study_bounds,
+)
 from .study import Study, load_study, parse_study
 
 __version__ = "0.1.0"
@@ -33,10 +43,13 @@ __all__ = [
     "PAPER_GAINS",
     "BatchResult",
     "BsmcGains",
+    "CheckResult",
     "ConfigError",
     "EhstuneError",
     "FixedScenario",
     "Gains",
+    "LmiResult",
+    "PerturbationBounds",
     "PlantParams",
     "Reference",
     "ScenarioSet",
@@ -47,6 +60,11 @@ __all__ = [
     "Uncertainty",
     "__version__",
     "aggregate",
+    "check_all",
+    "check_lmi",
+    "constraint_values",
+    "estimate_bounds",
+    "estimate_study_bounds",
     "load_study",
     "make_gains",
     "paper_gains",
