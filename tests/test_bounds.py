@@ -137,6 +137,25 @@ def test_phase_grid_agrees_with_every_controller_sample() -> None:
         assert b.estimated[k] == pytest.approx(dense[k], rel=1e-4), k
 
 
+@pytest.mark.parametrize("duration", [0.05, 0.23, 0.7])
+def test_phase_grid_on_runs_shorter_than_a_period(duration: float) -> None:
+    """Partial periods and switches inside them: the phase masks against every sample."""
+    sc = make_fixed_set(
+        {"friction": 50.0, "delta_f_before": 0.5, "delta_f_after": -0.3, "switch_time": 0.1},
+        {"leakage_scale": 2.0, "friction": 10.0, "delta_f_before": -0.5, "delta_f_after": 0.5,
+         "switch_time": 0.0},
+        {"leakage_scale": 0.5, "delta_f_before": 0.2, "delta_f_after": 0.5, "switch_time": 0.3},
+    )  # fmt: skip
+    sim = Simulation(duration=duration, sample_time=1e-5, t_skip=0.0)
+    b = estimate_bounds(P, REF, sim, sc, RAW)
+    dense = _dense_maxima(sc, sim)
+    for k in ("delta0", "D2", "delta2"):
+        assert b.estimated[k] == pytest.approx(dense[k], rel=1e-5), k
+    switches = [(e.scenario, round(e.time_s, 9)) for e in b.events if e.kind == "delta_f_switch"]
+    expected = [(0, 0.1), (2, 0.3)]  # scenario 1 switches at t = 0: δ_f_after throughout
+    assert switches == [s for s in expected if s[1] < duration]
+
+
 def test_d2_dot_is_the_derivative_of_d2() -> None:
     """Chain-rule ḋ2 against a central difference of d2 (all parametric errors, leakage)."""
     sc = make_fixed_set({"leakage_scale": 1.7, "friction": 30.0, "delta_f_before": 0.3,
