@@ -192,7 +192,6 @@ class _LmiProblem:
     def __init__(self) -> None:
         import cvxpy as cp
 
-        self.cp = cp
         self.P = cp.Variable((2, 2), symmetric=True)
         self.t = cp.Variable()
         self.A = [cp.Parameter((2, 2)) for _ in range(4)]
@@ -203,7 +202,6 @@ class _LmiProblem:
 
     def solve(self, vertices: np.ndarray) -> tuple[str, str, float, np.ndarray | None]:
         """(status, solver, t, P) for the four vertices; never raises for solver failures."""
-        cp = self.cp
         status, solver = "solver_error", ""
         with self.lock:
             for a, v in zip(self.A, vertices, strict=True):
@@ -214,8 +212,8 @@ class _LmiProblem:
                     with warnings.catch_warnings():  # "inaccurate" is reported in the status
                         warnings.simplefilter("ignore", UserWarning)
                         self.problem.solve(solver=name, **opts)
-                except (cp.error.SolverError, ValueError, ArithmeticError) as err:
-                    status = f"solver_error ({err.__class__.__name__})"
+                except Exception as err:  # any solver/interface failure becomes a status
+                    status = f"solver_error ({err.__class__.__name__}: {str(err)[:80]})"
                     continue
                 status = str(self.problem.status)
                 if status in ("optimal", "optimal_inaccurate") and self.P.value is not None:
@@ -238,6 +236,7 @@ def _verify(p: np.ndarray, vertices: np.ndarray) -> tuple[float, float, np.ndarr
 
 def _uncached_lmi(eta2n: float, eta3n: float, delta1n: float, delta2n: float) -> LmiResult:
     verts = lmi_vertices(eta2n, eta3n, delta1n, delta2n)
+    verts.flags.writeable = False  # results are shared by the cache
     norm = (eta2n, eta3n, delta1n, delta2n)
     status, solver, t_solver, p = _problem().solve(verts)
     if p is None or not (np.all(np.isfinite(p)) and np.trace(p) > 0.0):
