@@ -16,6 +16,7 @@ from .controllers import (
     paper_gains,
 )
 from .errors import ConfigError, EhstuneError
+from .export import GainsFile, GainsFileError, load_gains_file
 from .gainsio import resolve_gains
 from .objectives import METRIC_NAMES, aggregate
 from .plant import PlantParams
@@ -48,6 +49,8 @@ __all__ = [
     "EhstuneError",
     "FixedScenario",
     "Gains",
+    "GainsFile",
+    "GainsFileError",
     "LmiResult",
     "PerturbationBounds",
     "PlantParams",
@@ -65,6 +68,7 @@ __all__ = [
     "constraint_values",
     "estimate_bounds",
     "estimate_study_bounds",
+    "load_gains_file",
     "load_study",
     "make_gains",
     "paper_gains",
