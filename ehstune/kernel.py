@@ -271,7 +271,7 @@ def _batch(
                 opdf[l] = 1.0 + (sc[2, l] if t < sc[4, l] else sc[3, l])
             if any_rec and k % decim == 0:
                 for l in range(LANES):
-                    if slot[l] >= 0:
+                    if slot[l] >= 0 and dead[l] == 0.0:  # a diverged run's trace stops (NaN)
                         row = trace[slot[l], k // decim]
                         row[0], row[1], row[2] = t, th[l], thd
                         row[3], row[4], row[5] = th[l] - thd, ucmd[l], u[l]

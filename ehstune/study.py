@@ -131,7 +131,7 @@ class GainRange(BaseModel):
         if not (math.isfinite(self.low) and math.isfinite(self.high)):
             raise ValueError("range bounds must be finite")
         if self.low > self.high:
-            raise ValueError("low must not exceed high")
+            raise ValueError("the low bound must not exceed the high bound")
         if self.log and self.low <= 0.0:
             raise ValueError("a log range needs low > 0")
         return self
@@ -251,6 +251,24 @@ def _key_path(loc: tuple[int | str, ...]) -> str:
     return "".join(parts)
 
 
+_NAMED_MSG = re.compile(r"^([A-Za-z_]\w*(?:\.\w+)*) (?=must )")
+
+
+def _refine_key(key: str, msg: str, section: Any) -> tuple[str, str]:
+    """A section-level check ("leakage_scale must be ...") names one of the section's keys:
+    move that key into the key path and show the offending value."""
+    m = _NAMED_MSG.match(msg)
+    if not m or not isinstance(section, dict):
+        return key, msg
+    value: Any = section
+    for part in m.group(1).split("."):
+        if not isinstance(value, dict) or part not in value:
+            return key, msg
+        value = value[part]
+    shown = "" if isinstance(value, dict) else f" (got {repr(value)[:60]})"
+    return f"{key}.{m.group(1)}" if key else m.group(1), msg[m.end() :] + shown
+
+
 def config_error(err: ValidationError, source: str | None = None) -> ConfigError:
     """Turn the first pydantic error into a one-line :class:`ConfigError` naming the key."""
     first = err.errors()[0]
@@ -261,6 +279,7 @@ def config_error(err: ValidationError, source: str | None = None) -> ConfigError
     elif first["type"] == "missing":
         msg = "required key is missing"
     msg = msg.removeprefix("Value error, ")
+    key, msg = _refine_key(key, msg, first.get("input"))
     if first["type"] not in ("extra_forbidden", "missing") and not isinstance(
         first.get("input"), dict | list | type(None)
     ):

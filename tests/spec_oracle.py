@@ -1,0 +1,187 @@
+"""An independent plain-Python model of SPEC §1-§4, the oracle of the kernel tests.
+
+Written from the SPEC formulas term by term, sharing no code with ``ehstune`` (only the
+parameter values of ``PlantParams``), scalar and unvectorised so that it is easy to read.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ehstune.plant import PlantParams
+
+NOM = PlantParams()
+
+
+def sgn(x: float) -> float:
+    """sgn with sgn(0) = 0."""
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+def nominal_true(p: PlantParams = NOM) -> dict[str, float]:
+    """The true-plant parameters that a scenario may perturb, at their nominal values."""
+    return {k: getattr(p, k) for k in ("I", "B", "V01", "V02", "kt", "beta")}
+
+
+def spec_rhs(
+    x: np.ndarray | tuple[float, ...],
+    u: float,
+    true: dict[str, float],
+    leak: float,
+    friction: float,
+    delta_f: float,
+    p: PlantParams = NOM,
+) -> list[float]:
+    """SPEC §1: (θ̇, ω̇, Ṗ1, Ṗ2) of the true plant under the applied command ``u`` [V]."""
+    theta, omega, p1, p2 = (float(v) for v in x)
+    A, Ps, Pr = p.A, p.Ps, p.Pr
+    if u >= 0.0:
+        q1 = true["kt"] * u * math.sqrt(max(Ps - p1, 0.0))
+        q2 = true["kt"] * u * math.sqrt(max(p2 - Pr, 0.0))
+    else:
+        q1 = true["kt"] * u * math.sqrt(max(p1 - Pr, 0.0))
+        q2 = true["kt"] * u * math.sqrt(max(Ps - p2, 0.0))
+    pl = p1 - p2
+    q_li = leak * (p.c1 * pl**2 + p.c2 * p2 + p.c3)
+    v1 = true["V01"] + A * theta
+    v2 = true["V02"] - A * theta
+    d1 = -friction * sgn(omega)
+    domega = (A * pl - true["B"] * omega) / true["I"] + d1
+    flow = (1.0 + delta_f) * A * omega
+    dp1 = true["beta"] / v1 * (q1 - flow - q_li)
+    dp2 = true["beta"] / v2 * (-q2 + flow + q_li)
+    return [omega, domega, dp1, dp2]
+
+
+def g_hat(sigma: float, theta: float, p1: float, p2: float, p: PlantParams = NOM) -> float:
+    """SPEC §3.1 ĝ(σ) with nominal parameters, not floored."""
+    if sigma >= 0:
+        dp1, dp2 = p.Ps - p1, p2 - p.Pr
+    else:
+        dp1, dp2 = p1 - p.Pr, p.Ps - p2
+    v1, v2 = p.V01 + p.A * theta, p.V02 - p.A * theta
+    return (
+        p.beta * p.A / p.I * p.kt * (math.sqrt(max(dp1, 0.0)) / v1 + math.sqrt(max(dp2, 0.0)) / v2)
+    )
+
+
+def g_hat_floor(p: PlantParams = NOM) -> float:
+    """1 % of ĝ at θ = 0, P1 = P2 = (Ps + Pr)/2."""
+    pm = 0.5 * (p.Ps + p.Pr)
+    return 0.01 * g_hat(1.0, 0.0, pm, pm, p)
+
+
+def spec_law(
+    kind: str,
+    g: dict[str, float],
+    x: tuple[float, float, float, float],
+    ref: tuple[float, float, float, float],
+    v: float = 0.0,
+    cross: bool = True,
+    p: PlantParams = NOM,
+) -> tuple[float, float, float, float]:
+    """SPEC §3.1-§3.3 for measurements ``x`` and reference (θd, θ̇d, θ̈d, θd⁽³⁾):
+    (u_cmd [V], s1, s2, N)."""
+    theta, omega, p1, p2 = x
+    thd, thd1, thd2, thd3 = ref
+    A, I, B = p.A, p.I, p.B
+    c, k1, eta1, eta2 = g["c"], g["k1"], g["eta1"], g["eta2"]
+    e = theta - thd
+    de = omega - thd1
+    s1 = de + c * e
+    x3 = A * (p1 - p2) / I
+    x3d = (B / I) * omega + thd2 - c * de - k1 * s1 - eta1 * sgn(s1)
+    s2 = x3 - x3d
+    a = x3 - (B / I) * omega
+    dx3d = (B / I) * a + thd3 - c * (a - thd2) - k1 * (a - thd2 + c * de)
+    v1, v2 = p.V01 + A * theta, p.V02 - A * theta
+    f_hat = -omega * p.beta * A**2 / I * (1 / v1 + 1 / v2)
+    if kind == "stabc":
+        eps = g["eta3"] / (2 * g["eta2"])
+        big_x = s1 * abs(s2) / (g["lambda"] + 4 * eps**2 - 2 * eps) if cross else 0.0
+        n = -big_x - f_hat + dx3d - eta2 * math.sqrt(abs(s2)) * sgn(s2) + v
+    else:
+        n = -s1 - f_hat + dx3d - g.get("k2", 0.0) * s2 - eta2 * sgn(s2)
+    return n / max(g_hat(sgn(n), theta, p1, p2, p), g_hat_floor(p)), s1, s2, n
+
+
+class LoopResult(NamedTuple):
+    trace: np.ndarray  # (n_steps, 9): t, θ, θd, e, u_cmd, u, A·PL, s1, s2 at every sample
+    metrics: tuple[float, float, float, float, float]  # SPEC §4, METRIC_NAMES order
+    diverged: bool
+
+
+def closed_loop(
+    kind: str,
+    g: dict[str, float],
+    scen: dict[str, float],
+    n_steps: int,
+    ts: float = 1e-4,
+    substeps: int = 1,
+    k_skip: int = 0,
+    amp_deg: float = 17.0,
+    w: float = 10.0,
+    true: dict[str, float] | None = None,
+    cross: bool = True,
+    p: PlantParams = NOM,
+) -> LoopResult:
+    """SPEC §1-§4 closed loop: ZOH controller at ``ts``, RK4 with ``substeps`` per sample,
+    pressure clamp, δ_f switch, valve clipping, online metrics over k ≥ ``k_skip``."""
+    true = nominal_true(p) if true is None else true
+    amp = math.radians(amp_deg)
+    pm = 0.5 * (p.Ps + p.Pr)
+    x = np.array([0.0, 0.0, pm, pm])
+    v, u_prev = 0.0, 0.0
+    rows: list[list[float]] = []
+    errs, dus, sat, peak = [], [], 0, 0.0
+    theta_lim = 0.9 * true["V01"] / p.A
+    for k in range(n_steps):
+        t = k * ts
+        ref = (
+            amp * math.sin(w * t),
+            amp * w * math.cos(w * t),
+            -amp * w**2 * math.sin(w * t),
+            -amp * w**3 * math.cos(w * t),
+        )
+        u_cmd, s1, s2, _ = spec_law(kind, g, (x[0], x[1], x[2], x[3]), ref, v, cross, p)
+        u = min(max(u_cmd, -p.u_max), p.u_max)
+        if kind == "stabc":
+            v -= g["eta3"] * sgn(s2) * ts
+        e = x[0] - ref[0]
+        rows.append([t, x[0], ref[0], e, u_cmd, u, p.A * (x[2] - x[3]), s1, s2])
+        if k >= k_skip:
+            errs.append(e)
+            dus.append(u - u_prev)
+            sat += abs(u_cmd) > p.u_max
+            peak = max(peak, abs(u_cmd))
+        u_prev = u
+        df = scen["delta_f_before"] if t < scen["switch_time"] else scen["delta_f_after"]
+        h = ts / substeps
+        for _ in range(substeps):
+
+            def f(y: np.ndarray, u: float = u, df: float = df) -> np.ndarray:
+                return np.array(
+                    spec_rhs(y, u, true, scen["leakage_scale"], scen["friction"], df, p)
+                )
+
+            k1 = f(x)
+            k2 = f(x + 0.5 * h * k1)
+            k3 = f(x + 0.5 * h * k2)
+            k4 = f(x + h * k3)
+            x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x[2:] = np.clip(x[2:], p.Pr, p.Ps)
+        if not np.all(np.isfinite(x)) or abs(x[0]) >= theta_lim:
+            inf = math.inf
+            return LoopResult(np.array(rows), (inf, inf, inf, inf, inf), True)
+    ea = np.array(errs)
+    metrics = (
+        math.degrees(math.sqrt(float(np.mean(ea**2)))),
+        math.degrees(float(np.max(np.abs(ea)))),
+        float(np.mean(np.square(dus))),
+        sat / len(errs),
+        peak,
+    )
+    return LoopResult(np.array(rows), metrics, False)
