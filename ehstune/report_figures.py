@@ -80,9 +80,10 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
         ok = _finite(t[feas], [x, y])
         ax.scatter(ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{c.upper()} feasible")
         fr = _finite(r.front, [x, y])
-        if len(fr):
+        if len(fr) and x != "trial":
             two = fr.iloc[pareto.non_dominated(fr[[x, y]].to_numpy(float))].sort_values(x)
             ax.step(two[x], two[y], where="post", color=col, lw=1.3, alpha=0.9)
+        if len(fr):
             ax.scatter(
                 fr[x],
                 fr[y],
@@ -123,8 +124,8 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
         line = ax.axvline if x == "rms_error_deg" else ax.axhline if y == "rms_error_deg" else None
         if line is not None:
             line(lim, color="0.3", ls="--", lw=1.0, label=f"physical limit {lim:.3g}°")
-    ax.set_xscale("log" if logs[x] else "linear")
-    ax.set_yscale("log" if logs[y] else "linear")
+    ax.set_xscale("log" if logs.get(x) else "linear")
+    ax.set_yscale("log" if logs.get(y) else "linear")
     ax.set_xlabel(_label(x))
     ax.set_ylabel(_label(y))
     ax.grid(True, alpha=0.3, which="both", lw=0.4)
@@ -134,7 +135,8 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
     """Every 2-D projection of the objectives with both controllers' trials and fronts."""
     logs = log_axes(data)
     objs = data.objectives
-    pairs = list(itertools.combinations(objs, 2)) or [(objs[0], objs[0])]
+    # one objective: draw it against the trial number
+    pairs = list(itertools.combinations(objs, 2)) or [("trial", objs[0])]
     n = len(pairs)
     cols = min(n, 3)
     rows = math.ceil(n / cols)
@@ -146,11 +148,14 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
     handles, labels = axes.flat[0].get_legend_handles_labels()
+    if not labels:
+        axes.flat[0].text(0.5, 0.5, "no completed trial yet", ha="center", va="center",
+                          transform=axes.flat[0].transAxes)  # fmt: skip
     fig.legend(
         handles,
         labels,
         loc="outside lower center",
-        ncol=min(3, len(labels)),
+        ncol=max(1, min(3, len(labels))),
         fontsize=8,
         frameon=False,
     )

@@ -33,6 +33,11 @@ def fmt(x: float, unit: str = "") -> str:
     return f"{s} {unit}" if unit and unit != "1" else s
 
 
+def times(k: float) -> str:
+    """A factor ≥ 1 as "7.3×" (two significant digits) or "140×" (integer from 10 on)."""
+    return f"{k:.0f}×" if k >= 10 else f"{k:.2g}×"
+
+
 def pct(share: float) -> str:
     return "—" if math.isnan(share) else f"{100.0 * share:.0f} %"
 
@@ -99,7 +104,7 @@ def _ratio(d: ReportData) -> list[str]:
         ]
     lo, hi, k = ("STABC", "BSMC", r) if r > 1 else ("BSMC", "STABC", 1.0 / r)
     return [
-        f"At equal RMS error {lo}'s chattering energy is {k:.2g}× lower than {hi}'s "
+        f"At equal RMS error {lo}'s chattering energy is {times(k)} lower than {hi}'s "
         "(geometric mean over the RMS range both fronts reach)."
     ]
 

@@ -28,6 +28,7 @@ from ehstune.report_render import fronts_table, write_report
 from ehstune.results import ALL_GAIN_COLUMNS
 from ehstune.simulation import run_batch
 from ehstune.study import parse_study
+from ehstune.verdict import times
 
 DURATION_S = 0.3
 N_TRIALS = 24
@@ -198,7 +199,9 @@ def test_verdict_states_the_computed_numbers(both: Path) -> None:
         assert first.startswith("Neither front")
     r = d.chatter_ratio
     lower = "STABC" if r > 1 else "BSMC"
-    assert any(f"{lower}'s chattering energy is {max(r, 1 / r):.2g}× lower" in v for v in d.verdict)
+    assert any(
+        f"{lower}'s chattering energy is {times(max(r, 1 / r))} lower" in v for v in d.verdict
+    )
     t = next(t for t in d.paired if t.metric == "chattering")
     assert any(f"STABC lower in {t.wins}, higher in {t.losses}" in v for v in d.verdict)
 
@@ -350,3 +353,22 @@ def test_report_in_headless_chromium(tuned_report: dict[str, Path], tmp_path: Pa
     assert "<h2>Verdict</h2>" in dom.stdout
     console = [ln for ln in dom.stderr.splitlines() if "CONSOLE" in ln]
     assert not console, console
+
+
+def test_study_that_has_not_started_and_single_objective(tmp_path: Path) -> None:
+    empty = make_results(tmp_path / "empty")
+    pd.read_parquet(empty / "trials.parquet").iloc[0:0].to_parquet(empty / "trials.parquet")
+    w = write_report(empty, tmp_path / "out_empty")
+    d = build_report_data(empty)
+    assert "STABC has no stored trials yet." in d.notes
+    assert d.verdict == ["Neither controller has a feasible trial, so no gains can be recommended."]
+    assert w["fronts"].is_file() and "parallel" not in w
+    one = make_results(tmp_path / "one_objective")
+    meta = json.loads((one / "study.json").read_text(encoding="utf-8"))
+    meta["config"]["objectives"]["names"] = ["rms_error_deg"]
+    (one / "study.json").write_text(json.dumps(meta), encoding="utf-8")
+    d1 = build_report_data(one, resimulate=False)
+    for r in d1.controllers.values():  # a single objective: the front is the best trial(s)
+        feas = pareto.feasible_trials(r.trials, ["rms_error_deg"])
+        assert r.front["rms_error_deg"].tolist() == [feas["rms_error_deg"].min()] * len(r.front)
+    assert write_report(one, tmp_path / "out_one")["fronts"].is_file()
