@@ -8,7 +8,9 @@ functions of time. With the controller's nominal model ẋ2 = x3 − (B/I)·ω +
 - d1 = θ̈d − A·PL/I + (B/I)·θ̇d  (= −F_c·sgn θ̇d without parametric errors);
 - d2 = ẋ3r·(1 − r) − ρ·K·((1 + δ_f)·A·θ̇d + Q_LI) + K·A·θ̇d, where ẋ3r = A·ṖL/I,
   K = A·β·h/I and K_t = A·β_t·h_t/I with h = 1/V1 + 1/V2 (nominal resp. true volumes),
-  ρ = kt/kt_t and r = ρ·K/K_t (= 1 without parametric errors, so d2 = δ_f·f̂ − K·Q_LI);
+  ρ = kt/kt_t and r = ρ·K/K_t (= 1 without parametric errors, so d2 = δ_f·f̂ − K·Q_LI: the
+  leakage as it enters the x3 channel of SPEC §1; the paper's d2 = Δf + Q_LI/I is not
+  dimensionally consistent);
 - ḋ2 by the chain rule (θd⁽⁴⁾ enters through P̈L).
 
 The valve flow terms cancel exactly under the symmetric-pressure relation

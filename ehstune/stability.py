@@ -22,7 +22,8 @@ time — SPEC §9 — so a passed check is not a tracking guarantee):
   X = s1·|s2|/(λ+4ε²−2ε) is not part of it (exact for ``cross_term = "none"``; otherwise X
   must be covered by δ1). A failed LMI does not prove instability: quadratic Lyapunov
   functions are conservative and the bounds are only sufficient. For δ1 = 0 the LMI is
-  feasible exactly when η2' > √2·(√(η3'+1) − √(η3'−1)) with η3' > 1 (normalised values).
+  feasible exactly when η2' > √2·(√(η3'+1) − √(η3'−1)) with η3' > 1 (normalised values; the
+  Shorten–Narendra condition for two vertices that differ by a rank-one matrix).
 
 The LMI is solved with cvxpy (Clarabel, SCS as fallback) after the homogeneity scaling
 (η2, η3, δ1, δ2) → (η2/√δ2, η3/δ2, δ1/√δ2, 1) (for δ2 = 0: η3 → 1 instead), with
