@@ -11,7 +11,13 @@ are left out here, which is exact (x − 0·y = x for finite y).
 What CasADi cannot express is a hand-written template (``templates/ehs_controller.*.in``): C
 types (the gains struct and the controller struct that owns the integrator state ``v``), the
 init/reset/step API with scalar arguments, argument validation in ``init`` and the pointer
-marshalling into the generated function. No law arithmetic lives in the template.
+marshalling into the generated function, and one fault policy (a non-finite u_cmd gives
+0 V, rather than the full-scale command fmin/fmax would make of it, and the integrator is
+not advanced). No law arithmetic lives in
+the template.
+
+CasADi's ``sign`` returns ±0 for ±0 where the simulator's ``sgn`` returns +0; a gain times
+either is a zero, which changes no sum that is not itself zero.
 """
 
 from __future__ import annotations
@@ -125,6 +131,8 @@ def law_function(controller: Controller, cross_term: str = "paper") -> ca.Functi
         eps = x["eta3"] / (2.0 * eta2)
         if cross_term == "paper":
             a1 = 1.0 / (x["lambda"] + 4.0 * eps * eps - 2.0 * eps)
+            # CasADi simplifies (1/d)·|s2| to |s2|/d: at most one rounding apart from the
+            # simulator's precomputed reciprocal, in a term that does not feed s2 or v.
             n = -s1 * (a1 * abs_s2) - f_hat
         else:
             n = -f_hat

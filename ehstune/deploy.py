@@ -3,11 +3,13 @@
 For soft-real-time use (one call per sample) and for tests. It evaluates the simulator's own
 law, :func:`ehstune.controllers.control_law`, with the gains and nominal plant of a verified
 gains file, then clips to u_max and advances the super-twisting integrator exactly as the batch
-kernel does (SPEC §3.2, §3.5).
+kernel does (SPEC §3.2, §3.5). A non-finite u_cmd (a NaN or infinite measurement) gives
+0 V and leaves the integrator unchanged, as in the C wrapper.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +65,10 @@ class Controller:
             float(theta_d), float(theta_d1), float(theta_d2), float(theta_d3),
             self.v, c, k1, eta1, eta2, a0, a1, k2, st, *self._plant,
         )  # fmt: skip
-        self.v = self.v - eta3 * sgn(s2) * self.sample_time
         self.u_cmd, self.s1, self.s2 = uc, s1, s2
+        if not math.isfinite(uc):  # fault policy of ehs_controller.c: 0 V, v kept
+            return 0.0
+        self.v = self.v - eta3 * sgn(s2) * self.sample_time
         return min(max(uc, -self.u_max), self.u_max)
 
     def run(self, measurements: np.ndarray) -> np.ndarray:

@@ -184,3 +184,18 @@ def test_casadi_function_is_the_law() -> None:
             assert float(out[1]) == pytest.approx(uc, rel=1e-12, abs=1e-12)
             assert float(out[0]) == min(max(float(out[1]), -10.0), 10.0)
             assert (float(out[2]), float(out[3])) == pytest.approx((s1, s2), rel=1e-13)
+
+
+def test_non_finite_measurement_gives_zero_volts(built: Built) -> None:
+    """Fault policy of the wrapper and the runtime: 0 V, not the ±u_max that fmin/fmax give."""
+    _, _, _, ctl, native, traces = built
+    x = traces[0][:200, 1:9].copy()
+    x[100, 0] = math.nan  # θ sensor fault at one sample
+    x[150, 2] = math.inf  # P1
+    y_c, y_py = native.run(x), ctl.run(x)
+    for y in (y_c, y_py):
+        assert y[100, 0] == 0.0 and math.isnan(y[100, 1])
+        assert y[150, 0] == 0.0 and not math.isfinite(y[150, 1])
+        assert np.array_equal(y[:100, 0], traces[0][:100, 11])
+        assert np.isfinite(y[:, 4]).all()  # the integrator is not poisoned
+    np.testing.assert_array_equal(y_c, y_py)
