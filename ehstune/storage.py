@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -100,3 +104,41 @@ class BatchHeartbeat:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
+
+
+@contextmanager
+def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
+    """A lock shared by every worker of one storage, held while trials are claimed.
+
+    Counting the missing trials and asking for them must be atomic across workers, or two
+    workers would both ask for the last ones and overshoot the target. PostgreSQL uses an
+    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database.
+    """
+    from sqlalchemy import text
+
+    engine = storage.engine
+    dialect = engine.dialect.name
+    key = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
+    if dialect == "postgresql":
+        with engine.connect() as conn:
+            conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
+    elif dialect in ("mysql", "mariadb"):
+        with engine.connect() as conn:
+            conn.execute(text("SELECT GET_LOCK(:n, 600)"), {"n": f"ehstune{key}"[:64]})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT RELEASE_LOCK(:n)"), {"n": f"ehstune{key}"[:64]})
+    elif dialect == "sqlite" and engine.url.database not in (None, "", ":memory:"):
+        with open(f"{engine.url.database}.lock", "a+b") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+    else:  # a single in-memory database has a single worker
+        yield

@@ -33,7 +33,7 @@ from .progress import TuneProgress
 from .results import ALL_GAIN_COLUMNS, TRIAL_BASE_COLUMNS, build_meta, write_results
 from .scenarios import ScenarioSet
 from .stability import PerturbationBounds, estimate_study_bounds
-from .storage import HEARTBEAT_S, BatchHeartbeat, open_storage, storage_url
+from .storage import HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage, storage_url
 from .study import Study
 from .workers import run_processes
 
@@ -121,8 +121,13 @@ def _counts(s: optuna.Study) -> tuple[int, int, int]:
     return len(done), len(trials) - len(done), feas
 
 
-def _finite(d: dict[str, float]) -> dict[str, float | None]:
-    return {k: (v if math.isfinite(v) else None) for k, v in d.items()}
+def _finite(d: dict[str, float]) -> dict[str, float | str | None]:
+    """JSON-safe copy: ±inf become the strings "inf"/"-inf", NaN becomes None."""
+    return {k: (v if math.isfinite(v) else None if math.isnan(v) else str(v)) for k, v in d.items()}
+
+
+def _unjson(v: float | str | None) -> float:
+    return math.nan if v is None else float(v)
 
 
 def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
@@ -177,11 +182,24 @@ def run_worker(
                 progress(c, done, target, feas, s)
             if done >= target:
                 break
-            k = min(study.study.population, target - done - running)
-            if k <= 0:  # the rest is being worked on elsewhere (or is about to go stale)
+            with claim_lock(storage, s.study_name):
+                done, running, _ = _counts(s)
+                k = min(study.study.population, target - done - running)
+                asked = _ask(s, storage, k) if k > 0 else []
+            if not asked:  # the rest is being worked on elsewhere (or is about to go stale)
                 time.sleep(HEARTBEAT_S)
                 continue
-            _round(s, storage, study, c, k, scenarios, bounds)
+            _round(s, storage, study, c, asked, scenarios, bounds)
+
+
+def _ask(s: optuna.Study, storage: RDBStorage, k: int) -> list[Trial]:
+    """Ask ``k`` trials and record their first heartbeat at once (stale detection)."""
+    asked = []
+    for _ in range(k):
+        t = s.ask()
+        storage.record_heartbeat(t._trial_id)
+        asked.append(t)
+    return asked
 
 
 def _round(
@@ -189,25 +207,21 @@ def _round(
     storage: RDBStorage,
     study: Study,
     c: Controller,
-    k: int,
+    asked: list[Trial],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
 ) -> None:
-    """Ask ``k`` trials, evaluate them in one kernel call, tell them.
+    """Evaluate the ``asked`` trials in one kernel call and tell them.
 
     On an interruption the trials of this round that are not told yet are marked FAIL, so
     that a later run asks new ones at once instead of waiting for them to go stale.
     """
-    asked: list[Trial] = []
     told: set[int] = set()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # enqueued paper gains may lie outside ranges
             gains, ok, bad = [], [], []
-            for _ in range(k):
-                t = s.ask()
-                storage.record_heartbeat(t._trial_id)  # stale detection from the first moment
-                asked.append(t)
+            for t in asked:
                 try:
                     gains.append(suggest_gains(t, study, c))
                     ok.append(t)
@@ -253,10 +267,9 @@ def trials_frame(studies: dict[Controller, optuna.Study], objectives: list[str])
                 row[g] = float(gains[g]) if g in gains else float(t.params.get(g, math.nan))
             metrics = ua.get("metrics") or {}
             for m in METRIC_NAMES:
-                v = metrics.get(m, math.nan) if t.state == TrialState.COMPLETE else math.nan
-                row[m] = math.inf if (m in metrics and v is None) else float(v)
+                row[m] = _unjson(metrics.get(m)) if t.state == TrialState.COMPLETE else math.nan
             for k, v in (ua.get("margins") or {}).items():
-                row[f"margin_{k}"] = float(v) if v is not None else math.nan
+                row[f"margin_{k}"] = _unjson(v)
             cons = t.constraints
             row["constraint_max"] = float(max(cons.values())) if cons else math.nan
             rows.append(row)

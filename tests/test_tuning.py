@@ -112,11 +112,15 @@ def test_results_files_and_target_is_total(tmp_path: Path) -> None:
 
 
 def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
-    """±50 % Δf makes the paper's inequality demand η2 ~ 1e15: nothing within η2 ≤ 1e10 passes."""
+    """±50 % Δf makes the paper's inequality demand η2 ≳ 1e14 at ε ≤ 0.5: none within η2 ≤ 1e10.
+
+    (With ε in a window around √(δ2/2) the printed bound turns negative and any η2 passes, so
+    the ranges keep ε = η3/(2η2) ≤ 0.5.)
+    """
     path = write_tiny(
         tmp_path, trials=8, controllers='["stabc"]', df_lo=-0.5, df_hi=0.5, constraint="paper"
     )
-    text = path.read_text() + '\n[search.stabc]\neta2 = [1e3, 1e10, "log"]\n'
+    text = path.read_text() + '\n[search.stabc]\neta2 = [1e8, 1e10, "log"]\neta3 = [1e4, 1e8, "log"]\n'
     path.write_text(text)
     root = tmp_path / "res"
     proc = subprocess.run(
