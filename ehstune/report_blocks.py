@@ -17,7 +17,7 @@ from .controllers import GAIN_NAMES
 from .objectives import METRIC_NAMES, METRICS
 from .pareto import HV_REFERENCE
 from .report import ReportData, StabilityRow
-from .verdict import fmt, fmt_p, pct
+from .verdict import fmt, fmt_p, limit_comparison, pct
 
 
 @dataclass(frozen=True)
@@ -385,9 +385,15 @@ def _extras(d: ReportData) -> list[Block]:
         out.append(
             _table(
                 ("key", "value"),
-                [(html.escape(str(k)), html.escape(str(v))) for k, v in d.limit.items()],
+                [(html.escape(str(k)), _value(v)) for k, v in d.limit.items()],
             )
         )
+        where, got = limit_comparison(d)
+        x = d.limit.get("rms_error_deg")
+        if got and isinstance(x, int | float) and x > 0:
+            rows = [(c.upper(), fmt(v, "deg"), f"{v / x:.3g}") for c, v in got.items()]
+            out.append(_p(f"Recommended points against the limit, on {html.escape(where)}:"))
+            out.append(_table(("controller", "rms_error_deg", "recommended / limit"), rows))
     else:
         out.append(_p("Not computed (no <code>limit.json</code> in the results directory)."))
     out.append(_h("Sensitivity"))

@@ -119,13 +119,21 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
                 zorder=6 if c == "stabc" else 7,
                 label=f"{c.upper()} paper gains" + ("" if bool(p["feasible"]) else " (infeasible)"),
             )
-    if data.limit and "rms_error_deg" in data.limit:
-        lim = float(data.limit["rms_error_deg"])
-        line = ax.axvline if x == "rms_error_deg" else ax.axhline if y == "rms_error_deg" else None
-        if line is not None:
-            line(lim, color="0.3", ls="--", lw=1.0, label=f"physical limit {lim:.3g}°")
     ax.set_xscale("log" if logs.get(x) else "linear")
     ax.set_yscale("log" if logs.get(y) else "linear")
+    if data.limit and "rms_error_deg" in data.limit and "rms_error_deg" in (x, y):
+        lim = float(data.limit["rms_error_deg"])
+        vert = x == "rms_error_deg"
+        (ax.axvline if vert else ax.axhline)(
+            lim,
+            color="0.3",
+            ls="--",
+            lw=1.0,
+            label=f"physical limit {lim:.3g}° (shaded: out of reach)",
+        )
+        lo, hi = ax.get_xlim() if vert else ax.get_ylim()
+        (ax.axvspan if vert else ax.axhspan)(min(lo, lim), lim, color="0.5", alpha=0.12, lw=0)
+        (ax.set_xlim if vert else ax.set_ylim)(min(lo, lim), hi)
     ax.set_xlabel(_label(x))
     ax.set_ylabel(_label(y))
     ax.grid(True, alpha=0.3, which="both", lw=0.4)

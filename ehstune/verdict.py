@@ -174,24 +174,43 @@ def _tracking(d: ReportData) -> list[str]:
     return out
 
 
+def limit_comparison(d: ReportData) -> tuple[str, dict[str, float]]:
+    """Where the physical limit applies and each recommended point's RMS error [deg] there.
+
+    ``limit.json``'s ``scenario`` may be an index into the study's set, "paper" (the paper's
+    case traced for the report), or a scenario record; anything else compares with the
+    aggregate over the set.
+    """
+    if d.resim is None or not d.limit:
+        return "", {}
+    rs, idx = d.resim, d.limit.get("scenario")
+    j = METRIC_NAMES.index("rms_error_deg")
+    if isinstance(idx, dict):
+        keys = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
+        for i in range(len(d.scenarios)):
+            rec = d.scenarios.record(i)
+            if all(k in idx and math.isclose(float(idx[k]), float(rec[k])) for k in keys):  # type: ignore[arg-type]
+                idx = i
+                break
+    if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < len(d.scenarios):
+        return f"scenario {idx}", {c: float(m[idx, j]) for c, m in rs.metrics.items()}
+    case = next((k for k in rs.cases if k.key == "paper_case"), None)
+    if idx in ("paper", "paper_case") and case is not None:
+        return "the paper's case", {c: m["rms_error_deg"] for c, m in case.metrics.items()}
+    where = f"the {d.aggregate} over the scenario set"
+    return where, {c: v["rms_error_deg"] for c, v in rs.recomputed.items()}
+
+
 def _limit(d: ReportData) -> list[str]:
     lim = d.limit
     if not lim or "rms_error_deg" not in lim:
         return []
     x = float(lim["rms_error_deg"])
     s = f"Physical limit ({lim.get('status', '?')}): best reachable RMS error {fmt(x, 'deg')}"
-    if d.resim is not None and x > 0:
-        j = METRIC_NAMES.index("rms_error_deg")
-        parts = []
-        for c, m in d.resim.metrics.items():
-            idx = lim.get("scenario")
-            v = (
-                float(m[idx, j])
-                if isinstance(idx, int) and 0 <= idx < len(m)
-                else float(d.resim.recomputed[c]["rms_error_deg"])
-            )
-            parts.append(f"{_name(c)} {v / x:.3g}× the limit")
-        s += "; recommended " + ", ".join(parts)
+    where, got = limit_comparison(d)
+    if got and x > 0:
+        parts = [f"{_name(c)} {v / x:.3g}× the limit" for c, v in got.items()]
+        s += f"; recommended on {where}: " + ", ".join(parts)
     return [s + "."]
 
 

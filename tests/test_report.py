@@ -286,10 +286,11 @@ def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None
     d = build_report_data(res)
     assert d.limit == limit and list(d.sensitivity) == ["stabc"]
     rms0 = float(d.resim.metrics["stabc"][0, 0])  # type: ignore[union-attr]
-    assert any(f"STABC {rms0 / 0.02:.3g}× the limit" in v for v in d.verdict)
+    assert any(f"on scenario 0: STABC {rms0 / 0.02:.3g}× the limit" in v for v in d.verdict)
     assert w["sensitivity_stabc"].is_file()
     md = w["report.md"].read_text(encoding="utf-8")
     assert "| rms_error_deg | eta2 | 0.1 | 0.25 |" in md and "Not computed" not in md
+    assert f"| STABC | {rms0:.3g}° | {rms0 / 0.02:.3g} |" in md
 
 
 def test_cli_report_prints_the_report_path(
