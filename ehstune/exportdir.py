@@ -101,7 +101,7 @@ def parse_pick(pick: str) -> tuple[str, Any]:
 
 def pick_trial(results: Results, controller: Controller, pick: str) -> int:
     """Trial number of ``controller`` chosen by ``pick`` (see :func:`parse_pick`)."""
-    from .pareto import NoFeasibleTrial, feasible_trials, recommend
+    from .pareto import NoFeasibleTrial, feasible_trials, recommend  # pymoo: only --pick needs it
 
     kind, arg = parse_pick(pick)
     trials = results.controller_trials(controller)
