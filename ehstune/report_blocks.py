@@ -17,7 +17,7 @@ from .controllers import GAIN_NAMES
 from .objectives import METRIC_NAMES, METRICS
 from .pareto import HV_REFERENCE
 from .report import ReportData, StabilityRow
-from .verdict import fmt, fmt_p, limit_comparison, pct
+from .verdict import fmt, fmt_p, limit_comparison, limit_value, pct
 
 
 @dataclass(frozen=True)
@@ -146,6 +146,15 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
 
 def _value(v: object) -> str:
     return html.escape(fmt(v) if isinstance(v, int | float) and not isinstance(v, bool) else str(v))
+
+
+def _flat(v: object) -> str:
+    """A JSON value in one table cell: nested objects as ``key = value`` pairs."""
+    if isinstance(v, dict):
+        return "; ".join(f"{html.escape(str(k))} = {_flat(x)}" for k, x in v.items())
+    if isinstance(v, list):
+        return "[" + ", ".join(_flat(x) for x in v) + "]"
+    return "—" if v is None else _value(v)
 
 
 def _gain_cells(row: object, c: str) -> str:
@@ -383,14 +392,11 @@ def _extras(d: ReportData) -> list[Block]:
     out = [_h("Physical limit")]
     if d.limit:
         out.append(
-            _table(
-                ("key", "value"),
-                [(html.escape(str(k)), _value(v)) for k, v in d.limit.items()],
-            )
+            _table(("key", "value"), [(html.escape(k), _flat(v)) for k, v in d.limit.items()])
         )
         where, got = limit_comparison(d)
-        x = d.limit.get("rms_error_deg")
-        if got and isinstance(x, int | float) and x > 0:
+        x = limit_value(d)
+        if got and x > 0:
             rows = [(c.upper(), fmt(v, "deg"), f"{v / x:.3g}") for c, v in got.items()]
             out.append(_p(f"Recommended points against the limit, on {html.escape(where)}:"))
             out.append(_table(("controller", "rms_error_deg", "recommended / limit"), rows))

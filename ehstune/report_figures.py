@@ -19,6 +19,7 @@ import pandas as pd
 
 from . import pareto
 from .objectives import METRICS
+from .verdict import limit_value
 
 if TYPE_CHECKING:
     from .report import ReportData, TraceCase
@@ -121,8 +122,8 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             )
     ax.set_xscale("log" if logs.get(x) else "linear")
     ax.set_yscale("log" if logs.get(y) else "linear")
-    if data.limit and "rms_error_deg" in data.limit and "rms_error_deg" in (x, y):
-        lim = float(data.limit["rms_error_deg"])
+    lim = limit_value(data)
+    if math.isfinite(lim) and lim > 0 and "rms_error_deg" in (x, y):
         vert = x == "rms_error_deg"
         (ax.axvline if vert else ax.axhline)(
             lim,

@@ -174,43 +174,73 @@ def _tracking(d: ReportData) -> list[str]:
     return out
 
 
+def _same_scenario(a: dict[str, object], b: dict[str, object]) -> bool:
+    keys = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
+    if not all(
+        isinstance(a.get(k), int | float) and isinstance(b.get(k), int | float) for k in keys
+    ):
+        return False
+    sa, sb = a.get("switch_time"), b.get("switch_time")
+    return all(math.isclose(float(a[k]), float(b[k]), abs_tol=1e-12) for k in keys) and (  # type: ignore[arg-type]
+        (sa is None and sb is None)
+        or (isinstance(sa, int | float) and isinstance(sb, int | float) and math.isclose(sa, sb))
+    )
+
+
+def limit_value(d: ReportData) -> float:
+    """The limit's RMS error [deg] from ``limit.json`` (NaN when absent or not finite)."""
+    x = (d.limit or {}).get("rms_error_deg")
+    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
+
+
 def limit_comparison(d: ReportData) -> tuple[str, dict[str, float]]:
     """Where the physical limit applies and each recommended point's RMS error [deg] there.
 
-    ``limit.json``'s ``scenario`` may be an index into the study's set, "paper" (the paper's
-    case traced for the report), or a scenario record; anything else compares with the
-    aggregate over the set.
+    The scenario of ``limit.json`` is found by ``scenario_index`` (an index into the study's
+    set), else by its ``scenario`` record (a scenario of the set, or the paper's case traced for
+    the report), else ``scenario`` as an index or "paper". Empty when the limit's window ends
+    before the run does (different windows are not comparable) or no match is found.
     """
-    if d.resim is None or not d.limit:
+    lim = d.limit or {}
+    if d.resim is None or not lim:
         return "", {}
-    rs, idx = d.resim, d.limit.get("scenario")
+    window = lim.get("window")
+    if isinstance(window, list) and len(window) == 2:
+        if float(window[1]) < d.study.simulation.duration - 1e-6:
+            return "", {}
+    rs = d.resim
     j = METRIC_NAMES.index("rms_error_deg")
-    if isinstance(idx, dict):
-        keys = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
-        for i in range(len(d.scenarios)):
-            rec = d.scenarios.record(i)
-            if all(k in idx and math.isclose(float(idx[k]), float(rec[k])) for k in keys):  # type: ignore[arg-type]
-                idx = i
-                break
+    case = next((k for k in rs.cases if k.key == "paper_case"), None)
+    idx = lim.get("scenario_index")
+    rec = lim.get("scenario")
+    if not isinstance(idx, int) and isinstance(rec, dict):
+        same = [i for i in range(len(d.scenarios)) if _same_scenario(rec, d.scenarios.record(i))]
+        idx = same[0] if same else None
+        if idx is None and case is not None and _same_scenario(rec, case.scenario):
+            idx = "paper"
+    if idx is None and isinstance(rec, int | str):
+        idx = rec
     if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < len(d.scenarios):
         return f"scenario {idx}", {c: float(m[idx, j]) for c, m in rs.metrics.items()}
-    case = next((k for k in rs.cases if k.key == "paper_case"), None)
     if idx in ("paper", "paper_case") and case is not None:
         return "the paper's case", {c: m["rms_error_deg"] for c, m in case.metrics.items()}
-    where = f"the {d.aggregate} over the scenario set"
-    return where, {c: v["rms_error_deg"] for c, v in rs.recomputed.items()}
+    return "", {}
 
 
 def _limit(d: ReportData) -> list[str]:
     lim = d.limit
-    if not lim or "rms_error_deg" not in lim:
+    if not lim:
         return []
-    x = float(lim["rms_error_deg"])
+    x = limit_value(d)
+    if math.isnan(x):
+        return [f"Physical limit: no finite value (solver status {lim.get('status', '?')})."]
     s = f"Physical limit ({lim.get('status', '?')}): best reachable RMS error {fmt(x, 'deg')}"
     where, got = limit_comparison(d)
     if got and x > 0:
         parts = [f"{_name(c)} {v / x:.3g}× the limit" for c, v in got.items()]
         s += f"; recommended on {where}: " + ", ".join(parts)
+    else:
+        s += " (no recommended point was simulated on the same scenario and window)"
     return [s + "."]
 
 

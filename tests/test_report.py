@@ -272,7 +272,20 @@ def test_single_controller_and_running_study(tmp_path: Path) -> None:
 
 def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None:
     res = make_results(tmp_path / "extras", controllers=("stabc",))
-    limit = {"rms_error_deg": 0.02, "scenario": 0, "status": "optimal"}
+    scen = pd.read_parquet(res / "scenarios.parquet")
+    paper = scen.iloc[0]  # the paper's case, found by its record (no index given)
+    record = {
+        k: float(paper[k])
+        for k in ("leakage_scale", "friction", "delta_f_before", "delta_f_after", "switch_time")
+    }
+    limit = {
+        "rms_error_deg": 0.02,
+        "status": "Solve_Succeeded",
+        "window": [0.1, DURATION_S],
+        "scenario": record,
+        "scenario_index": None,
+        "grid": {"control_interval": 1e-3},
+    }
     (res / "limit.json").write_text(json.dumps(limit), encoding="utf-8")
     pd.DataFrame(
         {
@@ -291,6 +304,15 @@ def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None
     md = w["report.md"].read_text(encoding="utf-8")
     assert "| rms_error_deg | eta2 | 0.1 | 0.25 |" in md and "Not computed" not in md
     assert f"| STABC | {rms0:.3g}° | {rms0 / 0.02:.3g} |" in md
+    assert "| grid | control_interval = 0.001 |" in md
+    # a limit over a shorter window is not compared with the full-run RMS
+    short = {**limit, "window": [0.1, DURATION_S / 2], "scenario_index": 0}
+    (res / "limit.json").write_text(json.dumps(short), encoding="utf-8")
+    d2 = build_report_data(res)
+    assert any(
+        "no recommended point was simulated on the same scenario and window" in v
+        for v in d2.verdict
+    )
 
 
 def test_cli_report_prints_the_report_path(
