@@ -145,7 +145,9 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
 
 
 def _value(v: object) -> str:
-    return html.escape(fmt(v) if isinstance(v, int | float) and not isinstance(v, bool) else str(v))
+    if isinstance(v, float):
+        return html.escape(fmt(v))
+    return html.escape(str(v))
 
 
 def _flat(v: object) -> str:

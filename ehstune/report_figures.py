@@ -19,7 +19,7 @@ import pandas as pd
 
 from . import pareto
 from .objectives import METRICS
-from .verdict import limit_value
+from .verdict import limit_comparison, limit_value
 
 if TYPE_CHECKING:
     from .report import ReportData, TraceCase
@@ -130,7 +130,8 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             color="0.3",
             ls="--",
             lw=1.0,
-            label=f"physical limit {lim:.3g}° (shaded: out of reach)",
+            label=f"physical limit {lim:.3g}° on {limit_comparison(data)[0] or 'its scenario'} "
+            "(shaded: out of reach)",
         )
         lo, hi = ax.get_xlim() if vert else ax.get_ylim()
         (ax.axvspan if vert else ax.axhspan)(min(lo, lim), lim, color="0.5", alpha=0.12, lw=0)
