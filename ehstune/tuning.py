@@ -195,10 +195,12 @@ def run_worker(
 def _ask(s: optuna.Study, storage: RDBStorage, k: int) -> list[Trial]:
     """Ask ``k`` trials and record their first heartbeat at once (stale detection)."""
     asked = []
-    for _ in range(k):
-        t = s.ask()
-        storage.record_heartbeat(t._trial_id)
-        asked.append(t)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Heartbeat of storage", UserWarning)
+        for _ in range(k):
+            t = s.ask()
+            storage.record_heartbeat(t._trial_id)
+            asked.append(t)
     return asked
 
 
