@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import pandas as pd
+
 from .controllers import GAIN_NAMES
 from .objectives import METRIC_NAMES, METRICS
 from .pareto import HV_REFERENCE
@@ -178,10 +180,16 @@ def _recommended(d: ReportData) -> list[Block]:
                 html.escape(r.rule),
                 _gain_cells(rec, c),
                 *(_metric(rec, m) for m in METRIC_NAMES),
+                ", ".join(
+                    f"{k.removeprefix('margin_')} {fmt(float(rec[k]))}"
+                    for k in rec.index
+                    if k.startswith("margin_") and pd.notna(rec[k])
+                ),
             )
         )
     if rows:
-        out.append(_table(("controller", "trial", "rule", "gains", *METRIC_NAMES), rows))
+        head = ("controller", "trial", "rule", "gains", *METRIC_NAMES, "stability margins")
+        out.append(_table(head, rows))
     out += _front_tables(d)
     for c, r in d.controllers.items():
         if r.counts["feasible"] > 0:
