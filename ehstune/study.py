@@ -162,9 +162,9 @@ class StabcSearch(BaseModel):
 
     c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
     k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    eta1: RangeField = Field(default_factory=lambda: _r(1.0, 300.0))
+    eta1: RangeField = Field(default_factory=lambda: _r(20.0, 500.0))
     eta2: RangeField = Field(default_factory=lambda: _r(1e3, 1e7))
-    eta3: RangeField = Field(default_factory=lambda: _r(1e4, 1e9))
+    eta3: RangeField = Field(default_factory=lambda: _r(1e5, 1e10))
     lambda_: RangeField = Field(default_factory=lambda: _r(0.5, 4.0, False), alias="lambda")
     cross_term: Literal["paper", "none"] = "paper"
 
@@ -176,8 +176,8 @@ class BsmcSearch(BaseModel):
 
     c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
     k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    eta1: RangeField = Field(default_factory=lambda: _r(1.0, 300.0))
-    eta2: RangeField = Field(default_factory=lambda: _r(1e2, 1e7))
+    eta1: RangeField = Field(default_factory=lambda: _r(20.0, 500.0))
+    eta2: RangeField = Field(default_factory=lambda: _r(1e4, 1e8))
     k2: RangeField = Field(default_factory=lambda: _r(0.0, 0.0, False))
 
 
