@@ -79,7 +79,9 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             label=f"{c.upper()} infeasible ({len(bad)} drawn, {n_div} diverged not drawn)",
         )
         ok = _finite(t[feas], [x, y])
-        ax.scatter(ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{c.upper()} feasible")
+        ax.scatter(
+            ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{c.upper()} feasible ({len(ok)})"
+        )
         fr = _finite(r.front, [x, y])
         if len(fr) and x != "trial":
             two = fr.iloc[pareto.non_dominated(fr[[x, y]].to_numpy(float))].sort_values(x)
@@ -171,7 +173,7 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
     )
     fig.suptitle(
         f"{data.name}: trials and feasible Pareto fronts ({data.aggregate} over "
-        f"{len(data.scenarios)} scenarios)",
+        f"{len(data.scenarios)} scenario{'' if len(data.scenarios) == 1 else 's'})",
         fontsize=11,
     )
     return _save(fig, path)
