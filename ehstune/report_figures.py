@@ -22,7 +22,8 @@ from .objectives import METRICS
 from .verdict import limit_comparison, limit_value
 
 if TYPE_CHECKING:
-    from .report import ReportData, TraceCase
+    from .report import ReportData
+    from .report_resim import TraceCase
 
 COLOURS = {"stabc": "#1f5fbf", "bsmc": "#c8322b"}
 DPI = 90

@@ -13,11 +13,27 @@ from pathlib import Path
 
 import pandas as pd
 
+from . import report_blocks as rb
 from .objectives import METRIC_NAMES
 from .report import ReportData, build_report_data
-from .report_blocks import Block, report_blocks
+from .report_appendix import extras_blocks, stability_blocks
+from .report_blocks import Block
 from .report_figures import draw_all
 from .results import ALL_GAIN_COLUMNS
+
+
+def report_blocks(d: ReportData, figs: dict[str, Path]) -> list[Block]:
+    """The report as blocks, in reading order."""
+    return [
+        *rb._overview(d),
+        *rb._fronts(d, figs),
+        *rb._recommended(d),
+        *rb._paired(d),
+        *rb._time_domain(d),
+        *stability_blocks(d),
+        *extras_blocks(d),
+    ]
+
 
 CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1180px;
