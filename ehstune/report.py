@@ -3,8 +3,10 @@
 :func:`build_report_data` reads a results directory (see :mod:`ehstune.results`) and returns a
 frozen :class:`ReportData`. It reads only what the tuning step stored, plus the re-simulations
 of the recommended points it runs itself (per-scenario metrics for the paired comparison and
-traces for the time-domain figures). Drawing is in :mod:`ehstune.report_figures`, the HTML and
-Markdown in :mod:`ehstune.report_render`, the verdict sentences in :mod:`ehstune.verdict`.
+traces for the time-domain figures, in :mod:`ehstune.report_resim`). Drawing is in
+:mod:`ehstune.report_figures`, the content blocks in :mod:`ehstune.report_blocks` and
+:mod:`ehstune.report_appendix`, HTML and Markdown in :mod:`ehstune.report_render`, the verdict
+sentences in :mod:`ehstune.verdict`.
 """
 
 from __future__ import annotations
