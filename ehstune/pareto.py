@@ -12,11 +12,12 @@ Decision rules (``ReportConfig.decision``), all applied to the feasible front of
 after normalising each objective to [0, 1] by that front's ideal and nadir point
 (an objective that is constant on the front maps to 0):
 
-- ``knee``: the point farthest below the hyperplane through the front's extreme points (the
-  minimiser of each objective), i.e. the largest distance (1 − w·f)/‖w‖ with w solving E·w = 1
-  for the matrix E of extreme points (Das 1999; Deb & Gupta 2011, "knee by maximum distance").
-  When E is singular (repeated extremes, a constant objective) the plane Σf = 1 is used, which
-  makes the knee the point of smallest normalised objective sum.
+- ``knee``: the point nearest the ideal point (Euclidean distance in the normalised objectives,
+  i.e. compromise programming with p = 2). The "maximum distance below the hyperplane through
+  the extreme points" knee (Das 1999) was tried first and rejected: with three objectives the
+  extreme points of real fronts are nearly collinear (the minimum-error point is also the
+  maximum-chattering and maximum-saturation point), the plane's normal gets mixed signs, and it
+  picked that extreme point itself.
 - ``high_tradeoff``: pymoo's ``HighTradeoffPoints`` (largest least-gain-per-unit-sacrifice
   outliers); among several outliers the one closest to the ideal point; when pymoo finds none
   (fronts of < 3 points, no outlier) the knee.
@@ -138,20 +139,14 @@ def _front_normalised(F: np.ndarray) -> np.ndarray:
 
 
 def knee_index(F: np.ndarray) -> int:
-    """Index of the knee of front ``F`` (n, m) per the module docstring's rule."""
+    """Index of the knee of front ``F`` (n, m): nearest the ideal point after normalisation.
+
+    Each objective is mapped to [0, 1] over the front; ties go to the smaller normalised sum,
+    then to the lower index.
+    """
     Fn = _front_normalised(F)
-    n, m = Fn.shape
-    if n == 1:
-        return 0
-    extremes = Fn[np.argmin(Fn, axis=0)]  # (m, m): row j minimises objective j
-    w = np.ones(m)
-    if np.linalg.matrix_rank(extremes) == m:
-        sol = np.linalg.solve(extremes, np.ones(m))
-        if np.all(np.isfinite(sol)) and np.linalg.norm(sol) > 0.0:
-            w = sol
-    dist = (1.0 - Fn @ w) / np.linalg.norm(w)
-    # Ties (e.g. two points equally far): the smaller normalised sum, then the lower index.
-    order = np.lexsort((np.arange(n), Fn.sum(axis=1), -np.round(dist, 12)))
+    dist = np.linalg.norm(Fn, axis=1)
+    order = np.lexsort((np.arange(len(Fn)), Fn.sum(axis=1), np.round(dist, 12)))
     return int(order[0])
 
 
@@ -200,7 +195,7 @@ def choose(F: np.ndarray, config: ReportConfig) -> tuple[int, str]:
         return knee_index(F), "knee (pymoo HighTradeoffPoints found no trade-off outlier)"
     if config.decision == "high_tradeoff":
         return knee_index(F), "knee (front too small for HighTradeoffPoints)"
-    return knee_index(F), "knee: farthest below the hyperplane through the extreme points"
+    return knee_index(F), "knee: nearest the ideal point (objectives normalised over the front)"
 
 
 def recommend(trials: pd.DataFrame, objectives: list[str], config: ReportConfig) -> int:

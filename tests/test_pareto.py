@@ -67,11 +67,28 @@ def test_normalisation_maps_constant_objective_to_zero() -> None:
     assert n.apply(F).tolist() == [[0.0, 0.0], [1.0, 0.0]]
 
 
-def test_knee_of_quadratic_front_is_its_midpoint() -> None:
+def test_knee_is_the_point_nearest_the_ideal() -> None:
     x = np.linspace(0.0, 1.0, 21)
-    F = np.column_stack([x, (1.0 - x) ** 2])
-    # distance below the line x + y = 1 is (x − x²)/√2, largest at x = 0.5
-    assert pareto.knee_index(F) == 10
+    F = np.column_stack([x, (1.0 - x) ** 2])  # already normalised: ideal (0, 0), nadir (1, 1)
+    # d² = x² + (1 − x)⁴ has its minimum at x ≈ 0.41; on the 0.05 grid x = 0.40 (index 8)
+    assert pareto.knee_index(F) == 8
+    # scaling an objective does not move the knee (normalisation over the front)
+    assert pareto.knee_index(F * np.array([1e3, 1e-2]) + np.array([5.0, 0.0])) == 8
+
+
+def test_knee_avoids_the_extreme_point_of_a_skewed_3d_front() -> None:
+    # the shape of a real front: the minimum-error point also has the largest chattering and
+    # saturation; a compromise point is nearly as accurate with 1/20 of the chattering
+    F = np.array(
+        [
+            [0.10, 135.0, 0.99],
+            [0.28, 2.0, 0.28],
+            [1.0, 0.5, 0.27],
+            [4.2, 0.07, 0.55],
+            [1.2, 0.09, 0.25],
+        ]
+    )
+    assert pareto.knee_index(F) == 1
 
 
 @pytest.mark.parametrize("decision", ["knee", "high_tradeoff", "pseudo_weights"])
