@@ -264,15 +264,16 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
     )
     first = case.traces[ctrls[0]]
     ax[0].plot(first["t"], np.degrees(first["theta_d"]), "k--", lw=1.0, label="θd")
-    for c in ctrls:
+    for k, c in enumerate(ctrls):
+        z = len(ctrls) - k  # the first controller (STABC) on top, the rest beneath it
         tr, m = case.traces[c], case.metrics[c]
         lab = (
             f"{c.upper()}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
             f"chattering {m['chattering']:.3g} V²"
         )
-        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=COLOURS[c], lw=0.8, label=lab)
-        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=COLOURS[c], lw=0.6, alpha=0.85)
-        ax[2].plot(tr["t"], tr["tau_L"], color=COLOURS[c], lw=0.5, alpha=0.85)
+        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=COLOURS[c], lw=0.8, label=lab, zorder=z)
+        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=COLOURS[c], lw=0.6, alpha=0.85, zorder=z)
+        ax[2].plot(tr["t"], tr["tau_L"], color=COLOURS[c], lw=0.5, alpha=0.7, zorder=z)
     ax[0].set_ylabel("θ, θd [deg]")
     ax[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
     ax[1].set_ylabel("error e [deg]")
