@@ -22,6 +22,9 @@ COMMANDS: dict[str, str] = {
     "tune": "tune",
     "export": "export",
     "verify": "verify",
+    "limit": "limit",
+    "sensitivity": "sensitivity",
+    "worst": "worst",
 }
 
 

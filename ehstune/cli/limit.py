@@ -1,0 +1,72 @@
+"""``ehstune limit``: the physical limit of tracking for one scenario (optimal control)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from ..errors import ConfigError
+from ..limit import LimitGrid, compute_limit
+from ..results import study_dir
+from ..study import load_study
+
+HELP = "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study TOML file")
+    p.add_argument(
+        "--scenario",
+        metavar="INDEX|paper",
+        help="index in the study's scenario set, or 'paper' (default: largest flow demand)",
+    )
+    p.add_argument("--json", action="store_true", help="print the limit.json object")
+    p.add_argument("--out", metavar="FILE", help="write limit.json here")
+    p.add_argument("--results", default="results", help="results root (default results)")
+    p.add_argument("--t-end", type=float, help="end of the horizon [s] (default: duration)")
+    p.add_argument("--control-interval", type=float, default=1e-3, help="[s], default 1e-3")
+    p.add_argument("--substeps", type=int, default=4, help="RK4 steps per interval (default 4)")
+    p.add_argument("--check-grid", action="store_true", help="solve again with half the interval")
+
+
+def _text(d: dict[str, object]) -> str:
+    sc = d["scenario"]
+    fd = d["flow_demand"]
+    assert isinstance(sc, dict) and isinstance(fd, dict)
+    lines = [
+        f"physical limit  rms_error_deg = {d['rms_error_deg']:.6g}  ({d['status']}, "
+        f"{d['iterations']} iterations, {d['solve_s']:.1f} s)",
+        f"scenario        #{d['scenario_index']}  " + json.dumps(sc),
+        f"horizon         {d['horizon']} s, cost window {d['window']} s",
+        f"grid            {json.dumps(d['grid'])}",
+        f"flow at peak    demand {fd['demand_m3_s']:.4g} m³/s, valve capacity "
+        f"{fd['capacity_m3_s']:.4g} m³/s, ratio {fd['ratio']:.3f}",
+        f"replay (exact plant, open loop) rms_error_deg = {d['replay_rms_error_deg']}",
+    ]
+    if "grid_check" in d:
+        lines.append(f"grid check      {json.dumps(d['grid_check'])}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    try:
+        grid = LimitGrid(control_interval=args.control_interval, substeps=args.substeps)
+    except ValidationError as err:
+        e = err.errors()[0]
+        opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
+        raise ConfigError(opt, e["msg"]) from None
+    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    d = {"study": study.name, **res.to_dict()}
+    text = json.dumps(d, indent=2, allow_nan=False)
+    print(text if args.json else _text(d))
+    out = Path(args.out) if args.out else study_dir(study.name, args.results) / "limit.json"
+    if args.out or out.parent.is_dir():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n", encoding="utf-8")
+        if not args.json:
+            print(f"written to {out}")
+    return 0

@@ -1,0 +1,35 @@
+"""``ehstune sensitivity``: Sobol indices of each objective to each uncertainty factor."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..recommended import trial_gains
+from ..results import load_results
+from ..sensitivity import sensitivity
+
+HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
+    p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
+    p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
+    p.add_argument(
+        "-n", type=int, default=256, help="Saltelli base sample N, a power of 2 (default 256)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="sampling and bootstrap seed (default 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    res = load_results(args.results_dir)
+    controllers = [args.controller] if args.controller else list(res.study.study.controllers)
+    for c in controllers:
+        trial, gains = trial_gains(res, c, args.trial)
+        out = sensitivity(res.study, c, gains, n=args.n, seed=args.seed)
+        path = res.path / f"sensitivity_{c}.csv"
+        out.table.to_csv(path, index=False)
+        print(f"trial {trial} ({'given' if args.trial is not None else 'recommended'})")
+        print(out.to_text())
+        print(f"written to {path}")
+    return 0

@@ -1,0 +1,66 @@
+"""``ehstune worst``: the scenario of the uncertainty box that hurts the recommended gains most."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..recommended import trial_gains
+from ..results import load_results
+from ..worst import append_fixed, find_worst
+
+HELP = "search the uncertainty box for the worst scenario of the recommended gains"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
+    p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
+    p.add_argument("--objective", help="metric to maximise (default: the study's first objective)")
+    p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
+    p.add_argument(
+        "--append",
+        metavar="STUDY_COPY.toml",
+        help="append the worst scenario as [[uncertainty.fixed]] to this copy of the study file",
+    )
+    p.add_argument("--seed", type=int, default=0, help="search seed (default 0)")
+    p.add_argument("--popsize", type=int, default=10, help="DE population per factor (10)")
+    p.add_argument("--maxiter", type=int, default=30, help="DE generations (default 30)")
+    p.add_argument("--json", action="store_true", help="print JSON objects")
+
+
+def run(args: argparse.Namespace) -> int:
+    res = load_results(args.results_dir)
+    controllers = [args.controller] if args.controller else list(res.study.study.controllers)
+    found = []
+    for c in controllers:
+        trial, gains = trial_gains(res, c, args.trial)
+        w = find_worst(
+            res.study,
+            c,
+            gains,
+            args.objective,
+            seed=args.seed,
+            popsize=args.popsize,
+            maxiter=args.maxiter,
+            scenarios=res.scenarios,
+        )
+        d = {"trial": trial, **w.to_dict()}
+        (res.path / f"worst_{c}.json").write_text(
+            json.dumps(d, indent=2, allow_nan=False) + "\n", encoding="utf-8"
+        )
+        print(json.dumps(d, indent=2, allow_nan=False) if args.json else w.to_text())
+        found.append(w)
+    if args.append:
+        new = [w for w in found if w.source == "search"]
+        if new:
+            entries = [w.fixed_entry() for w in new]
+            note = "worst case found by `ehstune worst` for " + ", ".join(
+                f"{w.controller} ({w.objective} {w.value:.4g})" for w in new
+            )
+            study = append_fixed(args.append, entries, note)
+            print(f"appended {len(entries)} fixed scenario(s) to {args.append}")
+            if study.name == res.study.name:
+                print(f"note: {args.append} still has [study].name = {study.name!r}; rename it")
+        else:
+            print("nothing appended: the worst scenarios are already in the study's set")
+    return 0

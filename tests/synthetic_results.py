@@ -1,0 +1,73 @@
+"""A small results directory in the ``ehstune.results`` layout, built from real simulations.
+
+Each trial row holds one given gain set and its metrics aggregated over the study's scenario set
+(computed by ``run_batch``). Every trial is COMPLETE and feasible, so ``pareto.recommend``
+chooses among them exactly as it does for a tuned study.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ehstune.controllers import make_gains
+from ehstune.objectives import METRIC_NAMES, aggregate
+from ehstune.results import ALL_GAIN_COLUMNS
+from ehstune.simulation import run_batch
+from ehstune.study import Study, parse_study
+
+#: Moderate gains of both controllers: they track the mild cases to well under 0.05°.
+MODERATE: dict[str, list[dict[str, float]]] = {
+    "stabc": [
+        {"c": 100.0, "k1": 100.0, "eta1": 80.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0},
+        {"c": 60.0, "k1": 150.0, "eta1": 60.0, "eta2": 2e5, "eta3": 4e6, "lambda": 2.0},
+    ],
+    "bsmc": [
+        {"c": 100.0, "k1": 100.0, "eta1": 80.0, "eta2": 1e6},
+        {"c": 50.0, "k1": 45.0, "eta1": 150.0, "eta2": 1.3e6},
+    ],
+}
+
+
+def make_results_dir(path: Path, config: dict[str, Any]) -> tuple[Path, Study]:
+    """Write ``study.json``, ``trials.parquet`` and ``scenarios.parquet`` for ``config``."""
+    study = parse_study(config)
+    scen = study.scenario_set()
+    rows = []
+    for c in study.study.controllers:
+        gains = [make_gains(c, v, study.cross_term()) for v in MODERATE[c]]
+        b = run_batch(study.plant, gains, scen, study.simulation, study.reference)
+        agg = aggregate(np.moveaxis(b.metrics, 2, 1), study.objectives.aggregate)
+        for i, g in enumerate(gains):
+            d = g.to_dict()
+            row: dict[str, Any] = {
+                "controller": c,
+                "trial": i,
+                "state": "COMPLETE",
+                "feasible": not bool(b.diverged[i].any()),
+                "diverged": bool(b.diverged[i].any()),
+                "reason": "",
+                "is_paper": False,
+                "duration_s": 0.01,
+            }
+            row.update({k: d.get(k, math.nan) for k in ALL_GAIN_COLUMNS})
+            row.update({m: float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)})
+            rows.append(row)
+    path.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame(rows).to_parquet(path / "trials.parquet")
+    scen.to_frame().to_parquet(path / "scenarios.parquet")
+    meta = {
+        "name": study.name,
+        "config": study.model_dump(mode="json", by_alias=True),
+        "seed": study.study.seed,
+        "scenario_digest": scen.digest(),
+        "n_scenarios": len(scen),
+        "controllers": list(study.study.controllers),
+    }
+    (path / "study.json").write_text(json.dumps(meta), encoding="utf-8")
+    return path, study
