@@ -6,8 +6,10 @@ import time
 from typing import NamedTuple
 
 import numba
+from pydantic import ValidationError
 
 from .controllers import Controller, make_gains
+from .errors import ConfigError
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import Uncertainty, sample_scenarios
@@ -46,7 +48,11 @@ def benchmark(
     the best of ``repeats`` timed calls.
     """
     plant, ref = PlantParams(), Reference()
-    sim = Simulation(duration=duration)
+    try:  # the metric window is irrelevant here; t_skip = 0 admits any duration > Ts
+        sim = Simulation(duration=duration, t_skip=0.0)
+    except ValidationError as err:
+        msg = err.errors()[0]["msg"].removeprefix("Value error, ")
+        raise ConfigError("--duration", f"{msg} (got {duration!r})") from None
     gains = [make_gains(controller, BENCH_GAINS[controller])]
     scen = sample_scenarios(Uncertainty(scenarios=scenarios), seed)
     t0 = time.perf_counter()

@@ -1,9 +1,10 @@
 """The compiled batch simulator: S scenarios × G gain sets of one controller in one call.
 
 Runs are processed in blocks of :data:`LANES` independent closed loops. Inside a block the
-state lives in small lane arrays and every per-step loop over lanes is branch-free, so LLVM
-emits packed (SIMD) instructions; blocks are spread over threads with ``prange``. Metrics are
-accumulated online (SPEC §4): memory without traces is O(S·G). The kernel does no I/O.
+state lives in one flat workspace and every per-sample loop over lanes is branch-free, so
+LLVM emits packed (SIMD) instructions (checked with ``inspect_asm``: vsqrtpd, vdivpd on ymm);
+blocks are spread over threads with ``prange``. Metrics are accumulated online (SPEC §4):
+memory without traces is O(S·G). The kernel does no I/O.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from .controllers import control_law
 from .plant import plant_rhs, sgn
 from .reference import reference_sine
 
-LANES = 8  # runs per SIMD block (one AVX-512 register of float64)
+LANES = 16  # runs per block: 4 ymm registers of float64 per quantity
 
 #: Columns of the metrics array returned by :func:`run_batch`.
 METRIC_COLUMNS: tuple[str, ...] = (
@@ -153,7 +154,111 @@ def rk4_step(
     return th, om, p1, p2
 
 
-@nb.njit(cache=True, parallel=True)
+# Workspace of a block: one flat float64 array, row j of lane l at w[j * LANES + l]. One base
+# pointer with constant row offsets lets LLVM prove that the rows do not alias, which it
+# needs to vectorise the lane loops (separate small arrays defeat its alias analysis).
+_TH, _OM, _P1, _P2, _V, _U, _UC, _OPDF, _S1, _S2 = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9
+_SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = 10, 11, 12, 13, 14, 15
+_G = 16  # 9 rows: the kernel gain row (GAIN_ROW)
+_TP = _G + 9  # 6 rows: TRUE_COLUMNS
+_SC = _TP + 6  # 5 rows: SCEN_COLUMNS
+_LIM = _SC + 5  # divergence limit on |θ|
+_NW = _LIM + 1
+
+# Lane loops are separate functions: inlined into the time loop, Python's scoping keeps the
+# loop's last values alive after it, and LLVM refuses to vectorise such loops. They compile
+# without fastmath, so the vector code computes exactly the bits of the scalar code
+# (closedloop.py, deploy.py); error_model="numpy" drops the division-by-zero branches.
+
+
+@nb.njit(cache=True, error_model="numpy", boundscheck=False)
+def _control_lanes(
+    w: np.ndarray,
+    t: float,
+    thd: float,
+    thd1: float,
+    thd2: float,
+    thd3: float,
+    wk: float,
+    ts: float,
+    nom: np.ndarray,
+    gmin: float,
+) -> None:
+    """Controller, valve clip, STABC integrator and online metrics of one sample, all lanes."""
+    A, I_n, B_n, V01n, V02n = nom[0], nom[1], nom[2], nom[3], nom[4]
+    Ps, Pr, kt_n, beta_n, umax = nom[5], nom[6], nom[7], nom[8], nom[12]
+    L = LANES
+    for l in range(L):
+        th = w[_TH * L + l]
+        uc, s1, s2 = control_law(
+            th, w[_OM * L + l], w[_P1 * L + l], w[_P2 * L + l], thd, thd1, thd2, thd3,
+            w[_V * L + l], w[_G * L + l], w[(_G + 1) * L + l], w[(_G + 2) * L + l],
+            w[(_G + 3) * L + l], w[(_G + 5) * L + l], w[(_G + 6) * L + l],
+            w[(_G + 7) * L + l], w[(_G + 8) * L + l],
+            A, I_n, B_n, V01n, V02n, Ps, Pr, kt_n, beta_n, gmin,
+        )  # fmt: skip
+        ua = min(max(uc, -umax), umax)
+        w[_V * L + l] = w[_V * L + l] - w[(_G + 4) * L + l] * sgn(s2) * ts
+        e = th - thd
+        w[_SE2 * L + l] += wk * (e * e)
+        w[_EMAX * L + l] = max(w[_EMAX * L + l], wk * abs(e))
+        du = ua - w[_U * L + l]
+        w[_SDU2 * L + l] += wk * (du * du)
+        w[_NSAT * L + l] += wk * (1.0 if abs(uc) > umax else 0.0)
+        w[_PEAK * L + l] = max(w[_PEAK * L + l], wk * abs(uc))
+        w[_U * L + l] = ua
+        w[_UC * L + l] = uc
+        w[_S1 * L + l] = s1
+        w[_S2 * L + l] = s2
+        # δ_f of the interval that starts at t. A blend of the two (finite) values, exact for
+        # a 0/1 weight: a select between two loads becomes a load from a selected address,
+        # which the vectoriser cannot analyse.
+        before = 1.0 if t < w[(_SC + 4) * L + l] else 0.0
+        w[_OPDF * L + l] = 1.0 + (
+            before * w[(_SC + 2) * L + l] + (1.0 - before) * w[(_SC + 3) * L + l]
+        )
+
+
+@nb.njit(cache=True, error_model="numpy", boundscheck=False)
+def _plant_lanes(w: np.ndarray, h: float, substeps: int, nom: np.ndarray) -> None:
+    """``substeps`` RK4 steps of length ``h`` [s] of every lane's true plant, u held."""
+    A, Ps, Pr, c1, c2, c3 = nom[0], nom[5], nom[6], nom[9], nom[10], nom[11]
+    L = LANES
+    for _ in range(substeps):
+        for l in range(L):
+            u = w[_U * L + l]
+            th, om, p1, p2 = rk4_step(
+                w[_TH * L + l], w[_OM * L + l], w[_P1 * L + l], w[_P2 * L + l], h, u, u, u,
+                w[_OPDF * L + l], w[_SC * L + l], w[(_SC + 1) * L + l], A, w[_TP * L + l],
+                w[(_TP + 1) * L + l], w[(_TP + 2) * L + l], w[(_TP + 3) * L + l], Ps, Pr,
+                w[(_TP + 4) * L + l], w[(_TP + 5) * L + l], c1, c2, c3,
+            )  # fmt: skip
+            w[_TH * L + l] = th
+            w[_OM * L + l] = om
+            w[_P1 * L + l] = p1
+            w[_P2 * L + l] = p2
+
+
+@nb.njit(cache=True, error_model="numpy", boundscheck=False)
+def _check_lanes(w: np.ndarray, pm: float) -> int:
+    """Divergence rule (SPEC §1): mark and freeze diverged lanes; returns how many are dead."""
+    L = LANES
+    n_dead = 0
+    for l in range(L):
+        th = w[_TH * L + l]
+        x = th + w[_OM * L + l] + w[_P1 * L + l] + w[_P2 * L + l]
+        bad = (x - x != 0.0) | (abs(th) >= w[_LIM * L + l]) | (w[_DEAD * L + l] > 0.0)
+        w[_DEAD * L + l] = 1.0 if bad else 0.0
+        n_dead += 1 if bad else 0
+        w[_TH * L + l] = 0.0 if bad else th  # a harmless state for the rest of the block
+        w[_OM * L + l] = 0.0 if bad else w[_OM * L + l]
+        w[_P1 * L + l] = pm if bad else w[_P1 * L + l]
+        w[_P2 * L + l] = pm if bad else w[_P2 * L + l]
+        w[_V * L + l] = 0.0 if bad else w[_V * L + l]
+    return n_dead
+
+
+@nb.njit(cache=True, parallel=True, error_model="numpy", boundscheck=False)
 def _batch(
     nom: np.ndarray,
     gmin: float,
@@ -161,7 +266,7 @@ def _batch(
     scen: np.ndarray,
     gains: np.ndarray,
     amp: float,
-    w: float,
+    w_ref: float,
     ts: float,
     n_steps: int,
     substeps: int,
@@ -174,164 +279,64 @@ def _batch(
 ) -> None:
     n_s = scen.shape[0]
     n_runs = n_s * gains.shape[0]
-    n_blocks = (n_runs + LANES - 1) // LANES
-    A, I_n, B_n, V01n, V02n = nom[0], nom[1], nom[2], nom[3], nom[4]
-    Ps, Pr, kt_n, beta_n = nom[5], nom[6], nom[7], nom[8]
-    c1, c2, c3, umax = nom[9], nom[10], nom[11], nom[12]
+    L = LANES
+    n_blocks = (n_runs + L - 1) // L
+    A, Ps, Pr = nom[0], nom[5], nom[6]
     pm = 0.5 * (Ps + Pr)
     h = ts / substeps
     for blk in nb.prange(n_blocks):
-        # lane parameters (padding lanes repeat the block's first run and are discarded)
-        run = np.empty(LANES, np.int64)
-        for l in range(LANES):
-            r = blk * LANES + l
-            run[l] = r if r < n_runs else blk * LANES
-        g = np.empty((9, LANES))
-        tp = np.empty((6, LANES))
-        sc = np.empty((5, LANES))
-        lim = np.empty(LANES)
-        slot = np.empty(LANES, np.int64)
-        for l in range(LANES):
-            r = run[l]
-            i_g, i_s = r // n_s, r % n_s
-            for j in range(9):
-                g[j, l] = gains[i_g, j]
-            for j in range(6):
-                tp[j, l] = true_p[i_s, j]
-            for j in range(5):
-                sc[j, l] = scen[i_s, j]
-            lim[l] = theta_lim[i_s]
-            slot[l] = rec[r] if blk * LANES + l < n_runs else -1
+        w = np.zeros(_NW * L)
+        slot = np.full(L, -1, np.int64)
         any_rec = False
-        for l in range(LANES):
-            any_rec = any_rec or slot[l] >= 0
-        th = np.zeros(LANES)
-        om = np.zeros(LANES)
-        p1 = np.full(LANES, pm)
-        p2 = np.full(LANES, pm)
-        v = np.zeros(LANES)
-        u = np.zeros(LANES)
-        ucmd = np.zeros(LANES)
-        opdf = np.ones(LANES)
-        s1a = np.zeros(LANES)
-        s2a = np.zeros(LANES)
-        se2 = np.zeros(LANES)
-        emax = np.zeros(LANES)
-        sdu2 = np.zeros(LANES)
-        nsat = np.zeros(LANES)
-        peak = np.zeros(LANES)
-        dead = np.zeros(LANES)
+        for l in range(L):
+            r = blk * L + l
+            r0 = r if r < n_runs else blk * L  # padding lanes repeat the block's first run
+            i_g, i_s = r0 // n_s, r0 % n_s
+            for j in range(9):
+                w[(_G + j) * L + l] = gains[i_g, j]
+            for j in range(6):
+                w[(_TP + j) * L + l] = true_p[i_s, j]
+            for j in range(5):
+                w[(_SC + j) * L + l] = scen[i_s, j]
+            w[_LIM * L + l] = theta_lim[i_s]
+            w[_P1 * L + l] = pm
+            w[_P2 * L + l] = pm
+            w[_OPDF * L + l] = 1.0
+            if r < n_runs and rec[r] >= 0:
+                slot[l] = rec[r]
+                any_rec = True
         for k in range(n_steps):
             t = k * ts
-            thd, thd1, thd2, thd3 = reference_sine(t, amp, w)
+            thd, thd1, thd2, thd3 = reference_sine(t, amp, w_ref)
             wk = 1.0 if k >= k_skip else 0.0
-            for l in range(LANES):  # controller, metrics (vectorised)
-                uc, s1, s2 = control_law(
-                    th[l],
-                    om[l],
-                    p1[l],
-                    p2[l],
-                    thd,
-                    thd1,
-                    thd2,
-                    thd3,
-                    v[l],
-                    g[0, l],
-                    g[1, l],
-                    g[2, l],
-                    g[3, l],
-                    g[5, l],
-                    g[6, l],
-                    g[7, l],
-                    g[8, l],
-                    A,
-                    I_n,
-                    B_n,
-                    V01n,
-                    V02n,
-                    Ps,
-                    Pr,
-                    kt_n,
-                    beta_n,
-                    gmin,
-                )
-                ua = min(max(uc, -umax), umax)
-                v[l] = v[l] - g[4, l] * sgn(s2) * ts
-                e = th[l] - thd
-                se2[l] += wk * (e * e)
-                emax[l] = max(emax[l], wk * abs(e))
-                du = ua - u[l]
-                sdu2[l] += wk * (du * du)
-                nsat[l] += wk * (1.0 if abs(uc) > umax else 0.0)
-                peak[l] = max(peak[l], wk * abs(uc))
-                u[l] = ua
-                ucmd[l] = uc
-                s1a[l] = s1
-                s2a[l] = s2
-                opdf[l] = 1.0 + (sc[2, l] if t < sc[4, l] else sc[3, l])
+            _control_lanes(w, t, thd, thd1, thd2, thd3, wk, ts, nom, gmin)
             if any_rec and k % decim == 0:
-                for l in range(LANES):
-                    if slot[l] >= 0 and dead[l] == 0.0:  # a diverged run's trace stops (NaN)
+                for l in range(L):
+                    if slot[l] >= 0 and w[_DEAD * L + l] == 0.0:  # a diverged run's trace stops
                         row = trace[slot[l], k // decim]
-                        row[0], row[1], row[2] = t, th[l], thd
-                        row[3], row[4], row[5] = th[l] - thd, ucmd[l], u[l]
-                        row[6], row[7], row[8] = A * (p1[l] - p2[l]), s1a[l], s2a[l]
-            for _ in range(substeps):
-                for l in range(LANES):  # plant (vectorised)
-                    th[l], om[l], p1[l], p2[l] = rk4_step(
-                        th[l],
-                        om[l],
-                        p1[l],
-                        p2[l],
-                        h,
-                        u[l],
-                        u[l],
-                        u[l],
-                        opdf[l],
-                        sc[0, l],
-                        sc[1, l],
-                        A,
-                        tp[0, l],
-                        tp[1, l],
-                        tp[2, l],
-                        tp[3, l],
-                        Ps,
-                        Pr,
-                        tp[4, l],
-                        tp[5, l],
-                        c1,
-                        c2,
-                        c3,
-                    )
-            n_dead = 0.0
-            for l in range(LANES):  # divergence: freeze the lane at a harmless state
-                x = th[l] + om[l] + p1[l] + p2[l]
-                bad = (not (x - x == 0.0)) or abs(th[l]) >= lim[l]
-                d = 1.0 if (bad or dead[l] > 0.0) else 0.0
-                dead[l] = d
-                n_dead += d
-                th[l] = 0.0 if d > 0.0 else th[l]
-                om[l] = 0.0 if d > 0.0 else om[l]
-                p1[l] = pm if d > 0.0 else p1[l]
-                p2[l] = pm if d > 0.0 else p2[l]
-                v[l] = 0.0 if d > 0.0 else v[l]
-            if n_dead == LANES:
+                        th = w[_TH * L + l]
+                        row[0], row[1], row[2] = t, th, thd
+                        row[3], row[4], row[5] = th - thd, w[_UC * L + l], w[_U * L + l]
+                        row[6] = A * (w[_P1 * L + l] - w[_P2 * L + l])
+                        row[7], row[8] = w[_S1 * L + l], w[_S2 * L + l]
+            _plant_lanes(w, h, substeps, nom)
+            if _check_lanes(w, pm) == L:
                 break
         n_m = max(n_steps - k_skip, 1)
-        for l in range(LANES):
-            r = blk * LANES + l
+        for l in range(L):
+            r = blk * L + l
             if r >= n_runs:
                 continue
-            if dead[l] > 0.0:
+            if w[_DEAD * L + l] > 0.0:
                 for j in range(5):
                     out[r, j] = math.inf
                 out[r, 5] = 1.0
             else:
-                out[r, 0] = math.degrees(math.sqrt(se2[l] / n_m))
-                out[r, 1] = math.degrees(emax[l])
-                out[r, 2] = sdu2[l] / n_m
-                out[r, 3] = nsat[l] / n_m
-                out[r, 4] = peak[l]
+                out[r, 0] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
+                out[r, 1] = math.degrees(w[_EMAX * L + l])
+                out[r, 2] = w[_SDU2 * L + l] / n_m
+                out[r, 3] = w[_NSAT * L + l] / n_m
+                out[r, 4] = w[_PEAK * L + l]
                 out[r, 5] = 0.0
 
 

@@ -123,7 +123,10 @@ def plant_rhs(
     v1 = V01 + A * theta
     v2 = V02 - A * theta
     disp = one_plus_df * A * omega
-    domega = (A * pl - B * omega) / I - friction * sgn(omega)
-    dp1dt = beta / v1 * (q1 - disp - q_li)
-    dp2dt = beta / v2 * (-q2 + disp + q_li)
+    # Divisions are the slowest vector instructions: 1/I is the same in the four RK4 stages
+    # (LLVM computes it once) and β/V1, β/V2 share one division.
+    domega = (A * pl - B * omega) * (1.0 / I) - friction * sgn(omega)
+    b12 = beta / (v1 * v2)
+    dp1dt = b12 * v2 * (q1 - disp - q_li)
+    dp2dt = b12 * v1 * (-q2 + disp + q_li)
     return omega, domega, dp1dt, dp2dt

@@ -197,3 +197,13 @@ def test_bench_json_keys() -> None:
     assert (out["scenarios"], out["steps"]) == (16, 2000)
     assert out["threads"] >= 1 and math.isfinite(out["scenario_steps_per_s"])
     assert out["scenario_steps_per_s"] > 1e5 and out["compile_s"] >= 0.0
+
+
+def test_bench_short_and_invalid_durations(capsys: pytest.CaptureFixture[str]) -> None:
+    # Shorter than the default metric window (t_skip 0.1 s) still benchmarks.
+    assert main(["bench", "--scenarios", "4", "--duration", "0.05", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 500
+    for args in (["--duration", "1e-5"], ["--scenarios", "0"], ["--duration", "-1"]):
+        code, out, err = main(["bench", *args]), *capsys.readouterr()
+        assert code == 2 and out == "" and err.startswith("ehstune bench: error: ")
+        assert "\n" not in err.strip() and "Traceback" not in err

@@ -4,7 +4,12 @@ batch independence and traces."""
 from __future__ import annotations
 
 import math
+import os
+import platform
+import subprocess
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,3 +242,36 @@ def test_bad_gain_array_is_rejected(fixed_set: FixedSet) -> None:
     with pytest.raises(ValueError, match="outside"):
         sim = Simulation(duration=0.01, t_skip=0.0)
         run_batch(PlantParams(), _rows("stabc", MODERATE["stabc"]), sset, sim, REF, record=[(0, 1)])
+
+
+_ASM_PROBE = """
+import re, sys
+from ehstune import kernel
+from ehstune.bench import benchmark
+benchmark(16, 0.01, repeats=1)
+for name in ("_control_lanes", "_plant_lanes", "_check_lanes"):
+    f = getattr(kernel, name)
+    asm = f.inspect_asm(f.signatures[0])
+    print(name, len(re.findall(r"\\bv?sqrtpd\\b", asm)), len(re.findall(r"\\bv?divpd\\b", asm)),
+          len(re.findall(r"\\bv?(add|mul)pd\\b", asm)))
+"""
+
+
+@pytest.mark.skipif(platform.machine() not in ("x86_64", "AMD64"), reason="x86 mnemonics")
+def test_lane_loops_are_vectorised(tmp_path: Path) -> None:
+    """The per-sample lane loops compile to packed SIMD code: the kernel's speed rests on it
+    (a branch or an aliasing doubt silently makes them scalar, about 2.5× slower). Compiled
+    afresh in a subprocess, because numba cannot show the assembly of cached code."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    r = subprocess.run(
+        [sys.executable, "-c", _ASM_PROBE], env=env, capture_output=True, text=True,
+        timeout=600, check=True,
+    )  # fmt: skip
+    counts = {
+        n: tuple(map(int, rest)) for n, *rest in (ln.split() for ln in r.stdout.split("\n") if ln)
+    }
+    sqrt_c, div_c, arith_c = counts["_control_lanes"]
+    assert sqrt_c >= 3 and div_c >= 2 and arith_c > 20  # √|s2|, two √ΔP of ĝ; n/ĝ
+    sqrt_p, div_p, arith_p = counts["_plant_lanes"]
+    assert sqrt_p >= 8 and div_p >= 4 and arith_p > 50  # four RK4 stages
+    assert counts["_check_lanes"][2] >= 3

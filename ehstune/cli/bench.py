@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ..bench import benchmark
+from ..errors import ConfigError
 
 HELP = "measure the batch kernel's throughput (scenario-steps per second)"
 
@@ -19,8 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.scenarios < 1 or not args.duration > 0:
-        print("ehstune bench: error: --scenarios must be >= 1 and --duration > 0")
-        return 2
+        raise ConfigError("", "--scenarios must be >= 1 and --duration > 0")
     r = benchmark(args.scenarios, args.duration, args.controller)
     if args.json:
         print(json.dumps(r.to_dict()))
