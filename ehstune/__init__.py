@@ -18,10 +18,12 @@ from .controllers import (
 from .errors import ConfigError, EhstuneError
 from .export import GainsFile, GainsFileError, load_gains_file
 from .gainsio import resolve_gains
+from .limit import LimitGrid, LimitResult, compute_limit, solve_limit
 from .objectives import METRIC_NAMES, aggregate
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+from .sensitivity import SensitivityResult, sobol_sensitivity
 from .simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
 from .stability import (
     CheckResult,
@@ -34,6 +36,7 @@ from .stability import (
     estimate_study_bounds,
 )
 from .study import Study, load_study, parse_study
+from .worst import WorstResult, find_worst
 
 __version__ = "0.1.0"
 
@@ -51,23 +54,29 @@ __all__ = [
     "Gains",
     "GainsFile",
     "GainsFileError",
+    "LimitGrid",
+    "LimitResult",
     "LmiResult",
     "PerturbationBounds",
     "PlantParams",
     "Reference",
     "ScenarioSet",
+    "SensitivityResult",
     "Simulation",
     "SimulationResult",
     "StabcGains",
     "Study",
     "Uncertainty",
+    "WorstResult",
     "__version__",
     "aggregate",
     "check_all",
     "check_lmi",
+    "compute_limit",
     "constraint_values",
     "estimate_bounds",
     "estimate_study_bounds",
+    "find_worst",
     "load_gains_file",
     "load_study",
     "make_gains",
@@ -77,4 +86,6 @@ __all__ = [
     "run_batch",
     "sample_scenarios",
     "simulate_study",
+    "sobol_sensitivity",
+    "solve_limit",
 ]

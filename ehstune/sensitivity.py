@@ -124,7 +124,7 @@ def sobol_indices(
     return sobol_table(box, evaluate(x), outputs, seed)
 
 
-def sensitivity(
+def sobol_sensitivity(
     study: Study,
     controller: Controller,
     gains: Gains,

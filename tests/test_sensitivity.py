@@ -15,7 +15,7 @@ from ehstune.cli import main
 from ehstune.controllers import make_gains
 from ehstune.factors import FactorBox, factor_box
 from ehstune.scenarios import Uncertainty
-from ehstune.sensitivity import COLUMNS, SensitivityError, sensitivity, sobol_indices
+from ehstune.sensitivity import COLUMNS, SensitivityError, sobol_indices, sobol_sensitivity
 from ehstune.study import Study, parse_study
 
 GAINS = make_gains("stabc", MODERATE["stabc"][0])
@@ -54,7 +54,7 @@ def study_without_leakage_effect() -> Study:
 
 @pytest.fixture(scope="module")
 def kernel_indices() -> pd.DataFrame:
-    return sensitivity(study_without_leakage_effect(), "stabc", GAINS, n=128, seed=1).table
+    return sobol_sensitivity(study_without_leakage_effect(), "stabc", GAINS, n=128, seed=1).table
 
 
 def test_a_factor_without_effect_gets_zero_and_the_dominant_one_the_largest(
@@ -81,7 +81,7 @@ def test_all_samples_run_in_one_batch(monkeypatch: pytest.MonkeyPatch) -> None:
         return real(*args, **kw)
 
     monkeypatch.setattr(sens_mod, "run_batch", counting)
-    res = sensitivity(study_without_leakage_effect(), "stabc", GAINS, n=8, seed=0)
+    res = sobol_sensitivity(study_without_leakage_effect(), "stabc", GAINS, n=8, seed=0)
     assert calls == [8 * (4 + 2)]  # Saltelli, first and total order: N·(D + 2), one call
     assert res.n_runs == 48
 
@@ -112,7 +112,7 @@ def test_divergence_gets_its_own_indices() -> None:
     study = parse_study(
         {"study": {"name": "div"}, "simulation": {"duration": 0.2}, "uncertainty": {"scenarios": 2}}
     )
-    res = sensitivity(study, "bsmc", make_gains("bsmc", MODERATE["bsmc"][0]), n=64, seed=2)
+    res = sobol_sensitivity(study, "bsmc", make_gains("bsmc", MODERATE["bsmc"][0]), n=64, seed=2)
     assert 0 < res.n_diverged < res.n_runs
     df = res.table
     assert df[df["objective"] == "rms_error_deg"][["S1", "ST"]].isna().all().all()

@@ -6,7 +6,7 @@ import argparse
 
 from ..recommended import trial_gains
 from ..results import load_results
-from ..sensitivity import sensitivity
+from ..sensitivity import sobol_sensitivity
 
 HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains"
 
@@ -26,7 +26,7 @@ def run(args: argparse.Namespace) -> int:
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
     for c in controllers:
         trial, gains = trial_gains(res, c, args.trial)
-        out = sensitivity(res.study, c, gains, n=args.n, seed=args.seed)
+        out = sobol_sensitivity(res.study, c, gains, n=args.n, seed=args.seed)
         path = res.path / f"sensitivity_{c}.csv"
         out.table.to_csv(path, index=False)
         print(f"trial {trial} ({'given' if args.trial is not None else 'recommended'})")
