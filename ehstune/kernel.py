@@ -258,7 +258,7 @@ def _check_lanes(w: np.ndarray, pm: float) -> int:
     return n_dead
 
 
-@nb.njit(cache=True, parallel=True, error_model="numpy", boundscheck=False)
+@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
 def _batch(
     nom: np.ndarray,
     gmin: float,
