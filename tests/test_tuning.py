@@ -120,7 +120,8 @@ def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
     path = write_tiny(
         tmp_path, trials=8, controllers='["stabc"]', df_lo=-0.5, df_hi=0.5, constraint="paper"
     )
-    text = path.read_text() + '\n[search.stabc]\neta2 = [1e8, 1e10, "log"]\neta3 = [1e4, 1e8, "log"]\n'
+    extra = '\n[search.stabc]\neta2 = [1e8, 1e10, "log"]\neta3 = [1e4, 1e8, "log"]\n'
+    text = path.read_text() + extra
     path.write_text(text)
     root = tmp_path / "res"
     proc = subprocess.run(
