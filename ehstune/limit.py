@@ -9,9 +9,9 @@ controller on the same plant and valve, causal or not, does better.
   = 10 controller samples). ``substeps`` RK4 steps integrate each interval (default 4, i.e.
   0.25 ms, about 0.25 rad of the 156 Hz hydraulic mode). ∫e² dt is an RK4 quadrature state. The
   cost is ∫e² dt / (t_end − t_skip) in deg², the continuous form of the kernel's sample mean.
-  IPOPT (casadi's build) uses the exact Hessian. Variables are scaled (θ by the amplitude, ω by
-  its peak, pressures by (Ps − Pr)/2, u by u_max). Pr ≤ P1, P2 ≤ Ps holds at every node, like
-  the simulator's clamp.
+  IPOPT (casadi's build) uses the exact Hessian. A cost below 1e-3 deg² is re-solved scaled to
+  O(1). Variables are scaled (θ by the amplitude, ω by its peak, pressures by (Ps − Pr)/2, u by
+  u_max). Pr ≤ P1, P2 ≤ Ps holds at every node, like the simulator's clamp.
 - Horizon: the study's whole run [0, duration] from the simulator's initial state, with the
   cost on [t_skip, duration]. That is the controllers' own metric, so study RMS numbers compare
   directly. 10 s means 10 000 intervals, about a minute on 2 cores. ``t_end`` shortens it.
@@ -21,8 +21,9 @@ controller on the same plant and valve, causal or not, does better.
   sgn(u) is smoothed over 1 mV. :func:`replay_rms_deg` replays the optimal command on the exact
   plant (kernel RK4, sgn, clamps, the study's sample time) to measure the effect.
 - Caveats: a 1 ms hold is a subset of the controller's 0.1 ms hold, so the number approaches
-  the true limit from above as the grid is refined. ``grid_check`` halves the interval. IPOPT
-  finds a local optimum of a non-convex problem: it is not a certificate of global optimality.
+  the true limit from above as the grid is refined. ``grid_check`` halves the interval. The
+  1 ms hold alone costs ~1e-5°, so a bound under ~1e-4° is zero at this resolution; judge its
+  grid check by the absolute change. IPOPT's optimum is local: not a proof of global optimality.
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ from .scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from .simulation import Simulation, scenario_array, true_plant
 from .study import Study
 
-MDEG2_PER_DEG2 = 1e6  # the NLP's cost unit is (1e-3 deg)²
+SMALL_COST_DEG2 = 1e-3  # deg²: below it (RMS < 0.03°) the NLP is re-solved with the cost scaled
+MAX_SCALE = 1e6  # by at most this: 1e-6 deg² (RMS 1e-3°) becomes O(1); smaller is the floor
 
 
 class LimitGrid(BaseModel):
@@ -236,14 +238,11 @@ def solve_limit(
     sub_t = tk[None, :] + h * np.arange(g.substeps)[:, None]  # (substeps, N) substep starts
     sw = float(scen.switch_time[0])  # a substep starting before the switch uses δf before
     opdf = 1.0 + np.where(sub_t < sw, scen.delta_f_before[0], scen.delta_f_after[0])
-    # cost in millidegree²: IPOPT scales large objectives down by itself, but a near-zero
-    # bound in deg² (1e-7) would sit below its tolerance and stop early
-    weight = np.where(np.arange(n) >= k0, MDEG2_PER_DEG2 / ((n - k0) * hc), 0.0)
-
+    weight = np.where(np.arange(n) >= k0, 1.0 / ((n - k0) * hc), 0.0)  # cost in deg²
     fmap = _interval(c, ref, g, scale).map(n, "thread", g.threads)
-    zs, us = ca.MX.sym("Z", 4, n + 1), ca.MX.sym("U", 1, n)
+    zs, us, ks = ca.MX.sym("Z", 4, n + 1), ca.MX.sym("U", 1, n), ca.MX.sym("k")
     z_next, cost = fmap(zs[:, :-1], us, tk[None, :], opdf, weight[None, :])
-    nlp: dict[str, Any] = {"x": ca.veccat(zs, us), "f": ca.sum2(cost)}
+    nlp: dict[str, Any] = {"x": ca.veccat(zs, us), "f": ks * ca.sum2(cost), "p": ks}
     nlp["g"] = ca.vec(zs[:, 1:] - z_next)  # multiple-shooting continuity
     ipopt: dict[str, Any] = {"print_level": 0, "sb": "yes", "max_iter": g.max_iter, "tol": g.tol}
     solver = ca.nlpsol("limit", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
@@ -251,24 +250,30 @@ def solve_limit(
     lbz[2:], ubz[2:] = -1.0, 1.0  # Pr ≤ P ≤ Ps
     lbz[:, 0] = ubz[:, 0] = [0.0, 0.0, 0.0, 0.0]  # θ = ω = 0, P1 = P2 = (Ps + Pr)/2
     z0, u0 = _guess(c, ref, hc * np.arange(n + 1), opdf[0], scale)
+    bounds: dict[str, Any] = {"lbg": 0.0, "ubg": 0.0}
+    bounds["lbx"] = np.concatenate([lbz.ravel(order="F"), -np.ones(n)])
+    bounds["ubx"] = np.concatenate([ubz.ravel(order="F"), np.ones(n)])
     build_s = time.perf_counter() - t_build
     t_solve = time.perf_counter()
-    sol = solver(
-        x0=np.concatenate([z0.ravel(order="F"), u0]),
-        lbx=np.concatenate([lbz.ravel(order="F"), -np.ones(n)]),
-        ubx=np.concatenate([ubz.ravel(order="F"), np.ones(n)]),
-        lbg=0.0,
-        ubg=0.0,
-    )
+    k_obj, x0, iters = 1.0, np.concatenate([z0.ravel(order="F"), u0]), 0
+    while True:
+        sol = solver(x0=x0, p=k_obj, **bounds)
+        stats = solver.stats()
+        iters += int(stats["iter_count"])
+        cost_deg2 = max(float(sol["f"]) / k_obj, 0.0)
+        # a near-zero cost sits below IPOPT's (absolute) tolerance: re-solve it scaled to O(1),
+        # warm-started (IPOPT's gradient scaling already handles large costs)
+        if k_obj > 1.0 or cost_deg2 >= SMALL_COST_DEG2 or not stats["success"]:
+            break
+        k_obj, x0 = min(1.0 / max(cost_deg2, 1e-12), MAX_SCALE), np.asarray(sol["x"]).ravel()
     solve_s = time.perf_counter() - t_solve
-    stats = solver.stats()
     xopt = np.asarray(sol["x"]).ravel()
     z = xopt[: 4 * (n + 1)].reshape(n + 1, 4).T
     return LimitResult(
-        rms_error_deg=math.sqrt(max(float(sol["f"]) / MDEG2_PER_DEG2, 0.0)),
+        rms_error_deg=math.sqrt(cost_deg2),
         status=str(stats["return_status"]),
         success=bool(stats["success"]),
-        iterations=int(stats["iter_count"]),
+        iterations=iters,
         solve_s=solve_s,
         build_s=build_s,
         grid=g,
@@ -330,13 +335,9 @@ def resolve_scenario(study: Study, which: str | None) -> tuple[ScenarioSet, int 
     full = study.scenario_set()
     if which == "paper":
         one = sample_scenarios(Uncertainty(scenarios=0, fixed=[PAPER_CASE]), 0)
-        same = [
-            i
-            for i in range(len(full))
-            if np.allclose(scenario_array(full)[i], scenario_array(one)[0])
-            and not full.relative[i].any()
-        ]
-        return one, (same[0] if same else None)
+        hit = np.all(np.isclose(scenario_array(full), scenario_array(one)[0]), axis=1)
+        hit &= ~full.relative.any(axis=1)
+        return one, (int(np.argmax(hit)) if hit.any() else None)
     if which is None:
         i = pick_scenario(study.plant, study.reference, full)
     else:
@@ -388,6 +389,7 @@ def compute_limit(
             "rms_error_deg": _finite(fine.rms_error_deg),
             "status": fine.status,
             "solve_s": round(fine.solve_s, 3),
+            "absolute_change_deg": abs(fine.rms_error_deg - res.rms_error_deg),
             "relative_change": _finite(
                 abs(fine.rms_error_deg - res.rms_error_deg) / max(res.rms_error_deg, 1e-300)
             ),

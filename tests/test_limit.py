@@ -47,7 +47,7 @@ def paper_phase() -> tuple[Study, LimitResult]:
 @pytest.fixture(scope="module")
 def mild() -> tuple[Study, LimitResult]:
     study = make_study(PAPER_PHASE, MILD)
-    return study, compute_limit(study, "1")
+    return study, compute_limit(study, "1", check_grid=True)
 
 
 def test_unlimited_valve_and_no_perturbation_give_a_bound_near_zero() -> None:
@@ -94,6 +94,15 @@ def test_replaying_the_optimal_command_on_the_exact_plant_reproduces_the_bound(
     _, res = paper_phase
     rep = res.extra["replay_rms_error_deg"]
     assert rep == pytest.approx(res.rms_error_deg, rel=0.02)
+
+
+def test_a_mild_case_has_a_bound_at_the_resolution_floor(mild: tuple[Study, LimitResult]) -> None:
+    _, res = mild
+    assert res.success, res.status
+    assert res.extra["flow_demand"]["ratio"] < 1.0  # the valve passes the peak flow
+    # zero to the transcription's resolution (the 1 ms hold costs ~1e-5°), on both grids
+    assert res.rms_error_deg < 1e-4
+    assert res.extra["grid_check"]["absolute_change_deg"] < 1e-4
 
 
 @pytest.mark.parametrize("which", ["paper_phase", "mild"])
