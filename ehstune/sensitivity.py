@@ -128,7 +128,7 @@ def sobol_sensitivity(
     study: Study,
     controller: Controller,
     gains: Gains,
-    n: int = 256,
+    n: int = 1024,
     seed: int = 0,
     objectives: Sequence[str] | None = None,
 ) -> SensitivityResult:

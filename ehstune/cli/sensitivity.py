@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
     p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
     p.add_argument(
-        "-n", type=int, default=256, help="Saltelli base sample N, a power of 2 (default 256)"
+        "-n", type=int, default=1024, help="Saltelli base sample N, a power of 2 (default 1024)"
     )
     p.add_argument("--seed", type=int, default=0, help="sampling and bootstrap seed (default 0)")
 
