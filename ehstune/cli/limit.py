@@ -46,6 +46,8 @@ def _text(d: dict[str, object]) -> str:
         f"{fd['capacity_m3_s']:.4g} m³/s, ratio {fd['ratio']:.3f}",
         f"replay (exact plant, open loop) rms_error_deg = {d['replay_rms_error_deg']}",
     ]
+    if "rms_error_deg_by_phase" in d:
+        lines.append(f"by δf phase    {json.dumps(d['rms_error_deg_by_phase'])}")
     if "grid_check" in d:
         lines.append(f"grid check      {json.dumps(d['grid_check'])}")
     return "\n".join(lines)
