@@ -172,3 +172,18 @@ def test_cli_rejects_a_bad_scenario_index(
     study_file.write_text('[study]\nname = "lim"\n[uncertainty]\nscenarios = 2\n', encoding="utf-8")
     assert main(["limit", str(study_file), "--scenario", "7"]) == 2
     assert "--scenario" in capsys.readouterr().err
+
+
+def test_relative_errors_reach_the_optimal_control_problem() -> None:
+    # kt −10 %: the valve passes 10 % less, so the flow ratio grows by exactly 1/0.9; the replay
+    # (which builds the true plant with the kernel's own code) agrees with the bound only if
+    # the optimal-control problem used the same true plant
+    base = {**PAPER_PHASE}
+    study = make_study(base, {**base, "relative": {"kt": -0.1, "beta": 0.2}})
+    scen = study.scenario_set()
+    r0 = flow_demand(study.plant, study.reference, scen, 0)["ratio"]
+    r1 = flow_demand(study.plant, study.reference, scen, 1)["ratio"]
+    assert r1 == pytest.approx(r0 / 0.9, rel=1e-12)
+    res = compute_limit(study, "1", t_end=0.2)
+    assert res.scenario["relative"] == {"beta": 0.2, "kt": -0.1}
+    assert res.extra["replay_rms_error_deg"] == pytest.approx(res.rms_error_deg, rel=0.02)
