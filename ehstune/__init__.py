@@ -5,6 +5,8 @@ The public API is listed in ``__all__``; everything else is private.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from .controllers import (
     CONTROLLERS,
     GAIN_NAMES,
@@ -18,12 +20,10 @@ from .controllers import (
 from .errors import ConfigError, EhstuneError
 from .export import GainsFile, GainsFileError, load_gains_file
 from .gainsio import resolve_gains
-from .limit import LimitGrid, LimitResult, compute_limit, solve_limit
 from .objectives import METRIC_NAMES, aggregate
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
-from .sensitivity import SensitivityResult, sobol_sensitivity
 from .simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
 from .stability import (
     CheckResult,
@@ -36,9 +36,38 @@ from .stability import (
     estimate_study_bounds,
 )
 from .study import Study, load_study, parse_study
-from .worst import WorstResult, find_worst
 
 __version__ = "0.1.0"
+
+#: Heavy parts (optuna, casadi, SALib, matplotlib) load on first use: name → module.
+_LAZY: dict[str, str] = {
+    "LimitGrid": "limit", "LimitResult": "limit", "compute_limit": "limit",
+    "solve_limit": "limit", "SensitivityResult": "sensitivity",
+    "sobol_sensitivity": "sensitivity", "WorstResult": "worst", "find_worst": "worst",
+    "TuneOptions": "tuning", "TuneSummary": "tuning", "tune": "tuning",
+    "Results": "results", "load_results": "results", "write_report": "report_render",
+    "build_report_data": "report",
+    "Controller": "deploy",
+}  # fmt: skip
+
+if TYPE_CHECKING:
+    from .deploy import Controller
+    from .limit import LimitGrid, LimitResult, compute_limit, solve_limit
+    from .report import build_report_data
+    from .report_render import write_report
+    from .results import Results, load_results
+    from .sensitivity import SensitivityResult, sobol_sensitivity
+    from .tuning import TuneOptions, TuneSummary, tune
+    from .worst import WorstResult, find_worst
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'ehstune' has no attribute {name!r}")
+
 
 __all__ = [
     "CONTROLLERS",
@@ -49,6 +78,7 @@ __all__ = [
     "BsmcGains",
     "CheckResult",
     "ConfigError",
+    "Controller",
     "EhstuneError",
     "FixedScenario",
     "Gains",
@@ -60,16 +90,20 @@ __all__ = [
     "PerturbationBounds",
     "PlantParams",
     "Reference",
+    "Results",
     "ScenarioSet",
     "SensitivityResult",
     "Simulation",
     "SimulationResult",
     "StabcGains",
     "Study",
+    "TuneOptions",
+    "TuneSummary",
     "Uncertainty",
     "WorstResult",
     "__version__",
     "aggregate",
+    "build_report_data",
     "check_all",
     "check_lmi",
     "compute_limit",
@@ -78,6 +112,7 @@ __all__ = [
     "estimate_study_bounds",
     "find_worst",
     "load_gains_file",
+    "load_results",
     "load_study",
     "make_gains",
     "paper_gains",
@@ -88,4 +123,6 @@ __all__ = [
     "simulate_study",
     "sobol_sensitivity",
     "solve_limit",
+    "tune",
+    "write_report",
 ]

@@ -8,6 +8,8 @@ Both laws share the corrected backstepping outer loop of SPEC §3.1. The scalar 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Annotated, Literal
 
 import numba as nb
@@ -89,15 +91,18 @@ Gains = StabcGains | BsmcGains
 #: N = −s1·(a0 + a1·|s2|) − f̂ + ẋ3d − η2·sgn(s2)·(st·√|s2| + 1 − st) − k2·s2 + v.
 GAIN_ROW: tuple[str, ...] = ("c", "k1", "eta1", "eta2", "eta3", "a0", "a1", "k2", "st")
 
-GAIN_NAMES: dict[Controller, tuple[str, ...]] = {
+GAIN_NAMES: Mapping[Controller, tuple[str, ...]] = MappingProxyType({
     "stabc": ("c", "k1", "eta1", "eta2", "eta3", "lambda"),
     "bsmc": ("c", "k1", "eta1", "eta2", "k2"),
-}
+})  # fmt: skip
 
-PAPER_GAINS: dict[Controller, dict[str, float]] = {
-    "stabc": {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e9, "eta3": 5e7, "lambda": 1.0475},
-    "bsmc": {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 5e10},
-}
+#: Read-only; copy with ``dict(PAPER_GAINS[c])`` to modify.
+PAPER_GAINS: Mapping[Controller, Mapping[str, float]] = MappingProxyType({
+    "stabc": MappingProxyType(
+        {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e9, "eta3": 5e7, "lambda": 1.0475}
+    ),
+    "bsmc": MappingProxyType({"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 5e10}),
+})  # fmt: skip
 
 
 def make_gains(
@@ -121,7 +126,7 @@ def make_gains(
 
 def paper_gains(controller: Controller, cross_term: str = "paper") -> Gains:
     """The paper's gains (SPEC §3.2, §3.3)."""
-    return make_gains(controller, PAPER_GAINS[controller], cross_term)
+    return make_gains(controller, dict(PAPER_GAINS[controller]), cross_term)
 
 
 def g_floor(p: PlantParams) -> float:

@@ -55,8 +55,12 @@ def read_flat_gains(path: str | Path) -> dict[str, float]:
         data = {k: v for k, v in data.items() if k != "eps"}
     out: dict[str, float] = {}
     for k, v in data.items():
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ConfigError(str(k), f"must be a finite number (got {v!r})", str(p))
+        try:
+            ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+        except OverflowError:  # an integer too large for a float
+            ok = False
+        if not ok:
+            raise ConfigError(str(k), f"must be a finite number (got {str(v)[:40]})", str(p))
         out[str(k)] = float(v)
     return out
 

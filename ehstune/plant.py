@@ -39,8 +39,9 @@ class PlantParams(BaseModel):
 
     @property
     def theta_limit(self) -> float:
-        """Divergence limit on |theta| [rad]: 0.9·V01/A (SPEC §1)."""
-        return 0.9 * self.V01 / self.A
+        """Divergence limit on |theta| [rad]: 0.9·min(V01, V02)/A (SPEC §1 says V01; the
+        smaller chamber empties first, and the two agree for the paper's actuator)."""
+        return 0.9 * min(self.V01, self.V02) / self.A
 
     def to_array(self) -> np.ndarray:
         """Parameters packed for the kernel, in the order of :data:`PLANT_FIELDS`, shape (13,)."""

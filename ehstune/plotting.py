@@ -40,11 +40,30 @@ def response_figure(trace: pd.DataFrame, title: str = "") -> plt.Figure:
     return fig
 
 
+def check_figure_path(out: str | Path) -> Path:
+    """Raise ConfigError unless ``out`` has an image suffix matplotlib writes (png, pdf, svg…)."""
+    from .errors import ConfigError
+
+    path = Path(out)
+    kinds = plt.figure().canvas.get_supported_filetypes()
+    plt.close("all")
+    if path.suffix.lstrip(".").lower() not in kinds:
+        msg = f"unsupported figure type {path.suffix!r} (use .png, .pdf or .svg)"
+        raise ConfigError("--plot", msg)
+    return path
+
+
 def plot_response(trace: pd.DataFrame, out: str | Path, title: str = "", dpi: int = 90) -> Path:
     """Draw :func:`response_figure` into the PNG file ``out``; returns its path."""
+    from .errors import EhstuneError
+
     fig = response_figure(trace, title)
-    path = Path(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    path = check_figure_path(out)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=dpi)
+    except OSError as err:
+        raise EhstuneError(f"cannot write figure {path}: {err.strerror or err}") from None
+    finally:
+        plt.close(fig)
     return path

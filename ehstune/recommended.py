@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import pandas as pd
+from pydantic import ValidationError
 
 from .controllers import CONTROLLERS, GAIN_NAMES, Controller, Gains, make_gains
 from .errors import ConfigError
@@ -35,7 +36,10 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
         raise ConfigError("--trial", f"{controller} has no trial {trial}")
     row = hit.iloc[0]
     vals = {n: float(row[n]) for n in GAIN_NAMES[c] if n in row.index and _present(row[n])}
-    return int(trial), make_gains(c, vals, res.study.cross_term())
+    try:
+        return int(trial), make_gains(c, vals, res.study.cross_term())
+    except ValidationError:
+        raise ConfigError("--trial", f"{controller} trial {trial} has no valid gains") from None
 
 
 def _present(v: object) -> bool:

@@ -69,8 +69,12 @@ def load_results(path: str | Path) -> Results:
     for f in ("study.json", "trials.parquet", "scenarios.parquet"):
         if not (p / f).is_file():
             raise ResultsError(f"{p}: no {f} (run `ehstune tune` first)")
-    meta = json.loads((p / "study.json").read_text(encoding="utf-8"))
-    study = parse_study(meta["config"], str(p / "study.json"))
+    try:
+        meta = json.loads((p / "study.json").read_text(encoding="utf-8"))
+        config = meta["config"]
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ResultsError(f"{p / 'study.json'}: unreadable ({err.__class__.__name__})") from None
+    study = parse_study(config, str(p / "study.json"))
     trials = pd.read_parquet(p / "trials.parquet")
     scen = ScenarioSet.from_frame(
         pd.read_parquet(p / "scenarios.parquet"), int(meta.get("seed", 0))

@@ -42,8 +42,8 @@ class Simulation(BaseModel):
             raise ValueError("sample_time must be below duration")
         if self.n_steps > 50_000_000:
             raise ValueError("duration / sample_time exceeds 5e7 samples")
-        if not self.t_skip < self.duration:
-            raise ValueError("t_skip must be below duration")
+        if not self.k_skip < self.n_steps:
+            raise ValueError("t_skip must leave at least one sample before duration")
         return self
 
     @property
@@ -83,7 +83,9 @@ def true_plant(plant: PlantParams, scenarios: ScenarioSet) -> tuple[np.ndarray, 
             plant.beta * (1.0 + rel["beta"]),
         ]
     )
-    return true_p, 0.9 * true_p[:, 2] / plant.A
+    # SPEC §1 says |θ| ≥ 0.9·V01/A; the chamber that empties first is the smaller one, so
+    # min(V01, V02) is used (identical for the symmetric actuator of the paper).
+    return true_p, 0.9 * np.minimum(true_p[:, 2], true_p[:, 3]) / plant.A
 
 
 def scenario_array(scenarios: ScenarioSet) -> np.ndarray:

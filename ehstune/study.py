@@ -189,6 +189,16 @@ class Search(BaseModel):
     stabc: StabcSearch = Field(default_factory=StabcSearch)
     bsmc: BsmcSearch = Field(default_factory=BsmcSearch)
 
+    @model_validator(mode="after")
+    def _check(self) -> Search:
+        for c in CONTROLLERS:
+            for n, r in self.ranges(c).items():
+                if n != "k2" and r.low <= 0.0:
+                    raise ValueError(f"{c}.{n}: the gain must be > 0, so low must be > 0")
+                if n == "k2" and r.low < 0.0:
+                    raise ValueError(f"{c}.k2: low must be >= 0")
+        return self
+
     def ranges(self, controller: Controller) -> dict[str, GainRange]:
         """Gain name (SPEC §3.4) → range for ``controller``."""
         sec = getattr(self, controller)
@@ -226,6 +236,15 @@ class Study(BaseModel):
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
     search: Search = Field(default_factory=Search)
     report: ReportConfig = Field(default_factory=ReportConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> Study:
+        w = self.report.weights
+        if w is not None and len(w) != len(self.objectives.names):
+            raise ValueError(
+                f"report.weights has {len(w)} entries for {len(self.objectives.names)} objectives"
+            )
+        return self
 
     @property
     def name(self) -> str:

@@ -9,6 +9,8 @@ heartbeat and retried with the same parameters.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 import time
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
+import numpy as np
 import optuna
 import pandas as pd
 from optuna.samplers import BaseSampler
@@ -25,8 +28,8 @@ from optuna.storages import RDBStorage, fail_stale_trials
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, Trial, TrialState
 
-from .controllers import GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
-from .errors import ConfigError
+from .controllers import CONTROLLERS, GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
+from .errors import ConfigError, EhstuneError
 from .evaluation import DIVERGED_PENALTY, Evaluation, evaluate_batch
 from .objectives import METRIC_NAMES
 from .progress import TuneProgress
@@ -64,9 +67,19 @@ def trial_info(t: FrozenTrial) -> dict[str, Any]:
     return dict(t.user_attrs.get("ehstune") or {})
 
 
+def sampler_seed(seed: int, controller: Controller, worker: int, n_before: int) -> int:
+    """Sampler seed of one worker: distinct per controller, worker and resume point.
+
+    A fresh single-worker run (worker 0, no trials yet) is reproducible from ``seed``; parallel
+    workers and resumed runs do not repeat each other's proposals.
+    """
+    ss = np.random.SeedSequence([seed, CONTROLLERS.index(controller), worker, n_before])
+    return int(ss.generate_state(1)[0])
+
+
 def make_sampler(study: Study, controller: Controller, seed: int) -> BaseSampler:
-    """The study's sampler, seeded per controller; constraints come from the trial's attrs."""
-    s = seed + (0 if controller == "bsmc" else 1)
+    """The study's sampler with the given seed (constraints come from ``set_constraint``)."""
+    s = seed
     kind = study.study.sampler
     if kind == "nsga2":
         return optuna.samplers.NSGAIISampler(population_size=study.study.population, seed=s)
@@ -144,7 +157,9 @@ def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
         "duration_s": ev.duration_s,
     }
     trial.set_user_attr("ehstune", info)
-    s.tell(trial, ev.values)
+    frozen = s.tell(trial, ev.values)
+    if frozen.state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
+        raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
 
 
 Progress = Callable[[Controller, int, int, int, optuna.Study], None]
@@ -158,20 +173,24 @@ def run_worker(
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
     progress: Progress | None = None,
+    worker: int = 0,
 ) -> None:
     """Work on every controller's study until each has ``target`` COMPLETE trials.
 
     Each round asks up to one population of trials, evaluates them in one kernel call and
-    tells them. Several workers (processes or machines) may share ``url``.
+    tells them. Several workers (processes or machines) may share ``url``; ``worker`` is this
+    one's index, which enters its sampler seed.
     """
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     logging.getLogger("optuna").setLevel(logging.WARNING)
     storage = open_storage(url)
     for c in study.study.controllers:
+        name = study_name(study, c)
+        n_before = len(storage.get_all_trials(storage.get_study_id_from_name(name), deepcopy=False))
         s = optuna.load_study(
-            study_name=study_name(study, c),
+            study_name=name,
             storage=storage,
-            sampler=make_sampler(study, c, seed),
+            sampler=make_sampler(study, c, sampler_seed(seed, c, worker, n_before)),
         )
         while True:
             with warnings.catch_warnings():
@@ -314,16 +333,28 @@ def resolve_study(study: Study, opts: TuneOptions) -> Study:
     return study.model_copy(update={"study": meta})
 
 
-def _check_same_scenarios(studies: dict[Controller, optuna.Study], digest: str) -> None:
+def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
+    """SHA-256 of everything that decides a trial's values: trials of two runs may share a
+    storage only if this is equal (scenarios, plant, grid, reference, objectives, stability,
+    search ranges)."""
+    cfg = study.model_dump(mode="json", by_alias=True)
+    cfg.pop("study")
+    cfg.pop("report")
+    cfg["scenario_digest"] = scenarios.digest()
+    return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
+
+
+def _check_same_evaluation(studies: dict[Controller, optuna.Study], digest: str) -> None:
     for s in studies.values():
-        old = s.user_attrs.get("scenario_digest")
+        old = s.user_attrs.get("evaluation_digest")
         if old is None:
-            s.set_user_attr("scenario_digest", digest)
+            s.set_user_attr("evaluation_digest", digest)
         elif old != digest:
             raise ConfigError(
                 "study",
-                f"storage already holds {s.study_name!r} with a different scenario set "
-                "(changed seed or [uncertainty]); use a new study name or storage",
+                f"storage already holds {s.study_name!r} evaluated differently (changed seed, "
+                "[uncertainty], [plant], [simulation], [reference], [objectives], [stability] "
+                "or [search]); use a new study name or storage",
             )
 
 
@@ -345,7 +376,7 @@ def tune(
     scenarios = study.scenario_set()
     bounds = estimate_study_bounds(study)
     studies = create_studies(study, storage)
-    _check_same_scenarios(studies, scenarios.digest())
+    _check_same_evaluation(studies, evaluation_digest(study, scenarios))
     target, seed = study.study.trials, study.study.seed
     out_dir = Path(opts.results_root) / study.name
     try:

@@ -33,6 +33,7 @@ def _worker_main(payload: dict[str, Any]) -> None:  # pragma: no cover - runs in
         payload["seed"],
         study.scenario_set(),
         estimate_study_bounds(study),
+        worker=payload["worker"],
     )
 
 
@@ -63,7 +64,8 @@ def run_processes(
         "threads": max(1, numba.get_num_threads() // workers),
     }
     procs = [
-        ctx.Process(target=_worker_main, args=(payload,), daemon=False) for _ in range(workers)
+        ctx.Process(target=_worker_main, args=({**payload, "worker": i},), daemon=False)
+        for i in range(workers)
     ]
     for p in procs:
         p.start()

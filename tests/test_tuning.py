@@ -14,6 +14,7 @@ import optuna
 import pandas as pd
 import pytest
 
+from ehstune.errors import ConfigError
 from ehstune.results import load_results
 from ehstune.study import load_study
 from ehstune.tuning import TuneOptions, tune
@@ -75,7 +76,7 @@ def test_determinism_same_seed(tmp_path: Path) -> None:
     frames = []
     for run in ("a", "b"):
         s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / run)), quiet=True)
-        assert s.counts == {"bsmc": s.counts["bsmc"], "stabc": s.counts["stabc"]}
+        assert {c: done for c, (done, _) in s.counts.items()} == {"bsmc": 10, "stabc": 10}
         frames.append(load_results(tmp_path / run / "tiny").trials)
     cols = [
         "controller",
@@ -109,6 +110,15 @@ def test_results_files_and_target_is_total(tmp_path: Path) -> None:
     assert res.meta["scenario_digest"] == res.scenarios.digest()
     for f in ("trials.parquet", "trials.csv", "scenarios.parquet", "study.json", "study.db"):
         assert (Path(root) / "tiny" / f).is_file()
+
+
+def test_resume_with_changed_evaluation_is_refused(tmp_path: Path) -> None:
+    path = write_tiny(tmp_path, trials=4, controllers='["bsmc"]')
+    root = str(tmp_path / "res")
+    tune(load_study(path), TuneOptions(results_root=root), quiet=True)
+    path.write_text(path.read_text() + '\n[objectives]\nnames = ["rms_error_deg"]\n')
+    with pytest.raises(ConfigError, match="evaluated differently"):
+        tune(load_study(path), TuneOptions(results_root=root, trials=8), quiet=True)
 
 
 def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
@@ -216,7 +226,9 @@ def test_four_workers_on_postgresql(tmp_path: Path) -> None:
             st = states(url, f"{name}/{c}")
             assert len(st["COMPLETE"]) == 24
             assert set(st) <= {"COMPLETE", "FAIL"}
-            assert len({t.number for t in st["COMPLETE"]}) == 24
+            # workers are seeded apart, so they do not evaluate each other's proposals
+            params = {tuple(sorted(t.params.items())) for t in st["COMPLETE"]}
+            assert len(params) >= 22, f"{24 - len(params)} duplicated proposals"
     finally:
         for c in ("bsmc", "stabc"):
             try:

@@ -29,6 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        from ..plotting import check_figure_path
+
+        check_figure_path(args.plot)  # before the simulation, not after it
     study = load_study(args.study)
     gains = resolve_gains(args.controller, args.gains, args.set, study.cross_term())
     result = simulate_study(study, args.controller, gains, trace_first=bool(args.plot))

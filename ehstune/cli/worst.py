@@ -12,6 +12,14 @@ from ..worst import append_fixed, find_worst
 HELP = "search the uncertainty box for the worst scenario of the recommended gains"
 
 
+def _seed(text: str) -> int:
+    """argparse type: a seed in [0, 2^32)."""
+    v = int(text)
+    if not 0 <= v < 2**32:
+        raise argparse.ArgumentTypeError("must be in [0, 2^32)")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
     p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
@@ -22,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="STUDY_COPY.toml",
         help="append the worst scenario as [[uncertainty.fixed]] to this copy of the study file",
     )
-    p.add_argument("--seed", type=int, default=0, help="search seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="search seed (default 0)")
     p.add_argument("--popsize", type=int, default=10, help="DE population per factor (10)")
     p.add_argument("--maxiter", type=int, default=30, help="DE generations (default 30)")
     p.add_argument("--json", action="store_true", help="print JSON objects")
