@@ -369,6 +369,7 @@ def tune(
     if workers < 1:
         raise ConfigError("--workers", "must be >= 1")
     study = resolve_study(study, opts)
+    make_sampler(study, study.study.controllers[0], 0)  # a missing sampler dependency fails here
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t0 = time.perf_counter()
     url = storage_url(study, opts)

@@ -98,6 +98,34 @@ def test_determinism_same_seed(tmp_path: Path) -> None:
     assert a.loc[a["trial"] == 0, "eta2"].tolist() == [5e10, 1e9]  # paper gains enqueued first
 
 
+@pytest.mark.parametrize("sampler", ["tpe", "random", "gp"])
+def test_other_samplers(tmp_path: Path, sampler: str) -> None:
+    if sampler == "gp":
+        pytest.importorskip("torch", reason="optuna's GPSampler needs PyTorch (extra 'gp')")
+    path = write_tiny(tmp_path, trials=6, controllers='["stabc"]')
+    path.write_text(
+        path.read_text().replace("[simulation]", f'sampler = "{sampler}"\n\n[simulation]')
+    )
+    s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
+    assert s.counts["stabc"][0] == 6
+    trials = load_results(tmp_path / "r" / "tiny").trials
+    assert trials["eta2"].nunique() == 6  # the sampler proposed distinct points
+
+
+def test_gp_without_torch_is_a_clear_error(tmp_path: Path) -> None:
+    try:
+        import torch  # noqa: F401
+
+        pytest.skip("PyTorch is installed, so the GP sampler is available")
+    except ImportError:
+        pass
+    path = write_tiny(tmp_path, trials=2)
+    path.write_text(path.read_text().replace("[simulation]", 'sampler = "gp"\n\n[simulation]'))
+    with pytest.raises(ConfigError, match="PyTorch"):
+        tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
+    assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
 def test_results_files_and_target_is_total(tmp_path: Path) -> None:
     path = write_tiny(tmp_path, trials=6)
     root = str(tmp_path / "res")
