@@ -17,7 +17,7 @@ import pytest
 from ehstune.errors import ConfigError
 from ehstune.results import load_results
 from ehstune.study import load_study
-from ehstune.tuning import TuneOptions, tune
+from ehstune.tuning import TuneOptions, sampler_seed, tune
 
 TINY = """
 [study]
@@ -124,6 +124,12 @@ def test_gp_without_torch_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="PyTorch"):
         tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
     assert not (tmp_path / "r").exists()  # refused before anything was written
+
+
+def test_sampler_seeds_differ_per_worker_and_resume() -> None:
+    seeds = {sampler_seed(7, c, w, n) for c in ("bsmc", "stabc") for w in range(4) for n in (0, 32)}
+    assert len(seeds) == 16
+    assert sampler_seed(7, "stabc", 0, 0) == sampler_seed(7, "stabc", 0, 0)
 
 
 def test_results_files_and_target_is_total(tmp_path: Path) -> None:
@@ -254,9 +260,10 @@ def test_four_workers_on_postgresql(tmp_path: Path) -> None:
             st = states(url, f"{name}/{c}")
             assert len(st["COMPLETE"]) == 24
             assert set(st) <= {"COMPLETE", "FAIL"}
-            # workers are seeded apart, so they do not evaluate each other's proposals
+            # workers are seeded apart; identically seeded ones would repeat each other's whole
+            # first generation (12 proposals, 3 distinct). NSGA-II children may still repeat.
             params = {tuple(sorted(t.params.items())) for t in st["COMPLETE"]}
-            assert len(params) >= 22, f"{24 - len(params)} duplicated proposals"
+            assert len(params) >= 18, f"{24 - len(params)} duplicated proposals"
     finally:
         for c in ("bsmc", "stabc"):
             try:
