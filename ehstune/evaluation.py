@@ -19,7 +19,7 @@ from .controllers import Controller, Gains
 from .objectives import METRIC_NAMES, aggregate
 from .scenarios import ScenarioSet
 from .simulation import run_batch
-from .stability import PerturbationBounds, check_all, constraint_values
+from .stability import PerturbationBounds, check_all, constraint_names, constraints_from_checks
 from .study import Study
 
 #: Objective value told to the optimizer for a diverged run (optuna stores no NaN/inf here).
@@ -39,7 +39,7 @@ class Evaluation(NamedTuple):
     duration_s: float  # this gain set's share of the batch wall time
 
 
-def _reason(diverged: bool, n_div: int, n_s: int, names: list[str], cons: list[float]) -> str:
+def _reason(diverged: bool, n_div: int, n_s: int, names: Sequence[str], cons: list[float]) -> str:
     parts = [f"diverged in {n_div}/{n_s} scenarios"] if diverged else []
     parts += [
         f"{n} constraint violated ({c:+.3g})" for n, c in zip(names, cons, strict=True) if c > 0
@@ -66,7 +66,7 @@ def evaluate_batch(
     for i, g in enumerate(gains):
         checks = check_all(controller, g, bounds)
         margins = {k: float(c.margin) for k, c in checks.items()}
-        cons = [float(c) for c in constraint_values(controller, g, bounds, mode)]
+        cons = [float(c) for c in constraints_from_checks(controller, checks, mode)]
         n_div = int(res.diverged[i].sum())
         diverged = n_div > 0
         names = constraint_names(controller, mode)
@@ -83,10 +83,3 @@ def evaluate_batch(
             Evaluation(metrics, values, cons_all, margins, feasible, diverged, reason, share)
         )
     return out
-
-
-def constraint_names(controller: Controller, mode: str) -> list[str]:
-    """Names of the entries of ``constraint_values`` (without the divergence entry)."""
-    from .stability import constraint_names as _names
-
-    return list(_names(controller, mode))

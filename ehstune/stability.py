@@ -408,8 +408,13 @@ def constraint_values(
     ``outer``, ``bsmc_inner``, ``paper``: −log(gain/bound); ``lmi``: −asinh(margin/1e-3).
     All are finite, clipped to ±100; a failed solve gives :data:`FAILED_CONSTRAINT`.
     """
-    names = constraint_names(controller, mode)
-    if not names:
+    if not constraint_names(controller, mode):
         return []
-    checks = check_all(controller, gains, bounds)
-    return [_value(n, checks[n]) for n in names]
+    return constraints_from_checks(controller, check_all(controller, gains, bounds), mode)
+
+
+def constraints_from_checks(
+    controller: Controller, checks: dict[str, CheckResult], mode: str
+) -> list[float]:
+    """:func:`constraint_values` from checks already computed by :func:`check_all`."""
+    return [_value(n, checks[n]) for n in constraint_names(controller, mode)]

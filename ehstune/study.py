@@ -155,28 +155,28 @@ def _r(lo: float, hi: float, log: bool = True) -> GainRange:
     return GainRange(low=lo, high=hi, log=log)
 
 
-class StabcSearch(BaseModel):
-    """``[search.stabc]``: ranges of c, k1, η1, η2, η3, λ (ε derived) and the cross term."""
+class _OuterSearch(BaseModel):
+    """Ranges of the shared backstepping outer loop: c, k1, η1."""
 
     model_config = _FROZEN
 
     c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
     k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
     eta1: RangeField = Field(default_factory=lambda: _r(20.0, 500.0))
+
+
+class StabcSearch(_OuterSearch):
+    """``[search.stabc]``: ranges of c, k1, η1, η2, η3, λ (ε derived) and the cross term."""
+
     eta2: RangeField = Field(default_factory=lambda: _r(1e3, 1e7))
     eta3: RangeField = Field(default_factory=lambda: _r(1e5, 1e10))
     lambda_: RangeField = Field(default_factory=lambda: _r(0.5, 4.0, False), alias="lambda")
     cross_term: Literal["paper", "none"] = "paper"
 
 
-class BsmcSearch(BaseModel):
+class BsmcSearch(_OuterSearch):
     """``[search.bsmc]``: ranges of c, k1, η1, η2, k2."""
 
-    model_config = _FROZEN
-
-    c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    eta1: RangeField = Field(default_factory=lambda: _r(20.0, 500.0))
     eta2: RangeField = Field(default_factory=lambda: _r(1e4, 1e8))
     k2: RangeField = Field(default_factory=lambda: _r(0.0, 0.0, False))
 
