@@ -7,16 +7,9 @@ import argparse
 from ..recommended import trial_gains
 from ..results import load_results
 from ..sensitivity import sobol_sensitivity
+from ._args import seed_arg
 
 HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains"
-
-
-def _seed(text: str) -> int:
-    """argparse type: a seed in [0, 2^32)."""
-    v = int(text)
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError("must be in [0, 2^32)")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -26,7 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "-n", type=int, default=1024, help="Saltelli base sample N, a power of 2 (default 1024)"
     )
-    p.add_argument("--seed", type=_seed, default=0, help="sampling and bootstrap seed (default 0)")
+    p.add_argument(
+        "--seed", type=seed_arg, default=0, help="sampling and bootstrap seed (default 0)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

@@ -6,6 +6,7 @@ import argparse
 
 from ..study import load_study
 from ..tuning import TuneOptions, tune
+from ._args import seed_arg
 
 HELP = "run or resume a tuning study; --trials is the total target per controller"
 
@@ -15,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, help="total COMPLETE trials per controller")
     p.add_argument("--storage", help="optuna RDB URL (default sqlite:///results/<name>/study.db)")
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
-    p.add_argument("--seed", type=int, help="override [study].seed (samplers and scenarios)")
+    p.add_argument("--seed", type=seed_arg, help="override [study].seed (samplers and scenarios)")
     p.add_argument("--results", default="results", help="results root directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

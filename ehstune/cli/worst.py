@@ -8,16 +8,9 @@ import json
 from ..recommended import trial_gains
 from ..results import load_results
 from ..worst import append_fixed, find_worst
+from ._args import seed_arg
 
 HELP = "search the uncertainty box for the worst scenario of the recommended gains"
-
-
-def _seed(text: str) -> int:
-    """argparse type: a seed in [0, 2^32)."""
-    v = int(text)
-    if not 0 <= v < 2**32:
-        raise argparse.ArgumentTypeError("must be in [0, 2^32)")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="STUDY_COPY.toml",
         help="append the worst scenario as [[uncertainty.fixed]] to this copy of the study file",
     )
-    p.add_argument("--seed", type=_seed, default=0, help="search seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="search seed (default 0)")
     p.add_argument("--popsize", type=int, default=10, help="DE population per factor (10)")
     p.add_argument("--maxiter", type=int, default=30, help="DE generations (default 30)")
     p.add_argument("--json", action="store_true", help="print JSON objects")
