@@ -267,7 +267,7 @@ def _round(
         raise
 
 
-def trials_frame(studies: dict[Controller, optuna.Study], objectives: list[str]) -> pd.DataFrame:
+def trials_frame(studies: dict[Controller, optuna.Study]) -> pd.DataFrame:
     """All trials of every controller as one table (the ``trials.parquet`` contract)."""
     rows = []
     for c, s in studies.items():
@@ -385,12 +385,12 @@ def tune(
             if workers == 1:
                 run_worker(study, url, target, seed, scenarios, bounds, bar.update)
             else:
-                run_processes(study, url, target, seed, bounds, workers, studies, bar)
+                run_processes(study, url, target, seed, workers, studies, bar)
     finally:
         files = write_results(
             out_dir,
             study,
-            trials_frame(studies, list(study.objectives.names)),
+            trials_frame(studies),
             scenarios,
             build_meta(study, url, scenarios, bounds),
         )

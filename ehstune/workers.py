@@ -15,7 +15,6 @@ if TYPE_CHECKING:
 
     from .controllers import Controller
     from .progress import TuneProgress
-    from .stability import PerturbationBounds
     from .study import Study
 
 
@@ -42,7 +41,6 @@ def run_processes(
     url: str,
     target: int,
     seed: int,
-    bounds: PerturbationBounds,
     workers: int,
     studies: dict[Controller, optuna.Study],
     bar: TuneProgress,
@@ -54,7 +52,6 @@ def run_processes(
     """
     from .tuning import _counts
 
-    del bounds  # each worker re-derives the same bounds from the study (deterministic)
     ctx = mp.get_context("spawn")
     payload = {
         "config": study.model_dump(mode="json", by_alias=True),

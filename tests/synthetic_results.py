@@ -7,7 +7,6 @@ chooses among them exactly as it does for a tuned study.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ import pandas as pd
 
 from ehstune.controllers import make_gains
 from ehstune.objectives import METRIC_NAMES, aggregate
-from ehstune.results import ALL_GAIN_COLUMNS
+from ehstune.results import ALL_GAIN_COLUMNS, write_results
 from ehstune.simulation import run_batch
 from ehstune.study import Study, parse_study
 
@@ -58,9 +57,6 @@ def make_results_dir(path: Path, config: dict[str, Any]) -> tuple[Path, Study]:
             row.update({k: d.get(k, math.nan) for k in ALL_GAIN_COLUMNS})
             row.update({m: float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)})
             rows.append(row)
-    path.mkdir(parents=True, exist_ok=True)
-    pd.DataFrame(rows).to_parquet(path / "trials.parquet")
-    scen.to_frame().to_parquet(path / "scenarios.parquet")
     meta = {
         "name": study.name,
         "config": study.model_dump(mode="json", by_alias=True),
@@ -69,5 +65,5 @@ def make_results_dir(path: Path, config: dict[str, Any]) -> tuple[Path, Study]:
         "n_scenarios": len(scen),
         "controllers": list(study.study.controllers),
     }
-    (path / "study.json").write_text(json.dumps(meta), encoding="utf-8")
+    write_results(path, study, pd.DataFrame(rows), scen, meta)
     return path, study

@@ -25,7 +25,7 @@ from ehstune.controllers import PAPER_GAINS, make_gains
 from ehstune.objectives import METRIC_NAMES, aggregate
 from ehstune.report import build_report_data
 from ehstune.report_render import fronts_table, write_report
-from ehstune.results import ALL_GAIN_COLUMNS
+from ehstune.results import ALL_GAIN_COLUMNS, write_results
 from ehstune.simulation import run_batch
 from ehstune.study import parse_study
 from ehstune.verdict import times
@@ -94,9 +94,6 @@ def make_results(
             row["margin_outer"] = margin
             row["constraint_max"] = max(-margin, 1.0 if n_div else -1.0)
             rows.append(row)
-    path.mkdir(parents=True, exist_ok=True)
-    pd.DataFrame(rows).to_parquet(path / "trials.parquet")
-    scen.to_frame().to_parquet(path / "scenarios.parquet")
     meta = {
         "name": study.name,
         "config": study.model_dump(mode="json", by_alias=True),
@@ -106,7 +103,7 @@ def make_results(
         "bounds": {"delta0": delta0, "delta1": 0.0, "delta2": 1.6e7, "D2": 1.5e6},
         "controllers": list(controllers),
     }
-    (path / "study.json").write_text(json.dumps(meta), encoding="utf-8")
+    write_results(path, study, pd.DataFrame(rows), scen, meta)
     return path
 
 
