@@ -7,6 +7,16 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from .analysis.stability import (
+    CheckResult,
+    LmiResult,
+    PerturbationBounds,
+    check_all,
+    check_lmi,
+    constraint_values,
+    estimate_bounds,
+    estimate_study_bounds,
+)
 from .controllers import (
     CONTROLLERS,
     GAIN_NAMES,
@@ -17,48 +27,39 @@ from .controllers import (
     make_gains,
     paper_gains,
 )
+from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
 from .errors import ConfigError, EhstuneError
-from .export import GainsFile, GainsFileError, load_gains_file
 from .gainsio import resolve_gains
-from .objectives import METRIC_NAMES, aggregate
-from .plant import PlantParams
-from .reference import Reference
-from .scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
-from .simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
-from .stability import (
-    CheckResult,
-    LmiResult,
-    PerturbationBounds,
-    check_all,
-    check_lmi,
-    constraint_values,
-    estimate_bounds,
-    estimate_study_bounds,
-)
+from .sim.metrics import METRIC_NAMES, aggregate
+from .sim.plant import PlantParams
+from .sim.reference import Reference
+from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+from .sim.simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
 from .study import Study, load_study, parse_study
 
 __version__ = "0.1.0"
 
 #: Heavy parts (optuna, casadi, SALib, matplotlib) load on first use: name → module.
 _LAZY: dict[str, str] = {
-    "LimitGrid": "limit", "LimitResult": "limit", "compute_limit": "limit",
-    "solve_limit": "limit", "SensitivityResult": "sensitivity",
-    "sobol_sensitivity": "sensitivity", "WorstResult": "worst", "find_worst": "worst",
-    "TuneOptions": "tuning", "TuneSummary": "tuning", "tune": "tuning",
-    "Results": "results", "load_results": "results", "write_report": "report_render",
-    "build_report_data": "report",
-    "Controller": "deploy",
+    "LimitGrid": "analysis.limit", "LimitResult": "analysis.limit",
+    "compute_limit": "analysis.limit", "solve_limit": "analysis.limit",
+    "SensitivityResult": "analysis.sensitivity", "sobol_sensitivity": "analysis.sensitivity",
+    "WorstResult": "analysis.worst", "find_worst": "analysis.worst",
+    "TuneOptions": "tune.runner", "TuneSummary": "tune.runner", "tune": "tune.runner",
+    "Results": "tune.results", "load_results": "tune.results", "write_report": "report.render",
+    "build_report_data": "report.data",
+    "Controller": "deploy.runtime",
 }  # fmt: skip
 
 if TYPE_CHECKING:
-    from .deploy import Controller
-    from .limit import LimitGrid, LimitResult, compute_limit, solve_limit
-    from .report import build_report_data
-    from .report_render import write_report
-    from .results import Results, load_results
-    from .sensitivity import SensitivityResult, sobol_sensitivity
-    from .tuning import TuneOptions, TuneSummary, tune
-    from .worst import WorstResult, find_worst
+    from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit
+    from .analysis.sensitivity import SensitivityResult, sobol_sensitivity
+    from .analysis.worst import WorstResult, find_worst
+    from .deploy.runtime import Controller
+    from .report.data import build_report_data
+    from .report.render import write_report
+    from .tune.results import Results, load_results
+    from .tune.runner import TuneOptions, TuneSummary, tune
 
 
 def __getattr__(name: str) -> Any:

@@ -1,7 +1,7 @@
 """Reading gain sets from the command line and from files.
 
 A gains file given to ``--gains`` is a flat JSON object ``{name: value}`` with the SPEC §3.4
-names. Richer exported gains files are handled by :mod:`ehstune.export`.
+names. Richer exported gains files are handled by :mod:`ehstune.deploy.gainsfile`.
 """
 
 from __future__ import annotations

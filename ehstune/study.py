@@ -24,11 +24,11 @@ from pydantic import (
 
 from .controllers import CONTROLLERS, GAIN_NAMES, Controller
 from .errors import ConfigError
-from .objectives import METRIC_NAMES, parse_aggregate
-from .plant import PlantParams
-from .reference import Reference
-from .scenarios import ScenarioSet, Uncertainty, sample_scenarios
-from .simulation import Simulation
+from .sim.metrics import METRIC_NAMES, parse_aggregate
+from .sim.plant import PlantParams
+from .sim.reference import Reference
+from .sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
+from .sim.simulation import Simulation
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from ehstune.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+from ehstune.sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
 
 
 def make_fixed_set(*entries: dict[str, Any]) -> ScenarioSet:

@@ -11,7 +11,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ehstune.plant import PlantParams
+from ehstune.sim.plant import PlantParams
 
 NOM = PlantParams()
 

@@ -1,4 +1,4 @@
-"""A small results directory in the ``ehstune.results`` layout, built from real simulations.
+"""A small results directory in the ``ehstune.tune.results`` layout, built from real simulations.
 
 Each trial row holds one given gain set and its metrics aggregated over the study's scenario set
 (computed by ``run_batch``). Every trial is COMPLETE and feasible, so ``pareto.recommend``
@@ -15,10 +15,10 @@ import numpy as np
 import pandas as pd
 
 from ehstune.controllers import make_gains
-from ehstune.objectives import METRIC_NAMES, aggregate
-from ehstune.results import ALL_GAIN_COLUMNS, write_results
-from ehstune.simulation import run_batch
+from ehstune.sim.metrics import METRIC_NAMES, aggregate
+from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
+from ehstune.tune.results import ALL_GAIN_COLUMNS, write_results
 
 #: Moderate gains of both controllers: they track the mild cases to well under 0.05°.
 MODERATE: dict[str, list[dict[str, float]]] = {

@@ -15,14 +15,14 @@ from conftest import make_fixed_set
 from scipy.optimize import minimize_scalar
 from spec_oracle import g_hat, spec_rhs
 
-from ehstune.bounds import PerturbationBounds, estimate_bounds
+from ehstune.analysis.bounds import PerturbationBounds, estimate_bounds
+from ehstune.analysis.perturbations import along_reference
+from ehstune.analysis.stability import estimate_study_bounds
 from ehstune.cli import main
-from ehstune.perturbations import along_reference
-from ehstune.plant import PlantParams
-from ehstune.reference import Reference
-from ehstune.scenarios import ScenarioSet, Uncertainty, sample_scenarios
-from ehstune.simulation import Simulation
-from ehstune.stability import estimate_study_bounds
+from ehstune.sim.plant import PlantParams
+from ehstune.sim.reference import Reference
+from ehstune.sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
+from ehstune.sim.simulation import Simulation
 from ehstune.study import StabilityConfig, load_study, parse_study
 
 ROOT = Path(__file__).resolve().parents[1]

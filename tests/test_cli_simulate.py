@@ -12,8 +12,8 @@ import pytest
 
 from ehstune.cli import main
 from ehstune.controllers import GAIN_NAMES, make_gains
-from ehstune.objectives import METRIC_NAMES
-from ehstune.simulation import simulate_study
+from ehstune.sim.metrics import METRIC_NAMES
+from ehstune.sim.simulation import simulate_study
 from ehstune.study import load_study
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,14 +12,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ehstune.closedloop import record_closed_loop, trace_metrics
-from ehstune.codegen import law_function, law_inputs
 from ehstune.controllers import control_law, g_floor, make_gains
-from ehstune.deploy import Controller
-from ehstune.exportdir import export_from_gains
-from ehstune.native import BuildError, NativeController
-from ehstune.plant import PlantParams
-from ehstune.simulation import run_batch
+from ehstune.deploy.codegen import law_function, law_inputs
+from ehstune.deploy.exportdir import export_from_gains
+from ehstune.deploy.native import BuildError, NativeController
+from ehstune.deploy.runtime import Controller
+from ehstune.sim.closedloop import record_closed_loop, trace_metrics
+from ehstune.sim.plant import PlantParams
+from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")

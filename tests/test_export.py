@@ -11,29 +11,29 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from ehstune.analysis.stability import check_all, estimate_study_bounds
 from ehstune.cli import main
-from ehstune.codegen import C_FILES
 from ehstune.controllers import GAIN_NAMES, make_gains
-from ehstune.errors import ConfigError
-from ehstune.export import (
-    GainsFileError,
-    canonical_json,
-    load_gains_file,
-    parse_gains_file,
-    write_gains_file,
-)
-from ehstune.exportdir import (
+from ehstune.deploy.codegen import C_FILES
+from ehstune.deploy.exportdir import (
     EXPORT_FILES,
     ExportError,
     export_from_gains,
     export_from_results,
     parse_pick,
 )
-from ehstune.objectives import METRIC_NAMES, aggregate
-from ehstune.results import ALL_GAIN_COLUMNS, build_meta, write_results
-from ehstune.simulation import run_batch
-from ehstune.stability import check_all, estimate_study_bounds
+from ehstune.deploy.gainsfile import (
+    GainsFileError,
+    canonical_json,
+    load_gains_file,
+    parse_gains_file,
+    write_gains_file,
+)
+from ehstune.errors import ConfigError
+from ehstune.sim.metrics import METRIC_NAMES, aggregate
+from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
+from ehstune.tune.results import ALL_GAIN_COLUMNS, build_meta, write_results
 
 #: A short study (0.3 s, 2 fixed scenarios) so that every export re-simulates in well under 1 s.
 SMALL = {

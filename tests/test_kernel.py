@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from spec_oracle import closed_loop
 
-from ehstune import kernel
 from ehstune.controllers import make_gains
-from ehstune.objectives import METRIC_NAMES
-from ehstune.plant import PlantParams
-from ehstune.reference import Reference
-from ehstune.scenarios import ScenarioSet, Uncertainty, sample_scenarios
-from ehstune.simulation import Simulation, run_batch
+from ehstune.sim import kernel
+from ehstune.sim.metrics import METRIC_NAMES
+from ehstune.sim.plant import PlantParams
+from ehstune.sim.reference import Reference
+from ehstune.sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
+from ehstune.sim.simulation import Simulation, run_batch
 
 FixedSet = Callable[..., ScenarioSet]
 
@@ -246,8 +246,8 @@ def test_bad_gain_array_is_rejected(fixed_set: FixedSet) -> None:
 
 _ASM_PROBE = """
 import re, sys
-from ehstune import kernel
-from ehstune.bench import benchmark
+from ehstune.sim import kernel
+from ehstune.sim.bench import benchmark
 benchmark(16, 0.01, repeats=1)
 for name in ("_control_lanes", "_plant_lanes", "_check_lanes"):
     f = getattr(kernel, name)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from synthetic_results import MODERATE
 
+from ehstune.analysis.flowbudget import flow_demand, pick_scenario
+from ehstune.analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit
 from ehstune.cli import main
 from ehstune.controllers import PAPER_GAINS, make_gains
-from ehstune.flowbudget import flow_demand, pick_scenario
-from ehstune.limit import LimitGrid, LimitResult, compute_limit, solve_limit
-from ehstune.simulation import run_batch
+from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
 
 T_END = 0.3  # s: 200 ms of cost window after t_skip = 0.1 s, 300 control intervals

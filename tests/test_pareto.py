@@ -8,9 +8,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ehstune import pareto
 from ehstune.errors import ConfigError
 from ehstune.study import ReportConfig
+from ehstune.tune import pareto
 
 
 def _trials(F: np.ndarray, **cols: object) -> pd.DataFrame:

@@ -13,10 +13,10 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from spec_oracle import NOM, nominal_true, spec_rhs
 
-from ehstune import kernel
-from ehstune.plant import PLANT_FIELDS, PlantParams, initial_state, plant_rhs
-from ehstune.scenarios import ScenarioSet
-from ehstune.simulation import scenario_array, true_plant
+from ehstune.sim import kernel
+from ehstune.sim.plant import PLANT_FIELDS, PlantParams, initial_state, plant_rhs
+from ehstune.sim.scenarios import ScenarioSet
+from ehstune.sim.simulation import scenario_array, true_plant
 
 
 def _kernel_rhs(x: tuple[float, ...], u: float, df: float, leak: float, fric: float) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 The results directories here are written by :func:`make_results`: real closed-loop
 simulations (``run_batch``) of random gains over a 7-scenario set that contains the paper's
-case, stored in the ``ehstune.results`` layout. Feasibility is the outer-loop condition
+case, stored in the ``ehstune.tune.results`` layout. Feasibility is the outer-loop condition
 η1 > δ0 (SPEC §6) plus "not diverged", so it can be switched off on purpose.
 """
 
@@ -19,16 +19,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ehstune import pareto
 from ehstune.cli import report as report_cmd
 from ehstune.controllers import PAPER_GAINS, make_gains
-from ehstune.objectives import METRIC_NAMES, aggregate
-from ehstune.report import build_report_data
-from ehstune.report_render import fronts_table, write_report
-from ehstune.results import ALL_GAIN_COLUMNS, write_results
-from ehstune.simulation import run_batch
+from ehstune.report.data import build_report_data
+from ehstune.report.render import fronts_table, write_report
+from ehstune.report.verdict import times
+from ehstune.sim.metrics import METRIC_NAMES, aggregate
+from ehstune.sim.simulation import run_batch
 from ehstune.study import parse_study
-from ehstune.verdict import times
+from ehstune.tune import pareto
+from ehstune.tune.results import ALL_GAIN_COLUMNS, write_results
 
 DURATION_S = 0.3
 N_TRIALS = 24
@@ -109,8 +109,8 @@ def make_results(
 
 @pytest.fixture(scope="module")
 def tuned_report(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A tiny real study run by ``ehstune.tuning.tune`` (16 trials per controller), reported."""
-    from ehstune.tuning import TuneOptions, tune
+    """A tiny real study run by ``ehstune.tune.runner.tune`` (16 trials per controller)."""
+    from ehstune.tune.runner import TuneOptions, tune
 
     study = parse_study(
         {

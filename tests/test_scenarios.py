@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from ehstune.plant import RELATIVE_FIELDS
-from ehstune.scenarios import PAPER_CASE, FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+from ehstune.sim.plant import RELATIVE_FIELDS
+from ehstune.sim.scenarios import (
+    PAPER_CASE,
+    FixedScenario,
+    ScenarioSet,
+    Uncertainty,
+    sample_scenarios,
+)
 
 RANGES = {"leakage_scale": [0.5, 1.5], "friction": [10.0, 40.0], "delta_f": [-0.3, 0.2]}
 

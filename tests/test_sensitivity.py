@@ -10,12 +10,12 @@ import pandas as pd
 import pytest
 from synthetic_results import MODERATE, make_results_dir
 
-import ehstune.sensitivity as sens_mod
+import ehstune.analysis.sensitivity as sens_mod
+from ehstune.analysis.sensitivity import COLUMNS, SensitivityError, sobol_indices, sobol_sensitivity
 from ehstune.cli import main
 from ehstune.controllers import make_gains
-from ehstune.factors import FactorBox, factor_box
-from ehstune.scenarios import Uncertainty
-from ehstune.sensitivity import COLUMNS, SensitivityError, sobol_indices, sobol_sensitivity
+from ehstune.sim.factors import FactorBox, factor_box
+from ehstune.sim.scenarios import Uncertainty
 from ehstune.study import Study, parse_study
 
 GAINS = make_gains("stabc", MODERATE["stabc"][0])

@@ -10,10 +10,9 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from ehstune import stability
-from ehstune.bounds import PerturbationBounds
-from ehstune.controllers import make_gains, paper_gains
-from ehstune.stability import (
+from ehstune.analysis import stability
+from ehstune.analysis.bounds import PerturbationBounds
+from ehstune.analysis.stability import (
     FAILED_CONSTRAINT,
     assess,
     check_all,
@@ -26,6 +25,7 @@ from ehstune.stability import (
     paper_bound,
     solve_lmi,
 )
+from ehstune.controllers import make_gains, paper_gains
 
 AUTO = {"delta0": "auto", "delta1": "auto", "delta2": "auto", "D2": "auto"}
 

@@ -15,9 +15,9 @@ import pandas as pd
 import pytest
 
 from ehstune.errors import ConfigError
-from ehstune.results import load_results
 from ehstune.study import load_study
-from ehstune.tuning import TuneOptions, sampler_seed, tune
+from ehstune.tune.results import load_results
+from ehstune.tune.runner import TuneOptions, sampler_seed, tune
 
 TINY = """
 [study]

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 
 from ehstune.cli import main
-from ehstune.verify import verify_export
+from ehstune.deploy.verify import verify_export
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
 

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from synthetic_results import MODERATE, make_results_dir
 
-import ehstune.worst as worst_mod
+import ehstune.analysis.worst as worst_mod
+from ehstune.analysis.worst import append_fixed, find_worst
 from ehstune.cli import main
 from ehstune.controllers import make_gains
 from ehstune.errors import ConfigError
-from ehstune.factors import factor_box
-from ehstune.simulation import run_batch
+from ehstune.sim.factors import factor_box
+from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, load_study, parse_study
-from ehstune.worst import append_fixed, find_worst
 
 GAINS = make_gains("stabc", MODERATE["stabc"][0])
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..bench import benchmark
 from ..errors import ConfigError
+from ..sim.bench import benchmark
 
 HELP = "measure the batch kernel's throughput (scenario-steps per second)"
 

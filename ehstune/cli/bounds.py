@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from ..analysis.stability import assess, estimate_study_bounds
 from ..controllers import CONTROLLERS, Controller, Gains
 from ..gainsio import read_flat_gains, resolve_gains
-from ..stability import assess, estimate_study_bounds
 from ..study import Study, load_study
 
 HELP = "perturbation bounds of a study (SPEC §6) and the stability checks of gains"

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from ..deploy.exportdir import export_from_gains, export_from_results
 from ..errors import ConfigError
-from ..exportdir import export_from_gains, export_from_results
 from ..study import load_study
 
 HELP = "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code"

@@ -8,10 +8,10 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from ..analysis.limit import LimitGrid, compute_limit
 from ..errors import ConfigError
-from ..limit import LimitGrid, compute_limit
-from ..results import study_dir
 from ..study import load_study
+from ..tune.results import study_dir
 
 HELP = "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)"
 

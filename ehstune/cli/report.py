@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             "--format", f"expected a comma-separated subset of html,md, got {args.format!r}"
         )
-    from ..report_render import write_report
+    from ..report.render import write_report
 
     written = write_report(args.results, args.out, formats)
     for name in ("fronts.csv", "report.md"):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from ..recommended import trial_gains
-from ..results import load_results
-from ..sensitivity import sobol_sensitivity
+from ..analysis.sensitivity import sobol_sensitivity
+from ..tune.recommended import trial_gains
+from ..tune.results import load_results
 from ._args import seed_arg
 
 HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..gainsio import resolve_gains
-from ..simulation import simulate_study
+from ..sim.simulation import simulate_study
 from ..study import load_study
 
 HELP = "simulate one controller and gain set over a study's scenarios"
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.plot:
-        from ..plotting import check_figure_path
+        from ..report.plotting import check_figure_path
 
         check_figure_path(args.plot)  # before the simulation, not after it
     study = load_study(args.study)
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     result = simulate_study(study, args.controller, gains, trace_first=bool(args.plot))
     print(result.to_json() if args.json else result.to_table())
     if args.plot:
-        from ..plotting import plot_response
+        from ..report.plotting import plot_response
 
         plot_response(result.trace_frame(), args.plot, title=f"{study.name} — {args.controller}")
         if not args.json:

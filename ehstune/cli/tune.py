@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..study import load_study
-from ..tuning import TuneOptions, tune
+from ..tune.runner import TuneOptions, tune
 from ._args import seed_arg
 
 HELP = "run or resume a tuning study; --trials is the total target per controller"

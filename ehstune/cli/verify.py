@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..verify import DEFAULT_SAMPLES, verify_export
+from ..deploy.verify import DEFAULT_SAMPLES, verify_export
 
 HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..recommended import trial_gains
-from ..results import load_results
-from ..worst import append_fixed, find_worst
+from ..analysis.worst import append_fixed, find_worst
+from ..tune.recommended import trial_gains
+from ..tune.results import load_results
 from ._args import seed_arg
 
 HELP = "search the uncertainty box for the worst scenario of the recommended gains"

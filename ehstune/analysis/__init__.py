@@ -1,0 +1,2 @@
+"""Analysis stage: perturbation bounds, stability checks, the physical limit, sensitivity
+and worst cases."""

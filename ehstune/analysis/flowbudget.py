@@ -1,0 +1,48 @@
+"""Flow budget of the valve at peak speed: why a tracking limit is positive.
+
+At the reference's peak speed ω_p = a·w (θ = 0, zero acceleration) the valve must pass the
+displacement flow (1 + δ_f)·A·ω_p plus the leakage, at the load pressure that viscous and
+Coulomb friction need. When that demand exceeds what u_max passes, no command tracks the peak
+speed and the physical limit of :mod:`ehstune.analysis.limit` is above zero (SPEC §9).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..sim.plant import PlantParams
+from ..sim.reference import Reference
+from ..sim.scenarios import ScenarioSet
+from ..sim.simulation import true_plant
+
+
+def flow_demand(plant: PlantParams, ref: Reference, scen: ScenarioSet, i: int) -> dict[str, float]:
+    """Peak-speed flow balance of scenario ``i`` at θ = 0 (speed a·w, zero acceleration) [m³/s].
+
+    Demand (1 + max δ_f)·A·ω_p plus leakage; capacity kt·u_max·√(Ps − P_high) at the load
+    pressure that viscous and Coulomb friction need. Ratio > 1: no command tracks the peak speed.
+    """
+    tp, _ = true_plant(plant, scen.subset([i]))
+    w_p = ref.amplitude * ref.frequency
+    pl = (tp[0, 1] * w_p + tp[0, 0] * float(scen.friction[i])) / plant.A
+    pm = 0.5 * (plant.Ps + plant.Pr)
+    df = max(float(scen.delta_f_before[i]), float(scen.delta_f_after[i]))
+    q_li = [  # ω > 0: chamber 2 is the low one; ω < 0: chamber 2 is the high one
+        sign * float(scen.leakage_scale[i]) * (plant.c1 * pl**2 + plant.c2 * p2 + plant.c3)
+        for sign, p2 in ((1.0, pm - pl / 2), (-1.0, pm + pl / 2))
+    ]
+    demand = (1.0 + df) * plant.A * w_p + max(q_li)
+    cap = tp[0, 4] * plant.u_max * math.sqrt(max(plant.Ps - pm - pl / 2, 0.0))
+    return {
+        "demand_m3_s": demand,
+        "capacity_m3_s": cap,
+        "ratio": demand / cap if cap > 0.0 else math.inf,
+    }
+
+
+def pick_scenario(plant: PlantParams, ref: Reference, scen: ScenarioSet) -> int:
+    """Index of the scenario with the largest peak-speed flow-demand ratio (the worst δ_f)."""
+    ratios = [flow_demand(plant, ref, scen, i)["ratio"] for i in range(len(scen))]
+    return int(np.argmax(ratios))

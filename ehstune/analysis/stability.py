@@ -1,0 +1,420 @@
+"""Stability checks of SPEC §6 and the optimizer's constraint values built from them.
+
+Every check returns a margin that is positive exactly when its condition holds. What each
+one guarantees, in plain words (continuous time, unsaturated valve; the Ts sampling and the
+±u_max clip are *not* covered, and with the paper's gains the valve saturates most of the
+time — SPEC §9 — so a passed check is not a tracking guarantee):
+
+- ``outer`` (η1 > δ0): with the corrected virtual control of SPEC §3.1,
+  ṡ1 = s2 − k1·s1 − η1·sgn(s1) + d1, so V1 = s1²/2 decreases whenever s2 = 0: s1 reaches zero
+  in finite time and then e → 0 at rate c. Both controllers need it.
+- ``bsmc_inner`` (η2 > D2): with V = (s1² + s2²)/2 the BSMC gives
+  V̇ ≤ −k1·s1² − k2·s2² − (η1 − δ0)·|s1| − (η2 − D2)·|s2| < 0, so (with ``outer``) both
+  surfaces reach zero in finite time.
+- ``paper``: the STABC condition printed in the paper, evaluated exactly as printed with
+  ε = η3/(2η2). It is derived at one sign vertex of the perturbation only and is the boundary
+  of Q + εI > 0, so it is not a proof by itself. It is also not homogeneous in the gains (its
+  "+1" and λ terms do not scale), so it depends on the time unit.
+- ``lmi``: a common P ≻ 0 with AᵢᵀP + PAᵢ ⪯ −t·I (t > 0) at the four vertices of
+  A(ϱ) = [[−(η2 − ϱ1)/2, 1/2], [−(η3 − ϱ2), 0]], |ϱ1| ≤ δ1, |ϱ2| ≤ δ2, is a quadratic
+  Lyapunov function V = ζᵀPζ of ζ = (|s2|^½·sgn s2, v + d22) (Moreno–Osorio): s2 and the
+  integrator reach zero in finite time for every admissible perturbation. The cross term
+  X = s1·|s2|/(λ+4ε²−2ε) is not part of it (exact for ``cross_term = "none"``; otherwise X
+  must be covered by δ1). A failed LMI does not prove instability: quadratic Lyapunov
+  functions are conservative and the bounds are only sufficient. For δ1 = 0 the LMI is
+  feasible exactly when η2' > √2·(√(η3'+1) − √(η3'−1)) with η3' > 1 (normalised values; the
+  Shorten–Narendra condition for two vertices that differ by a rank-one matrix).
+
+The LMI is solved with cvxpy (Clarabel, SCS as fallback) after the homogeneity scaling
+(η2, η3, δ1, δ2) → (η2/√δ2, η3/δ2, δ1/√δ2, 1) (for δ2 = 0: η3 → 1 instead), with
+trace P = 1 and t maximised; the returned P is verified with numpy.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import warnings
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..controllers import BsmcGains, Controller, Gains, StabcGains
+from .bounds import BoundEvent, PerturbationBounds, estimate_bounds, estimate_study_bounds
+
+__all__ = [
+    "CERTIFICATE",
+    "CHECKS",
+    "FAILED_CONSTRAINT",
+    "Assessment",
+    "BoundEvent",
+    "CheckResult",
+    "LmiResult",
+    "PerturbationBounds",
+    "assess",
+    "check_all",
+    "check_bsmc_inner",
+    "check_lmi",
+    "check_outer",
+    "check_paper_inequality",
+    "constraint_names",
+    "constraint_values",
+    "estimate_bounds",
+    "estimate_study_bounds",
+    "lmi_normalise",
+    "lmi_vertices",
+    "paper_bound",
+    "solve_lmi",
+]
+
+#: Checks that apply to each controller (the keys of :func:`check_all`).
+CHECKS: dict[Controller, tuple[str, ...]] = {
+    "stabc": ("outer", "paper", "lmi"),
+    "bsmc": ("outer", "bsmc_inner"),
+}
+#: Constraint value used when a check cannot be evaluated (solver failure): infeasible.
+FAILED_CONSTRAINT = 100.0
+_CAP = 100.0  # constraint values are clipped to [−_CAP, _CAP]
+_T_REF = 1e-3  # LMI constraint −asinh(t/_T_REF): ≈ −t/1e-3 near 0, logarithmic beyond
+_KEY_DIGITS = 12  # significant digits of the normalised values that key the LMI cache
+
+
+class CheckResult(NamedTuple):
+    """One condition: ``margin`` > 0 exactly when ``ok``; ``detail`` is one readable line."""
+
+    margin: float
+    ok: bool
+    detail: str
+
+
+class LmiResult(NamedTuple):
+    """The four-vertex LMI of SPEC §6 in normalised coordinates.
+
+    ``t``: min over vertices of λmin(−(AᵢᵀP + PAᵢ)) for the returned P (trace 1), computed
+    with numpy; ``margin`` = t − tolerance (positive iff certified, NaN if the solver failed);
+    ``t_solver``: the solver's optimum; ``status``: cvxpy status or ``"solver_error"``;
+    ``P``: (2, 2) read-only, or None; ``vertices``: (4, 2, 2) normalised Aᵢ;
+    ``normalised``: (η2', η3', δ1', δ2').
+    """
+
+    margin: float
+    ok: bool
+    detail: str
+    t: float
+    t_solver: float
+    status: str
+    solver: str
+    P: np.ndarray | None
+    vertices: np.ndarray
+    normalised: tuple[float, float, float, float]
+
+    def as_check(self) -> CheckResult:
+        return CheckResult(self.margin, self.ok, self.detail)
+
+
+def _log_margin(value: float, bound: float) -> float:
+    """log(value/bound); +inf when the bound is 0 (the condition holds for any value > 0)."""
+    return math.inf if bound <= 0.0 else math.log(value / bound)
+
+
+def check_outer(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
+    """Outer loop η1 > δ0 [rad/s²]; margin log(η1/δ0)."""
+    m = _log_margin(gains.eta1, bounds.delta0)
+    ok = m > 0.0
+    return CheckResult(
+        m,
+        ok,
+        f"eta1 = {gains.eta1:.4g} {'>' if ok else '<='} delta0 = {bounds.delta0:.4g} rad/s^2",
+    )
+
+
+def check_bsmc_inner(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
+    """BSMC inner loop η2 > D2 [rad/s³]; margin log(η2/D2)."""
+    if not isinstance(gains, BsmcGains):
+        raise ValueError("the inner-loop condition eta2 > D2 applies to bsmc gains")
+    m = _log_margin(gains.eta2, bounds.D2)
+    ok = m > 0.0
+    return CheckResult(
+        m, ok, f"eta2 = {gains.eta2:.4g} {'>' if ok else '<='} D2 = {bounds.D2:.4g} rad/s^3"
+    )
+
+
+def paper_bound(eps: float, lambda_: float, delta1: float, delta2: float) -> float:
+    """Right-hand side of the paper's STABC inequality, exactly as printed:
+
+    [δ1(λ+4ε²) − ε(4δ2+1)]/λ + [2εδ1 − 2δ2 − λ − 4ε²]²/(12ελ).
+    """
+    e, lam = eps, lambda_
+    first = (delta1 * (lam + 4.0 * e * e) - e * (4.0 * delta2 + 1.0)) / lam
+    second = (2.0 * e * delta1 - 2.0 * delta2 - lam - 4.0 * e * e) ** 2 / (12.0 * e * lam)
+    return first + second
+
+
+def check_paper_inequality(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
+    """The paper's η2 > bound(ε, λ, δ1, δ2) with ε = η3/(2η2); margin log(η2/bound).
+
+    Not a proof by itself (see the module docstring); reported because users ask for it.
+    """
+    if not isinstance(gains, StabcGains):
+        raise ValueError("the paper's inequality applies to stabc gains")
+    bound = paper_bound(gains.eps, gains.lambda_, bounds.delta1, bounds.delta2)
+    m = _log_margin(gains.eta2, bound)
+    ok = m > 0.0
+    return CheckResult(
+        m,
+        ok,
+        f"eta2 = {gains.eta2:.4g} {'>' if ok else '<='} printed bound {bound:.4g} "
+        f"(eps = {gains.eps:.4g}, lambda = {gains.lambda_:.4g})",
+    )
+
+
+def lmi_normalise(
+    eta2: float, eta3: float, delta1: float, delta2: float
+) -> tuple[float, float, float, float]:
+    """Homogeneity scaling (η2·s, η3·s², δ1·s, δ2·s²) with s = 1/√δ2, or s = 1/√η3 if δ2 = 0."""
+    s = 1.0 / math.sqrt(delta2 if delta2 > 0.0 else eta3)
+    return eta2 * s, eta3 * s * s, delta1 * s, delta2 * s * s
+
+
+def lmi_vertices(eta2: float, eta3: float, delta1: float, delta2: float) -> np.ndarray:
+    """A(ϱ) = [[−(η2 − ϱ1)/2, 1/2], [−(η3 − ϱ2), 0]] at ϱ1 = ∓δ1, ϱ2 = ∓δ2; shape (4, 2, 2)."""
+    out = np.zeros((4, 2, 2))
+    for i, (r1, r2) in enumerate(
+        ((-delta1, -delta2), (-delta1, delta2), (delta1, -delta2), (delta1, delta2))
+    ):
+        out[i] = [[-(eta2 - r1) / 2.0, 0.5], [-(eta3 - r2), 0.0]]
+    return out
+
+
+class _LmiProblem:
+    """The parametrised cvxpy problem (built once, DPP) and a lock for its parameters."""
+
+    def __init__(self) -> None:
+        import cvxpy as cp
+
+        self.P = cp.Variable((2, 2), symmetric=True)
+        self.t = cp.Variable()
+        self.A = [cp.Parameter((2, 2)) for _ in range(4)]
+        cons = [self.P >> 0, cp.trace(self.P) == 1]
+        cons += [-(a.T @ self.P + self.P @ a) - self.t * np.eye(2) >> 0 for a in self.A]
+        self.problem = cp.Problem(cp.Maximize(self.t), cons)
+        self.lock = threading.Lock()
+
+    def solve(self, vertices: np.ndarray) -> tuple[str, str, float, np.ndarray | None]:
+        """(status, solver, t, P) for the four vertices; never raises for solver failures."""
+        status, solver = "solver_error", ""
+        with self.lock:
+            for a, v in zip(self.A, vertices, strict=True):
+                a.value = v
+            for name, opts in (("CLARABEL", {}), ("SCS", {"eps": 1e-9, "max_iters": 20000})):
+                solver = name
+                try:
+                    with warnings.catch_warnings():  # "inaccurate" is reported in the status
+                        warnings.simplefilter("ignore", UserWarning)
+                        self.problem.solve(solver=name, **opts)
+                except Exception as err:  # any solver/interface failure becomes a status
+                    status = f"solver_error ({err.__class__.__name__}: {str(err)[:80]})"
+                    continue
+                status = str(self.problem.status)
+                if status in ("optimal", "optimal_inaccurate") and self.P.value is not None:
+                    return status, name, float(self.t.value), np.array(self.P.value)  # type: ignore[arg-type]
+        return status, solver, math.nan, None
+
+
+@lru_cache(maxsize=1)
+def _problem() -> _LmiProblem:
+    return _LmiProblem()
+
+
+def _verify(p: np.ndarray, vertices: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """(t, λmin(P), P) for P symmetrised and scaled to trace 1, by numpy eigenvalues."""
+    p = 0.5 * (p + p.T)
+    p = p / np.trace(p)
+    t = min(float(np.linalg.eigvalsh(-(a.T @ p + p @ a))[0]) for a in vertices)
+    return t, float(np.linalg.eigvalsh(p)[0]), p
+
+
+def _uncached_lmi(eta2n: float, eta3n: float, delta1n: float, delta2n: float) -> LmiResult:
+    verts = lmi_vertices(eta2n, eta3n, delta1n, delta2n)
+    verts.flags.writeable = False  # results are shared by the cache
+    norm = (eta2n, eta3n, delta1n, delta2n)
+    status, solver, t_solver, p = _problem().solve(verts)
+    if p is None or not (np.all(np.isfinite(p)) and np.trace(p) > 0.0):
+        detail = f"LMI not evaluated: {solver or 'no solver'} status {status}"
+        return LmiResult(math.nan, False, detail, math.nan, t_solver, status, solver, None,
+                         verts, norm)  # fmt: skip
+    t, p_min, p = _verify(p, verts)
+    tol = 1e-14 * max(1.0, float(np.abs(verts).max()))  # ≈ 45 eps·‖A‖: rounding of the check
+    ok = t > tol and p_min > 1e-12
+    margin = t - tol if p_min > 1e-12 else min(t - tol, p_min - 1e-12)
+    p.flags.writeable = False
+    detail = (
+        f"{'certified' if ok else 'not certified'}: t = {t:.3g} (trace P = 1, normalised "
+        f"eta2' = {eta2n:.4g}, eta3' = {eta3n:.4g}, delta1' = {delta1n:.4g}; {solver} {status})"
+    )
+    return LmiResult(margin, ok, detail, t, t_solver, status, solver, p, verts, norm)
+
+
+@lru_cache(maxsize=4096)
+def _cached_lmi(key: tuple[float, float, float, float]) -> LmiResult:
+    return _uncached_lmi(*key)
+
+
+def solve_lmi(
+    eta2n: float, eta3n: float, delta1n: float, delta2n: float, cache: bool = True
+) -> LmiResult:
+    """The LMI for already normalised values (see :func:`lmi_normalise`), ≈ 3 ms uncached.
+
+    Results are cached by the values rounded to 12 significant digits.
+    """
+    if cache:
+        key = tuple(float(f"{x:.{_KEY_DIGITS}g}") for x in (eta2n, eta3n, delta1n, delta2n))
+        return _cached_lmi(key)
+    return _uncached_lmi(eta2n, eta3n, delta1n, delta2n)
+
+
+def check_lmi(gains: Gains, bounds: PerturbationBounds) -> LmiResult:
+    """The four-vertex LMI certificate of SPEC §6 for the STABC's super-twisting pair."""
+    if not isinstance(gains, StabcGains):
+        raise ValueError("the LMI certificate applies to stabc gains")
+    return solve_lmi(*lmi_normalise(gains.eta2, gains.eta3, bounds.delta1, bounds.delta2))
+
+
+def check_all(
+    controller: Controller, gains: Gains, bounds: PerturbationBounds
+) -> dict[str, CheckResult]:
+    """Every check that applies to ``controller`` (keys :data:`CHECKS`), in that order."""
+    if gains.kind != controller:
+        raise ValueError(f"gains are for {gains.kind}, not {controller}")
+    fns: dict[str, Any] = {
+        "outer": check_outer,
+        "bsmc_inner": check_bsmc_inner,
+        "paper": check_paper_inequality,
+        "lmi": lambda g, b: check_lmi(g, b).as_check(),
+    }
+    return {name: fns[name](gains, bounds) for name in CHECKS[controller]}
+
+
+def constraint_names(controller: Controller, mode: str) -> tuple[str, ...]:
+    """Checks enforced as constraints for ``mode`` (paper | lmi | both | off).
+
+    ``off`` enforces nothing. Otherwise ``outer`` is always enforced, and the BSMC's own
+    inner-loop condition ``bsmc_inner`` whatever the mode (the paper/LMI choice concerns the
+    STABC's super-twisting loop); the STABC gets ``paper``, ``lmi`` or both.
+    """
+    if mode not in ("paper", "lmi", "both", "off"):
+        raise ValueError(f"unknown constraint mode {mode!r}")
+    if mode == "off":
+        return ()
+    if controller == "bsmc":
+        return ("outer", "bsmc_inner")
+    return ("outer", *({"paper": ("paper",), "lmi": ("lmi",), "both": ("paper", "lmi")}[mode]))
+
+
+#: Checks whose conjunction is a Lyapunov certificate (continuous time, no saturation).
+CERTIFICATE: dict[Controller, tuple[str, ...]] = {
+    "stabc": ("outer", "lmi"),
+    "bsmc": ("outer", "bsmc_inner"),
+}
+
+
+class Assessment(NamedTuple):
+    """Every check of one gain set, the study's enforced constraints and the verdict."""
+
+    controller: Controller
+    gains: Gains
+    mode: str
+    checks: dict[str, CheckResult]
+
+    @property
+    def enforced(self) -> tuple[str, ...]:
+        return constraint_names(self.controller, self.mode)
+
+    @property
+    def feasible(self) -> bool:
+        """All checks enforced by ``mode`` hold."""
+        return all(self.checks[n].ok for n in self.enforced)
+
+    @property
+    def certified(self) -> bool:
+        """The checks of :data:`CERTIFICATE` hold."""
+        return all(self.checks[n].ok for n in CERTIFICATE[self.controller])
+
+    def verdict(self) -> str:
+        """One line: feasibility under the study's constraint mode and the certificate."""
+        failed = [n for n in self.enforced if not self.checks[n].ok]
+        if self.mode == "off":
+            feas = "no constraint enforced (constraint = 'off')"
+        elif failed:
+            feas = f"infeasible under constraint = '{self.mode}' (fails: {', '.join(failed)})"
+        else:
+            feas = f"feasible under constraint = '{self.mode}'"
+        cert = " + ".join(CERTIFICATE[self.controller])
+        return f"{self.controller}: {feas}; certificate {cert}: {'yes' if self.certified else 'no'}"
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (non-finite margins as ``None``)."""
+        return {
+            "controller": self.controller,
+            "gains": self.gains.to_dict(),
+            "checks": {
+                k: {
+                    "margin": c.margin if math.isfinite(c.margin) else None,
+                    "ok": c.ok,
+                    "detail": c.detail,
+                }
+                for k, c in self.checks.items()
+            },
+            "constraint": self.mode,
+            "enforced": list(self.enforced),
+            "feasible": self.feasible,
+            "certified": self.certified,
+            "verdict": self.verdict(),
+        }
+
+    def to_table(self) -> str:
+        lines = [
+            f"{self.controller} gains "
+            + ", ".join(f"{k}={v:.6g}" for k, v in self.gains.to_dict().items()),
+            f"  {'check':<11} {'margin':>11}  {'holds':<5}  detail",
+        ]
+        for k, c in self.checks.items():
+            lines.append(f"  {k:<11} {c.margin:>11.4g}  {'yes' if c.ok else 'no':<5}  {c.detail}")
+        lines.append(f"  verdict {self.verdict()}")
+        return "\n".join(lines)
+
+
+def assess(
+    controller: Controller, gains: Gains, bounds: PerturbationBounds, mode: str
+) -> Assessment:
+    """:func:`check_all` plus the verdict under constraint ``mode``."""
+    constraint_names(controller, mode)  # validates the mode
+    return Assessment(controller, gains, mode, check_all(controller, gains, bounds))
+
+
+def _value(name: str, res: CheckResult) -> float:
+    if math.isnan(res.margin):
+        return FAILED_CONSTRAINT
+    v = -math.asinh(res.margin / _T_REF) if name == "lmi" else -res.margin
+    return min(max(v, -_CAP), _CAP)
+
+
+def constraint_values(
+    controller: Controller, gains: Gains, bounds: PerturbationBounds, mode: str
+) -> list[float]:
+    """Optuna-style constraints (≤ 0 feasible) in the order of :func:`constraint_names`.
+
+    ``outer``, ``bsmc_inner``, ``paper``: −log(gain/bound); ``lmi``: −asinh(margin/1e-3).
+    All are finite, clipped to ±100; a failed solve gives :data:`FAILED_CONSTRAINT`.
+    """
+    if not constraint_names(controller, mode):
+        return []
+    return constraints_from_checks(controller, check_all(controller, gains, bounds), mode)
+
+
+def constraints_from_checks(
+    controller: Controller, checks: dict[str, CheckResult], mode: str
+) -> list[float]:
+    """:func:`constraint_values` from checks already computed by :func:`check_all`."""
+    return [_value(n, checks[n]) for n in constraint_names(controller, mode)]

@@ -1,0 +1,233 @@
+"""Worst-case scenario mining (issue 7): the point of the uncertainty box that maximises an
+objective for one gain set.
+
+The search space is the study's uncertainty box (:mod:`ehstune.sim.factors`: leakage scale,
+friction, constant δ_f, relative parametric errors). The search is scipy's
+``differential_evolution`` with ``vectorized=True``, so each generation is one
+:func:`ehstune.sim.simulation.run_batch` call over the whole population. The initial population is a
+Latin hypercube. With ``include_study`` the study's own in-box scenarios are added to it. DE's
+selection is greedy, so the result is then at least as bad as each of them. The full scenario
+set, including switching and out-of-box entries, is also simulated once. If one of its scenarios
+is worse than the search's best, it is reported as the worst. A diverged run counts as
+the worst possible value. :func:`append_fixed` writes a found scenario as
+``[[uncertainty.fixed]]`` into a copy of the study file, for the next round of tuning.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import differential_evolution
+from scipy.stats import qmc
+
+from ..controllers import Controller, Gains
+from ..errors import ConfigError, EhstuneError
+from ..sim.factors import factor_box
+from ..sim.metrics import METRIC_NAMES
+from ..sim.scenarios import ScenarioSet
+from ..sim.simulation import run_batch
+from ..study import Study, load_study
+
+#: Finite stand-in for +inf (a diverged run) inside the optimiser.
+DIVERGED_VALUE = 1e12
+
+
+@dataclass(frozen=True)
+class WorstResult:
+    """The worst scenario found for one gain set and objective."""
+
+    controller: str
+    objective: str
+    gains: dict[str, float]
+    scenario: dict[str, Any]  # ScenarioSet.record of the worst scenario
+    value: float  # objective there (+inf when diverged)
+    source: str  # "search" or "study set #<i>"
+    search_value: float  # best value of the search alone
+    study_max: float  # worst value over the study's scenario set
+    study_argmax: int
+    n_evaluations: int  # simulated scenarios, search and study set together
+    generations: int
+    elapsed_s: float
+    history: list[float] = field(default_factory=list)  # best value after each generation
+
+    def fixed_entry(self) -> dict[str, Any]:
+        """The scenario as a ``[[uncertainty.fixed]]`` mapping."""
+        s = self.scenario
+        d = {k: s[k] for k in ("leakage_scale", "friction", "delta_f_before", "delta_f_after")}
+        if s["switch_time"] is not None:
+            d["switch_time"] = s["switch_time"]
+        if s["relative"]:
+            d["relative"] = dict(s["relative"])
+        return d
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form; non-finite values become ``None``."""
+
+        def fin(x: float) -> float | None:
+            return float(x) if math.isfinite(x) else None
+
+        return {
+            "controller": self.controller,
+            "objective": self.objective,
+            "gains": self.gains,
+            "scenario": self.scenario,
+            "value": fin(self.value),
+            "diverged": not math.isfinite(self.value),
+            "source": self.source,
+            "search_value": fin(self.search_value),
+            "study_max": fin(self.study_max),
+            "study_argmax": self.study_argmax,
+            "n_evaluations": self.n_evaluations,
+            "generations": self.generations,
+            "elapsed_s": round(self.elapsed_s, 3),
+            "history": [fin(v) for v in self.history],
+        }
+
+    def to_text(self) -> str:
+        s = self.scenario
+        rel = ", ".join(f"{k} {v:+.3f}" for k, v in s["relative"].items())
+        sw = (
+            ""
+            if s["switch_time"] is None
+            else f" → {s['delta_f_after']:+.3f} at {s['switch_time']:g} s"
+        )
+        return "\n".join(
+            [
+                f"{self.controller}: worst {self.objective} = {self.value:.6g} ({self.source}); "
+                f"search best {self.search_value:.6g}, study set max {self.study_max:.6g} "
+                f"(#{self.study_argmax})",
+                f"  scenario: leakage_scale {s['leakage_scale']:.4f}, friction "
+                f"{s['friction']:.3f} rad/s², delta_f {s['delta_f_before']:+.4f}{sw}"
+                + (f", relative {rel}" if rel else ""),
+                f"  {self.generations} generations, {self.n_evaluations} simulated scenarios, "
+                f"{self.elapsed_s:.1f} s",
+            ]
+        )
+
+
+def find_worst(
+    study: Study,
+    controller: Controller,
+    gains: Gains,
+    objective: str | None = None,
+    seed: int = 0,
+    popsize: int = 10,
+    maxiter: int = 30,
+    include_study: bool = True,
+    scenarios: ScenarioSet | None = None,
+) -> WorstResult:
+    """Search the uncertainty box for the scenario maximising ``objective`` for ``gains``.
+
+    ``objective`` defaults to the study's first; ``popsize`` is per free factor (scipy's
+    convention); ``scenarios`` defaults to the study's set.
+    """
+    if gains.kind != controller:
+        raise ValueError(f"gains are for {gains.kind}, not {controller}")
+    name = objective or study.objectives.names[0]
+    if name not in METRIC_NAMES:
+        raise ConfigError("--objective", f"unknown objective {name!r} (known: {METRIC_NAMES})")
+    col = METRIC_NAMES.index(name)
+    box = factor_box(study.uncertainty)
+    if len(box) == 0:
+        raise EhstuneError("the uncertainty box has no free factor (every range is a point)")
+    scen = study.scenario_set() if scenarios is None else scenarios
+    t0 = time.perf_counter()
+    n_eval = 0
+
+    def values(s: ScenarioSet) -> np.ndarray:
+        nonlocal n_eval
+        n_eval += len(s)
+        res = run_batch(study.plant, [gains], s, study.simulation, study.reference)
+        return res.metrics[0][:, col]
+
+    def negative(x: np.ndarray) -> np.ndarray:  # x: (D, S) → (S,), minimised by DE
+        v = values(box.scenarios(np.asarray(x).T, "worst"))
+        return -np.minimum(v, DIVERGED_VALUE)
+
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(box.bounds).T
+    init = qmc.scale(
+        qmc.LatinHypercube(len(box), seed=rng).random(max(5, popsize * len(box))), lo, hi
+    )
+    pts, inside = box.points(scen)
+    if include_study and inside.any():
+        init = np.vstack([init, pts[inside]])
+    history: list[float] = []
+
+    def record(intermediate_result: Any) -> None:  # scipy passes an OptimizeResult
+        history.append(-float(intermediate_result.fun))
+
+    out = differential_evolution(
+        negative,
+        list(box.bounds),
+        maxiter=maxiter,
+        init=init,
+        rng=rng,
+        vectorized=True,
+        updating="deferred",
+        polish=False,
+        tol=1e-4,
+        callback=record,
+    )
+    best = box.scenarios(np.asarray(out.x)[None, :], "worst")
+    search_value = -float(out.fun)
+    study_vals = values(scen)
+    i_max = int(np.argmax(np.minimum(study_vals, DIVERGED_VALUE)))
+    study_max = float(study_vals[i_max])
+    if math.isfinite(search_value) and search_value >= DIVERGED_VALUE:
+        search_value = math.inf
+    worse = study_max > search_value
+    return WorstResult(
+        controller=controller,
+        objective=name,
+        gains=gains.to_dict(),
+        scenario=scen.record(i_max) if worse else best.record(0),
+        value=study_max if worse else search_value,
+        source=f"study set #{i_max}" if worse else "search",
+        search_value=search_value,
+        study_max=study_max,
+        study_argmax=i_max,
+        n_evaluations=n_eval,
+        generations=int(out.nit),
+        elapsed_s=time.perf_counter() - t0,
+        history=history,
+    )
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    x = float(v)
+    if not math.isfinite(x):
+        raise ValueError("a fixed scenario needs finite values")
+    return repr(x)
+
+
+def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str = "") -> Study:
+    """Append ``entries`` as ``[[uncertainty.fixed]]`` tables to the study file ``path``.
+
+    ``path`` must be an existing study file, normally a copy of the original. The file is
+    re-validated. If the result is invalid, the original text is restored and ConfigError is
+    raised. Returns the new study.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError("--append", f"{p} does not exist (copy the study file there first)")
+    old = p.read_text(encoding="utf-8")
+    blocks = []
+    for e in entries:
+        lines = [f"# {comment}"] if comment else []
+        lines.append("[[uncertainty.fixed]]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in e.items()]
+        blocks.append("\n".join(lines))
+    p.write_text(old.rstrip("\n") + "\n\n" + "\n\n".join(blocks) + "\n", encoding="utf-8")
+    try:
+        return load_study(p)
+    except ConfigError:
+        p.write_text(old, encoding="utf-8")
+        raise

@@ -1,0 +1,333 @@
+"""The export directory: pick the gains, evaluate them, seal ``gains.json``, generate the C code.
+
+An export directory holds ``gains.json`` (:mod:`ehstune.deploy.gainsfile`),
+``scenarios.parquet`` (the
+scenario set the objectives were computed on, :meth:`ScenarioSet.to_frame`; its digest is in
+the checksummed gains file) and the C99 files of :mod:`ehstune.deploy.codegen`. It is built in a
+temporary sibling directory and renamed into place, so an export appears whole or not at all.
+
+Two sources:
+
+- a results directory (:mod:`ehstune.tune.results`) and one trial of a controller (``--pick``). The
+  objectives are re-simulated on the study's scenario set and must reproduce the trial's
+  stored metrics; the margins are recomputed with the study's stored bounds.
+- a gains file without a study: flat ``{name: value}`` JSON or ``paper`` (evaluated on the
+  scenario set of ``study``, by default the default study: 16 Sobol scenarios, seed 0, 10 s),
+  or an exported ``gains.json``, whose content is kept unchanged (re-export regenerates the
+  code; the new gains file is byte-identical).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from .. import __version__
+from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
+from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
+from ..errors import ConfigError, EhstuneError
+from ..gainsio import resolve_gains
+from ..sim.metrics import METRIC_NAMES, aggregate
+from ..sim.scenarios import ScenarioSet
+from ..sim.simulation import run_batch
+from ..study import Study, parse_study
+from ..tune.results import Results, _git_commit, load_results
+from .codegen import C_FILES, write_sources
+from .gainsfile import (
+    GAINS_FILE,
+    SCHEMA_VERSION,
+    GainsFile,
+    gains_table,
+    load_gains_file,
+    make_gains_file,
+    write_gains_file,
+)
+
+SCENARIOS_FILE = "scenarios.parquet"
+EXPORT_FILES: tuple[str, ...] = (GAINS_FILE, SCENARIOS_FILE, *C_FILES)
+#: Relative tolerance between a trial's stored metrics and their re-simulation at export.
+REPRODUCE_RTOL = 1e-9
+
+
+class ExportError(EhstuneError):
+    """The requested export cannot be made (no such trial, stale results, existing output)."""
+
+
+@dataclass(frozen=True)
+class ExportSummary:
+    """What an export wrote."""
+
+    out: Path
+    gains_file: GainsFile
+    files: list[Path]
+
+    def to_text(self) -> str:
+        gf, pv = self.gains_file, self.gains_file.provenance
+        src = f"study {pv.study}, trial {pv.trial}" if pv.trial is not None else "no study"
+        lines = [f"exported {gf.controller} gains ({src}) to {self.out}/:"]
+        lines += [f"  {p.name}" for p in self.files]
+        vals = gf.objectives.values
+        shown = ", ".join(f"{k}={'diverged' if v is None else f'{v:.4g}'}" for k, v in vals.items())
+        lines.append(f"objectives ({gf.evaluation.aggregate} over {gf.evaluation.n_scenarios}"
+                     f" scenarios): {shown}")  # fmt: skip
+        if gf.stability.margins:
+            lines.append("margins: " + ", ".join(
+                f"{k} {'ok' if m.ok else 'FAILS'}" for k, m in gf.stability.margins.items()
+            ))  # fmt: skip
+        lines.append(f"sha256 {gf.sha256}")
+        lines.append(f"check it with: ehstune verify {self.out}")
+        return "\n".join(lines)
+
+
+def parse_pick(pick: str) -> tuple[str, Any]:
+    """``recommended`` | ``trial:N`` | ``best:<metric>`` → (kind, argument)."""
+    if pick == "recommended":
+        return "recommended", None
+    kind, sep, arg = pick.partition(":")
+    if sep and kind == "trial" and arg.isdigit():
+        return "trial", int(arg)
+    if sep and kind == "best" and arg in METRIC_NAMES:
+        return "best", arg
+    raise ConfigError(
+        "--pick", f"expected recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}"
+    )
+
+
+def pick_trial(results: Results, controller: Controller, pick: str) -> int:
+    """Trial number of ``controller`` chosen by ``pick`` (see :func:`parse_pick`)."""
+    from ..tune.pareto import (  # pymoo: only --pick needs it
+        NoFeasibleTrial,
+        feasible_trials,
+        recommend,
+    )
+
+    kind, arg = parse_pick(pick)
+    trials = results.controller_trials(controller)
+    if trials.empty:
+        raise ExportError(f"{results.path}: no trials of {controller}")
+    objectives = list(results.study.objectives.names)
+    if kind == "trial":
+        return int(arg)
+    if kind == "best":
+        feas = feasible_trials(trials, [arg])
+        if feas.empty:
+            raise ExportError(f"{results.path}: no feasible {controller} trial to pick from")
+        best = feas.sort_values([arg, "trial"], kind="stable").iloc[0]
+        return int(best["trial"])
+    try:
+        return recommend(trials, objectives, results.study.report)
+    except NoFeasibleTrial as err:
+        raise ExportError(f"{results.path}: {controller}: {err}") from None
+
+
+def evaluate_gains(
+    study: Study, gains: Gains, scenarios: ScenarioSet
+) -> tuple[dict[str, float | None], bool]:
+    """Aggregated metrics of ``gains`` over ``scenarios`` (``None`` when diverged)."""
+    res = run_batch(study.plant, [gains], scenarios, study.simulation, study.reference)
+    agg = aggregate(res.metrics[0].T, study.objectives.aggregate)
+    vals = {
+        n: (float(agg[j]) if math.isfinite(agg[j]) else None) for j, n in enumerate(METRIC_NAMES)
+    }
+    return vals, bool(res.diverged[0].any())
+
+
+def stability_at_export(
+    controller: Controller, gains: Gains, bounds: PerturbationBounds
+) -> dict[str, Any]:
+    """The ``stability`` section: the bounds and every check of ``ehstune.analysis.stability``."""
+    checks = check_all(controller, gains, bounds)
+    margins = {
+        k: {
+            "margin": float(c.margin) if math.isfinite(c.margin) else None,
+            "ok": bool(c.ok),
+            "detail": c.detail,
+        }
+        for k, c in checks.items()
+    }
+    return {"bounds": bounds.to_dict(), "margins": margins, "note": ""}
+
+
+def _seal(
+    study: Study,
+    controller: Controller,
+    gains: Gains,
+    scenarios: ScenarioSet,
+    stability: dict[str, Any],
+    provenance: dict[str, Any],
+    values: dict[str, float | None],
+    diverged: bool,
+) -> GainsFile:
+    plant = study.plant
+    return make_gains_file(
+        schema_version=SCHEMA_VERSION,
+        controller=controller,
+        cross_term=gains.cross_term if controller == "stabc" else "none",  # type: ignore[union-attr]
+        gains=gains_table(gains),
+        sample_time=study.simulation.sample_time,
+        plant=plant,
+        g_floor=g_floor(plant),
+        evaluation={
+            "simulation": study.simulation,
+            "reference": study.reference,
+            "aggregate": study.objectives.aggregate,
+            "n_scenarios": len(scenarios),
+        },
+        objectives={"names": list(study.objectives.names), "values": values, "diverged": diverged},
+        stability=stability,
+        provenance={
+            **provenance,
+            "seed": scenarios.seed,
+            "scenario_digest": scenarios.digest(),
+            "ehstune_version": __version__,
+            "git_commit": _git_commit(),
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+        },
+    )
+
+
+def _check_out(out: Path, force: bool) -> None:
+    if out.exists() and not force:
+        raise ExportError(f"{out} already exists (use --force to replace it)")
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"{out} exists and is not a directory")
+
+
+def write_export(
+    gf: GainsFile, scenarios: ScenarioSet, out: str | Path, force: bool = False
+) -> list[Path]:
+    """Write the export directory ``out`` atomically; returns the files in it."""
+    out = Path(out)
+    _check_out(out, force)
+    if scenarios.digest() != gf.provenance.scenario_digest:
+        raise ExportError("the scenario set does not match provenance.scenario_digest")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        write_gains_file(gf, tmp / GAINS_FILE)
+        scenarios.to_frame().to_parquet(tmp / SCENARIOS_FILE)
+        write_sources(gf, tmp)
+        old = None
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{tmp.name.rsplit('.', 1)[-1]}")
+            out.rename(old)
+        tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return [out / n for n in EXPORT_FILES]
+
+
+def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
+    """The scenario set stored beside a gains file (``scenarios.parquet``)."""
+    p = Path(path)
+    try:
+        return ScenarioSet.from_frame(pd.read_parquet(p), seed)
+    except (OSError, KeyError, ValueError) as err:
+        raise ExportError(f"{p}: cannot read the scenario set ({err})") from None
+
+
+def export_from_results(
+    results_dir: str | Path,
+    controller: Controller,
+    out: str | Path,
+    pick: str = "recommended",
+    force: bool = False,
+) -> ExportSummary:
+    """Export one trial of ``controller`` from a finished study's results directory."""
+    _check_out(Path(out), force)
+    res = load_results(results_dir)
+    if controller not in res.study.study.controllers:
+        raise ExportError(f"{res.path}: the study did not tune {controller}")
+    number = pick_trial(res, controller, pick)
+    rows = res.controller_trials(controller)
+    rows = rows[rows["trial"] == number]
+    if rows.empty:
+        raise ExportError(f"{res.path}: {controller} has no trial {number}")
+    row = rows.iloc[0]
+    if row["state"] != "COMPLETE" or bool(row["diverged"]):
+        why = "diverged" if row["state"] == "COMPLETE" else f"is {row['state']}"
+        raise ExportError(f"{res.path}: {controller} trial {number} {why}; refusing to export it")
+    gains = make_gains(
+        controller, {n: float(row[n]) for n in GAIN_NAMES[controller]}, res.study.cross_term()
+    )
+    if res.meta.get("scenario_digest") not in (None, res.scenarios.digest()):
+        raise ExportError(f"{res.path}: scenarios.parquet does not match study.json's digest")
+    values, diverged = evaluate_gains(res.study, gains, res.scenarios)
+    for name, v in values.items():
+        stored = float(row[name])
+        same = (v is None and math.isinf(stored)) or (
+            v is not None and math.isclose(v, stored, rel_tol=REPRODUCE_RTOL, abs_tol=1e-300)
+        )
+        if not same:
+            raise ExportError(
+                f"{res.path}: {controller} trial {number}: {name} re-simulates to {v!r}, "
+                f"stored {stored!r} (results from another code version or scenario set?)"
+            )
+    study_name = f"{res.study.name}/{controller}"  # = tuning.study_name(study, controller)
+    prov = {"study": res.study.name, "controller_study": study_name, "trial": number}
+    bounds = res.meta.get("bounds")
+    stab = (
+        stability_at_export(controller, gains, PerturbationBounds.from_dict(bounds))
+        if bounds
+        else {"bounds": None, "margins": None, "note": "study.json holds no stability bounds"}
+    )
+    gf = _seal(res.study, controller, gains, res.scenarios, stab, prov, values, diverged)
+    return ExportSummary(Path(out), gf, write_export(gf, res.scenarios, out, force))
+
+
+def default_study() -> Study:
+    """The evaluation context of gains exported without a study: all defaults, seed 0."""
+    return parse_study({"study": {"name": "default"}})
+
+
+def export_from_gains(
+    source: str | Path,
+    controller: Controller,
+    out: str | Path,
+    study: Study | None = None,
+    cross_term: str | None = None,
+    force: bool = False,
+) -> ExportSummary:
+    """Export gains given without a results directory (see the module docstring)."""
+    _check_out(Path(out), force)
+    src = Path(str(source))
+    if str(source) != "paper" and src.is_file() and _is_exported(src):
+        if study is not None or cross_term is not None:
+            raise ConfigError("--gains", "an exported gains file carries its own study context")
+        gf = load_gains_file(src)
+        if gf.controller != controller:
+            raise ConfigError(
+                "--controller", f"{src} holds {gf.controller} gains, not {controller}"
+            )
+        scen = load_scenarios(src.parent / SCENARIOS_FILE, gf.provenance.seed)
+        return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
+    ctx = study or default_study()
+    gains = resolve_gains(controller, str(source), (), cross_term or ctx.cross_term())
+    scen = ctx.scenario_set()
+    bounds = estimate_bounds(ctx.plant, ctx.reference, ctx.simulation, scen, ctx.stability)
+    values, diverged = evaluate_gains(ctx, gains, scen)
+    prov = {"study": study.name if study else None, "controller_study": None, "trial": None}
+    stab = stability_at_export(controller, gains, bounds)
+    gf = _seal(ctx, controller, gains, scen, stab, prov, values, diverged)
+    return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
+
+
+def _is_exported(path: Path) -> bool:
+    """Whether ``path`` looks like an exported gains file (has a schema_version)."""
+    import json
+
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(data, dict) and "schema_version" in data

@@ -1,0 +1,304 @@
+"""The exported gains file (``gains.json``): schema, canonical serialisation, SHA-256, loading.
+
+The file is one JSON object (schema version :data:`SCHEMA_VERSION`, documented in the README).
+Its ``sha256`` is the SHA-256 of the *canonical serialisation* of every other field: the
+validated content as JSON with keys sorted, no whitespace, ASCII only, numbers in Python's
+shortest round-trip form. Loading rejects, each with its own message, a missing or unknown
+field, a wrong ``schema_version``, a non-finite or out-of-range value, inconsistent derived
+values and a checksum mismatch. Building an export directory is :mod:`ehstune.deploy.exportdir`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from datetime import datetime
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
+from ..errors import ConfigError
+from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
+from ..sim.plant import PlantParams
+from ..sim.reference import Reference
+from ..sim.simulation import Simulation
+from ..study import config_error
+
+SCHEMA_VERSION = 1
+GAINS_FILE = "gains.json"
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
+_Finite = Annotated[float, Field(allow_inf_nan=False)]
+_Hex64 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class GainsFileError(ConfigError):
+    """A gains file is unreadable, malformed, inconsistent or was modified after export."""
+
+
+class Evaluation(BaseModel):
+    """Where the objectives were computed: time grid, reference, aggregation, scenario count.
+
+    The scenario set itself is ``scenarios.parquet`` beside the gains file; its SHA-256 is
+    ``provenance.scenario_digest``.
+    """
+
+    model_config = _FROZEN
+
+    simulation: Simulation
+    reference: Reference
+    aggregate: str
+    n_scenarios: int = Field(ge=1, le=65536)
+
+    @field_validator("aggregate")
+    @classmethod
+    def _agg(cls, v: str) -> str:
+        parse_aggregate(v)
+        return v
+
+
+class ObjectivesAtExport(BaseModel):
+    """Aggregated metrics of the exported gains over the scenario set (``None`` = diverged)."""
+
+    model_config = _FROZEN
+
+    names: list[MetricName] = Field(min_length=1)  # the study's objectives
+    values: dict[str, _Finite | None]  # every metric of METRIC_NAMES
+    diverged: bool
+
+    @field_validator("values")
+    @classmethod
+    def _all(cls, v: dict[str, float | None]) -> dict[str, float | None]:
+        if set(v) != set(METRIC_NAMES):
+            raise ValueError(f"must hold exactly the metrics {', '.join(METRIC_NAMES)}")
+        return v
+
+
+class Margin(BaseModel):
+    """One stability check at export: margin (positive when it holds), verdict, explanation.
+
+    ``margin`` is ``None`` when not finite (+inf when a bound is 0, NaN when a solver failed).
+    """
+
+    model_config = _FROZEN
+
+    margin: _Finite | None
+    ok: bool
+    detail: str
+
+
+def _finite_json(v: Any, key: str = "") -> None:
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"{key or 'value'} must be a finite number (got {v!r})")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _finite_json(x, f"{key}.{k}" if key else str(k))
+    if isinstance(v, list):
+        for i, x in enumerate(v):
+            _finite_json(x, f"{key}[{i}]")
+
+
+class StabilityAtExport(BaseModel):
+    """Perturbation bounds (SPEC §6, from ``ehstune.analysis.stability``) and the margins."""
+
+    model_config = _FROZEN
+
+    bounds: dict[str, Any] | None
+    margins: dict[str, Margin] | None
+    note: str  # why margins are missing, if they are
+
+    @field_validator("bounds")
+    @classmethod
+    def _bounds(cls, v: dict[str, Any] | None) -> dict[str, Any] | None:
+        _finite_json(v)
+        return v
+
+
+class Provenance(BaseModel):
+    """Where the gains come from. ``study``/``controller_study``/``trial`` are null without one."""
+
+    model_config = _FROZEN
+
+    study: str | None
+    controller_study: str | None  # optuna study name, ``<study>/<controller>``
+    trial: int | None = Field(ge=0)
+    seed: int  # seed of the scenario set (-1 when it was drawn from a Generator)
+    scenario_digest: _Hex64  # ScenarioSet.digest() of scenarios.parquet
+    ehstune_version: str
+    git_commit: str | None
+    created_utc: str  # ISO 8601, UTC
+
+    @field_validator("created_utc")
+    @classmethod
+    def _utc(cls, v: str) -> str:
+        t = datetime.fromisoformat(v)
+        if t.utcoffset() is None or t.utcoffset().total_seconds() != 0:  # type: ignore[union-attr]
+            raise ValueError("must be an ISO 8601 UTC time (…+00:00)")
+        return v
+
+
+class GainsFile(BaseModel):
+    """A validated exported gains file (schema version 1). Every value is SI."""
+
+    model_config = _FROZEN
+
+    schema_version: Literal[1]
+    controller: Controller
+    cross_term: Literal["paper", "none"]  # always "none" for the BSMC
+    gains: dict[str, _Finite]  # GAIN_NAMES[controller], plus the derived eps for the STABC
+    sample_time: float = Field(gt=0.0, le=1.0, allow_inf_nan=False)  # s
+    plant: PlantParams  # nominal; the law uses A, I, B, V01, V02, Ps, Pr, kt, beta, u_max
+    g_floor: float = Field(gt=0.0, allow_inf_nan=False)  # derived: controllers.g_floor(plant)
+    evaluation: Evaluation
+    objectives: ObjectivesAtExport
+    stability: StabilityAtExport
+    provenance: Provenance
+    sha256: _Hex64
+
+    def content(self) -> dict[str, Any]:
+        """Everything but ``sha256``, as JSON-ready data in file order."""
+        return self.model_dump(mode="json", exclude={"sha256"})
+
+    def canonical_bytes(self) -> bytes:
+        """The canonical serialisation the checksum is taken over."""
+        return canonical_json(self.content())
+
+    def compute_sha256(self) -> str:
+        return hashlib.sha256(self.canonical_bytes()).hexdigest()
+
+    def to_json(self) -> str:
+        """The file text: indented JSON in schema order, newline-terminated."""
+        return json.dumps(self.model_dump(mode="json"), indent=2, allow_nan=False) + "\n"
+
+    def law_gains(self) -> Gains:
+        """The gain object of the simulator (``controllers``) for these gains."""
+        free = {k: v for k, v in self.gains.items() if k != "eps"}
+        return make_gains(self.controller, free, self.cross_term)
+
+    def simulation(self) -> Simulation:
+        return self.evaluation.simulation
+
+
+def canonical_json(data: Any) -> bytes:
+    """Sorted keys, no whitespace, ASCII, no NaN: the bytes hashed for ``sha256``."""
+    text = json.dumps(
+        data, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
+    )
+    return text.encode("ascii")
+
+
+def gains_table(gains: Gains) -> dict[str, float]:
+    """The ``gains`` object of a gains file: GAIN_NAMES order, then ``eps`` for the STABC."""
+    d = gains.to_dict()
+    names = [*GAIN_NAMES[gains.kind], *(["eps"] if gains.kind == "stabc" else [])]
+    return {n: float(d[n]) for n in names}
+
+
+def make_gains_file(**fields: Any) -> GainsFile:
+    """Validate ``fields`` (all but ``sha256``) and seal them with their checksum."""
+    draft = GainsFile.model_validate({**fields, "sha256": "0" * 64})
+    _check_consistency(draft, None)
+    return draft.model_copy(update={"sha256": draft.compute_sha256()})
+
+
+def _err(key: str, message: str, source: str | None) -> GainsFileError:
+    return GainsFileError(key, message, source)
+
+
+def _check_consistency(gf: GainsFile, source: str | None) -> None:
+    """Gains valid for the controller, derived values equal to their recomputation."""
+    ctl = gf.controller
+    expected = [*GAIN_NAMES[ctl], *(["eps"] if ctl == "stabc" else [])]
+    for name in expected:
+        if name not in gf.gains:
+            raise _err(f"gains.{name}", "required key is missing", source)
+    for name in gf.gains:
+        if name not in expected:
+            raise _err(
+                f"gains.{name}", f"unknown key (gains of {ctl}: {', '.join(expected)})", source
+            )
+    if ctl == "bsmc" and gf.cross_term != "none":
+        raise _err("cross_term", "the BSMC has no cross term: must be 'none'", source)
+    try:
+        gains = gf.law_gains()
+    except ValidationError as err:
+        e = config_error(err, source)
+        key = "gains" if not e.key else f"gains.{e.key}"
+        raise _err(key, e.message, source) from None
+    derived = {"eps": gains.to_dict()["eps"]} if ctl == "stabc" else {}
+    for name, value in derived.items():
+        if gf.gains[name] != value:
+            raise _err(
+                f"gains.{name}", f"derived value must equal eta3/(2*eta2) = {value!r}", source
+            )
+    if gf.g_floor != g_floor(gf.plant):
+        raise _err(
+            "g_floor", f"derived value must equal g_floor(plant) = {g_floor(gf.plant)!r}", source
+        )
+    if gf.evaluation.simulation.sample_time != gf.sample_time:
+        raise _err("evaluation.simulation.sample_time", "must equal sample_time", source)
+    names = set(gf.objectives.names)
+    if len(names) != len(gf.objectives.names):
+        raise _err("objectives.names", "names must not repeat", source)
+
+
+def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
+    """Validate the text of a gains file; raises :class:`GainsFileError`."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise _err("", f"invalid JSON: {err}", source) from None
+    if not isinstance(data, dict):
+        raise _err("", "a gains file must be a JSON object", source)
+    if "schema_version" not in data:
+        raise _err(
+            "schema_version", "required key is missing (not an exported gains file?)", source
+        )
+    version = data["schema_version"]
+    if isinstance(version, bool) or version != SCHEMA_VERSION:
+        raise _err(
+            "schema_version",
+            f"unsupported schema version {version!r} (this ehstune reads version {SCHEMA_VERSION})",
+            source,
+        )
+    try:
+        gf = GainsFile.model_validate(data)
+    except ValidationError as err:
+        e = config_error(err, source)
+        raise _err(e.key, e.message, source) from None
+    _check_consistency(gf, source)
+    actual = gf.compute_sha256()
+    if actual != gf.sha256:
+        raise _err(
+            "sha256",
+            f"checksum mismatch: the content was modified after export "
+            f"(file says {gf.sha256[:12]}…, content hashes to {actual[:12]}…)",
+            source,
+        )
+    return gf
+
+
+def load_gains_file(path: str | Path) -> GainsFile:
+    """Read and validate ``path`` (a gains file, or an export directory holding one)."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / GAINS_FILE
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise _err(
+            "", f"cannot read gains file ({err.__class__.__name__}: {err})", str(p)
+        ) from None
+    return parse_gains_file(text, str(p))
+
+
+def write_gains_file(gf: GainsFile, path: str | Path) -> Path:
+    """Write ``gf`` (already sealed) to ``path``; returns the path."""
+    if gf.compute_sha256() != gf.sha256:
+        raise ValueError("the gains file is not sealed (sha256 does not match its content)")
+    p = Path(path)
+    p.write_text(gf.to_json(), encoding="utf-8")
+    return p

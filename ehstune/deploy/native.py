@@ -1,0 +1,195 @@
+"""Build the exported C code with gcc and drive it from Python through ctypes.
+
+The deployment sources are compiled with :data:`ehstune.deploy.codegen.STRICT_FLAGS` (the
+CasADi file
+adds only ``-Wno-unused-parameter``) and linked, with a small test driver, into a shared
+library in a caller-owned directory. The driver calls the public API exactly as deployment code
+would: ``ehs_controller_init`` with ``EHS_GAINS_EXPORTED`` (the values in the header), then
+``ehs_controller_step`` once per recorded sample. Object files are inspected with ``nm``:
+deployment code may import nothing but libm and may hold no writable (global or static) data.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..controllers import Controller
+from ..errors import EhstuneError
+from .codegen import GENERATED_EXTRA_FLAGS, LAW_FILES, STRICT_FLAGS, WRAPPER_FILES, gains_fields
+
+#: libm functions the generated code may call (everything else is inlined or absent).
+LIBM_ALLOWED: frozenset[str] = frozenset({"sqrt", "fabs", "fmax", "fmin", "copysign"})
+
+_DRIVER = r"""
+#include <stddef.h>
+#include "ehs_controller.h"
+
+size_t ehs_driver_sizeof_gains(void) { return sizeof(ehs_gains); }
+
+void ehs_driver_exported(ehs_gains *out) { const ehs_gains g = EHS_GAINS_EXPORTED; *out = g; }
+
+/* x: n rows of (theta, omega, p1, p2, theta_d, theta_d1, theta_d2, theta_d3);
+ * y: n rows of (u, u_cmd, s1, s2, v after the step). */
+int ehs_driver_run(const ehs_gains *g, long n, const double *x, double *y)
+{
+    ehs_controller ctl;
+    long k;
+    int rc = ehs_controller_init(&ctl, g);
+    if (rc != 0) return rc;
+    for (k = 0; k < n; ++k) {
+        const double *r = x + 8 * k;
+        double *o = y + 5 * k;
+        o[0] = ehs_controller_step(&ctl, r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]);
+        o[1] = ctl.u_cmd;
+        o[2] = ctl.s1;
+        o[3] = ctl.s2;
+#if EHS_HAS_INTEGRATOR
+        o[4] = ctl.v;
+#else
+        o[4] = 0.0;
+#endif
+    }
+    return 0;
+}
+"""
+
+
+class BuildError(EhstuneError):
+    """gcc (or nm) is missing, or the exported code does not compile cleanly."""
+
+
+def _run(cmd: list[str], cwd: Path) -> str:
+    try:
+        out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120)
+    except (OSError, subprocess.SubprocessError) as err:
+        raise BuildError(f"cannot run {cmd[0]}: {err}") from None
+    if out.returncode != 0:
+        msg = " ".join((out.stderr or out.stdout).split())
+        raise BuildError(f"{' '.join(cmd)} failed: {msg[:600]}")
+    return out.stdout
+
+
+def compiler() -> str:
+    """The C compiler: ``gcc`` on PATH, or BuildError."""
+    cc = shutil.which("gcc")
+    if cc is None:
+        raise BuildError("gcc not found on PATH (needed to build the exported C code)")
+    return cc
+
+
+def compile_object(src: Path, build: Path, extra: tuple[str, ...] = ()) -> Path:
+    """Compile one C file with the strict flags (+ ``extra``) and -fPIC; returns the .o path."""
+    obj = build / (src.stem + ".o")
+    cmd = [compiler(), *STRICT_FLAGS, *extra, "-fPIC", f"-I{src.parent}", "-c", str(src)]
+    _run([*cmd, "-o", str(obj)], build)
+    return obj
+
+
+@dataclass(frozen=True)
+class ObjectReport:
+    """What ``nm`` says of the deployment objects."""
+
+    undefined: frozenset[str]  # imported symbols
+    writable: frozenset[str]  # symbols in .data/.bss (global or static variables)
+
+    @property
+    def ok(self) -> bool:
+        return self.undefined <= LIBM_ALLOWED and not self.writable
+
+
+def inspect_objects(objs: list[Path]) -> ObjectReport:
+    """Imported symbols and writable data symbols of ``objs`` (via ``nm``)."""
+    nm = shutil.which("nm")
+    if nm is None:
+        raise BuildError("nm not found on PATH (binutils)")
+    undefined: set[str] = set()
+    defined: set[str] = set()
+    writable: set[str] = set()
+    for o in objs:
+        for line in _run([nm, str(o)], o.parent).splitlines():
+            parts = line.split()
+            kind, name = (parts[0], parts[1]) if len(parts) == 2 else (parts[1], parts[2])
+            if kind == "U":
+                undefined.add(name)
+            else:
+                defined.add(name)
+            if kind in "BbDdCGgSs":
+                writable.add(name)
+    return ObjectReport(frozenset(undefined - defined), frozenset(writable))
+
+
+class NativeController:
+    """The exported C controller loaded from a shared library built in ``build``.
+
+    ``src`` holds the four exported C files. Raises :class:`BuildError` when they do not compile
+    with the strict flags.
+    """
+
+    def __init__(self, src: str | Path, controller: Controller, build: str | Path) -> None:
+        src, build = Path(src).resolve(), Path(build).resolve()
+        build.mkdir(parents=True, exist_ok=True)
+        for name in (*LAW_FILES, *WRAPPER_FILES):
+            if not (src / name).is_file():
+                raise BuildError(f"{src}: {name} is missing")
+        driver = build / "ehs_driver.c"
+        driver.write_text(_DRIVER, encoding="utf-8")
+        law = compile_object(src / "ehs_law.c", build, GENERATED_EXTRA_FLAGS)
+        wrapper = compile_object(src / "ehs_controller.c", build)
+        self.objects = inspect_objects([law, wrapper])
+        drv = compile_object(driver, build, (f"-I{src}",))
+        lib = build / "libehs_controller.so"
+        _run(
+            [compiler(), "-shared", "-o", str(lib), str(law), str(wrapper), str(drv), "-lm"], build
+        )
+        self.controller = controller
+        self.fields = gains_fields(controller)
+        self._gains_t = type(
+            "ehs_gains",
+            (ctypes.Structure,),
+            {"_fields_": [(f, ctypes.c_double) for f in self.fields]},
+        )
+        self._lib = ctypes.CDLL(str(lib))
+        self._lib.ehs_driver_sizeof_gains.restype = ctypes.c_size_t
+        if self._lib.ehs_driver_sizeof_gains() != ctypes.sizeof(self._gains_t):
+            raise BuildError("ehs_gains in ehs_controller.h does not match the expected fields")
+        self._lib.ehs_driver_run.restype = ctypes.c_int
+        self._lib.ehs_driver_run.argtypes = [
+            ctypes.POINTER(self._gains_t),
+            ctypes.c_long,
+            ctypes.POINTER(ctypes.c_double),
+            ctypes.POINTER(ctypes.c_double),
+        ]
+
+    def exported_gains(self) -> dict[str, float]:
+        """The values of ``EHS_GAINS_EXPORTED`` in the header, by struct field."""
+        g = self._gains_t()
+        self._lib.ehs_driver_exported(ctypes.byref(g))
+        return {f: float(getattr(g, f)) for f in self.fields}
+
+    def run(self, measurements: np.ndarray, gains: dict[str, float] | None = None) -> np.ndarray:
+        """Init with ``gains`` (default: the header's), then one step per row.
+
+        ``measurements`` (n, 8): θ, ω, P1, P2, θd, θ̇d, θ̈d, θd⁽³⁾. Returns (n, 5): u, u_cmd,
+        s1, s2 and v after each step. Raises BuildError if init rejects the gains.
+        """
+        vals = self.exported_gains() if gains is None else gains
+        g = self._gains_t(**{f: float(vals[f]) for f in self.fields})
+        x = np.ascontiguousarray(measurements, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 8:
+            raise ValueError(f"measurements must have shape (n, 8), got {x.shape}")
+        y = np.zeros((x.shape[0], 5))
+        rc = self._lib.ehs_driver_run(
+            ctypes.byref(g),
+            x.shape[0],
+            x.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+            y.ctypes.data_as(ctypes.POINTER(ctypes.c_double)),
+        )
+        if rc != 0:
+            raise BuildError(f"ehs_controller_init rejected the gains (code {rc})")
+        return y

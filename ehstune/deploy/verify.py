@@ -1,0 +1,237 @@
+"""The checks behind ``ehstune verify DIR``: is an export directory what the simulator tuned?
+
+1. ``gains.json`` loads: schema, ranges, derived values and SHA-256
+   (:mod:`ehstune.deploy.gainsfile`).
+2. ``scenarios.parquet`` is the scenario set the gains file names (digest).
+3. The C sources equal a fresh generation from ``gains.json`` (a warning only: another
+   ehstune or CasADi version may format them differently; the numerical checks decide).
+4. The C code compiles with the strict flags, imports nothing but libm, holds no writable data,
+   and its ``EHS_GAINS_EXPORTED`` equals the gains file bit for bit.
+5. The objectives re-simulated on the scenario set equal the recorded ones.
+6. One closed-loop trace of the simulator (the scenario of the set with the most saturation)
+   is recorded by :mod:`ehstune.sim.closedloop`, whose metrics must equal ``run_batch``'s; its
+   measurements drive the compiled C code and the Python runtime
+   (:mod:`ehstune.deploy.runtime`), whose
+   commands must match the simulator's to |Δu| ≤ 1e-9·max(1, |u|) at every sample.
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..sim.closedloop import record_closed_loop, trace_metrics
+from ..sim.metrics import METRIC_NAMES, aggregate
+from ..sim.scenarios import ScenarioSet
+from ..sim.simulation import Simulation, run_batch
+from .codegen import LAW_PLANT, STRICT_FLAGS, generate_sources
+from .exportdir import EXPORT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
+from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file
+from .native import BuildError, NativeController
+from .runtime import Controller
+
+#: |u_other − u_sim| ≤ COMMAND_RTOL·max(1, |u_sim|) at every sample (the issue's tolerance).
+COMMAND_RTOL = 1e-9
+#: Relative tolerance of re-simulated objectives and of the recorder against run_batch.
+METRIC_RTOL = 1e-9
+DEFAULT_SAMPLES = 20_000
+
+Status = Literal["PASS", "FAIL", "WARN"]
+
+
+class Check(NamedTuple):
+    name: str
+    status: Status
+    detail: str
+
+
+class VerifyReport(NamedTuple):
+    """All checks of one export directory."""
+
+    path: Path
+    checks: list[Check]
+
+    @property
+    def ok(self) -> bool:
+        return all(c.status != "FAIL" for c in self.checks)
+
+    def to_text(self) -> str:
+        lines = [f"verify {self.path}"]
+        lines += [f"  {c.status:<4}  {c.name:<15} {c.detail}" for c in self.checks]
+        n_fail = sum(c.status == "FAIL" for c in self.checks)
+        verdict = "PASS" if self.ok else f"FAIL ({n_fail} of {len(self.checks)} checks failed)"
+        lines.append(f"result: {verdict}")
+        return "\n".join(lines)
+
+
+def _rel(a: float | None, b: float | None) -> float:
+    """Relative difference of two metrics (``None``/inf = diverged); inf when only one is."""
+    fa = math.inf if a is None else a
+    fb = math.inf if b is None else b
+    if math.isinf(fa) or math.isinf(fb):
+        return 0.0 if fa == fb else math.inf
+    return abs(fa - fb) / max(abs(fa), abs(fb), 1e-300)
+
+
+def _command_errors(sim_trace: np.ndarray, out: np.ndarray) -> tuple[float, float, float]:
+    """Max scaled differences of u, u_cmd and v between the simulator's trace and ``out``."""
+    u, uc, v = sim_trace[:, 11], sim_trace[:, 10], sim_trace[:, 9]
+    e_u = np.max(np.abs(out[:, 0] - u) / np.maximum(1.0, np.abs(u)), initial=0.0)
+    e_uc = np.max(np.abs(out[:, 1] - uc) / np.maximum(1.0, np.abs(uc)), initial=0.0)
+    v_next = v[1:]  # v used at k+1 = v after step k
+    e_v = np.max(np.abs(out[:-1, 4] - v_next) / np.maximum(1.0, np.abs(v_next)), initial=0.0)
+    return float(e_u), float(e_uc), float(e_v)
+
+
+def _compare(name: str, sim_trace: np.ndarray, out: np.ndarray, what: str) -> Check:
+    e_u, e_uc, e_v = _command_errors(sim_trace, out)
+    worst = max(e_u, e_uc, e_v)
+    ok = bool(np.isfinite(out).all()) and worst <= COMMAND_RTOL
+    return Check(
+        name,
+        "PASS" if ok else "FAIL",
+        f"{what}: max |Δ|/max(1,|·|) u {e_u:.3g}, u_cmd {e_uc:.3g}, v {e_v:.3g} "
+        f"(tol {COMMAND_RTOL:g})",
+    )
+
+
+def _trace_scenario(metrics: np.ndarray) -> int:
+    """Scenario with the largest saturation share (then peak command); finite ones first."""
+    sat, peak = metrics[:, 3], metrics[:, 4]
+    finite = np.isfinite(sat)
+    if not finite.any():
+        return 0
+    key = np.where(finite, sat, -1.0) * 1e6 + np.where(finite, np.minimum(peak, 1e5), 0.0)
+    return int(np.argmax(key))
+
+
+def _check_objectives(gf: GainsFile, scen: ScenarioSet) -> tuple[Check, np.ndarray]:
+    ev = gf.evaluation
+    res = run_batch(gf.plant, [gf.law_gains()], scen, ev.simulation, ev.reference)
+    agg = aggregate(res.metrics[0].T, ev.aggregate)
+    worst = max(_rel(float(agg[j]), gf.objectives.values[n]) for j, n in enumerate(METRIC_NAMES))
+    ok = worst <= METRIC_RTOL and bool(res.diverged[0].any()) == gf.objectives.diverged
+    detail = (
+        f"re-simulated {len(scen)} scenarios ({ev.aggregate}): max rel. difference "
+        f"{worst:.3g} from gains.json (tol {METRIC_RTOL:g})"
+    )
+    return Check("objectives", "PASS" if ok else "FAIL", detail), res.metrics[0]
+
+
+def _check_recorder(gf: GainsFile, scen: ScenarioSet, i: int, n: int) -> tuple[Check, np.ndarray]:
+    sim = gf.evaluation.simulation
+    grid = Simulation(
+        duration=n * sim.sample_time,
+        sample_time=sim.sample_time,
+        substeps=sim.substeps,
+        t_skip=sim.t_skip if sim.t_skip < n * sim.sample_time else 0.0,
+    )
+    gains, ref = gf.law_gains(), gf.evaluation.reference
+    trace, diverged = record_closed_loop(gf.plant, gains, scen, i, grid, ref)
+    one = scen.subset([i])
+    batch = run_batch(gf.plant, [gains], one, grid, ref)
+    if diverged or batch.diverged[0, 0]:
+        same = diverged == bool(batch.diverged[0, 0])
+        return Check(
+            "recorder",
+            "PASS" if same else "FAIL",
+            f"scenario {i} diverges after {trace.shape[0]} samples"
+            + (" in both the recorder and run_batch" if same else " in only one of them"),
+        ), trace
+    m = trace_metrics(trace, grid, gf.plant.u_max)
+    worst = max(_rel(m[k], float(batch.metrics[0, 0, j])) for j, k in enumerate(METRIC_NAMES))
+    return Check(
+        "recorder",
+        "PASS" if worst <= METRIC_RTOL else "FAIL",
+        f"closed-loop recorder vs run_batch on scenario {i}, {trace.shape[0]} samples: "
+        f"max rel. metric difference {worst:.3g}",
+    ), trace
+
+
+def _source_check(gf: GainsFile, path: Path) -> Check:
+    fresh = generate_sources(gf)
+    differ = [n for n, text in fresh.items() if (path / n).read_text("utf-8") != text]
+    if differ:
+        return Check("sources", "WARN", f"differ from a fresh generation: {', '.join(differ)}")
+    return Check("sources", "PASS", "identical to a fresh generation from gains.json")
+
+
+def verify_export(
+    path: str | Path, n_samples: int = DEFAULT_SAMPLES, build_dir: str | Path | None = None
+) -> VerifyReport:
+    """Run every check on the export directory ``path`` (see the module docstring)."""
+    p = Path(path)
+    if not p.is_dir():
+        raise ConfigError("", "not an export directory", str(p))
+    if n_samples < 2:
+        raise ConfigError("--samples", "must be >= 2")
+    checks: list[Check] = []
+    report = VerifyReport(p, checks)
+    missing = [n for n in EXPORT_FILES if not (p / n).is_file()]
+    if missing:
+        checks.append(Check("files", "FAIL", f"missing: {', '.join(missing)}"))
+        if GAINS_FILE in missing:
+            return report
+    try:
+        gf = load_gains_file(p / GAINS_FILE)
+    except GainsFileError as err:
+        checks.append(Check("gains file", "FAIL", err.message if err.key == "" else str(err)))
+        return report
+    pv = gf.provenance
+    origin = f"study {pv.study}, trial {pv.trial}" if pv.trial is not None else "no study"
+    checks.append(
+        Check("gains file", "PASS", f"sha256 {gf.sha256[:12]}… ok; {gf.controller}, {origin}")
+    )
+    if missing:
+        return report
+    try:
+        scen = load_scenarios(p / SCENARIOS_FILE, pv.seed)
+    except ExportError as err:
+        checks.append(Check("scenario set", "FAIL", str(err)))
+        return report
+    if scen.digest() != pv.scenario_digest or len(scen) != gf.evaluation.n_scenarios:
+        checks.append(Check("scenario set", "FAIL", "does not match gains.json's digest"))
+        return report
+    checks.append(Check("scenario set", "PASS", f"{len(scen)} scenarios, digest matches"))
+    checks.append(_source_check(gf, p))
+    with tempfile.TemporaryDirectory(prefix="ehstune-verify-") as tmp:
+        native: NativeController | None = None
+        try:
+            native = NativeController(p, gf.controller, Path(build_dir or tmp))
+            obj = native.objects
+            imports = ", ".join(sorted(obj.undefined)) or "nothing"
+            detail = f"{' '.join(STRICT_FLAGS)} clean; imports {imports}"
+            if obj.writable:
+                detail += f"; WRITABLE DATA {', '.join(sorted(obj.writable))}"
+            checks.append(Check("compile", "PASS" if obj.ok else "FAIL", detail))
+            header = native.exported_gains()
+            want = {**gf.gains, "sample_time": gf.sample_time, "u_max": gf.plant.u_max}
+            want.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
+            bad = [k for k, v in header.items() if v != want[k]]
+            n_ok = f"EHS_GAINS_EXPORTED = gains.json ({len(header)} values, bit for bit)"
+            bad_s = f"EHS_GAINS_EXPORTED differs from gains.json: {', '.join(bad)}"
+            checks.append(Check("header gains", "FAIL" if bad else "PASS", bad_s if bad else n_ok))
+        except BuildError as err:
+            checks.append(Check("compile", "FAIL", str(err)))
+        obj_check, metrics = _check_objectives(gf, scen)
+        checks.append(obj_check)
+        i = _trace_scenario(metrics)
+        rec_check, trace = _check_recorder(gf, scen, i, min(n_samples, gf.simulation().n_steps))
+        checks.append(rec_check)
+        uc = trace[:, 10]
+        n_sat = int(np.count_nonzero(np.abs(uc) > gf.plant.u_max))
+        n_sign = int(np.count_nonzero(np.diff(np.sign(uc)) != 0))
+        what = (
+            f"{trace.shape[0]} samples of scenario {i} "
+            f"({n_sat} saturated, {n_sign} sign changes of N)"
+        )
+        meas = trace[:, 1:9]
+        if native is not None:
+            checks.append(_compare("C code", trace, native.run(meas), what))
+        checks.append(_compare("Python runtime", trace, Controller(gf).run(meas), what))
+    return report

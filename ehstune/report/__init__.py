@@ -1,0 +1,1 @@
+"""Report stage: report data, re-simulation, statistics, figures and rendering."""

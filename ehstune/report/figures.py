@@ -1,0 +1,349 @@
+"""Figures of a report, drawn from a computed :class:`~ehstune.report.data.ReportData`.
+
+Only drawing happens here. Each ``draw_*`` function writes one PNG and returns its path.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+
+from ..sim.metrics import METRICS
+from ..tune import pareto
+from .verdict import limit_comparison, limit_value
+
+if TYPE_CHECKING:
+    from .data import ReportData
+    from .resim import TraceCase
+
+COLOURS = {"stabc": "#1f5fbf", "bsmc": "#c8322b"}
+DPI = 90
+
+
+def _label(metric: str) -> str:
+    unit = METRICS[metric][0] if metric in METRICS else ""
+    return f"{metric} [{unit}]" if unit and unit != "1" else metric
+
+
+def _save(fig: plt.Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def _finite(df: pd.DataFrame, cols: list[str]) -> pd.DataFrame:
+    if df.empty:
+        return df
+    return df[np.isfinite(df[cols].to_numpy(float)).all(axis=1)]
+
+
+def log_axes(data: ReportData) -> dict[str, bool]:
+    """Objective → draw on a log axis: all finite values > 0 spanning more than 50×."""
+    out = {}
+    for m in data.objectives:
+        vals = np.concatenate(
+            [r.trials[m].to_numpy(float) for r in data.controllers.values() if len(r.trials)]
+            or [np.zeros(0)]
+        )
+        vals = vals[np.isfinite(vals)]
+        out[m] = bool(len(vals) and vals.min() > 0 and vals.max() / vals.min() > 50.0)
+    return out
+
+
+def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]) -> None:
+    for c, r in data.controllers.items():
+        col = COLOURS[c]
+        t = r.trials[r.trials["state"] == "COMPLETE"] if len(r.trials) else r.trials
+        if t.empty:
+            continue
+        feas = t["feasible"].astype(bool)
+        bad = _finite(t[~feas], [x, y])
+        n_div = int(t["diverged"].astype(bool).sum())
+        ax.scatter(
+            bad[x],
+            bad[y],
+            s=12,
+            facecolors="none",
+            edgecolors=col,
+            alpha=0.22,
+            lw=0.6,
+            label=f"{c.upper()} infeasible ({len(bad)} drawn, {n_div} diverged not drawn)",
+        )
+        ok = _finite(t[feas], [x, y])
+        ax.scatter(
+            ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{c.upper()} feasible ({len(ok)})"
+        )
+        fr = _finite(r.front, [x, y])
+        if len(fr) and x != "trial":
+            two = fr.iloc[pareto.non_dominated(fr[[x, y]].to_numpy(float))].sort_values(x)
+            ax.step(two[x], two[y], where="post", color=col, lw=1.3, alpha=0.9)
+        if len(fr):
+            ax.scatter(
+                fr[x],
+                fr[y],
+                s=22,
+                color=col,
+                edgecolors="white",
+                lw=0.5,
+                zorder=3,
+                label=f"{c.upper()} Pareto front ({len(fr)})",
+            )
+        if r.recommended is not None:
+            ax.scatter(
+                [r.recommended[x]],
+                [r.recommended[y]],
+                s=140,
+                marker="D",
+                color=col,
+                edgecolors="black",
+                lw=1.4,
+                zorder=5,
+                label=f"{c.upper()} recommended",
+            )
+        p = r.paper
+        if p is not None and math.isfinite(float(p[x])) and math.isfinite(float(p[y])):
+            ax.scatter(
+                [p[x]],
+                [p[y]],
+                s=380 if c == "stabc" else 170,  # both visible where they coincide
+                marker="*",
+                color=col,
+                edgecolors="black",
+                lw=0.8,
+                zorder=6 if c == "stabc" else 7,
+                label=f"{c.upper()} paper gains" + ("" if bool(p["feasible"]) else " (infeasible)"),
+            )
+    ax.set_xscale("log" if logs.get(x) else "linear")
+    ax.set_yscale("log" if logs.get(y) else "linear")
+    lim = limit_value(data)
+    if math.isfinite(lim) and lim > 0 and "rms_error_deg" in (x, y):
+        vert = x == "rms_error_deg"
+        (ax.axvline if vert else ax.axhline)(
+            lim,
+            color="0.3",
+            ls="--",
+            lw=1.0,
+            label=f"physical limit {lim:.3g}° on {limit_comparison(data)[0] or 'its scenario'} "
+            "(shaded: out of reach)",
+        )
+        lo, hi = ax.get_xlim() if vert else ax.get_ylim()
+        (ax.axvspan if vert else ax.axhspan)(min(lo, lim), lim, color="0.5", alpha=0.12, lw=0)
+        (ax.set_xlim if vert else ax.set_ylim)(min(lo, lim), hi)
+    ax.set_xlabel(_label(x))
+    ax.set_ylabel(_label(y))
+    ax.grid(True, alpha=0.3, which="both", lw=0.4)
+
+
+def draw_fronts(data: ReportData, path: Path) -> Path:
+    """Every 2-D projection of the objectives with both controllers' trials and fronts."""
+    logs = log_axes(data)
+    objs = data.objectives
+    # one objective: draw it against the trial number
+    pairs = list(itertools.combinations(objs, 2)) or [("trial", objs[0])]
+    n = len(pairs)
+    cols = min(n, 3)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(4.6 * cols, 4.0 * rows + 1.2), squeeze=False, constrained_layout=True
+    )
+    for ax, (x, y) in zip(axes.flat, pairs, strict=False):
+        _panel(ax, data, x, y, logs)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    if not labels:
+        axes.flat[0].text(0.5, 0.5, "no completed trial yet", ha="center", va="center",
+                          transform=axes.flat[0].transAxes)  # fmt: skip
+    fig.legend(
+        handles,
+        labels,
+        loc="outside lower center",
+        ncol=max(1, min(3, len(labels))),
+        fontsize=8,
+        frameon=False,
+    )
+    fig.suptitle(
+        f"{data.name}: trials and feasible Pareto fronts ({data.aggregate} over "
+        f"{len(data.scenarios)} scenario{'' if len(data.scenarios) == 1 else 's'})",
+        fontsize=11,
+    )
+    return _save(fig, path)
+
+
+def draw_parallel(data: ReportData, path: Path) -> Path:
+    """Parallel coordinates of both fronts on the common normalisation (log where drawn log)."""
+    logs = log_axes(data)
+    objs = data.objectives
+    fronts = {c: _finite(r.front, objs) for c, r in data.controllers.items()}
+
+    def tf(df: pd.DataFrame) -> np.ndarray:
+        a = df[objs].to_numpy(float)
+        return np.column_stack(
+            [np.log10(a[:, k]) if logs[m] else a[:, k] for k, m in enumerate(objs)]
+        )
+
+    got = [tf(f) for f in fronts.values() if len(f)]
+    fig, ax = plt.subplots(figsize=(8.5, 4.2), constrained_layout=True)
+    if got:
+        norm = pareto.Normalisation.of(*got)
+        xs = np.arange(len(objs))
+        for c, f in fronts.items():
+            if len(f) == 0:
+                continue
+            z = norm.apply(tf(f))
+            for k, zz in enumerate(z):
+                ax.plot(
+                    xs,
+                    zz,
+                    color=COLOURS[c],
+                    alpha=0.35,
+                    lw=0.8,
+                    label=f"{c.upper()} front ({len(f)})" if k == 0 else None,
+                )
+            rec = data.controllers[c].recommended
+            if rec is not None:
+                zr = norm.apply(tf(pd.DataFrame([rec])))[0]
+                ax.plot(
+                    xs,
+                    zr,
+                    color=COLOURS[c],
+                    lw=3.0,
+                    marker="D",
+                    mec="black",
+                    label=f"{c.upper()} recommended",
+                )
+        for k, m in enumerate(objs):
+            lo, hi = norm.ideal[k], norm.nadir[k]
+            show = (lambda v: 10**v) if logs[m] else (lambda v: v)
+            ax.annotate(
+                f"{show(lo):.3g}",
+                (k, 0),
+                xytext=(4, -2),
+                textcoords="offset points",
+                fontsize=7,
+                va="top",
+            )
+            ax.annotate(
+                f"{show(hi):.3g}",
+                (k, 1),
+                xytext=(4, 2),
+                textcoords="offset points",
+                fontsize=7,
+                va="bottom",
+            )
+            ax.axvline(k, color="0.5", lw=0.6)
+        ax.set_xticks(xs, [_label(m) + (" (log)" if logs[m] else "") for m in objs], fontsize=8)
+        ax.legend(fontsize=8, loc="upper right", frameon=False)
+    else:
+        ax.text(0.5, 0.5, "no feasible front", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylim(-0.08, 1.08)
+    ax.set_ylabel("normalised (0 = best, 1 = worst on the fronts)")
+    ax.set_title("Pareto fronts in parallel coordinates", fontsize=10)
+    return _save(fig, path)
+
+
+def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
+    """The paper's Figs. 3–5 for one scenario: θ with θd, error, torque, each command."""
+    ctrls = list(case.traces)
+    fig, ax = plt.subplots(
+        3 + len(ctrls),
+        1,
+        figsize=(8.5, 2.0 * (3 + len(ctrls))),
+        sharex=True,
+        constrained_layout=True,
+    )
+    first = case.traces[ctrls[0]]
+    ax[0].plot(first["t"], np.degrees(first["theta_d"]), "k--", lw=1.0, label="θd")
+    for k, c in enumerate(ctrls):
+        z = len(ctrls) - k  # the first controller (STABC) on top, the rest beneath it
+        tr, m = case.traces[c], case.metrics[c]
+        lab = (
+            f"{c.upper()}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
+            f"chattering {m['chattering']:.3g} V²"
+        )
+        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=COLOURS[c], lw=0.8, label=lab, zorder=z)
+        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=COLOURS[c], lw=0.6, alpha=0.85, zorder=z)
+        ax[2].plot(tr["t"], tr["tau_L"], color=COLOURS[c], lw=0.5, alpha=0.7, zorder=z)
+    ax[0].set_ylabel("θ, θd [deg]")
+    ax[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
+    ax[1].set_ylabel("error e [deg]")
+    ax[2].set_ylabel("torque τL [N·m]")
+    for k, c in enumerate(ctrls):
+        tr, a = case.traces[c], ax[3 + k]
+        a.plot(tr["t"], tr["u"], color=COLOURS[c], lw=0.4)
+        a.axhline(u_max, color="0.4", lw=0.6, ls=":")
+        a.axhline(-u_max, color="0.4", lw=0.6, ls=":")
+        a.set_ylabel(f"u {c.upper()} [V]")
+        peak = float(np.nanmax(np.abs(tr["u_cmd"]))) if len(tr) else math.nan
+        sat = case.metrics[c]["saturation"]
+        a.set_title(
+            f"peak |u_cmd| {peak:.3g} V before clipping, saturated {100 * sat:.1f} % of samples",
+            fontsize=8,
+            loc="right",
+        )
+    ax[-1].set_xlabel("time [s]")
+    for a in ax:
+        a.grid(True, alpha=0.3, lw=0.4)
+    fig.suptitle(f"{case.label}\n{_scenario_title(case.scenario)}", fontsize=10)
+    return _save(fig, path)
+
+
+def _scenario_title(rec: dict[str, object]) -> str:
+    sw = rec["switch_time"]
+    df = f"δ_f {rec['delta_f_before']:+.2f}" + (
+        "" if sw is None else f" → {rec['delta_f_after']:+.2f} at {sw:g} s"
+    )
+    return f"κ_L {rec['leakage_scale']:.2f}, F_c {rec['friction']:.1f} rad/s², {df}"
+
+
+def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
+    """Sobol indices (S1 hatched, ST solid) per factor, one panel per objective."""
+    objs = list(dict.fromkeys(df["objective"]))
+    fig, axes = plt.subplots(
+        1, len(objs), figsize=(4.2 * len(objs), 3.4), squeeze=False, constrained_layout=True
+    )
+    for ax, o in zip(axes[0], objs, strict=True):
+        sub = df[df["objective"] == o]
+        y = np.arange(len(sub))
+        ax.barh(y + 0.2, sub["ST"], height=0.4, color=COLOURS.get(controller, "C0"), label="ST")
+        ax.barh(
+            y - 0.2,
+            sub["S1"],
+            height=0.4,
+            color="white",
+            edgecolor=COLOURS.get(controller, "C0"),
+            hatch="///",
+            label="S1",
+        )
+        ax.set_yticks(y, list(sub["factor"]), fontsize=8)
+        ax.set_title(o, fontsize=9)
+        ax.set_xlim(left=min(0.0, float(np.nanmin(sub[["S1", "ST"]].to_numpy(float)))))
+        ax.grid(True, axis="x", alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(f"{controller.upper()}: Sobol sensitivity of the objectives", fontsize=10)
+    return _save(fig, path)
+
+
+def draw_all(data: ReportData, out: Path) -> dict[str, Path]:
+    """Every figure of the report into ``out``; key → path (keys used by the renderers)."""
+    u_max = data.study.plant.u_max
+    figs = {"fronts": draw_fronts(data, out / "fronts.png")}
+    if any(len(r.front) for r in data.controllers.values()):
+        figs["parallel"] = draw_parallel(data, out / "fronts_parallel.png")
+    if data.resim is not None:
+        for case in data.resim.cases:
+            figs[case.key] = draw_case(case, out / f"response_{case.key}.png", u_max)
+
+    for c, df in data.sensitivity.items():
+        figs[f"sensitivity_{c}"] = draw_sensitivity(c, df, out / f"sensitivity_{c}.png")
+    return figs

@@ -1,0 +1,159 @@
+"""Rendering a report as HTML and Markdown, and writing every file of it.
+
+The HTML is self-contained: inline CSS and the PNG figures embedded as base64 data URIs (the
+PNGs are also written beside it, for the Markdown twin and for direct use).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+from collections.abc import Sequence
+from pathlib import Path
+
+import pandas as pd
+
+from ..sim.metrics import METRIC_NAMES
+from ..tune.results import ALL_GAIN_COLUMNS
+from . import blocks as rb
+from .appendix import extras_blocks, stability_blocks
+from .blocks import Block
+from .data import ReportData, build_report_data
+from .figures import draw_all
+
+
+def report_blocks(d: ReportData, figs: dict[str, Path]) -> list[Block]:
+    """The report as blocks, in reading order."""
+    return [
+        *rb._overview(d),
+        *rb._fronts(d, figs),
+        *rb._recommended(d),
+        *rb._paired(d),
+        *rb._time_domain(d),
+        *stability_blocks(d),
+        *extras_blocks(d),
+    ]
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;max-width:1180px;
+margin:1.5em auto;padding:0 1em;color:#1b1b1b;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.25em;border-bottom:1px solid #ccd;
+padding-bottom:.15em;margin-top:1.6em}table{border-collapse:collapse;margin:.6em 0;font-size:.86em}
+th,td{border:1px solid #ccd;padding:.25em .5em;text-align:left;vertical-align:top}
+th{background:#eef1f6}tr:nth-child(even) td{background:#fafbfd}img{max-width:100%;
+border:1px solid #dde;margin:.4em 0}figure{margin:.8em 0}figcaption{font-size:.85em;color:#555}
+.note{background:#fff7e0;border-left:4px solid #e0a800;padding:.4em .8em}code{font-size:.92em}
+"""
+
+# Records page errors and checks every image after load, for the headless-browser test.
+CHECK_JS = """(function(){var errs=[];
+window.addEventListener('error',function(e){errs.push(String(e.message||e.type));},true);
+var ce=console.error;console.error=function(){errs.push(Array.prototype.join.call(arguments,' '));
+return ce.apply(console,arguments);};
+window.addEventListener('load',function(){var im=document.images,ok=im.length>0;
+for(var i=0;i<im.length;i++){if(!(im[i].complete&&im[i].naturalWidth>0)){ok=false;}}
+var b=document.body;b.dataset.images=String(im.length);b.dataset.imagesOk=String(ok);
+b.dataset.errors=String(errs.length);b.dataset.errorText=errs.join(' | ');});})();"""
+
+
+def to_html(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
+    """Self-contained HTML: inline CSS, figures as base64 data URIs."""
+    parts = [f"<h1>ehstune report: {html.escape(d.name)}</h1>"]
+    for b in blocks:
+        if b.kind == "h2":
+            parts.append(f"<h2>{html.escape(b.text)}</h2>")
+        elif b.kind == "p":
+            parts.append(f"<p>{b.text}</p>")
+        elif b.kind in ("ul", "note"):
+            cls = ' class="note"' if b.kind == "note" else ""
+            parts.append(f"<ul{cls}>" + "".join(f"<li>{i}</li>" for i in b.items) + "</ul>")
+        elif b.kind == "table":
+            head = "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
+            body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in b.rows)
+            parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
+        elif b.kind == "img" and b.key in figs:
+            data = base64.b64encode(figs[b.key].read_bytes()).decode("ascii")
+            parts.append(
+                f'<figure><img alt="{b.text}" src="data:image/png;base64,{data}">'
+                f"<figcaption>{b.text} ({figs[b.key].name})</figcaption></figure>"
+            )
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        f"<title>ehstune report: {html.escape(d.name)}</title><style>{CSS}</style>"
+        f"<script>{CHECK_JS}</script></head><body>\n" + "\n".join(parts) + "\n</body></html>\n"
+    )
+
+
+def _md_text(s: str) -> str:
+    """HTML fragment → Markdown text (the few tags the blocks use)."""
+    for a, b in (("<b>", "**"), ("</b>", "**"), ("<code>", "`"), ("</code>", "`")):
+        s = s.replace(a, b)
+    return html.unescape(s)
+
+
+def to_markdown(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
+    """The Markdown twin; figures are linked as the PNG files beside it."""
+    out = [f"# ehstune report: {d.name}", ""]
+    for b in blocks:
+        if b.kind == "h2":
+            out += [f"## {b.text}", ""]
+        elif b.kind == "p":
+            out += [_md_text(b.text), ""]
+        elif b.kind in ("ul", "note"):
+            pre = "> " if b.kind == "note" else ""
+            out += [f"{pre}- {_md_text(i)}" for i in b.items] + [""]
+        elif b.kind == "table":
+            cells = [[_md_text(c).replace("|", "\\|") for c in r] for r in b.rows]
+            out.append("| " + " | ".join(b.header) + " |")
+            out.append("|" + "---|" * len(b.header))
+            out += ["| " + " | ".join(r) + " |" for r in cells]
+            out.append("")
+        elif b.kind == "img" and b.key in figs:
+            out += [f"![{_md_text(b.text)}]({figs[b.key].name})", ""]
+    return "\n".join(out)
+
+
+def write_report(
+    results_dir: str | Path, out: str | Path | None = None, formats: Sequence[str] = ("html", "md")
+) -> dict[str, Path]:
+    """Build and write the report of ``results_dir`` into ``out`` (default: the same dir).
+
+    Writes the PNG figures, ``fronts.csv`` and ``report.html`` / ``report.md`` per ``formats``;
+    returns name → path of everything written.
+    """
+    data = build_report_data(results_dir)
+    dest = Path(out) if out is not None else Path(results_dir)
+    dest.mkdir(parents=True, exist_ok=True)
+    figs = draw_all(data, dest)
+    written: dict[str, Path] = dict(figs)
+    fronts_table(data).to_csv(dest / "fronts.csv", index=False)
+    written["fronts.csv"] = dest / "fronts.csv"
+    blocks = report_blocks(data, figs)
+    if "md" in formats:
+        (dest / "report.md").write_text(to_markdown(data, blocks, figs), encoding="utf-8")
+        written["report.md"] = dest / "report.md"
+    if "html" in formats:
+        (dest / "report.html").write_text(to_html(data, blocks, figs), encoding="utf-8")
+        written["report.html"] = dest / "report.html"
+    return written
+
+
+def fronts_table(data: ReportData) -> pd.DataFrame:
+    """The feasible front points of every controller (the rows of ``fronts.csv``)."""
+    frames = []
+    for r in data.controllers.values():
+        if len(r.front) == 0:
+            continue
+        df = r.front.copy()
+        rec = -1 if r.recommended is None else int(r.recommended["trial"])
+        df["recommended"] = df["trial"] == rec
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame(columns=["controller", "trial", *data.objectives, "recommended"])
+    out = pd.concat(frames, ignore_index=True)
+    gains = [g for g in ALL_GAIN_COLUMNS if g in out]
+    margins = [m for m in out.columns if m.startswith("margin_")]
+    metrics = [m for m in METRIC_NAMES if m in out and m not in data.objectives]
+    cols = ["controller", "trial", "recommended", *data.objectives, *metrics, *gains, *margins]
+    return out[cols + (["is_paper"] if "is_paper" in out else [])]

@@ -1,0 +1,129 @@
+"""Re-simulations of a report's recommended points (per-scenario metrics and traces).
+
+The only simulations a report runs: each recommended gain set over the study's scenario set
+(common random numbers, for the paired comparison and a consistency check against the stored
+aggregates), then traces on the paper's case and on each controller's worst scenario.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..controllers import Gains
+from ..sim.metrics import METRIC_NAMES, aggregate
+from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
+from ..sim.simulation import run_batch, trace_frame
+from ..tune.results import Results
+
+#: Largest number of trace samples kept per run (decimation is chosen to stay below it).
+MAX_TRACE_SAMPLES = 20_000
+
+
+@dataclass(frozen=True)
+class TraceCase:
+    """One scenario simulated for the time-domain figures, for every recommended controller."""
+
+    key: str  # file stem, e.g. "paper_case", "worst_stabc"
+    label: str  # human title
+    scenario: dict[str, Any]  # ScenarioSet.record
+    traces: dict[str, pd.DataFrame]  # controller → trace (kernel.TRACE_CHANNELS, SI)
+    metrics: dict[str, dict[str, float]]  # controller → metric → value on this scenario
+
+
+@dataclass(frozen=True)
+class Resimulation:
+    """Recommended points re-simulated over the study's scenario set (common random numbers)."""
+
+    metrics: dict[str, np.ndarray]  # controller → (S, 5) in METRIC_NAMES order
+    diverged: dict[str, np.ndarray]  # controller → (S,)
+    stored: dict[str, dict[str, float]]  # controller → metric → aggregate stored by tuning
+    recomputed: dict[str, dict[str, float]]  # controller → metric → aggregate re-simulated
+    worst: dict[str, int]  # controller → scenario index of its worst ``worst_metric``
+    worst_metric: str
+    cases: list[TraceCase]
+
+
+def paper_case_index(scenarios: ScenarioSet) -> int | None:
+    """Index of the paper's case (SPEC §1) in ``scenarios``: source "paper" or equal fields."""
+    for i, s in enumerate(scenarios.source):
+        if s == "paper":
+            return i
+    target = np.array(
+        [
+            PAPER_CASE.leakage_scale,
+            PAPER_CASE.friction,
+            PAPER_CASE.delta_f_before,
+            PAPER_CASE.delta_f_after,
+            math.inf if PAPER_CASE.switch_time is None else PAPER_CASE.switch_time,
+        ]
+    )
+    for i in range(len(scenarios)):
+        got = np.array(
+            [
+                scenarios.leakage_scale[i],
+                scenarios.friction[i],
+                scenarios.delta_f_before[i],
+                scenarios.delta_f_after[i],
+                scenarios.switch_time[i],
+            ]
+        )
+        if np.allclose(got, target) and not np.any(scenarios.relative[i]):
+            return i
+    return None
+
+
+def resimulate(
+    res: Results, recs: dict[str, Gains], rows: dict[str, pd.Series], worst_metric: str
+) -> Resimulation:
+    """Re-simulate each recommended gain set over the scenario set, then trace the cases.
+
+    ``rows`` are the stored trial rows of the recommended points (for the consistency check).
+    """
+    st, scen = res.study, res.scenarios
+    j = METRIC_NAMES.index(worst_metric)
+    metrics, diverged, worst, stored, recomputed = {}, {}, {}, {}, {}
+    for c, g in recs.items():
+        b = run_batch(st.plant, [g], scen, st.simulation, st.reference)
+        metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
+        worst[c] = int(
+            np.argmax(np.where(np.isnan(b.metrics[0][:, j]), np.inf, b.metrics[0][:, j]))
+        )
+        stored[c] = {m: float(rows[c][m]) for m in METRIC_NAMES if m in rows[c]}
+        agg = aggregate(b.metrics[0].T, st.objectives.aggregate)
+        recomputed[c] = {m: float(agg[k]) for k, m in enumerate(METRIC_NAMES)}
+    # Scenarios to trace: the paper's case, then each controller's worst one (deduplicated).
+    wanted: list[tuple[str, str, ScenarioSet, int]] = []
+    ip = paper_case_index(scen)
+    worst_of = {i: [c.upper() for c, w in worst.items() if w == i] for i in worst.values()}
+    if ip is not None:
+        also = f"; also the worst of {', '.join(worst_of[ip])}" if ip in worst_of else ""
+        wanted.append(("paper_case", f"paper's case (scenario {ip}{also})", scen, ip))
+    else:
+        extra = sample_scenarios(Uncertainty(scenarios=0, paper_case=True), 0)
+        late = (
+            PAPER_CASE.switch_time is not None and PAPER_CASE.switch_time >= st.simulation.duration
+        )
+        beyond = (
+            f"; its switch lies beyond the {st.simulation.duration:g} s horizon" if late else ""
+        )
+        wanted.append(("paper_case", f"paper's case (not in the study's set{beyond})", extra, 0))
+    for i, names in worst_of.items():
+        if i != ip:
+            key = "worst_" + "_".join(n.lower() for n in names)
+            wanted.append((key, f"worst scenario of {', '.join(names)} (scenario {i})", scen, i))
+    dec = max(1, st.simulation.n_steps // MAX_TRACE_SAMPLES)
+    cases = []
+    for key, label, sset, i in wanted:
+        sub = sset.subset([i])
+        traces, mets = {}, {}
+        for c, g in recs.items():
+            b = run_batch(st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec)
+            traces[c] = trace_frame(b.traces[0])
+            mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
+        cases.append(TraceCase(key, label, sub.record(0), traces, mets))
+    return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)

@@ -1,0 +1,2 @@
+"""Simulation stage: plant, reference, scenarios, the compiled kernel, the recorder and the
+metrics."""

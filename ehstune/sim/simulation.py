@@ -1,0 +1,269 @@
+"""Batch simulation API: pack validated configuration into kernel arrays, run, unpack.
+
+``run_batch`` is the vectorised entry point (G gain sets × S scenarios of one controller);
+``simulate`` runs a study's scenario set for one gain set and returns a printable result.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from ..controllers import Controller, Gains, g_floor
+from . import kernel
+from .metrics import METRIC_NAMES, aggregate
+from .plant import RELATIVE_FIELDS, PlantParams
+from .reference import Reference
+from .scenarios import ScenarioSet
+
+if TYPE_CHECKING:
+    from ..study import Study
+
+
+class Simulation(BaseModel):
+    """Time grid of one closed-loop run (SPEC §2), SI units."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    duration: float = Field(10.0, gt=0.0, le=3600.0, allow_inf_nan=False)  # s
+    sample_time: float = Field(1e-4, gt=0.0, allow_inf_nan=False)  # s, controller period (ZOH)
+    substeps: int = Field(1, ge=1, le=64)  # RK4 steps per sample
+    t_skip: float = Field(0.1, ge=0.0, allow_inf_nan=False)  # s, start of the metric window
+
+    @model_validator(mode="after")
+    def _check(self) -> Simulation:
+        if not self.sample_time < self.duration:
+            raise ValueError("sample_time must be below duration")
+        if self.n_steps > 50_000_000:
+            raise ValueError("duration / sample_time exceeds 5e7 samples")
+        if not self.k_skip < self.n_steps:
+            raise ValueError("t_skip must leave at least one sample before duration")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        """Number of controller samples k = 0 … n−1."""
+        return round(self.duration / self.sample_time)
+
+    @property
+    def k_skip(self) -> int:
+        """First sample index inside the metric window (t_k ≥ t_skip)."""
+        return math.ceil(self.t_skip / self.sample_time - 1e-9)
+
+
+class BatchResult(NamedTuple):
+    """Output of :func:`run_batch`.
+
+    ``metrics``: shape (G, S, 5) in the order of ``METRIC_NAMES`` (+inf when diverged);
+    ``diverged``: (G, S) bool; ``traces``: (n_rec, n_samples, 9) channels of
+    ``kernel.TRACE_CHANNELS`` for the requested runs, in the order given.
+    """
+
+    metrics: np.ndarray
+    diverged: np.ndarray
+    traces: np.ndarray
+
+
+def true_plant(plant: PlantParams, scenarios: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
+    """Per-scenario true-plant columns (``kernel.TRUE_COLUMNS``, shape (S, 6)) and θ limits (S,)."""
+    rel = {n: scenarios.relative[:, j] for j, n in enumerate(RELATIVE_FIELDS)}
+    true_p = np.column_stack(
+        [
+            plant.I * (1.0 + rel["I"]),
+            plant.B * (1.0 + rel["B"]),
+            plant.V01 * (1.0 + rel["V0"]),
+            plant.V02 * (1.0 + rel["V0"]),
+            plant.kt * (1.0 + rel["kt"]),
+            plant.beta * (1.0 + rel["beta"]),
+        ]
+    )
+    # SPEC §1 says |θ| ≥ 0.9·V01/A; the chamber that empties first is the smaller one, so
+    # min(V01, V02) is used (identical for the symmetric actuator of the paper).
+    return true_p, 0.9 * np.minimum(true_p[:, 2], true_p[:, 3]) / plant.A
+
+
+def scenario_array(scenarios: ScenarioSet) -> np.ndarray:
+    """Disturbance columns (``kernel.SCEN_COLUMNS``), shape (S, 5)."""
+    return np.column_stack(
+        [
+            scenarios.leakage_scale,
+            scenarios.friction,
+            scenarios.delta_f_before,
+            scenarios.delta_f_after,
+            scenarios.switch_time,
+        ]
+    ).astype(np.float64)
+
+
+def run_batch(
+    plant: PlantParams,
+    gains: np.ndarray | Sequence[Gains],
+    scenarios: ScenarioSet,
+    sim: Simulation,
+    ref: Reference,
+    record: Sequence[tuple[int, int]] = (),
+    decimation: int = 10,
+) -> BatchResult:
+    """Simulate every gain set against every scenario: G·S independent closed loops.
+
+    ``gains`` is a sequence of gain objects or an array of kernel gain rows (G, 9);
+    ``record`` lists (gain index, scenario index) pairs whose traces are kept every
+    ``decimation`` samples.
+    """
+    rows = np.ascontiguousarray(
+        gains if isinstance(gains, np.ndarray) else np.array([g.to_row() for g in gains]),
+        dtype=np.float64,
+    )
+    if rows.ndim != 2 or rows.shape[1] != 9 or rows.shape[0] == 0:
+        raise ValueError(f"gains must be a non-empty (G, 9) array, got shape {rows.shape}")
+    if decimation < 1:
+        raise ValueError("decimation must be ≥ 1")
+    n_s = len(scenarios)
+    true_p, lim = true_plant(plant, scenarios)
+    rec = np.full(rows.shape[0] * n_s, -1, dtype=np.int64)
+    for slot, (i_g, i_s) in enumerate(record):
+        if not (0 <= i_g < rows.shape[0] and 0 <= i_s < n_s):
+            raise ValueError(f"record index {(i_g, i_s)} is outside the batch")
+        rec[i_g * n_s + i_s] = slot
+    n_dec = (sim.n_steps + decimation - 1) // decimation
+    trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
+    out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
+    kernel._batch(
+        plant.to_array(),
+        g_floor(plant),
+        true_p,
+        scenario_array(scenarios),
+        rows,
+        ref.amplitude,
+        ref.frequency,
+        sim.sample_time,
+        sim.n_steps,
+        sim.substeps,
+        sim.k_skip,
+        lim,
+        rec,
+        decimation,
+        trace,
+        out,
+    )
+    out = out.reshape(rows.shape[0], n_s, -1)
+    return BatchResult(out[:, :, :5], out[:, :, 5] > 0.5, trace)
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+class SimulationResult(NamedTuple):
+    """One gain set over a scenario set: per-scenario metrics and their aggregate."""
+
+    controller: Controller
+    gains: Gains
+    scenarios: ScenarioSet
+    metrics: np.ndarray  # (S, 5), METRIC_NAMES order
+    diverged: np.ndarray  # (S,) bool
+    aggregate_spec: str
+    trace: np.ndarray | None = None  # (n_samples, 9) of the first scenario, if requested
+
+    def trace_frame(self) -> pd.DataFrame:
+        """The recorded trace of the first scenario, one column per ``kernel.TRACE_CHANNELS``."""
+        if self.trace is None:
+            raise ValueError("no trace was recorded (pass trace_first=True)")
+        return trace_frame(self.trace)
+
+    def aggregate(self) -> dict[str, float]:
+        """Metric name → aggregate over the set (+inf if any scenario diverged)."""
+        agg = aggregate(self.metrics.T, self.aggregate_spec)
+        return {n: float(agg[j]) for j, n in enumerate(METRIC_NAMES)}
+
+    def to_dict(self) -> dict[str, object]:
+        """The SPEC §8 object; non-finite metrics become ``None``."""
+        scen = []
+        for i in range(len(self.scenarios)):
+            rec = self.scenarios.record(i)
+            rec.update({n: _finite_or_none(self.metrics[i, j]) for j, n in enumerate(METRIC_NAMES)})
+            rec["diverged"] = bool(self.diverged[i])
+            scen.append(rec)
+        return {
+            "controller": self.controller,
+            "gains": self.gains.to_dict(),
+            "scenarios": scen,
+            "aggregate": {k: _finite_or_none(v) for k, v in self.aggregate().items()},
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
+
+    def to_table(self) -> str:
+        """A readable fixed-width table: one line per scenario plus the aggregate."""
+        head = (
+            f"{'#':>3} {'leak':>5} {'F_c':>6} {'df_bef':>7} {'df_aft':>7} {'switch':>6}  "
+            f"{'rms_err°':>9} {'max_err°':>9} {'chatter V²':>11} {'sat':>6} {'peak V':>10}"
+        )
+        lines = [
+            f"controller {self.controller}  gains "
+            + ", ".join(f"{k}={v:.6g}" for k, v in self.gains.to_dict().items()),
+            head,
+        ]
+        for i in range(len(self.scenarios)):
+            r = self.scenarios.record(i)
+            sw = "-" if r["switch_time"] is None else f"{r['switch_time']:.3g}"
+            m = self.metrics[i]
+            tail = "  DIVERGED" if self.diverged[i] else ""
+            lines.append(
+                f"{i:>3} {r['leakage_scale']:>5.2f} {r['friction']:>6.1f} "
+                f"{r['delta_f_before']:>7.3f} "
+                f"{r['delta_f_after']:>7.3f} {sw:>6}  {m[0]:>9.4g} {m[1]:>9.4g} {m[2]:>11.4g} "
+                f"{m[3]:>6.3f} {m[4]:>10.4g}{tail}"
+            )
+        a = self.aggregate()
+        lines.append(
+            f"{self.aggregate_spec:>42}  {a['rms_error_deg']:>9.4g} {a['max_error_deg']:>9.4g} "
+            f"{a['chattering']:>11.4g} {a['saturation']:>6.3f} {a['peak_command_V']:>10.4g}"
+        )
+        return "\n".join(lines)
+
+
+def trace_frame(trace: np.ndarray) -> pd.DataFrame:
+    """A (n_samples, 9) trace as a DataFrame of ``kernel.TRACE_CHANNELS`` (SI units)."""
+    return pd.DataFrame(trace, columns=list(kernel.TRACE_CHANNELS)).dropna(subset=["t"])
+
+
+def simulate_study(
+    study: Study,
+    controller: Controller,
+    gains: Gains,
+    trace_first: bool = False,
+    decimation: int = 10,
+) -> SimulationResult:
+    """Simulate ``gains`` of ``controller`` over the study's scenario set.
+
+    With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples.
+    """
+    if gains.kind != controller:
+        raise ValueError(f"gains are for {gains.kind}, not {controller}")
+    scen = study.scenario_set()
+    res = run_batch(
+        study.plant,
+        [gains],
+        scen,
+        study.simulation,
+        study.reference,
+        record=[(0, 0)] if trace_first else (),
+        decimation=decimation,
+    )
+    return SimulationResult(
+        controller,
+        gains,
+        scen,
+        res.metrics[0],
+        res.diverged[0],
+        study.objectives.aggregate,
+        res.traces[0] if trace_first else None,
+    )

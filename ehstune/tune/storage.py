@@ -1,0 +1,144 @@
+"""Optuna storage for tuning studies: URLs, SQLite tuning, heartbeats for batches."""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import threading
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import optuna
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+
+from ..errors import ConfigError
+
+if TYPE_CHECKING:
+    from ..study import Study
+    from .runner import TuneOptions
+
+HEARTBEAT_S = 2  # worker heartbeat interval [s]
+GRACE_S = 10  # a RUNNING trial without heartbeat for this long is failed and retried [s]
+MAX_RETRY = 3
+
+
+def storage_url(study: Study, opts: TuneOptions) -> str:
+    """The storage URL: command line, then study file, then ``results/<name>/study.db``."""
+    url = opts.storage or study.study.storage
+    if url:
+        return url
+    path = Path(opts.results_root) / study.name / "study.db"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{path}"
+
+
+def open_storage(url: str) -> RDBStorage:
+    """An RDB storage with heartbeat-based stale-trial failure and retry."""
+    kwargs: dict[str, Any] = {"pool_pre_ping": True}
+    if url.startswith("sqlite"):
+        kwargs["connect_args"] = {"timeout": 120}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            storage = RDBStorage(
+                url,
+                engine_kwargs=kwargs,
+                heartbeat_interval=HEARTBEAT_S,
+                grace_period=GRACE_S,
+                heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
+                    max_retry=MAX_RETRY
+                ),
+            )
+    except Exception as err:  # sqlalchemy raises many kinds; report them as one line
+        msg = " ".join(str(err).split())[:200]
+        raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
+    if url.startswith("sqlite"):
+        _fast_sqlite(storage)
+    return storage
+
+
+def _fast_sqlite(storage: RDBStorage) -> None:
+    """WAL journal with synchronous=NORMAL: a commit costs microseconds instead of an fsync.
+
+    Committed trials still survive a killed process (the WAL is replayed on the next open);
+    only an OS crash or power loss may drop the last commits.
+    """
+    from sqlalchemy import event
+
+    def _pragmas(dbapi_conn: Any, _record: Any) -> None:
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    event.listen(storage.engine, "connect", _pragmas)
+    storage.engine.dispose()
+
+
+class BatchHeartbeat:
+    """Record optuna heartbeats for a whole batch of RUNNING trials from a background thread.
+
+    Optuna's ask-and-tell interface sends no heartbeats by itself; the kernel releases the GIL
+    (``nogil=True``) so this thread keeps beating during a long batch.
+    """
+
+    def __init__(self, storage: RDBStorage, trial_ids: list[int]) -> None:
+        self._storage, self._ids = storage, trial_ids
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def _beat(self) -> None:
+        while True:
+            for tid in self._ids:
+                self._storage.record_heartbeat(tid)
+            if self._stop.wait(HEARTBEAT_S):
+                return
+
+    def __enter__(self) -> BatchHeartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+@contextmanager
+def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
+    """A lock shared by every worker of one storage, held while trials are claimed.
+
+    Counting the missing trials and asking for them must be atomic across workers, or two
+    workers would both ask for the last ones and overshoot the target. PostgreSQL uses an
+    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database.
+    """
+    from sqlalchemy import text
+
+    engine = storage.engine
+    dialect = engine.dialect.name
+    key = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
+    if dialect == "postgresql":
+        with engine.connect() as conn:
+            conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
+    elif dialect in ("mysql", "mariadb"):
+        with engine.connect() as conn:
+            conn.execute(text("SELECT GET_LOCK(:n, 600)"), {"n": f"ehstune{key}"[:64]})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT RELEASE_LOCK(:n)"), {"n": f"ehstune{key}"[:64]})
+    elif dialect == "sqlite" and engine.url.database not in (None, "", ":memory:"):
+        with open(f"{engine.url.database}.lock", "a+b") as fh:
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+    else:  # a single in-memory database has a single worker
+        yield
