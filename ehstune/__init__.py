@@ -47,7 +47,7 @@ _LAZY: dict[str, str] = {
     "WorstResult": "analysis.worst", "find_worst": "analysis.worst",
     "TuneOptions": "tune.runner", "TuneSummary": "tune.runner", "tune": "tune.runner",
     "Results": "tune.results", "load_results": "tune.results", "write_report": "report.render",
-    "build_report_data": "report.data",
+    "build_report": "report.build",
     "Controller": "deploy.runtime",
 }  # fmt: skip
 
@@ -56,7 +56,7 @@ if TYPE_CHECKING:
     from .analysis.sensitivity import SensitivityResult, sobol_sensitivity
     from .analysis.worst import WorstResult, find_worst
     from .deploy.runtime import Controller
-    from .report.data import build_report_data
+    from .report.build import build_report
     from .report.render import write_report
     from .tune.results import Results, load_results
     from .tune.runner import TuneOptions, TuneSummary, tune
@@ -104,7 +104,7 @@ __all__ = [
     "WorstResult",
     "__version__",
     "aggregate",
-    "build_report_data",
+    "build_report",
     "check_all",
     "check_lmi",
     "compute_limit",

@@ -21,7 +21,7 @@ import pytest
 
 from ehstune.cli import report as report_cmd
 from ehstune.controllers import PAPER_GAINS, make_gains
-from ehstune.report.data import build_report_data
+from ehstune.report.build import build_report
 from ehstune.report.render import fronts_table, write_report
 from ehstune.report.verdict import times
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
@@ -126,7 +126,7 @@ def tuned_report(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def test_report_of_a_tuned_study(tuned_report: dict[str, Path]) -> None:
-    d = build_report_data(tuned_report["report.html"].parent)
+    d = build_report(tuned_report["report.html"].parent).data
     assert {c: r.counts["complete"] for c, r in d.controllers.items()} == {"stabc": 16, "bsmc": 16}
     assert all(r.recommended is not None for r in d.controllers.values())
     assert d.resim is not None
@@ -148,7 +148,8 @@ def both_report(both: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
 
 
 def test_report_data_of_a_tiny_real_study(both: Path) -> None:
-    d = build_report_data(both)
+    rep = build_report(both)
+    d = rep.data
     objs = d.objectives
     assert set(d.controllers) == {"stabc", "bsmc"}
     for r in d.controllers.values():
@@ -158,8 +159,8 @@ def test_report_data_of_a_tiny_real_study(both: Path) -> None:
         assert not pareto.dominates(feas[objs].to_numpy(), r.front[objs].to_numpy()).any()
         assert r.recommended is not None
         assert int(r.recommended["trial"]) == pareto.recommend(r.trials, objs, d.study.report)
-        assert 0.0 < r.hypervolume <= 1.1 ** len(objs)
-    s_of_b, b_of_s = d.dominance[("stabc", "bsmc")], d.dominance[("bsmc", "stabc")]
+        assert 0.0 < rep.stats.hypervolume[r.controller] <= 1.1 ** len(objs)
+    s_of_b, b_of_s = rep.stats.share("stabc", "bsmc"), rep.stats.share("bsmc", "stabc")
     assert 0.0 <= s_of_b <= 1.0 and 0.0 <= b_of_s <= 1.0
     # the re-simulation reproduces the stored aggregates of the recommended trials exactly
     rs = d.resim
@@ -169,8 +170,10 @@ def test_report_data_of_a_tiny_real_study(both: Path) -> None:
             assert rs.recomputed[c][m] == pytest.approx(rs.stored[c][m], rel=1e-12)
         assert rs.metrics[c].shape == (len(d.scenarios), len(METRIC_NAMES))
     # one paired test per metric over all 7 scenarios; wins + losses + ties = n
-    assert [t.metric for t in d.paired] == list(METRIC_NAMES)
-    for t in d.paired:
+    assert rep.stats.pairs == (("stabc", "bsmc"),)
+    paired = rep.stats.paired[("stabc", "bsmc")]
+    assert [t.metric for t in paired] == list(METRIC_NAMES)
+    for t in paired:
         assert t.n + t.n_excluded == 7 and t.wins + t.losses + t.ties == t.n
     # traces: the paper's case is scenario 0 (source "paper"), 0.3 s at Ts = 0.1 ms, θd = 17°
     case = rs.cases[0]
@@ -182,25 +185,26 @@ def test_report_data_of_a_tiny_real_study(both: Path) -> None:
 
 
 def test_verdict_states_the_computed_numbers(both: Path) -> None:
-    d = build_report_data(both)
-    s_of_b, b_of_s = d.dominance[("stabc", "bsmc")], d.dominance[("bsmc", "stabc")]
-    first = d.verdict[0]
+    rep = build_report(both)
+    s = rep.stats
+    s_of_b, b_of_s = s.share("stabc", "bsmc"), s.share("bsmc", "stabc")
+    first = rep.verdict[0]
     assert f"dominates {100 * s_of_b:.0f} % of BSMC's" in first
     assert f"dominates {100 * b_of_s:.0f} % of STABC's" in first
-    hs, hb = d.controllers["stabc"].hypervolume, d.controllers["bsmc"].hypervolume
+    hs, hb = s.hypervolume["stabc"], s.hypervolume["bsmc"]
     if s_of_b > b_of_s and hs > hb:
         assert first.startswith("STABC's front is better")
     elif b_of_s > s_of_b and hb > hs:
         assert first.startswith("BSMC's front is better")
     else:
         assert first.startswith("Neither front")
-    r = d.chatter_ratio
+    r = s.chatter_ratio[("stabc", "bsmc")]
     lower = "STABC" if r > 1 else "BSMC"
     assert any(
-        f"{lower}'s chattering energy is {times(max(r, 1 / r))} lower" in v for v in d.verdict
+        f"{lower}'s chattering energy is {times(max(r, 1 / r))} lower" in v for v in rep.verdict
     )
-    t = next(t for t in d.paired if t.metric == "chattering")
-    assert any(f"STABC lower in {t.wins}, higher in {t.losses}" in v for v in d.verdict)
+    t = next(t for t in s.paired[("stabc", "bsmc")] if t.metric == "chattering")
+    assert any(f"STABC lower in {t.wins}, higher in {t.losses}" in v for v in rep.verdict)
 
 
 def test_written_files(both_report: dict[str, Path], both: Path) -> None:
@@ -210,7 +214,7 @@ def test_written_files(both_report: dict[str, Path], both: Path) -> None:
     for p in out.glob("*.png"):
         assert p.stat().st_size <= 300_000, p
     fr = pd.read_csv(out / "fronts.csv")
-    d = build_report_data(both, resimulate=False)
+    d = build_report(both, resimulate=False).data
     assert len(fr) == sum(len(r.front) for r in d.controllers.values())
     assert fr.groupby("controller")["recommended"].sum().to_dict() == {"bsmc": 1, "stabc": 1}
     assert len(fronts_table(d)) == len(fr)
@@ -237,13 +241,14 @@ def test_no_feasible_trial_says_so(tmp_path: Path) -> None:
     ]
     df.to_parquet(res / "trials.parquet")
     w = write_report(res, tmp_path / "out")
-    d = build_report_data(res)
-    assert d.resim is None and not d.paired
+    rep = build_report(res)
+    d = rep.data
+    assert d.resim is None and not rep.stats.paired
     assert (
-        d.verdict[0] == "Neither controller has a feasible trial, so no gains can be recommended."
+        rep.verdict[0] == "Neither controller has a feasible trial, so no gains can be recommended."
     )
     assert (
-        "the binding constraint is 'outer', violated in 24 of 24 completed trials" in d.verdict[1]
+        "the binding constraint is 'outer', violated in 24 of 24 completed trials" in rep.verdict[1]
     )
     for r in d.controllers.values():
         assert len(r.least_infeasible) == 5
@@ -257,11 +262,13 @@ def test_single_controller_and_running_study(tmp_path: Path) -> None:
     res = make_results(tmp_path / "one", controllers=("stabc",), n_running=3)
     w = write_report(res, tmp_path / "out", formats=["md"])
     assert "report.html" not in w
-    d = build_report_data(res)
+    rep = build_report(res)
+    d = rep.data
     assert "BSMC is not part of this study; no comparison with it." in d.notes
     assert any("STABC: 21 of 24 trials complete, 3 running" in n for n in d.notes)
-    assert d.verdict[0].startswith("Only STABC has feasible trials")
-    assert not d.paired and not d.dominance
+    assert rep.verdict[0].startswith("Only STABC has feasible trials")
+    assert not rep.stats.paired and not rep.stats.pairs
+    assert rep.stats.dominance.shape == (1, 1)
     assert d.controllers["stabc"].counts["running"] == 3
     md = w["report.md"].read_text(encoding="utf-8")
     assert "Not available: it needs a recommended point of both controllers." in md
@@ -293,10 +300,11 @@ def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None
         }
     ).to_csv(res / "sensitivity_stabc.csv", index=False)
     w = write_report(res, tmp_path / "out")
-    d = build_report_data(res)
+    rep = build_report(res)
+    d = rep.data
     assert d.limit == limit and list(d.sensitivity) == ["stabc"]
     rms0 = float(d.resim.metrics["stabc"][0, 0])  # type: ignore[union-attr]
-    assert any(f"on scenario 0: STABC {rms0 / 0.02:.3g}× the limit" in v for v in d.verdict)
+    assert any(f"on scenario 0: STABC {rms0 / 0.02:.3g}× the limit" in v for v in rep.verdict)
     assert w["sensitivity_stabc"].is_file()
     md = w["report.md"].read_text(encoding="utf-8")
     assert "| rms_error_deg | eta2 | 0.1 | 0.25 |" in md and "Not computed" not in md
@@ -305,10 +313,10 @@ def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None
     # a limit over a shorter window is not compared with the full-run RMS
     short = {**limit, "window": [0.1, DURATION_S / 2], "scenario_index": 0}
     (res / "limit.json").write_text(json.dumps(short), encoding="utf-8")
-    d2 = build_report_data(res)
+    rep2 = build_report(res)
     assert any(
         "no recommended point was simulated on the same scenario and window" in v
-        for v in d2.verdict
+        for v in rep2.verdict
     )
 
 
@@ -379,15 +387,17 @@ def test_study_that_has_not_started_and_single_objective(tmp_path: Path) -> None
     empty = make_results(tmp_path / "empty")
     pd.read_parquet(empty / "trials.parquet").iloc[0:0].to_parquet(empty / "trials.parquet")
     w = write_report(empty, tmp_path / "out_empty")
-    d = build_report_data(empty)
-    assert "STABC has no stored trials yet." in d.notes
-    assert d.verdict == ["Neither controller has a feasible trial, so no gains can be recommended."]
+    rep = build_report(empty)
+    assert "STABC has no stored trials yet." in rep.data.notes
+    assert rep.verdict == (
+        "Neither controller has a feasible trial, so no gains can be recommended.",
+    )
     assert w["fronts"].is_file() and "parallel" not in w
     one = make_results(tmp_path / "one_objective")
     meta = json.loads((one / "study.json").read_text(encoding="utf-8"))
     meta["config"]["objectives"]["names"] = ["rms_error_deg"]
     (one / "study.json").write_text(json.dumps(meta), encoding="utf-8")
-    d1 = build_report_data(one, resimulate=False)
+    d1 = build_report(one, resimulate=False).data
     for r in d1.controllers.values():  # a single objective: the front is the best trial(s)
         feas = pareto.feasible_trials(r.trials, ["rms_error_deg"])
         assert r.front["rms_error_deg"].tolist() == [feas["rms_error_deg"].min()] * len(r.front)

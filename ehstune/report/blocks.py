@@ -8,18 +8,19 @@ markup used is ``<b>`` and ``<code>``.
 from __future__ import annotations
 
 import html
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
 
-from ..controllers import GAIN_NAMES
 from ..sim.metrics import METRIC_NAMES, METRICS
 from ..tune.pareto import HV_REFERENCE
-from .data import ReportData
-from .verdict import fmt, fmt_p, pct
+from .build import Report
+from .data import ReportData, gain_columns
+from .fmt import fmt, pct
+from .statistics import Comparison
+from .style import label
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,8 @@ def _metric(row: object, m: str) -> str:
     return fmt(v, METRICS[m][0] if METRICS[m][0] != "1" else "")
 
 
-def _overview(d: ReportData) -> list[Block]:
+def _overview(rep: Report) -> list[Block]:
+    d = rep.data
     st = d.study
     sim = st.simulation
     out = [
@@ -73,11 +75,12 @@ def _overview(d: ReportData) -> list[Block]:
     ]
     if d.notes:
         out.append(Block("note", items=tuple(html.escape(n) for n in d.notes)))
-    out += [_h("Verdict"), Block("ul", items=tuple(html.escape(v) for v in d.verdict))]
+    out += [_h("Verdict"), Block("ul", items=tuple(html.escape(v) for v in rep.verdict))]
     return out
 
 
-def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
+def _fronts(rep: Report, figs: dict[str, Path]) -> list[Block]:
+    d, s = rep.data, rep.stats
     out = [
         _h("Pareto fronts"),
         _p(
@@ -95,14 +98,14 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
         k = r.counts
         rows.append(
             (
-                c.upper(),
+                label(c),
                 f"{k['complete']} / {k['target']}",
                 str(k["running"]),
                 str(k["failed"]),
                 str(k["feasible"]),
                 str(k["diverged"]),
                 str(len(r.front)),
-                fmt(r.hypervolume),
+                fmt(float(s.hypervolume[c])),
             )
         )
     out += [
@@ -121,28 +124,46 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
             rows,
         ),
     ]
-    if d.normalisation is not None:
+    if s.normalisation is not None:
         ideal = ", ".join(
-            f"{m} {fmt(v)}" for m, v in zip(d.objectives, d.normalisation.ideal, strict=True)
+            f"{m} {fmt(v)}" for m, v in zip(d.objectives, s.normalisation.ideal, strict=True)
         )
         nadir = ", ".join(
-            f"{m} {fmt(v)}" for m, v in zip(d.objectives, d.normalisation.nadir, strict=True)
+            f"{m} {fmt(v)}" for m, v in zip(d.objectives, s.normalisation.nadir, strict=True)
         )
+        union = "both fronts" if len(s.controllers) == 2 else "all fronts"
         out.append(
             _p(
                 "Hypervolume by pymoo's <code>HV</code> on objectives normalised over the union of "
-                f"both fronts (ideal: {ideal}; nadir: {nadir}), reference point {HV_REFERENCE} in "
+                f"{union} (ideal: {ideal}; nadir: {nadir}), reference point {HV_REFERENCE} in "
                 "each normalised objective."
             )
         )
-    if d.dominance:
-        sb, bs = d.dominance[("stabc", "bsmc")], d.dominance[("bsmc", "stabc")]
+    return out + _dominance(s)
+
+
+def _dominance(s: Comparison) -> list[Block]:
+    """The dominance matrix (two controllers: also the sentence of the earlier report)."""
+    names = list(s.controllers)
+    if len(names) < 2:
+        return []
+    out = []
+    if len(names) == 2:
+        a, b = (label(c) for c in names)
         out.append(
             _p(
-                f"Share of BSMC's front dominated by STABC's: {pct(sb)}; "
-                f"share of STABC's front dominated by BSMC's: {pct(bs)}."
+                f"Share of {b}'s front dominated by {a}'s: {pct(s.share(*names))}; "
+                f"share of {a}'s front dominated by {b}'s: {pct(s.share(names[1], names[0]))}."
             )
         )
+    out.append(
+        _p(
+            "Dominance matrix: the share of the column controller's front dominated by the "
+            "row controller's front (— on the diagonal and where a front is empty)."
+        )
+    )
+    rows = [(label(i), *(pct(s.share(i, j)) for j in names)) for i in names]
+    out.append(_table(("dominating ↓ / dominated →", *(label(j) for j in names)), rows))
     return out
 
 
@@ -161,9 +182,8 @@ def _flat(v: object) -> str:
     return "—" if v is None else _value(v)
 
 
-def _gain_cells(row: object, c: str) -> str:
-    names = [*GAIN_NAMES[c], *(["eps"] if c == "stabc" else [])]  # type: ignore[index]
-    return ", ".join(f"{n} = {float(row[n]):.4g}" for n in names if n in row)  # type: ignore[index, operator]
+def _gain_cells(row: pd.Series) -> str:
+    return ", ".join(f"{n} = {float(row[n]):.4g}" for n in gain_columns(row))
 
 
 def _recommended(d: ReportData) -> list[Block]:
@@ -175,10 +195,10 @@ def _recommended(d: ReportData) -> list[Block]:
         rec = r.recommended
         rows.append(
             (
-                c.upper(),
+                label(c),
                 str(int(rec["trial"])),
                 html.escape(r.rule),
-                _gain_cells(rec, c),
+                _gain_cells(rec),
                 *(_metric(rec, m) for m in METRIC_NAMES),
                 ", ".join(
                     f"{k.removeprefix('margin_')} {fmt(float(rec[k]))}"
@@ -196,7 +216,7 @@ def _recommended(d: ReportData) -> list[Block]:
             continue
         out.append(
             _p(
-                f"<b>{c.upper()} has no feasible trial</b> ({r.counts['complete']} "
+                f"<b>{label(c)} has no feasible trial</b> ({r.counts['complete']} "
                 "completed)."
                 + (
                     " Constraints violated, by number of trials: "
@@ -212,7 +232,7 @@ def _recommended(d: ReportData) -> list[Block]:
             mcols = [m for m in li.columns if m.startswith("margin_") and li[m].notna().any()]
             out.append(
                 _p(
-                    f"Least-infeasible {c.upper()} trials (not diverged first, then by the "
+                    f"Least-infeasible {label(c)} trials (not diverged first, then by the "
                     "largest constraint violation):"
                 )
             )
@@ -244,7 +264,7 @@ def _front_tables(d: ReportData) -> list[Block]:
         more = f" (first {MAX_FRONT_ROWS} of {len(r.front)}; all in fronts.csv)"
         out.append(
             _p(
-                f"{c.upper()} front, sorted by {d.objectives[0]}"
+                f"{label(c)} front, sorted by {d.objectives[0]}"
                 + (more if len(r.front) > MAX_FRONT_ROWS else "")
                 + "; ◆ marks the recommended point:"
             )
@@ -253,74 +273,9 @@ def _front_tables(d: ReportData) -> list[Block]:
             (
                 ("◆ " if int(t["trial"]) == rec else "") + str(int(t["trial"])),
                 *(_metric(t, m) for m in d.objectives),
-                _gain_cells(t, c),
+                _gain_cells(t),
             )
             for _, t in shown.iterrows()
         ]
         out.append(_table(("trial", *d.objectives, "gains"), rows))
-    return out
-
-
-def _paired(d: ReportData) -> list[Block]:
-    out = [_h("Paired comparison of the recommended points")]
-    if not d.paired:
-        return [*out, _p("Not available: it needs a recommended point of both controllers.")]
-    n = len(d.scenarios)
-    out.append(
-        _p(
-            f"Both recommended points re-simulated on the same {n} scenarios; difference "
-            "STABC − BSMC per scenario; two-sided Wilcoxon signed-rank test (scipy, zero "
-            "differences dropped)."
-        )
-    )
-    rows = [
-        (
-            t.metric,
-            str(t.n),
-            str(t.wins),
-            str(t.losses),
-            str(t.ties),
-            fmt(t.median_diff, METRICS[t.metric][0] if METRICS[t.metric][0] != "1" else ""),
-            fmt(t.median_ratio),
-            fmt_p(t.p_value),
-        )
-        for t in d.paired
-    ]
-    out.append(
-        _table(
-            (
-                "metric",
-                "n",
-                "STABC lower",
-                "STABC higher",
-                "equal",
-                "median STABC − BSMC",
-                "median ratio",
-                "Wilcoxon",
-            ),
-            rows,
-        )
-    )
-    return out
-
-
-def _time_domain(d: ReportData) -> list[Block]:
-    out = [_h("Time-domain responses (paper Figs. 3–5)")]
-    if d.resim is None:
-        return [*out, _p("Not available: no recommended point to simulate.")]
-    for case in d.resim.cases:
-        out.append(Block("img", key=case.key, text=html.escape(case.label)))
-    rs = d.resim
-    rows = [
-        (c.upper(), m, fmt(rs.stored[c].get(m, math.nan)), fmt(rs.recomputed[c][m]))
-        for c in rs.metrics
-        for m in d.objectives
-    ]
-    out.append(
-        _p(
-            "Consistency: stored aggregate metrics of the recommended trials and the "
-            "same aggregates re-simulated for this report."
-        )
-    )
-    out.append(_table(("controller", "metric", "stored", "re-simulated"), rows))
     return out

@@ -1,32 +1,39 @@
-"""The data behind a study report: fronts, indicators, recommended points, re-simulations.
+"""The data behind a study report: each controller's trials, front and recommended point.
 
-:func:`build_report_data` reads a results directory (see :mod:`ehstune.tune.results`) and returns a
-frozen :class:`ReportData`. It reads only what the tuning step stored, plus the re-simulations
+:func:`load_report_data` reads a results directory (see :mod:`ehstune.tune.results`) and returns
+a frozen :class:`ReportData`. It reads only what the tuning step stored, plus the re-simulations
 of the recommended points it runs itself (per-scenario metrics for the paired comparison and
-traces for the time-domain figures, in :mod:`ehstune.report.resim`). Drawing is in
-:mod:`ehstune.report.figures`, the content blocks in :mod:`ehstune.report.blocks` and
-:mod:`ehstune.report.appendix`, HTML and Markdown in :mod:`ehstune.report.render`, the verdict
-sentences in :mod:`ehstune.report.verdict`.
+traces for the time-domain figures, in :mod:`ehstune.report.resim`). The report's modules import
+one way: data → statistics (the numbers that compare controllers) → verdict → build (the
+assembled :class:`~ehstune.report.build.Report`) → blocks, appendix, figures → render.
 """
 
 from __future__ import annotations
 
 import json
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
+from pydantic import ValidationError
 
-from ..controllers import GAIN_NAMES, Controller, Gains, make_gains, paper_gains
-from ..sim.metrics import METRIC_NAMES
+from ..controllers import (
+    CONTROLLERS,
+    GAIN_NAMES,
+    PAPER_GAINS,
+    Controller,
+    Gains,
+    make_gains,
+    paper_gains,
+)
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from ..tune import pareto
-from ..tune.results import Results, load_results
+from ..tune.results import ALL_GAIN_COLUMNS, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
+from .style import label, report_order
 
 #: How many least-infeasible trials are shown when a controller has no feasible one.
 N_LEAST_INFEASIBLE = 5
@@ -41,11 +48,10 @@ class ControllerReport:
     most frequent first; "diverged" counts divergence.
     """
 
-    controller: Controller
+    controller: str
     counts: dict[str, int]
     trials: pd.DataFrame
     front: pd.DataFrame
-    hypervolume: float
     recommended: pd.Series | None
     rule: str
     paper: pd.Series | None
@@ -66,7 +72,11 @@ class StabilityRow:
 
 @dataclass(frozen=True)
 class ReportData:
-    """Everything a report shows; arrays and frames in the units of the metric names."""
+    """Everything a report reads or simulates; frames in the units of the metric names.
+
+    ``controllers`` holds every controller of the study or of the stored trials, in the
+    report's order (:func:`~ehstune.report.style.report_order`).
+    """
 
     name: str
     description: str
@@ -79,29 +89,29 @@ class ReportData:
     study_controllers: list[str]
     controllers: dict[str, ControllerReport]
     scenarios: ScenarioSet
-    normalisation: pareto.Normalisation | None
-    dominance: dict[tuple[str, str], float]  # (by, of) → share of front ``of`` dominated
-    chatter_ratio: float  # BSMC / STABC chattering at equal RMS error (NaN if undefined)
     resim: Resimulation | None
-    paired: list[pareto.PairedTest]  # x = stabc, y = bsmc
     stability: list[StabilityRow]
     bounds: dict[str, Any]
     limit: dict[str, Any] | None
     sensitivity: dict[str, pd.DataFrame]
     notes: list[str]
-    verdict: list[str] = field(default_factory=list)
 
-    def pair(self) -> tuple[str, str] | None:
-        """("stabc", "bsmc") when both have a recommended point, else None."""
-        c = self.controllers
-        if all(k in c and c[k].recommended is not None for k in ("stabc", "bsmc")):
-            return "stabc", "bsmc"
+
+def gain_columns(row: pd.Series) -> list[str]:
+    """The gain columns of a stored trial row that hold a value (derived gains included)."""
+    return [n for n in ALL_GAIN_COLUMNS if n in row.index and pd.notna(row[n])]
+
+
+def _gains_of(row: pd.Series, controller: str, cross_term: str) -> Gains | None:
+    """The gains of a stored row, or None when this installation has no such controller."""
+    if controller not in CONTROLLERS:
         return None
-
-
-def _gains_of(row: pd.Series, controller: Controller, cross_term: str) -> Gains:
-    vals = {n: float(row[n]) for n in GAIN_NAMES[controller] if n in row and pd.notna(row[n])}
-    return make_gains(controller, vals, cross_term)
+    c: Controller = controller
+    vals = {n: float(row[n]) for n in GAIN_NAMES[c] if n in row and pd.notna(row[n])}
+    try:
+        return make_gains(c, vals, cross_term)
+    except (ValidationError, ValueError):
+        return None
 
 
 def _reason_parts(reason: str) -> list[str]:
@@ -128,7 +138,7 @@ def _violation(df: pd.DataFrame) -> pd.Series:
     return (-df[cols].astype(float)).clip(lower=0.0).fillna(0.0).sum(axis=1)
 
 
-def _controller_report(res: Results, c: Controller, objectives: list[str]) -> ControllerReport:
+def _controller_report(res: Results, c: str, objectives: list[str]) -> ControllerReport:
     t = res.controller_trials(c)
     done = t[t["state"] == "COMPLETE"] if len(t) else t
     counts = {
@@ -166,7 +176,6 @@ def _controller_report(res: Results, c: Controller, objectives: list[str]) -> Co
         counts=counts,
         trials=t,
         front=fr,
-        hypervolume=math.nan,
         recommended=rec,
         rule=rule,
         paper=paper.iloc[0] if len(paper) else None,
@@ -175,7 +184,9 @@ def _controller_report(res: Results, c: Controller, objectives: list[str]) -> Co
     )
 
 
-def _enforced(controller: Controller, mode: str) -> tuple[str, ...] | None:
+def _enforced(controller: str, mode: str) -> tuple[str, ...] | None:
+    if controller not in CONTROLLERS:
+        return None
     try:
         from ..analysis.stability import constraint_names
     except ImportError:
@@ -188,26 +199,26 @@ def _stability_rows(res: Results, reps: dict[str, ControllerReport]) -> list[Sta
     for rep in reps.values():
         c = rep.controller
         enforced = _enforced(c, res.study.stability.constraint)
-        for label, row in (("recommended", rep.recommended), ("paper gains", rep.paper)):
+        for kind, row in (("recommended", rep.recommended), ("paper gains", rep.paper)):
             if row is not None:
                 m = {
                     k.removeprefix("margin_"): float(row[k])
                     for k in row.index
                     if k.startswith("margin_") and pd.notna(row[k])
                 }
-                rows.append(StabilityRow(c, label, m, "stored", enforced))
-            elif label == "paper gains":
+                rows.append(StabilityRow(c, kind, m, "stored", enforced))
+            elif kind == "paper gains" and c in PAPER_GAINS:
                 rows.append(replace(_computed_paper_margins(res, c), enforced=enforced))
     return rows
 
 
-def _computed_paper_margins(res: Results, c: Controller) -> StabilityRow:
+def _computed_paper_margins(res: Results, c: str) -> StabilityRow:
     """Margins of the paper's gains (:mod:`ehstune.analysis.stability`) if tuning stored none."""
     try:
         from ..analysis.stability import PerturbationBounds, check_all
 
         bounds = PerturbationBounds.from_dict(res.meta["bounds"])
-        checks = check_all(c, paper_gains(c, res.study.cross_term()), bounds)
+        checks = check_all(c, paper_gains(c, res.study.cross_term()), bounds)  # type: ignore[arg-type]
         return StabilityRow(
             c, "paper gains", {k: float(v.margin) for k, v in checks.items()}, "computed"
         )
@@ -227,55 +238,36 @@ def _read_extras(path: Path) -> tuple[dict[str, Any] | None, dict[str, pd.DataFr
     return limit, sens
 
 
-def build_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
-    """Load the results directory ``path`` and compute everything the report shows."""
-    from .verdict import write_verdict
-
+def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
+    """Load the results directory ``path``: fronts, recommended points, their re-simulation."""
     res = load_results(path)
     st = res.study
     objectives = list(st.objectives.names)
     present = sorted(set(res.trials["controller"])) if len(res.trials) else []
-    order: list[Controller] = [
-        c for c in ("stabc", "bsmc") if c in set(st.study.controllers) | set(present)
-    ]
-    reps: dict[str, ControllerReport] = {c: _controller_report(res, c, objectives) for c in order}
-    fronts = [r.front[objectives].to_numpy(float) for r in reps.values() if len(r.front)]
-    norm = pareto.Normalisation.of(*fronts) if fronts else None
-    if norm is not None:
-        reps = {
-            c: replace(r, hypervolume=pareto.hypervolume(r.front[objectives].to_numpy(float), norm))
-            for c, r in reps.items()
-        }
-    dom: dict[tuple[str, str], float] = {}
-    ratio = math.nan
-    if {"stabc", "bsmc"} <= set(reps):
-        fa, fb = (reps[k].front[objectives].to_numpy(float) for k in ("stabc", "bsmc"))
-        dom = {
-            ("stabc", "bsmc"): pareto.dominated_share(fa, fb),
-            ("bsmc", "stabc"): pareto.dominated_share(fb, fa),
-        }
-        if {"rms_error_deg", "chattering"} <= set(objectives):
-            cols = ["rms_error_deg", "chattering"]
-            ratio = pareto.ratio_at_equal_x(
-                reps["stabc"].front[cols].to_numpy(float), reps["bsmc"].front[cols].to_numpy(float)
-            )
-    notes = _notes(list(st.study.controllers), reps, res)
-    recs: dict[str, Gains] = {
-        r.controller: _gains_of(r.recommended, r.controller, st.cross_term())
-        for r in reps.values()
-        if r.recommended is not None
-    }
-    worst_metric = "rms_error_deg" if "rms_error_deg" in objectives else objectives[0]
+    order = report_order([*st.study.controllers, *present])
+    reps = {c: _controller_report(res, c, objectives) for c in order}
     rows = {c: r.recommended for c, r in reps.items() if r.recommended is not None}
-    resim = report_resim.resimulate(res, recs, rows, worst_metric) if recs and resimulate else None
-    paired = []
-    if resim is not None and {"stabc", "bsmc"} <= set(resim.metrics):
-        paired = [
-            pareto.paired_test(m, resim.metrics["stabc"][:, k], resim.metrics["bsmc"][:, k])
-            for k, m in enumerate(METRIC_NAMES)
-        ]
+    recs: dict[str, Gains] = {}
+    for c, row in rows.items() if resimulate else ():
+        g = _gains_of(row, c, st.cross_term())
+        if g is not None:
+            recs[c] = g
+    notes = _notes(list(st.study.controllers), reps, res)
+    if resimulate:
+        skipped = [label(c) for c in rows if c not in recs]
+        if skipped:
+            notes.append(
+                f"{', '.join(skipped)}: not re-simulated (no control law of that name in this "
+                "installation); compared on the stored trials only."
+            )
+    worst_metric = "rms_error_deg" if "rms_error_deg" in objectives else objectives[0]
+    resim = (
+        report_resim.resimulate(res, recs, {c: rows[c] for c in recs}, worst_metric)
+        if recs
+        else None
+    )
     limit, sens = _read_extras(res.path)
-    data = ReportData(
+    return ReportData(
         name=st.name,
         description=st.study.description,
         path=res.path,
@@ -287,18 +279,13 @@ def build_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         study_controllers=list(st.study.controllers),
         controllers=reps,
         scenarios=res.scenarios,
-        normalisation=norm,
-        dominance=dom,
-        chatter_ratio=ratio,
         resim=resim,
-        paired=paired,
         stability=_stability_rows(res, reps),
         bounds=dict(res.meta.get("bounds") or {}),
         limit=limit,
         sensitivity=sens,
         notes=notes,
     )
-    return replace(data, verdict=write_verdict(data))
 
 
 def _notes(
@@ -306,16 +293,19 @@ def _notes(
 ) -> list[str]:
     """What is missing: controllers without trials, incomplete or running studies."""
     notes = []
-    for c in ("stabc", "bsmc"):
-        if c not in study_controllers:
-            notes.append(f"{c.upper()} is not part of this study; no comparison with it.")
-        elif c not in reps or reps[c].counts["trials"] == 0:
-            notes.append(f"{c.upper()} has no stored trials yet.")
+    absent = [label(c) for c in report_order(CONTROLLERS) if c not in reps]
+    if len(absent) == 1:
+        notes.append(f"{absent[0]} is not part of this study; no comparison with it.")
+    elif absent:
+        notes.append(f"{', '.join(absent)} are not part of this study; no comparison with them.")
+    for c in report_order(study_controllers):
+        if reps[c].counts["trials"] == 0:
+            notes.append(f"{label(c)} has no stored trials yet.")
     for c, r in reps.items():
         k = r.counts
         if k["complete"] < k["target"] or k["running"]:
             notes.append(
-                f"{c.upper()}: {k['complete']} of {k['target']} trials complete"
+                f"{label(c)}: {k['complete']} of {k['target']} trials complete"
                 + (f", {k['running']} running" if k["running"] else "")
                 + " — the study is still running or was stopped; this report is provisional."
             )

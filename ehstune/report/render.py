@@ -18,18 +18,21 @@ from ..tune.results import ALL_GAIN_COLUMNS
 from . import blocks as rb
 from .appendix import extras_blocks, stability_blocks
 from .blocks import Block
-from .data import ReportData, build_report_data
+from .build import Report, build_report
+from .data import ReportData
 from .figures import draw_all
+from .resim_blocks import paired_blocks, time_domain_blocks
 
 
-def report_blocks(d: ReportData, figs: dict[str, Path]) -> list[Block]:
+def report_blocks(rep: Report, figs: dict[str, Path]) -> list[Block]:
     """The report as blocks, in reading order."""
+    d = rep.data
     return [
-        *rb._overview(d),
-        *rb._fronts(d, figs),
+        *rb._overview(rep),
+        *rb._fronts(rep, figs),
         *rb._recommended(d),
-        *rb._paired(d),
-        *rb._time_domain(d),
+        *paired_blocks(rep),
+        *time_domain_blocks(d),
         *stability_blocks(d),
         *extras_blocks(d),
     ]
@@ -119,17 +122,19 @@ def write_report(
 ) -> dict[str, Path]:
     """Build and write the report of ``results_dir`` into ``out`` (default: the same dir).
 
-    Writes the PNG figures, ``fronts.csv`` and ``report.html`` / ``report.md`` per ``formats``;
-    returns name → path of everything written.
+    Writes the PNG figures, ``fronts.csv``, ``dominance.csv`` and ``report.html`` /
+    ``report.md`` per ``formats``; returns name → path of everything written.
     """
-    data = build_report_data(results_dir)
+    rep = build_report(results_dir)
+    data = rep.data
     dest = Path(out) if out is not None else Path(results_dir)
     dest.mkdir(parents=True, exist_ok=True)
     figs = draw_all(data, dest)
     written: dict[str, Path] = dict(figs)
     fronts_table(data).to_csv(dest / "fronts.csv", index=False)
     written["fronts.csv"] = dest / "fronts.csv"
-    blocks = report_blocks(data, figs)
+    written["dominance.csv"] = dominance_csv(rep, dest / "dominance.csv")
+    blocks = report_blocks(rep, figs)
     if "md" in formats:
         (dest / "report.md").write_text(to_markdown(data, blocks, figs), encoding="utf-8")
         written["report.md"] = dest / "report.md"
@@ -137,6 +142,21 @@ def write_report(
         (dest / "report.html").write_text(to_html(data, blocks, figs), encoding="utf-8")
         written["report.html"] = dest / "report.html"
     return written
+
+
+def dominance_csv(rep: Report, path: Path) -> Path:
+    """Write the dominance matrix and each controller's hypervolume (``dominance.csv``).
+
+    One row per dominating controller: ``controller``, ``hypervolume``, then one column per
+    dominated controller holding the share of its front dominated (empty on the diagonal).
+    """
+    s = rep.stats
+    table = s.dominance.copy()
+    table.insert(0, "hypervolume", s.hypervolume.reindex(table.index))
+    table.index.name = "controller"
+    table.columns.name = None
+    table.reset_index().to_csv(path, index=False)
+    return path
 
 
 def fronts_table(data: ReportData) -> pd.DataFrame:

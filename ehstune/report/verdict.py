@@ -7,13 +7,16 @@ by comparing the numbers printed in the same sentence.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 from ..sim.metrics import METRIC_NAMES, METRICS
+from ..tune.pareto import PairedTest
+from .data import ReportData
+from .fmt import fmt, fmt_p, pct, times
+from .limits import limit_comparison, limit_value
+from .statistics import Comparison, Pair
+from .style import label as _name
 
-if TYPE_CHECKING:
-    from ..tune.pareto import PairedTest
-    from .data import ReportData
+__all__ = ["fmt", "fmt_p", "paired_sentence", "pct", "times", "write_verdict"]
 
 #: Tracking tolerance the paper's figures suggest [deg] (SPEC §9).
 TRACKING_TOL_DEG = 0.05
@@ -21,38 +24,44 @@ TRACKING_TOL_DEG = 0.05
 MIN_WILCOXON_N = 6
 
 
-def fmt(x: float, unit: str = "") -> str:
-    """Three significant digits; "—" for NaN, "∞" for +inf; unit appended when given."""
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "—"
-    if math.isinf(x):
-        return "∞" if x > 0 else "−∞"
-    s = f"{x:.3g}"
-    if unit in ("deg", "°"):
-        return f"{s}°"
-    return f"{s} {unit}" if unit and unit != "1" else s
+def _join(names: list[str]) -> str:
+    return names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
 
 
-def times(k: float) -> str:
-    """A factor ≥ 1 as "7.3×" (two significant digits) or "140×" (integer from 10 on)."""
-    return f"{k:.0f}×" if k >= 10 else f"{k:.2g}×"
+def _two_fronts(s: Comparison, a: str, b: str) -> str:
+    """The sentence of the earlier two-controller report, for a (first) and b."""
+    la, lb = _name(a), _name(b)
+    a_of_b, b_of_a = s.share(a, b), s.share(b, a)
+    ha, hb = float(s.hypervolume[a]), float(s.hypervolume[b])
+    nums = (
+        f"{la}'s front dominates {pct(a_of_b)} of {lb}'s and {lb}'s dominates {pct(b_of_a)} of "
+        f"{la}'s; hypervolume {fmt(ha)} ({la}) vs {fmt(hb)} ({lb}), common normalisation"
+    )
+    if s.better_on_both(a, b):
+        return f"{la}'s front is better on both indicators: {nums}."
+    if s.better_on_both(b, a):
+        return f"{lb}'s front is better on both indicators: {nums}."
+    return f"Neither front is better on both indicators: {nums}."
 
 
-def pct(share: float) -> str:
-    return "—" if math.isnan(share) else f"{100.0 * share:.0f} %"
+def _many_fronts(s: Comparison, ok: list[str]) -> str:
+    """One sentence over three or more feasible fronts."""
+    hv = "; ".join(f"{_name(c)} {fmt(float(s.hypervolume[c]))}" for c in ok)
+    top = [c for c in ok if all(s.better_on_both(c, j) for j in ok if j != c)]
+    if top:
+        return (
+            f"{_name(top[0])}'s front is better on both indicators than each other front: it "
+            "dominates a larger share of each other front than that front dominates of it, and "
+            f"has the largest hypervolume ({hv}; common normalisation). Dominance matrix below."
+        )
+    first = max(ok, key=lambda c: float(s.hypervolume[c]))
+    return (
+        f"No front is better on both indicators than every other front; the largest "
+        f"hypervolume is {_name(first)}'s ({hv}; common normalisation). Dominance matrix below."
+    )
 
 
-def fmt_p(p: float) -> str:
-    if math.isnan(p):
-        return "p undefined"
-    return "p < 0.001" if p < 0.001 else f"p = {p:.2g}"
-
-
-def _name(c: str) -> str:
-    return c.upper()
-
-
-def _fronts(d: ReportData) -> list[str]:
+def _fronts(d: ReportData, s: Comparison) -> list[str]:
     reps = d.controllers
     ok = [c for c, r in reps.items() if r.counts["feasible"] > 0]
     binding = [
@@ -62,61 +71,60 @@ def _fronts(d: ReportData) -> list[str]:
         if r.counts["feasible"] == 0 and r.binding
     ]
     if not ok:
-        return [
-            "Neither controller has a feasible trial, so no gains can be recommended.",
-            *binding,
-        ]
-    if len(ok) == 1 or d.pair() is None:
+        who = "Neither controller has" if len(reps) <= 2 else "No controller has"
+        return [f"{who} a feasible trial, so no gains can be recommended.", *binding]
+    with_front = [c for c in ok if reps[c].recommended is not None]
+    if len(with_front) <= 1:
         c = ok[0]
-        other = [k for k in ("stabc", "bsmc") if k != c]
-        why = (
-            "has no feasible trial"
-            if other[0] in reps and reps[other[0]].counts["trials"] > 0
-            else "has no trials in this study"
-        )
+        others = [
+            f"{_name(k)} has no feasible trial"
+            if reps[k].counts["trials"] > 0
+            else f"{_name(k)} has no trials in this study"
+            for k in reps
+            if k != c
+        ]
+        why = "; ".join(others) if others else "no other controller has trials in this study"
         return [
             f"Only {_name(c)} has feasible trials ({reps[c].counts['feasible']} of "
-            f"{reps[c].counts['complete']}); {_name(other[0])} {why}, so there is no comparison.",
+            f"{reps[c].counts['complete']}); {why}, so there is no comparison.",
             *binding,
         ]
-    s_of_b = d.dominance[("stabc", "bsmc")]
-    b_of_s = d.dominance[("bsmc", "stabc")]
-    hs, hb = reps["stabc"].hypervolume, reps["bsmc"].hypervolume
-    nums = (
-        f"STABC's front dominates {pct(s_of_b)} of BSMC's and BSMC's dominates {pct(b_of_s)} of "
-        f"STABC's; hypervolume {fmt(hs)} (STABC) vs {fmt(hb)} (BSMC), common normalisation"
-    )
-    if s_of_b > b_of_s and hs > hb:
-        return [f"STABC's front is better on both indicators: {nums}."]
-    if b_of_s > s_of_b and hb > hs:
-        return [f"BSMC's front is better on both indicators: {nums}."]
-    return [f"Neither front is better on both indicators: {nums}."]
+    out = [_two_fronts(s, *with_front) if len(with_front) == 2 else _many_fronts(s, with_front)]
+    left = [_name(c) for c in reps if c not in with_front]
+    if left:
+        out.append(f"{_join(left)}: no feasible trial, so not in the comparison.")
+    return [*out, *binding]
 
 
-def _ratio(d: ReportData) -> list[str]:
-    r = d.chatter_ratio
-    if math.isnan(r) or d.pair() is None:
-        return []
-    if abs(math.log(r)) < math.log(1.05):
-        return [
-            "At equal RMS error both fronts reach about the same chattering energy "
-            f"(ratio BSMC/STABC {r:.2f})."
-        ]
-    lo, hi, k = ("STABC", "BSMC", r) if r > 1 else ("BSMC", "STABC", 1.0 / r)
-    return [
-        f"At equal RMS error {lo}'s chattering energy is {times(k)} lower than {hi}'s "
-        "(geometric mean over the RMS range both fronts reach)."
-    ]
+def _ratio(s: Comparison) -> list[str]:
+    out = []
+    for (x, y), r in s.chatter_ratio.items():
+        if math.isnan(r):
+            continue
+        lx, ly = _name(x), _name(y)
+        if abs(math.log(r)) < math.log(1.05):
+            out.append(
+                f"At equal RMS error {'both fronts' if len(s.pairs) == 1 else f'{lx} and {ly}'} "
+                f"reach about the same chattering energy (ratio {ly}/{lx} {r:.2f})."
+            )
+            continue
+        lo, hi, k = (lx, ly, r) if r > 1 else (ly, lx, 1.0 / r)
+        out.append(
+            f"At equal RMS error {lo}'s chattering energy is {times(k)} lower than {hi}'s "
+            "(geometric mean over the RMS range both fronts reach)."
+        )
+    return out
 
 
-def paired_sentence(t: PairedTest) -> str:
-    """One sentence for the paired comparison of the recommended STABC (x) and BSMC (y)."""
+def paired_sentence(t: PairedTest, pair: Pair) -> str:
+    """One sentence for the paired comparison of the recommended points of x and y."""
+    lx, ly = (_name(c) for c in pair)
     unit = METRICS[t.metric][0]
     if t.n == 0:
         return f"{t.metric}: no scenario where both recommended points stayed finite."
     s = (
-        f"{t.metric}: STABC lower in {t.wins}, higher in {t.losses}, equal in {t.ties} of "
-        f"{t.n} scenarios (median STABC − BSMC {fmt(t.median_diff, unit)}"
+        f"{t.metric}: {lx} lower in {t.wins}, higher in {t.losses}, equal in {t.ties} of "
+        f"{t.n} scenarios (median {lx} − {ly} {fmt(t.median_diff, unit)}"
     )
     if not math.isnan(t.median_ratio):
         s += f", median ratio {t.median_ratio:.3g}"
@@ -130,9 +138,17 @@ def paired_sentence(t: PairedTest) -> str:
     return s + ")."
 
 
-def _paired(d: ReportData) -> list[str]:
-    by = {t.metric: t for t in d.paired}
-    return [paired_sentence(by[m]) for m in d.objectives if m in by]
+def _paired(d: ReportData, s: Comparison) -> list[str]:
+    out = []
+    if len(s.pairs) > 1 and s.best is not None:
+        out.append(
+            f"Best recommended point: {_name(s.best)} ({s.best_rule}); each other controller "
+            "is compared with it on every scenario."
+        )
+    for pair, tests in s.paired.items():
+        by = {t.metric: t for t in tests}
+        out += [paired_sentence(by[m], pair) for m in d.objectives if m in by]
+    return out
 
 
 def _scenario_text(rec: dict[str, object]) -> str:
@@ -172,59 +188,6 @@ def _tracking(d: ReportData) -> list[str]:
             verdict = f"every recommended point stays within {TRACKING_TOL_DEG}°"
         out.append(f"On the paper's case the max |error| is {vals}: {verdict}.")
     return out
-
-
-def _same_scenario(a: dict[str, object], b: dict[str, object]) -> bool:
-    keys = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
-    if not all(
-        isinstance(a.get(k), int | float) and isinstance(b.get(k), int | float) for k in keys
-    ):
-        return False
-    sa, sb = a.get("switch_time"), b.get("switch_time")
-    return all(math.isclose(float(a[k]), float(b[k]), abs_tol=1e-12) for k in keys) and (  # type: ignore[arg-type]
-        (sa is None and sb is None)
-        or (isinstance(sa, int | float) and isinstance(sb, int | float) and math.isclose(sa, sb))
-    )
-
-
-def limit_value(d: ReportData) -> float:
-    """The limit's RMS error [deg] from ``limit.json`` (NaN when absent or not finite)."""
-    x = (d.limit or {}).get("rms_error_deg")
-    return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
-
-
-def limit_comparison(d: ReportData) -> tuple[str, dict[str, float]]:
-    """Where the physical limit applies and each recommended point's RMS error [deg] there.
-
-    The scenario of ``limit.json`` is found by ``scenario_index`` (an index into the study's
-    set), else by its ``scenario`` record (a scenario of the set, or the paper's case traced for
-    the report), else ``scenario`` as an index or "paper". Empty when the limit's window ends
-    before the run does (different windows are not comparable) or no match is found.
-    """
-    lim = d.limit or {}
-    if d.resim is None or not lim:
-        return "", {}
-    window = lim.get("window")
-    if isinstance(window, list) and len(window) == 2:
-        if float(window[1]) < d.study.simulation.duration - 1e-6:
-            return "", {}
-    rs = d.resim
-    j = METRIC_NAMES.index("rms_error_deg")
-    case = next((k for k in rs.cases if k.key == "paper_case"), None)
-    idx = lim.get("scenario_index")
-    rec = lim.get("scenario")
-    if not isinstance(idx, int) and isinstance(rec, dict):
-        same = [i for i in range(len(d.scenarios)) if _same_scenario(rec, d.scenarios.record(i))]
-        idx = same[0] if same else None
-        if idx is None and case is not None and _same_scenario(rec, case.scenario):
-            idx = "paper"
-    if idx is None and isinstance(rec, int | str):
-        idx = rec
-    if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < len(d.scenarios):
-        return f"scenario {idx}", {c: float(m[idx, j]) for c, m in rs.metrics.items()}
-    if idx in ("paper", "paper_case") and case is not None:
-        return "the paper's case", {c: m["rms_error_deg"] for c, m in case.metrics.items()}
-    return "", {}
 
 
 def _limit(d: ReportData) -> list[str]:
@@ -277,12 +240,12 @@ def _stability(d: ReportData) -> list[str]:
     return out
 
 
-def write_verdict(d: ReportData) -> list[str]:
-    """The verdict sentences of ``d``, in reading order."""
+def write_verdict(d: ReportData, s: Comparison) -> list[str]:
+    """The verdict sentences of ``d`` and its comparison ``s``, in reading order."""
     return [
-        *_fronts(d),
-        *_ratio(d),
-        *_paired(d),
+        *_fronts(d, s),
+        *_ratio(s),
+        *_paired(d, s),
         *_tracking(d),
         *_limit(d),
         *_stability(d),

@@ -1,0 +1,30 @@
+"""A report assembled: the loaded data, the comparison of its controllers and the verdict."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .data import ReportData, load_report_data
+from .statistics import Comparison, compare
+from .verdict import write_verdict
+
+
+@dataclass(frozen=True)
+class Report:
+    """Everything a report shows: ``data`` as loaded, ``stats`` computed, ``verdict`` written."""
+
+    data: ReportData
+    stats: Comparison
+    verdict: tuple[str, ...]
+
+
+def build_report(path: str | Path, resimulate: bool = True) -> Report:
+    """Load the results directory ``path`` and compute everything its report shows.
+
+    ``resimulate=False`` skips the re-simulation of the recommended points (no paired tests,
+    no time-domain figures).
+    """
+    data = load_report_data(path, resimulate)
+    stats = compare(data)
+    return Report(data, stats, tuple(write_verdict(data, stats)))

@@ -1,0 +1,34 @@
+"""Number formatting shared by the verdict, the blocks and the appendix of a report."""
+
+from __future__ import annotations
+
+import math
+
+
+def fmt(x: float, unit: str = "") -> str:
+    """Three significant digits; "—" for NaN, "∞" for +inf; unit appended when given."""
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "—"
+    if math.isinf(x):
+        return "∞" if x > 0 else "−∞"
+    s = f"{x:.3g}"
+    if unit in ("deg", "°"):
+        return f"{s}°"
+    return f"{s} {unit}" if unit and unit != "1" else s
+
+
+def times(k: float) -> str:
+    """A factor ≥ 1 as "7.3×" (two significant digits) or "140×" (integer from 10 on)."""
+    return f"{k:.0f}×" if k >= 10 else f"{k:.2g}×"
+
+
+def pct(share: float) -> str:
+    """A share in [0, 1] as "42 %" ("—" for NaN)."""
+    return "—" if math.isnan(share) else f"{100.0 * share:.0f} %"
+
+
+def fmt_p(p: float) -> str:
+    """A p-value: "p < 0.001", "p = 0.031" or "p undefined" (NaN)."""
+    if math.isnan(p):
+        return "p undefined"
+    return "p < 0.001" if p < 0.001 else f"p = {p:.2g}"
