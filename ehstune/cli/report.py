@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from ..report.render import write_report
 
     written = write_report(args.results, args.out, formats)
-    for name in ("fronts.csv", "report.md"):
+    for name in ("fronts.csv", "dominance.csv", "report.md"):
         if name in written:
             print(f"{name}: {written[name]}")
     main = written.get("report.html") or written["report.md"]

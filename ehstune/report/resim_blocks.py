@@ -63,11 +63,21 @@ def paired_blocks(rep: Report) -> list[Block]:
                 f"listed first in this report; {test}."
             )
         )
-    for pair, tests in s.paired.items():
+    for pair in s.pairs:
+        lx, ly = (label(c) for c in pair)
+        if pair not in s.paired:
+            out.append(_p(f"{lx} against {ly}: not available ({_unsimulated(d, pair)})."))
+            continue
         if len(s.pairs) > 1:
-            out.append(_p(f"{label(pair[0])} against {label(pair[1])}:"))
-        out.append(_paired_table(pair, tests))
+            out.append(_p(f"{lx} against {ly}:"))
+        out.append(_paired_table(pair, s.paired[pair]))
     return out
+
+
+def _unsimulated(d: ReportData, pair: Pair) -> str:
+    sim = d.resim.metrics if d.resim is not None else {}
+    missing = [label(c) for c in pair if c not in sim]
+    return f"{' and '.join(missing)} not re-simulated"
 
 
 def time_domain_blocks(d: ReportData) -> list[Block]:
