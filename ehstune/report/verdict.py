@@ -75,7 +75,7 @@ def _fronts(d: ReportData, s: Comparison) -> list[str]:
         return [f"{who} a feasible trial, so no gains can be recommended.", *binding]
     with_front = [c for c in ok if reps[c].recommended is not None]
     if len(with_front) <= 1:
-        c = ok[0]
+        c = (with_front or ok)[0]
         others = [
             f"{_name(k)} has no feasible trial"
             if reps[k].counts["trials"] > 0
