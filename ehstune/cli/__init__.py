@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "limit": "limit",
     "sensitivity": "sensitivity",
     "worst": "worst",
+    "dashboard": "dashboard",
 }
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -27,15 +27,50 @@ from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study
 
-#: Objective value told to the optimizer for a diverged run (optuna stores no NaN/inf here).
-DIVERGED_PENALTY = 1e12
+#: A diverged trial's unclipped peak command is told as at least this multiple of u_max.
+DIVERGED_PEAK_FACTOR = 100.0
+
+
+def metric_ceilings(study: Study) -> dict[str, float]:
+    """Per metric, the value told to optuna for a trial that diverged (SI, degrees for angles).
+
+    Optuna stores no inf, and a huge stand-in (it was 1e12) squashes every plot of the study,
+    so a diverged trial is told a bound of each metric over runs that did not diverge: such a
+    run keeps |θ| < θ_lim, so |e| = |θd − θ| < A + θ_lim; the applied command lies in ±u_max,
+    so its sample-to-sample increment is at most 2·u_max; saturation is a fraction. The
+    unclipped peak command has no bound and is told as ``DIVERGED_PEAK_FACTOR``·u_max. The
+    ``divergence`` constraint (+1) keeps the trial infeasible whatever its values.
+    """
+    err = math.degrees(study.reference.amplitude + study.plant.theta_limit)
+    u_max = study.plant.u_max
+    return {
+        "rms_error_deg": err,
+        "max_error_deg": err,
+        "chattering": (2.0 * u_max) ** 2,
+        "saturation": 1.0,
+        "peak_command_V": DIVERGED_PEAK_FACTOR * u_max,
+    }
+
+
+def diverged_values(study: Study, finite: Mapping[str, float] | None = None) -> list[float]:
+    """The objective values told for a diverged (or unevaluable) trial: for each objective the
+    larger of its :func:`metric_ceilings` value and ``finite[name]`` (the worst value over the
+    scenarios that did not diverge), so the trial is never told better than what it showed."""
+    ceil = metric_ceilings(study)
+    extra = finite or {}
+    return [max(ceil[n], extra.get(n, -math.inf)) for n in study.objectives.names]
+
+
+def constraint_keys(study: Study, controller: Controller) -> list[str]:
+    """Names of a trial's constraints in the order :func:`evaluate_batch` stores them."""
+    return [*constraint_names(controller, study.stability.constraint), "divergence"]
 
 
 class Evaluation(NamedTuple):
     """The outcome of one gain set over the scenario set."""
 
     metrics: dict[str, float]  # metric → aggregate over scenarios (+inf when diverged)
-    values: list[float]  # the study's objectives, finite (penalty when diverged)
+    values: list[float]  # the study's objectives, finite (diverged_values when diverged)
     constraints: dict[str, float]  # name → value, ≤ 0 feasible; includes "divergence"
     margins: dict[str, float]  # check name → margin (positive when it holds)
     feasible: bool
@@ -75,13 +110,14 @@ def evaluate_batch(
         n_div = int(res.diverged[i].sum())
         diverged = n_div > 0
         names = constraint_names(controller, mode)
-        cons_all = dict(zip(names, cons, strict=True))
-        cons_all["divergence"] = 1.0 if diverged else -1.0
+        div = 1.0 if diverged else -1.0
+        cons_all = dict(zip(constraint_keys(study, controller), [*cons, div], strict=True))
         metrics = {n: float(agg[i, j]) for j, n in enumerate(METRIC_NAMES)}
-        values = [
-            metrics[n] if math.isfinite(metrics[n]) else DIVERGED_PENALTY
-            for n in study.objectives.names
-        ]
+        values = [metrics[n] for n in study.objectives.names]
+        if diverged or not all(math.isfinite(v) for v in values):
+            ok = res.metrics[i, ~res.diverged[i]]  # (S_ok, 5): the scenarios that finished
+            worst = dict(zip(METRIC_NAMES, ok.max(axis=0), strict=True)) if len(ok) else {}
+            values = diverged_values(study, {k: float(v) for k, v in worst.items()})
         feasible = all(c <= 0.0 for c in cons_all.values())
         reason = _reason(diverged, n_div, len(scenarios), names, cons)
         out.append(

@@ -34,7 +34,8 @@ from ..errors import ConfigError, EhstuneError
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
-from .evaluation import DIVERGED_PENALTY, Evaluation, evaluate_batch
+from .dashboard import describe_study, record_constraints
+from .evaluation import Evaluation, constraint_keys, diverged_values, evaluate_batch
 from .progress import TuneProgress
 from .results import ALL_GAIN_COLUMNS, TRIAL_BASE_COLUMNS, build_meta, write_results
 from .storage import HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage, storage_url
@@ -122,6 +123,7 @@ def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna
             s.enqueue_trial(params, user_attrs={"is_paper": True}, skip_if_exists=True)
             s.set_user_attr("objectives", list(study.objectives.names))
             s.set_user_attr("gain_names", list(GAIN_NAMES[c]))
+        describe_study(s, study.objectives.names, constraint_keys(study, c))
         out[c] = s
     return out
 
@@ -144,9 +146,8 @@ def _unjson(v: float | str | None) -> float:
 
 
 def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
-    """Store constraints (optuna's ``set_constraint``), one info record, then the values."""
-    for name, value in ev.constraints.items():
-        trial.set_constraint(name, value)
+    """Store constraints (by name and as the dashboard's list), one info record, the values."""
+    record_constraints(trial, ev.constraints)
     info = {
         "metrics": _finite(ev.metrics),
         "margins": _finite(ev.margins),
@@ -253,12 +254,11 @@ def _round(
         for t, ev, g in zip(ok, evals, gains, strict=True):
             _tell(s, t, ev, g)
             told.add(t.number)
-        n_obj = len(study.objectives.names)
         for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
-            t.set_constraint("invalid_gains", 1.0)
+            record_constraints(t, {"invalid_gains": 1.0})
             info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
             t.set_user_attr("ehstune", info)
-            s.tell(t, [DIVERGED_PENALTY] * n_obj)
+            s.tell(t, diverged_values(study))
             told.add(t.number)
     except BaseException:
         for t in asked:
