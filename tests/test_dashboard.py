@@ -125,6 +125,8 @@ def test_dashboard_reads_the_study(tuned: tuple[Path, Any]) -> None:
                 assert len(t["constraints"]) >= 1
                 values = t["values"]
                 assert all(isinstance(v, float) and math.isfinite(v) for v in values), n
+                if row["diverged"]:  # told the metrics' bounds (see metric_ceilings)
+                    assert values == pytest.approx([ceil[k] for k in names], rel=1e-12)
                 for name, v in zip(names, values, strict=True):
                     assert v <= ceil[name] + 1e-9  # on the metrics' scale, no 1e12 penalty
                     if not row["diverged"]:

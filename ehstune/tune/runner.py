@@ -123,7 +123,6 @@ def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna
             s.enqueue_trial(params, user_attrs={"is_paper": True}, skip_if_exists=True)
             s.set_user_attr("objectives", list(study.objectives.names))
             s.set_user_attr("gain_names", list(GAIN_NAMES[c]))
-        describe_study(s, study.objectives.names, constraint_keys(study, c))
         out[c] = s
     return out
 
@@ -378,6 +377,8 @@ def tune(
     bounds = estimate_study_bounds(study)
     studies = create_studies(study, storage)
     _check_same_evaluation(studies, evaluation_digest(study, scenarios))
+    for c, s in studies.items():  # after the check: names must match the stored trials
+        describe_study(s, study.objectives.names, constraint_keys(study, c))
     target, seed = study.study.trials, study.study.seed
     out_dir = Path(opts.results_root) / study.name
     try:
