@@ -28,9 +28,11 @@ controller on the same plant and valve, causal or not, does better.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -39,6 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
+from ..fileio import atomic_write_text, ensure_dir
 from ..sim.kernel import rk4_step
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference, reference_sine
@@ -47,6 +50,8 @@ from ..sim.simulation import Simulation, scenario_array, true_plant
 from ..study import Study
 from .flowbudget import flow_demand, pick_scenario
 
+#: The file of a results directory that holds the limit (``docs/results-format.md``).
+LIMIT_FILE = "limit.json"
 SMALL_COST_DEG2 = 1e-3  # deg²: below it (RMS < 0.03°) the NLP is re-solved with the cost scaled
 MAX_SCALE = 1e6  # by at most this: 1e-6 deg² (RMS 1e-3°) becomes O(1); smaller is the floor
 
@@ -119,6 +124,27 @@ class LimitResult:
         }
         d.update(self.extra)
         return d
+
+    def to_record(self, study: str) -> dict[str, Any]:
+        """The ``limit.json`` object: ``study`` (its name), then :meth:`to_dict`."""
+        return {"study": study, **self.to_dict()}
+
+    def to_json(self, study: str) -> str:
+        """The text of ``limit.json`` (indented, newline-terminated, no NaN)."""
+        return json.dumps(self.to_record(study), indent=2, allow_nan=False) + "\n"
+
+    def save(self, path: str | Path, study: str) -> Path:
+        """Write :meth:`to_json` to the file ``path`` atomically (never through a symlink).
+
+        The directory of ``path`` is created if it is missing.
+        """
+        ensure_dir(Path(path).parent)
+        return atomic_write_text(path, self.to_json(study))
+
+
+def write_limit(results_dir: str | Path, result: LimitResult, study: str) -> Path:
+    """Write ``result`` as ``limit.json`` into the results directory ``results_dir``."""
+    return result.save(Path(results_dir) / LIMIT_FILE, study)
 
 
 def _finite(x: float) -> float | None:

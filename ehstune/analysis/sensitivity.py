@@ -17,6 +17,7 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -25,6 +26,7 @@ from SALib.sample import sobol as sobol_sample
 
 from ..controllers import Controller, Gains
 from ..errors import EhstuneError
+from ..fileio import atomic_path, name_part
 from ..sim.factors import FactorBox, factor_box
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch
@@ -32,6 +34,11 @@ from ..study import Study
 
 #: Columns of a sensitivity table (``sensitivity_<controller>.csv``).
 COLUMNS: tuple[str, ...] = ("objective", "factor", "S1", "S1_conf", "ST", "ST_conf")
+
+
+def sensitivity_file(controller: str) -> str:
+    """``sensitivity_<controller>.csv``: the file of a results directory for one controller."""
+    return f"sensitivity_{name_part(controller)}.csv"
 
 
 class SensitivityError(EhstuneError):
@@ -70,6 +77,17 @@ class SensitivityResult:
                 f"{r.ST:>8.3f} {r.ST_conf:>7.3f}"
             )
         return "\n".join(lines)
+
+    def save(self, path: str | Path) -> Path:
+        """Write :attr:`table` as CSV to the file ``path`` atomically (never via a symlink)."""
+        with atomic_path(path) as tmp:
+            self.table.to_csv(tmp, index=False)
+        return Path(path)
+
+
+def write_sensitivity(results_dir: str | Path, result: SensitivityResult) -> Path:
+    """Write ``result`` as ``sensitivity_<controller>.csv`` into ``results_dir``."""
+    return result.save(Path(results_dir) / sensitivity_file(result.controller))
 
 
 def saltelli_sample(box: FactorBox, n: int, seed: int) -> np.ndarray:

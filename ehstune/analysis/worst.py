@@ -15,8 +15,10 @@ the worst possible value. :func:`append_fixed` writes a found scenario as
 
 from __future__ import annotations
 
+import json
 import math
 import time
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,14 +29,20 @@ from scipy.stats import qmc
 
 from ..controllers import Controller, Gains
 from ..errors import ConfigError, EhstuneError
+from ..fileio import atomic_write_text, name_part
 from ..sim.factors import factor_box
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
-from ..study import Study, load_study
+from ..study import Study, parse_study
 
 #: Finite stand-in for +inf (a diverged run) inside the optimiser.
 DIVERGED_VALUE = 1e12
+
+
+def worst_file(controller: str) -> str:
+    """``worst_<controller>.json``: the file of a results directory for one controller."""
+    return f"worst_{name_part(controller)}.json"
 
 
 @dataclass(frozen=True)
@@ -88,6 +96,15 @@ class WorstResult:
             "history": [fin(v) for v in self.history],
         }
 
+    def to_record(self, trial: int | None = None) -> dict[str, Any]:
+        """The ``worst_<controller>.json`` object: ``trial`` (of the gains), then to_dict."""
+        return {"trial": trial, **self.to_dict()}
+
+    def save(self, path: str | Path, trial: int | None = None) -> Path:
+        """Write :meth:`to_record` as JSON to the file ``path`` atomically."""
+        text = json.dumps(self.to_record(trial), indent=2, allow_nan=False) + "\n"
+        return atomic_write_text(path, text)
+
     def to_text(self) -> str:
         s = self.scenario
         rel = ", ".join(f"{k} {v:+.3f}" for k, v in s["relative"].items())
@@ -108,6 +125,11 @@ class WorstResult:
                 f"{self.elapsed_s:.1f} s",
             ]
         )
+
+
+def write_worst(results_dir: str | Path, result: WorstResult, trial: int | None = None) -> Path:
+    """Write ``result`` as ``worst_<controller>.json`` into ``results_dir``."""
+    return result.save(Path(results_dir) / worst_file(result.controller), trial)
 
 
 def find_worst(
@@ -208,12 +230,20 @@ def _toml_value(v: Any) -> str:
     return repr(x)
 
 
+def _parse_toml(text: str, source: str) -> Study:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError("", f"invalid TOML: {' '.join(str(err).split())}", source) from None
+    return parse_study(data, source)
+
+
 def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str = "") -> Study:
     """Append ``entries`` as ``[[uncertainty.fixed]]`` tables to the study file ``path``.
 
     ``path`` must be an existing study file, normally a copy of the original. The file is
-    re-validated. If the result is invalid, the original text is restored and ConfigError is
-    raised. Returns the new study.
+    validated before it is replaced (atomically, never through a symlink): if the result is
+    invalid, ConfigError is raised and the file is unchanged. Returns the new study.
     """
     p = Path(path)
     if not p.is_file():
@@ -221,13 +251,11 @@ def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str =
     old = p.read_text(encoding="utf-8")
     blocks = []
     for e in entries:
-        lines = [f"# {comment}"] if comment else []
+        lines = [f"# {' '.join(comment.split())}"] if comment else []
         lines.append("[[uncertainty.fixed]]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in e.items()]
         blocks.append("\n".join(lines))
-    p.write_text(old.rstrip("\n") + "\n\n" + "\n\n".join(blocks) + "\n", encoding="utf-8")
-    try:
-        return load_study(p)
-    except ConfigError:
-        p.write_text(old, encoding="utf-8")
-        raise
+    new = old.rstrip("\n") + "\n\n" + "\n\n".join(blocks) + "\n"
+    study = _parse_toml(new, str(p))  # validate before the file changes
+    atomic_write_text(p, new)
+    return study

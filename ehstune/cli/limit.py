@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 from pydantic import ValidationError
 
-from ..analysis.limit import LimitGrid, compute_limit
+from ..analysis.limit import LimitGrid, compute_limit, write_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
@@ -62,13 +61,15 @@ def run(args: argparse.Namespace) -> int:
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
     res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
-    d = {"study": study.name, **res.to_dict()}
-    text = json.dumps(d, indent=2, allow_nan=False)
-    print(text if args.json else _text(d))
-    out = Path(args.out) if args.out else study_dir(study.name, args.results) / "limit.json"
-    if args.out or out.parent.is_dir():
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text + "\n", encoding="utf-8")
-        if not args.json:
-            print(f"written to {out}")
+    d = res.to_record(study.name)
+    print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
+    results = study_dir(study.name, args.results)
+    if args.out:
+        written = res.save(args.out, study.name)
+    elif results.is_dir():
+        written = write_limit(results, res, study.name)
+    else:
+        return 0
+    if not args.json:
+        print(f"written to {written}")
     return 0

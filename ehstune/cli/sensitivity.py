@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..analysis.sensitivity import sobol_sensitivity
+from ..analysis.sensitivity import sobol_sensitivity, write_sensitivity
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
@@ -30,8 +30,7 @@ def run(args: argparse.Namespace) -> int:
     for c in controllers:
         trial, gains = trial_gains(res, c, args.trial)
         out = sobol_sensitivity(res.study, c, gains, n=args.n, seed=args.seed)
-        path = res.path / f"sensitivity_{c}.csv"
-        out.table.to_csv(path, index=False)
+        path = write_sensitivity(res.path, out)
         print(f"trial {trial} ({'given' if args.trial is not None else 'recommended'})")
         print(out.to_text())
         print(f"written to {path}")

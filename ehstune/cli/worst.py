@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..analysis.worst import append_fixed, find_worst
+from ..analysis.worst import append_fixed, find_worst, write_worst
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
@@ -45,11 +45,9 @@ def run(args: argparse.Namespace) -> int:
             maxiter=args.maxiter,
             scenarios=res.scenarios,
         )
-        d = {"trial": trial, **w.to_dict()}
-        (res.path / f"worst_{c}.json").write_text(
-            json.dumps(d, indent=2, allow_nan=False) + "\n", encoding="utf-8"
-        )
-        print(json.dumps(d, indent=2, allow_nan=False) if args.json else w.to_text())
+        write_worst(res.path, w, trial)
+        record = json.dumps(w.to_record(trial), indent=2, allow_nan=False)
+        print(record if args.json else w.to_text())
         found.append(w)
     if args.append:
         new = [w for w in found if w.source == "search"]

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..fileio import atomic_files
 from ..sim.metrics import METRIC_NAMES
 from ..tune.results import ALL_GAIN_COLUMNS
 from . import blocks as rb
@@ -120,23 +121,26 @@ def write_report(
     """Build and write the report of ``results_dir`` into ``out`` (default: the same dir).
 
     Writes the PNG figures, ``fronts.csv`` and ``report.html`` / ``report.md`` per ``formats``;
-    returns name → path of everything written.
+    returns name → path of everything written. Every file is first written into a staging
+    directory and all are moved into place together (:func:`ehstune.fileio.atomic_files`): a
+    failure leaves the previous report whole and no partial files; nothing is ever written
+    through a symbolic link.
     """
     data = build_report_data(results_dir)
     dest = Path(out) if out is not None else Path(results_dir)
-    dest.mkdir(parents=True, exist_ok=True)
-    figs = draw_all(data, dest)
-    written: dict[str, Path] = dict(figs)
-    fronts_table(data).to_csv(dest / "fronts.csv", index=False)
-    written["fronts.csv"] = dest / "fronts.csv"
-    blocks = report_blocks(data, figs)
-    if "md" in formats:
-        (dest / "report.md").write_text(to_markdown(data, blocks, figs), encoding="utf-8")
-        written["report.md"] = dest / "report.md"
-    if "html" in formats:
-        (dest / "report.html").write_text(to_html(data, blocks, figs), encoding="utf-8")
-        written["report.html"] = dest / "report.html"
-    return written
+    with atomic_files(dest) as stage:
+        figs = draw_all(data, stage.staging)
+        for p in figs.values():
+            stage.path(p.name)
+        staged: dict[str, Path] = dict(figs)
+        fronts_table(data).to_csv(stage.path("fronts.csv"), index=False)
+        staged["fronts.csv"] = stage.path("fronts.csv")
+        blocks = report_blocks(data, figs)
+        if "md" in formats:
+            staged["report.md"] = stage.write_text("report.md", to_markdown(data, blocks, figs))
+        if "html" in formats:
+            staged["report.html"] = stage.write_text("report.html", to_html(data, blocks, figs))
+    return {k: stage.final(p) for k, p in staged.items()}
 
 
 def fronts_table(data: ReportData) -> pd.DataFrame:

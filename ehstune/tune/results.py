@@ -1,16 +1,10 @@
-"""The results directory of a tuning study (``results/<name>/``): layout and loading.
+"""The results directory of a tuning study (``results/<name>/``): names, writing, loading.
 
-Written by :mod:`ehstune.tune.runner`, read by the report, export and analysis steps.
-
-- ``study.json``: ``name``, ``config`` (the resolved study, JSON), ``seed``,
-  ``scenario_digest``, ``n_scenarios``, ``bounds`` (stability bounds with their origin),
-  ``versions``, ``git_commit``, ``created_utc``, ``storage``, ``controllers``.
-- ``scenarios.parquet``: :meth:`ScenarioSet.to_frame`.
-- ``trials.parquet`` / ``trials.csv``: one row per trial of every controller. Columns
-  :data:`TRIAL_BASE_COLUMNS`, one column per gain name (``c``, ``k1``, ``eta1``, ``eta2``,
-  ``eta3``, ``lambda``, ``eps``, ``k2``; NaN where a gain does not apply), one column per metric
-  of ``METRIC_NAMES`` (aggregated over the scenario set; +inf when diverged), and one
-  ``margin_<check>`` column per stability check (NaN where it does not apply).
+Every file of the directory, its writer and its schema are documented in one place,
+``docs/results-format.md``; the file names are the constants below. Written by
+:mod:`ehstune.tune.runner` (trials, scenarios, study.json), :mod:`ehstune.analysis`
+(limit, sensitivity, worst) and :mod:`ehstune.report.render`; every write goes through
+:mod:`ehstune.fileio` (atomic, never through a symlink).
 """
 
 from __future__ import annotations
@@ -23,6 +17,7 @@ from typing import Any
 import pandas as pd
 
 from ..errors import EhstuneError
+from ..fileio import atomic_files
 from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 
@@ -37,6 +32,11 @@ TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "duration_s",  # wall time of the batch evaluation share of this trial
 )
 ALL_GAIN_COLUMNS: tuple[str, ...] = ("c", "k1", "eta1", "eta2", "eta3", "lambda", "eps", "k2")
+
+STUDY_FILE = "study.json"
+SCENARIOS_FILE = "scenarios.parquet"
+TRIALS_FILE = "trials.parquet"
+TRIALS_CSV = "trials.csv"
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:
@@ -66,19 +66,25 @@ class Results:
 def load_results(path: str | Path) -> Results:
     """Load ``study.json``, ``trials.parquet`` and ``scenarios.parquet`` from ``path``."""
     p = Path(path)
-    for f in ("study.json", "trials.parquet", "scenarios.parquet"):
+    if p.exists() and not p.is_dir():
+        raise ResultsError(f"{p}: not a results directory (it is a file)")
+    for f in (STUDY_FILE, TRIALS_FILE, SCENARIOS_FILE):
         if not (p / f).is_file():
             raise ResultsError(f"{p}: no {f} (run `ehstune tune` first)")
     try:
-        meta = json.loads((p / "study.json").read_text(encoding="utf-8"))
+        meta = json.loads((p / STUDY_FILE).read_text(encoding="utf-8"))
         config = meta["config"]
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ResultsError(f"{p / 'study.json'}: unreadable ({err.__class__.__name__})") from None
-    study = parse_study(config, str(p / "study.json"))
-    trials = pd.read_parquet(p / "trials.parquet")
-    scen = ScenarioSet.from_frame(
-        pd.read_parquet(p / "scenarios.parquet"), int(meta.get("seed", 0))
-    )
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError, RecursionError) as err:
+        raise ResultsError(f"{p / STUDY_FILE}: unreadable ({err.__class__.__name__})") from None
+    study = parse_study(config, str(p / STUDY_FILE))
+    try:
+        trials = pd.read_parquet(p / TRIALS_FILE)
+    except (OSError, ValueError) as err:  # pyarrow's errors derive from these
+        raise ResultsError(f"{p / TRIALS_FILE}: unreadable ({err.__class__.__name__})") from None
+    try:
+        scen = ScenarioSet.from_frame(pd.read_parquet(p / SCENARIOS_FILE), int(meta.get("seed", 0)))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ResultsError(f"{p / SCENARIOS_FILE}: unreadable ({err.__class__.__name__})") from None
     return Results(p, study, meta, trials, scen)
 
 
@@ -133,18 +139,15 @@ def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) 
 def write_results(
     out: Path, study: Study, trials: pd.DataFrame, scenarios: ScenarioSet, meta: dict[str, Any]
 ) -> list[Path]:
-    """Write ``trials.parquet``/``.csv``, ``scenarios.parquet`` and ``study.json`` atomically."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
+    """Write ``trials.parquet``/``.csv``, ``scenarios.parquet`` and ``study.json`` together.
 
-    def _atomic(name: str, write: Any) -> None:
-        tmp = out / f".{name}.tmp"
-        write(tmp)
-        tmp.replace(out / name)
-        files.append(out / name)
-
-    _atomic("trials.parquet", lambda p: trials.to_parquet(p, index=False))
-    _atomic("trials.csv", lambda p: trials.to_csv(p, index=False))
-    _atomic("scenarios.parquet", lambda p: scenarios.to_frame().to_parquet(p))
-    _atomic("study.json", lambda p: p.write_text(json.dumps(meta, indent=2, allow_nan=False)))
-    return files
+    All four are staged and moved into ``out`` only when every one is written
+    (:func:`ehstune.fileio.atomic_files`): a failed write leaves the previous files intact.
+    """
+    text = json.dumps(meta, indent=2, allow_nan=False)
+    with atomic_files(out) as stage:
+        trials.to_parquet(stage.path(TRIALS_FILE), index=False)
+        trials.to_csv(stage.path(TRIALS_CSV), index=False)
+        scenarios.to_frame().to_parquet(stage.path(SCENARIOS_FILE))
+        stage.write_text(STUDY_FILE, text)
+    return [out / n for n in (TRIALS_FILE, TRIALS_CSV, SCENARIOS_FILE, STUDY_FILE)]

@@ -1,0 +1,239 @@
+"""Atomic, symlink-refusing file writes for every file ehstune puts in a results or export dir.
+
+A file is written to a temporary file in the same directory, flushed to disk and moved over
+the target with :func:`os.replace`, so a reader sees the old file or the new one, never a
+part. A failed write (disk full, read-only directory, an exception of the writer) removes the
+temporary file and leaves the previous file as it was. A target that is a symbolic link, or
+whose directory is one, is refused: ehstune never writes through a link to wherever it points.
+
+- :func:`atomic_write_bytes` / :func:`atomic_write_text`: one file from data in memory.
+- :func:`atomic_path`: one file from a writer that wants a path (``savefig``, ``to_parquet``);
+  the temporary path keeps the target's suffix, so writers that infer the format still work.
+- :func:`atomic_files`: several files that appear together (a report): every file is written
+  into a private staging directory first and moved into place only when all are written.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from .errors import EhstuneError
+
+
+class FileWriteError(EhstuneError):
+    """A file cannot be written safely (symlink, not a directory, disk full, read-only)."""
+
+
+def _os_message(err: OSError) -> str:
+    return err.strerror or err.__class__.__name__
+
+
+def name_part(name: str) -> str:
+    """``name`` if it is safe inside a file name (an ASCII identifier), else ValueError."""
+    if not (name.isascii() and name.isidentifier()):
+        raise ValueError(f"{name!r} is not an ASCII identifier: not usable in a file name")
+    return name
+
+
+def check_target(path: str | Path) -> Path:
+    """``path`` as a Path, or FileWriteError if it or its directory is a symlink / not a file."""
+    p = Path(path)
+    if p.is_symlink():
+        raise FileWriteError(f"{p}: refusing to write through a symbolic link")
+    parent = p.parent
+    if parent.is_symlink():
+        raise FileWriteError(f"{parent}: refusing to write into a symbolically linked directory")
+    if p.exists() and not p.is_file():
+        raise FileWriteError(f"{p}: exists and is not a regular file")
+    if not parent.is_dir():
+        raise FileWriteError(f"{parent}: no such directory")
+    return p
+
+
+def ensure_dir(path: str | Path) -> Path:
+    """Create directory ``path`` (and parents) unless it exists; refuse a symlink or a file."""
+    p = Path(path)
+    if p.is_symlink():
+        raise FileWriteError(f"{p}: refusing to write into a symbolically linked directory")
+    if p.exists() and not p.is_dir():
+        raise FileWriteError(f"{p}: exists and is not a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise FileWriteError(f"cannot create directory {p}: {_os_message(err)}") from None
+    return p
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a rename durable; skipped where directories cannot be opened (not POSIX)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _new_temp(target: Path) -> Path:
+    """Create an empty, new, regular temporary file beside ``target`` (mode per umask)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    for _ in range(100):
+        tmp = target.with_name(f".{target.name}.{secrets.token_hex(4)}.tmp{target.suffix}")
+        try:
+            os.close(os.open(tmp, flags, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileWriteError(f"{target}: cannot create a temporary file beside it")
+
+
+def _remove(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+    except OSError:
+        pass  # best effort: the error that got us here is the one to report
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` that replaces ``path`` when the block succeeds.
+
+    The temporary file exists (empty) when the block starts and keeps ``path``'s suffix. On
+    an exception it is removed and ``path`` is untouched; an OSError becomes FileWriteError.
+    """
+    target = check_target(path)
+    try:
+        tmp = _new_temp(target)
+    except OSError as err:
+        raise FileWriteError(f"cannot write {target}: {_os_message(err)}") from None
+    try:
+        yield tmp
+        if tmp.is_symlink() or not tmp.is_file():
+            raise FileWriteError(f"{tmp}: the temporary file was replaced during the write")
+        _fsync_file(tmp)
+        check_target(target)  # still not a symlink at the moment of the move
+        os.replace(tmp, target)
+    except OSError as err:
+        _remove(tmp)
+        raise FileWriteError(f"cannot write {target}: {_os_message(err)}") from None
+    except BaseException:
+        _remove(tmp)
+        raise
+    _fsync_dir(target.parent)
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (see the module docstring); returns the path."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+    return Path(path)
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` as UTF-8 to ``path`` atomically; returns the path."""
+    return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+class Staging:
+    """Files being written into a staging directory, moved into ``directory`` together.
+
+    :meth:`path` gives the staging path of one file (same name as the target, so
+    ``path(name).name == name``); :meth:`final` maps a staging path to its target.
+    """
+
+    def __init__(self, directory: Path, staging: Path) -> None:
+        self.directory = directory
+        self.staging = staging
+        self.names: list[str] = []
+
+    def path(self, name: str) -> Path:
+        """Staging path of the file ``name`` of the target directory (a plain file name)."""
+        if not name or name != Path(name).name or name in (".", ".."):
+            raise ValueError(f"not a plain file name: {name!r}")
+        check_target(self.directory / name)
+        if name not in self.names:
+            self.names.append(name)
+        return self.staging / name
+
+    def write_bytes(self, name: str, data: bytes) -> Path:
+        p = self.path(name)
+        p.write_bytes(data)
+        return p
+
+    def write_text(self, name: str, text: str) -> Path:
+        return self.write_bytes(name, text.encode("utf-8"))
+
+    def final(self, staged: Path) -> Path:
+        return self.directory / staged.name
+
+
+@contextmanager
+def atomic_files(directory: str | Path) -> Iterator[Staging]:
+    """Stage several files and move them into ``directory`` only if the block succeeds.
+
+    ``directory`` is created if missing (and removed again on failure if it is then empty).
+    On success every staged file is fsynced and ``os.replace``d onto its target (each move is
+    atomic); on failure the staging directory is removed and no target is touched.
+    """
+    d = Path(directory)
+    created = not d.exists() and not d.is_symlink()
+    ensure_dir(d)
+    try:
+        staging = Path(tempfile.mkdtemp(prefix=".ehstune-staging-", dir=d))
+    except OSError as err:
+        if created:
+            _rmdir_quiet(d)
+        raise FileWriteError(f"cannot write into {d}: {_os_message(err)}") from None
+    stage = Staging(d, staging)
+    try:
+        yield stage
+        for name in stage.names:
+            src = staging / name
+            if src.is_symlink() or not src.is_file():
+                raise FileWriteError(f"{d / name}: was not written")
+            _fsync_file(src)
+            check_target(d / name)
+        for name in stage.names:
+            os.replace(staging / name, d / name)
+    except OSError as err:
+        _cleanup(staging, d, created)
+        raise FileWriteError(f"cannot write into {d}: {_os_message(err)}") from None
+    except BaseException:
+        _cleanup(staging, d, created)
+        raise
+    shutil.rmtree(staging, ignore_errors=True)
+    _fsync_dir(d)
+
+
+def _rmdir_quiet(d: Path) -> None:
+    try:
+        d.rmdir()
+    except OSError:
+        pass
+
+
+def _cleanup(staging: Path, d: Path, created: bool) -> None:
+    shutil.rmtree(staging, ignore_errors=True)
+    if created:
+        _rmdir_quiet(d)
