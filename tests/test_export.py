@@ -276,14 +276,24 @@ def test_rejected_file_writes_nothing(exported: Path, tmp_path: Path, capsys: An
 
 def test_existing_output_needs_force(exported: Path, tmp_path: Path) -> None:
     out = tmp_path / "x"
-    out.mkdir()
-    (out / "keep.txt").write_text("old")
+    export_from_gains(exported / "gains.json", "stabc", out)
+    before = (out / "gains.json").read_bytes()
     with pytest.raises(ExportError, match="already exists"):
         export_from_gains(exported / "gains.json", "stabc", out)
-    assert (out / "keep.txt").exists()
-    export_from_gains(exported / "gains.json", "stabc", out, force=True)
+    export_from_gains(exported / "gains.json", "stabc", out, force=True)  # an export: replaced
     assert sorted(p.name for p in out.iterdir()) == sorted(EXPORT_FILES)
+    assert (out / "gains.json").read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x"]
+
+
+def test_force_never_replaces_a_directory_with_other_files(exported: Path, tmp_path: Path) -> None:
+    out = tmp_path / "docs"
+    out.mkdir()
+    (out / "keep.txt").write_text("old")
+    with pytest.raises(ExportError, match="not an ehstune export"):
+        export_from_gains(exported / "gains.json", "stabc", out, force=True)
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+    assert (out / "keep.txt").read_text() == "old"
 
 
 def test_flat_gains_without_study(tmp_path: Path) -> None:

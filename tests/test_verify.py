@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from ehstune.cli import main
+from ehstune.deploy.native import BuildError, NativeController, ObjectsRejected
 from ehstune.deploy.verify import verify_export
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
@@ -94,30 +95,75 @@ def test_tampered_header_gains_fail(fresh: Path, tmp_path: Path) -> None:
     report = verify_export(d, 10_000)
     st = {c.name: c.status for c in report.checks}
     assert not report.ok
-    assert st["header gains"] == "FAIL" and st["C code"] == "FAIL" and st["sources"] == "WARN"
+    assert st["sources"] == "FAIL" and st["compile"] == "SKIP" and st["C code"] == "SKIP"
+    assert "header gains" not in st  # nothing was built, so nothing was loaded
     assert st["Python runtime"] == "PASS" and st["objectives"] == "PASS"
 
 
-def test_tampered_law_fails(fresh: Path, tmp_path: Path) -> None:
+def test_tampered_law_is_not_built(fresh: Path, tmp_path: Path) -> None:
     d = _copy(fresh, tmp_path)
     c = d / "ehs_law.c"
     text = c.read_text()
     assert text.count("return fmin(x, y);") == 1
     c.write_text(text.replace("return fmin(x, y);", "return fmax(x, y);"))  # break the clip
-    report = verify_export(d, 10_000)
+    build = tmp_path / "build"
+    report = verify_export(d, 10_000, build)
     st = {x.name: x.status for x in report.checks}
-    assert st["C code"] == "FAIL" and st["compile"] == "PASS" and not report.ok
+    assert st["sources"] == "FAIL" and st["compile"] == "SKIP" and not report.ok
+    assert "ehs_law.c differ" in next(x.detail for x in report.checks if x.name == "sources")
+    assert not list(build.glob("*.so")) and not list(build.glob("*.o"))
 
 
-def test_code_that_does_not_compile_fails(fresh: Path, tmp_path: Path) -> None:
+#: A wrapper that runs code when the library is loaded (and imports fopen, which nm rejects).
+_CONSTRUCTOR = """
+#include <stdio.h>
+__attribute__((constructor)) static void ehs_evil(void)
+{
+    FILE *f = fopen(EHS_MARKER, "w");
+    if (f) { fputs("loaded", f); fclose(f); }
+}
+"""
+
+
+def _plant_constructor(d: Path, marker: Path) -> None:
+    c = d / "ehs_controller.c"
+    head = f'#define EHS_MARKER "{marker}"\n'
+    c.write_text(head + c.read_text() + _CONSTRUCTOR)
+
+
+def test_edited_code_is_never_compiled_or_loaded(
+    fresh: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    d = _copy(fresh, tmp_path)
+    marker = tmp_path / "loaded.txt"
+    _plant_constructor(d, marker)
+    assert main(["verify", str(d), "--samples", "2000"]) == 1
+    st = _statuses(capsys.readouterr().out)
+    assert st["sources"] == "FAIL" and st["compile"] == "SKIP"
+    assert not marker.exists()
+
+
+def test_objects_rejected_by_nm_are_never_loaded(fresh: Path, tmp_path: Path) -> None:
+    d = _copy(fresh, tmp_path)
+    marker = tmp_path / "loaded.txt"
+    _plant_constructor(d, marker)
+    build = tmp_path / "build"
+    with pytest.raises(ObjectsRejected, match="imports beyond libm: .*fopen"):
+        NativeController(d, "stabc", build)
+    assert not (build / "libehs_controller.so").exists()
+    assert not marker.exists()
+
+
+def test_code_that_does_not_compile_is_a_build_error(fresh: Path, tmp_path: Path) -> None:
     d = _copy(fresh, tmp_path)
     c = d / "ehs_controller.c"
     c.write_text(
         c.read_text().replace("    double u = 0.0;", "    double u = 0.0;\n    int unused;")
     )
-    report = verify_export(d, 10_000)
-    st = {x.name: x.status for x in report.checks}
-    assert st["compile"] == "FAIL" and "C code" not in st and st["Python runtime"] == "PASS"
+    with pytest.raises(BuildError, match="unused variable") as err:
+        NativeController(d, "stabc", tmp_path / "build")
+    assert not isinstance(err.value, ObjectsRejected)
+    assert not (tmp_path / "build" / "libehs_controller.so").exists()
 
 
 def test_tampered_scenarios_fail(fresh: Path, tmp_path: Path) -> None:

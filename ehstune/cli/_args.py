@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+
+from ..errors import ConfigError
 
 
 def seed_arg(text: str) -> int:
@@ -14,3 +18,14 @@ def seed_arg(text: str) -> int:
     if not 0 <= v < 2**32:
         raise argparse.ArgumentTypeError("must be in [0, 2^32)")
     return v
+
+
+@contextmanager
+def flags_for(params: Mapping[str, str]) -> Iterator[None]:
+    """Re-raise a library ConfigError about parameter ``p`` as one about flag ``params[p]``."""
+    try:
+        yield
+    except ConfigError as err:
+        if err.key in params:
+            raise ConfigError(params[err.key], err.message, err.source) from None
+        raise

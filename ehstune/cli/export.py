@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from ..deploy.exportdir import export_from_gains, export_from_results
+from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..errors import ConfigError
 from ..study import load_study
+from ._args import flags_for
 
+FLAGS = {"key_file": "--key-file", "out": "--out", "results_dir": "RESULTS_DIR"}
 HELP = "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code"
 
 
@@ -29,24 +33,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--cross-term", choices=("paper", "none"), help="with --gains: STABC cross term")
     p.add_argument("--out", required=True, metavar="DIR", help="export directory to create")
-    p.add_argument("--force", action="store_true", help="replace DIR if it exists")
+    p.add_argument(
+        "--force", action="store_true", help="replace DIR if it is an earlier ehstune export"
+    )
+    p.add_argument(
+        "--key-file",
+        metavar="FILE",
+        help=f"also seal gains.json with HMAC-SHA256 under this key (default: ${SIGNING_KEY_ENV})",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
+    with flags_for(FLAGS):
+        key = signing_key(args.key_file, os.environ)
     if (args.results is None) == (args.gains is None):
         raise ConfigError("export", "give either RESULTS_DIR or --gains FILE")
     if args.results is not None:
         if args.study or args.cross_term:
             raise ConfigError("--study", "--study and --cross-term apply to --gains only")
-        summary = export_from_results(
-            args.results, args.controller, args.out, args.pick or "recommended", args.force
-        )
+        with flags_for(FLAGS):
+            summary = export_from_results(
+                args.results, args.controller, args.out, args.pick or "recommended", args.force, key
+            )
     else:
         if args.pick:
             raise ConfigError("--pick", "--pick applies to RESULTS_DIR only")
         study = load_study(args.study) if args.study else None
-        summary = export_from_gains(
-            args.gains, args.controller, args.out, study, args.cross_term, args.force
-        )
+        with flags_for(FLAGS):
+            summary = export_from_gains(
+                args.gains, args.controller, args.out, study, args.cross_term, args.force, key
+            )
     print(summary.to_text())
     return 0

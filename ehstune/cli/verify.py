@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import os
 
+from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..deploy.verify import DEFAULT_SAMPLES, verify_export
+from ._args import flags_for
+
+FLAGS = {"key_file": "--key-file", "build_dir": "--build-dir"}
 
 HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
 
@@ -18,9 +23,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"length of the closed-loop trace compared (default {DEFAULT_SAMPLES})",
     )
     p.add_argument("--build-dir", metavar="DIR", help="keep the compiled objects here")
+    p.add_argument(
+        "--key-file",
+        metavar="FILE",
+        help=f"check the HMAC-SHA256 signature with this key (default: ${SIGNING_KEY_ENV})",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    report = verify_export(args.dir, args.samples, args.build_dir)
+    with flags_for(FLAGS):
+        key = signing_key(args.key_file, os.environ)
+        report = verify_export(args.dir, args.samples, args.build_dir, key)
     print(report.to_text())
     return 0 if report.ok else 1

@@ -1,10 +1,12 @@
 """The export directory: pick the gains, evaluate them, seal ``gains.json``, generate the C code.
 
 An export directory holds ``gains.json`` (:mod:`ehstune.deploy.gainsfile`),
-``scenarios.parquet`` (the
-scenario set the objectives were computed on, :meth:`ScenarioSet.to_frame`; its digest is in
-the checksummed gains file) and the C99 files of :mod:`ehstune.deploy.codegen`. It is built in a
-temporary sibling directory and renamed into place, so an export appears whole or not at all.
+``scenarios.parquet`` (the scenario set the objectives were computed on,
+:meth:`ScenarioSet.to_frame`; its digest is in the checksummed gains file), the C99 files of
+:mod:`ehstune.deploy.codegen` and, written last, the manifest ``ehstune-export.json``
+(:mod:`ehstune.deploy.manifest`). It is built in a temporary sibling directory and renamed into
+place, so an export appears whole or not at all. ``force`` replaces only an earlier export
+recognised by its manifest, never anything else.
 
 Two sources:
 
@@ -20,6 +22,7 @@ Two sources:
 from __future__ import annotations
 
 import math
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -32,7 +35,8 @@ import pandas as pd
 from .. import __version__
 from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
-from ..errors import ConfigError, EhstuneError
+from ..errors import ConfigError
+from ..fileio import atomic_path, atomic_write_text, ensure_dir
 from ..gainsio import resolve_gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
@@ -47,17 +51,17 @@ from .gainsfile import (
     gains_table,
     load_gains_file,
     make_gains_file,
+    sign_gains_file,
     write_gains_file,
 )
+from .manifest import MANIFEST_FILE, ExportError, check_replaceable, manifest_text
 
 SCENARIOS_FILE = "scenarios.parquet"
-EXPORT_FILES: tuple[str, ...] = (GAINS_FILE, SCENARIOS_FILE, *C_FILES)
+#: The files of an export besides its manifest; EXPORT_FILES adds the manifest (written last).
+CONTENT_FILES: tuple[str, ...] = (GAINS_FILE, SCENARIOS_FILE, *C_FILES)
+EXPORT_FILES: tuple[str, ...] = (*CONTENT_FILES, MANIFEST_FILE)
 #: Relative tolerance between a trial's stored metrics and their re-simulation at export.
 REPRODUCE_RTOL = 1e-9
-
-
-class ExportError(EhstuneError):
-    """The requested export cannot be made (no such trial, stale results, existing output)."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +86,11 @@ class ExportSummary:
                 f"{k} {'ok' if m.ok else 'FAILS'}" for k, m in gf.stability.margins.items()
             ))  # fmt: skip
         lines.append(f"sha256 {gf.sha256}")
+        lines.append(
+            "signed: HMAC-SHA256 (signature)"
+            if gf.signature
+            else "not signed: the sha256 is an integrity checksum only (--key-file to sign)"
+        )
         lines.append(f"check it with: ehstune verify {self.out}")
         return "\n".join(lines)
 
@@ -193,38 +202,80 @@ def _seal(
     )
 
 
-def _check_out(out: Path, force: bool) -> None:
-    if out.exists() and not force:
-        raise ExportError(f"{out} already exists (use --force to replace it)")
-    if out.exists() and not out.is_dir():
-        raise ExportError(f"{out} exists and is not a directory")
+def _check_out(out: Path, force: bool, protected: tuple[Path, ...] = ()) -> tuple[str, ...]:
+    """The files an export to ``out`` replaces (see :func:`manifest.check_replaceable`)."""
+    return check_replaceable(out, CONTENT_FILES, force, protected)
 
 
 def write_export(
-    gf: GainsFile, scenarios: ScenarioSet, out: str | Path, force: bool = False
+    gf: GainsFile,
+    scenarios: ScenarioSet,
+    out: str | Path,
+    force: bool = False,
+    protected: tuple[Path, ...] = (),
 ) -> list[Path]:
-    """Write the export directory ``out`` atomically; returns the files in it."""
+    """Write the export directory ``out`` atomically; returns the files in it.
+
+    The directory is built as a temporary sibling and renamed into place. An existing
+    ``out`` is replaced only with ``force`` and only if it is an ehstune export
+    (:mod:`ehstune.deploy.manifest`); exactly its export files are then deleted, nothing else.
+    ``protected`` are the export's inputs, which ``out`` must not be or contain.
+    """
     out = Path(out)
-    _check_out(out, force)
+    _check_out(out, force, protected)
     if scenarios.digest() != gf.provenance.scenario_digest:
         raise ExportError("the scenario set does not match provenance.scenario_digest")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    ensure_dir(out.parent)
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    except OSError as err:
+        raise ExportError(f"cannot write into {out.parent}: {err.strerror}") from None
     try:
         write_gains_file(gf, tmp / GAINS_FILE)
-        scenarios.to_frame().to_parquet(tmp / SCENARIOS_FILE)
+        with atomic_path(tmp / SCENARIOS_FILE) as part:
+            scenarios.to_frame().to_parquet(part)
         write_sources(gf, tmp)
+        atomic_write_text(tmp / MANIFEST_FILE, manifest_text(tmp, CONTENT_FILES))
+        os.chmod(tmp, 0o777 & ~_umask())
+        replaced = _check_out(out, force, protected)  # again: the export took a while
         old = None
         if out.exists():
             old = out.with_name(f".{out.name}.old-{tmp.name.rsplit('.', 1)[-1]}")
             out.rename(old)
         tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"cannot write the export {out}: {err.strerror or err}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if old is not None:
+        _remove_export(old, replaced)
     return [out / n for n in EXPORT_FILES]
+
+
+def _umask() -> int:
+    """The process umask, read without changing it (Linux); 0o022 where unknown."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0o022
+
+
+def _remove_export(old: Path, files: tuple[str, ...]) -> None:
+    """Delete exactly ``files`` of the replaced export ``old``, then the directory if empty."""
+    for name in files:
+        try:
+            (old / name).unlink()
+        except OSError:
+            pass
+    try:
+        old.rmdir()
+    except OSError:
+        pass  # something appeared in it meanwhile: keep it rather than delete it
 
 
 def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
@@ -242,9 +293,14 @@ def export_from_results(
     out: str | Path,
     pick: str = "recommended",
     force: bool = False,
+    key: bytes | None = None,
 ) -> ExportSummary:
-    """Export one trial of ``controller`` from a finished study's results directory."""
-    _check_out(Path(out), force)
+    """Export one trial of ``controller`` from a finished study's results directory.
+
+    With ``key`` the gains file is also sealed with HMAC-SHA256 (``signature``).
+    """
+    inputs = (Path(results_dir),)
+    _check_out(Path(out), force, inputs)
     res = load_results(results_dir)
     if controller not in res.study.study.controllers:
         raise ExportError(f"{res.path}: the study did not tune {controller}")
@@ -281,8 +337,10 @@ def export_from_results(
         if bounds
         else {"bounds": None, "margins": None, "note": "study.json holds no stability bounds"}
     )
-    gf = _seal(res.study, controller, gains, res.scenarios, stab, prov, values, diverged)
-    return ExportSummary(Path(out), gf, write_export(gf, res.scenarios, out, force))
+    gf = _sign(
+        _seal(res.study, controller, gains, res.scenarios, stab, prov, values, diverged), key
+    )
+    return ExportSummary(Path(out), gf, write_export(gf, res.scenarios, out, force, inputs))
 
 
 def default_study() -> Study:
@@ -297,10 +355,15 @@ def export_from_gains(
     study: Study | None = None,
     cross_term: str | None = None,
     force: bool = False,
+    key: bytes | None = None,
 ) -> ExportSummary:
-    """Export gains given without a results directory (see the module docstring)."""
-    _check_out(Path(out), force)
+    """Export gains given without a results directory (see the module docstring).
+
+    With ``key`` the gains file is (re-)sealed with HMAC-SHA256 (``signature``).
+    """
     src = Path(str(source))
+    inputs: tuple[Path, ...] = (src,) if str(source) != "paper" else ()
+    _check_out(Path(out), force, inputs)
     if str(source) != "paper" and src.is_file() and _is_exported(src):
         if study is not None or cross_term is not None:
             raise ConfigError("--gains", "an exported gains file carries its own study context")
@@ -310,7 +373,9 @@ def export_from_gains(
                 "--controller", f"{src} holds {gf.controller} gains, not {controller}"
             )
         scen = load_scenarios(src.parent / SCENARIOS_FILE, gf.provenance.seed)
-        return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
+        inputs = (src, src.parent / SCENARIOS_FILE)
+        gf = _sign(gf, key)
+        return ExportSummary(Path(out), gf, write_export(gf, scen, out, force, inputs))
     ctx = study or default_study()
     gains = resolve_gains(controller, str(source), (), cross_term or ctx.cross_term())
     scen = ctx.scenario_set()
@@ -318,8 +383,12 @@ def export_from_gains(
     values, diverged = evaluate_gains(ctx, gains, scen)
     prov = {"study": study.name if study else None, "controller_study": None, "trial": None}
     stab = stability_at_export(controller, gains, bounds)
-    gf = _seal(ctx, controller, gains, scen, stab, prov, values, diverged)
-    return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
+    gf = _sign(_seal(ctx, controller, gains, scen, stab, prov, values, diverged), key)
+    return ExportSummary(Path(out), gf, write_export(gf, scen, out, force, inputs))
+
+
+def _sign(gf: GainsFile, key: bytes | None) -> GainsFile:
+    return gf if key is None else sign_gains_file(gf, key)
 
 
 def _is_exported(path: Path) -> bool:
@@ -328,6 +397,6 @@ def _is_exported(path: Path) -> bool:
 
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return False
     return isinstance(data, dict) and "schema_version" in data

@@ -11,8 +11,10 @@ values and a checksum mismatch. Building an export directory is :mod:`ehstune.de
 from __future__ import annotations
 
 import hashlib
+import hmac
 import json
 import math
+from collections.abc import Mapping
 from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -21,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
+from ..fileio import atomic_write_text
 from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
@@ -33,6 +36,11 @@ GAINS_FILE = "gains.json"
 _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
 _Finite = Annotated[float, Field(allow_inf_nan=False)]
 _Hex64 = Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+_Signature = Annotated[str, Field(pattern=r"^hmac-sha256:[0-9a-f]{64}$")]
+#: Environment variable holding the signing key (the key itself, UTF-8 text).
+SIGNING_KEY_ENV = "EHSTUNE_SIGNING_KEY"
+MIN_KEY_BYTES = 16
+_MAX_KEY_FILE_BYTES = 4096
 
 
 class GainsFileError(ConfigError):
@@ -157,10 +165,12 @@ class GainsFile(BaseModel):
     stability: StabilityAtExport
     provenance: Provenance
     sha256: _Hex64
+    #: Optional keyed seal ``hmac-sha256:<hex>`` over the same canonical bytes as ``sha256``.
+    signature: _Signature | None = None
 
     def content(self) -> dict[str, Any]:
-        """Everything but ``sha256``, as JSON-ready data in file order."""
-        return self.model_dump(mode="json", exclude={"sha256"})
+        """Everything but ``sha256`` and ``signature``, as JSON-ready data in file order."""
+        return self.model_dump(mode="json", exclude={"sha256", "signature"})
 
     def canonical_bytes(self) -> bytes:
         """The canonical serialisation the checksum is taken over."""
@@ -171,7 +181,9 @@ class GainsFile(BaseModel):
 
     def to_json(self) -> str:
         """The file text: indented JSON in schema order, newline-terminated."""
-        return json.dumps(self.model_dump(mode="json"), indent=2, allow_nan=False) + "\n"
+        skip = {"signature"} if self.signature is None else set()
+        data = self.model_dump(mode="json", exclude=skip)
+        return json.dumps(data, indent=2, allow_nan=False) + "\n"
 
     def law_gains(self) -> Gains:
         """The gain object of the simulator (``controllers``) for these gains."""
@@ -251,6 +263,8 @@ def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise _err("", f"invalid JSON: {err}", source) from None
+    except (ValueError, RecursionError) as err:  # 5000-digit integers, deep nesting
+        raise _err("", f"invalid JSON: {str(err)[:120] or 'nested too deeply'}", source) from None
     if not isinstance(data, dict):
         raise _err("", "a gains file must be a JSON object", source)
     if "schema_version" not in data:
@@ -296,9 +310,46 @@ def load_gains_file(path: str | Path) -> GainsFile:
 
 
 def write_gains_file(gf: GainsFile, path: str | Path) -> Path:
-    """Write ``gf`` (already sealed) to ``path``; returns the path."""
+    """Write ``gf`` (already sealed) to ``path`` atomically; returns the path."""
     if gf.compute_sha256() != gf.sha256:
         raise ValueError("the gains file is not sealed (sha256 does not match its content)")
-    p = Path(path)
-    p.write_text(gf.to_json(), encoding="utf-8")
-    return p
+    return atomic_write_text(path, gf.to_json())
+
+
+def _hmac(gf: GainsFile, key: bytes) -> str:
+    return "hmac-sha256:" + hmac.new(key, gf.canonical_bytes(), hashlib.sha256).hexdigest()
+
+
+def sign_gains_file(gf: GainsFile, key: bytes) -> GainsFile:
+    """``gf`` with ``signature`` = HMAC-SHA256 of its canonical bytes under ``key``."""
+    _check_key(key, "key")
+    return gf.model_copy(update={"signature": _hmac(gf, key)})
+
+
+def signature_ok(gf: GainsFile, key: bytes) -> bool:
+    """Whether ``gf`` carries a signature made with ``key`` (constant-time comparison)."""
+    return gf.signature is not None and hmac.compare_digest(gf.signature, _hmac(gf, key))
+
+
+def _check_key(key: bytes, name: str) -> bytes:
+    if len(key) < MIN_KEY_BYTES:
+        raise ConfigError(name, f"a signing key needs at least {MIN_KEY_BYTES} bytes")
+    return key
+
+
+def signing_key(key_file: str | Path | None, environ: Mapping[str, str]) -> bytes | None:
+    """The signing key: the bytes of ``key_file`` (trailing newline dropped), else the value
+    of ``EHSTUNE_SIGNING_KEY`` in ``environ``, else None. Keys under 16 bytes are refused."""
+    if key_file is not None:
+        p = Path(key_file)
+        try:
+            if p.stat().st_size > _MAX_KEY_FILE_BYTES:
+                raise ConfigError("key_file", f"{p}: larger than {_MAX_KEY_FILE_BYTES} bytes")
+            data = p.read_bytes()
+        except OSError as err:
+            raise ConfigError("key_file", f"cannot read {p}: {err.strerror or err}") from None
+        return _check_key(data.rstrip(b"\r\n"), "key_file")
+    value = environ.get(SIGNING_KEY_ENV)
+    if value:
+        return _check_key(value.encode("utf-8"), SIGNING_KEY_ENV)
+    return None

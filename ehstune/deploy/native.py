@@ -21,6 +21,7 @@ import numpy as np
 
 from ..controllers import Controller
 from ..errors import EhstuneError
+from ..fileio import atomic_write_text, ensure_dir
 from .codegen import GENERATED_EXTRA_FLAGS, LAW_FILES, STRICT_FLAGS, WRAPPER_FILES, gains_fields
 
 #: libm functions the generated code may call (everything else is inlined or absent).
@@ -62,6 +63,10 @@ int ehs_driver_run(const ehs_gains *g, long n, const double *x, double *y)
 
 class BuildError(EhstuneError):
     """gcc (or nm) is missing, or the exported code does not compile cleanly."""
+
+
+class ObjectsRejected(BuildError):
+    """The compiled objects import more than libm or hold writable data: never loaded."""
 
 
 def _run(cmd: list[str], cwd: Path) -> str:
@@ -124,24 +129,36 @@ def inspect_objects(objs: list[Path]) -> ObjectReport:
     return ObjectReport(frozenset(undefined - defined), frozenset(writable))
 
 
+def _rejection(obj: ObjectReport) -> str:
+    parts = []
+    extra = sorted(obj.undefined - LIBM_ALLOWED)
+    if extra:
+        parts.append(f"imports beyond libm: {', '.join(extra[:8])}")
+    if obj.writable:
+        parts.append(f"writable data: {', '.join(sorted(obj.writable)[:8])}")
+    return "nm rejects the objects (" + "; ".join(parts) + ")"
+
+
 class NativeController:
     """The exported C controller loaded from a shared library built in ``build``.
 
     ``src`` holds the four exported C files. Raises :class:`BuildError` when they do not compile
-    with the strict flags.
+    with the strict flags, and :class:`ObjectsRejected` (before anything is linked or loaded)
+    when ``nm`` finds an import beyond libm or writable data.
     """
 
     def __init__(self, src: str | Path, controller: Controller, build: str | Path) -> None:
         src, build = Path(src).resolve(), Path(build).resolve()
-        build.mkdir(parents=True, exist_ok=True)
+        ensure_dir(build)
         for name in (*LAW_FILES, *WRAPPER_FILES):
             if not (src / name).is_file():
                 raise BuildError(f"{src}: {name} is missing")
-        driver = build / "ehs_driver.c"
-        driver.write_text(_DRIVER, encoding="utf-8")
+        driver = atomic_write_text(build / "ehs_driver.c", _DRIVER)
         law = compile_object(src / "ehs_law.c", build, GENERATED_EXTRA_FLAGS)
         wrapper = compile_object(src / "ehs_controller.c", build)
         self.objects = inspect_objects([law, wrapper])
+        if not self.objects.ok:
+            raise ObjectsRejected(_rejection(self.objects))
         drv = compile_object(driver, build, (f"-I{src}",))
         lib = build / "libehs_controller.so"
         _run(

@@ -3,10 +3,17 @@
 1. ``gains.json`` loads: schema, ranges, derived values and SHA-256
    (:mod:`ehstune.deploy.gainsfile`).
 2. ``scenarios.parquet`` is the scenario set the gains file names (digest).
-3. The C sources equal a fresh generation from ``gains.json`` (a warning only: another
-   ehstune or CasADi version may format them differently; the numerical checks decide).
-4. The C code compiles with the strict flags, imports nothing but libm, holds no writable data,
-   and its ``EHS_GAINS_EXPORTED`` equals the gains file bit for bit.
+3. The C sources are byte-equal to a fresh generation from the validated ``gains.json``. If
+   not, verify FAILs and builds nothing: code that is not what ehstune generates from the
+   checked gains is never compiled or loaded (re-export it; a different ehstune or CasADi
+   version that formats the code differently also fails here, by design).
+4. The checked sources, copied into the build directory, compile with the strict flags,
+   import nothing but libm and hold no writable data; only then is the library linked and
+   loaded, and its ``EHS_GAINS_EXPORTED`` must equal the gains file bit for bit.
+
+The ``sha256`` of the gains file is an unkeyed checksum: it detects accidental change, not a
+deliberate edit (anyone can recompute it). With a signing key (``key``), the ``signature``
+(HMAC-SHA256) is checked too; without one the report says "integrity only, not signed".
 5. The objectives re-simulated on the scenario set equal the recorded ones.
 6. One closed-loop trace of the simulator (the scenario of the set with the most saturation)
    is recorded by :mod:`ehstune.sim.closedloop`, whose metrics must equal ``run_batch``'s; its
@@ -25,14 +32,15 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from ..errors import ConfigError
+from ..fileio import FileWriteError, atomic_write_text, ensure_dir
 from ..sim.closedloop import record_closed_loop, trace_metrics
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import Simulation, run_batch
-from .codegen import LAW_PLANT, STRICT_FLAGS, generate_sources
-from .exportdir import EXPORT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
-from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file
-from .native import BuildError, NativeController
+from .codegen import LAW_PLANT, STRICT_FLAGS, c_comment_text, generate_sources
+from .exportdir import CONTENT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
+from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file, signature_ok
+from .native import BuildError, NativeController, ObjectsRejected
 from .runtime import Controller
 
 #: |u_other − u_sim| ≤ COMMAND_RTOL·max(1, |u_sim|) at every sample (the issue's tolerance).
@@ -41,7 +49,7 @@ COMMAND_RTOL = 1e-9
 METRIC_RTOL = 1e-9
 DEFAULT_SAMPLES = 20_000
 
-Status = Literal["PASS", "FAIL", "WARN"]
+Status = Literal["PASS", "FAIL", "WARN", "SKIP"]
 
 
 class Check(NamedTuple):
@@ -153,16 +161,84 @@ def _check_recorder(gf: GainsFile, scen: ScenarioSet, i: int, n: int) -> tuple[C
     ), trace
 
 
-def _source_check(gf: GainsFile, path: Path) -> Check:
+def _source_check(gf: GainsFile, path: Path) -> tuple[Check, dict[str, str] | None]:
+    """The sources check, and the checked sources (name → text) when they pass."""
     fresh = generate_sources(gf)
-    differ = [n for n, text in fresh.items() if (path / n).read_text("utf-8") != text]
+    differ = []
+    for name, text in fresh.items():
+        f = path / name
+        try:
+            same = not f.is_symlink() and f.read_bytes() == text.encode("utf-8")
+        except OSError:
+            same = False
+        if not same:
+            differ.append(name)
     if differ:
-        return Check("sources", "WARN", f"differ from a fresh generation: {', '.join(differ)}")
-    return Check("sources", "PASS", "identical to a fresh generation from gains.json")
+        return Check(
+            "sources",
+            "FAIL",
+            f"{', '.join(differ)} differ from a fresh generation from gains.json: not built "
+            "(re-export to regenerate them)",
+        ), None
+    return Check("sources", "PASS", "identical to a fresh generation from gains.json"), fresh
+
+
+def _signature_check(gf: GainsFile, key: bytes | None) -> Check | None:
+    if key is None:
+        return None
+    if gf.signature is None:
+        return Check("signature", "FAIL", "gains.json is not signed (no signature field)")
+    if not signature_ok(gf, key):
+        return Check("signature", "FAIL", "HMAC-SHA256 does not match the key: not sealed by it")
+    return Check("signature", "PASS", "HMAC-SHA256 matches the given key")
+
+
+def _build_root(build_dir: str | Path | None, tmp: str) -> Path:
+    if build_dir is None:
+        return Path(tmp)
+    b = Path(build_dir)
+    if b.is_symlink() or (b.exists() and not b.is_dir()):
+        raise ConfigError("build_dir", f"{b} exists and is not a directory")
+    try:
+        return ensure_dir(b)
+    except FileWriteError as err:
+        raise ConfigError("build_dir", str(err)) from None
+
+
+def _native_checks(
+    gf: GainsFile, sources: dict[str, str], build: Path, checks: list[Check]
+) -> NativeController | None:
+    """Build the checked ``sources`` in ``build``; load the library only if nm accepts it."""
+    src = build / "src"
+    ensure_dir(src)
+    for name, text in sources.items():
+        atomic_write_text(src / name, text)
+    try:
+        native = NativeController(src, gf.controller, build)
+    except ObjectsRejected as err:
+        checks.append(Check("compile", "FAIL", f"{err}; the library was not loaded"))
+        return None
+    except BuildError as err:
+        checks.append(Check("compile", "FAIL", str(err)))
+        return None
+    obj = native.objects
+    imports = ", ".join(sorted(obj.undefined)) or "nothing"
+    checks.append(Check("compile", "PASS", f"{' '.join(STRICT_FLAGS)} clean; imports {imports}"))
+    header = native.exported_gains()
+    want = {**gf.gains, "sample_time": gf.sample_time, "u_max": gf.plant.u_max}
+    want.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
+    bad = [k for k, v in header.items() if v != want[k]]
+    n_ok = f"EHS_GAINS_EXPORTED = gains.json ({len(header)} values, bit for bit)"
+    bad_s = f"EHS_GAINS_EXPORTED differs from gains.json: {', '.join(bad)}"
+    checks.append(Check("header gains", "FAIL" if bad else "PASS", bad_s if bad else n_ok))
+    return native
 
 
 def verify_export(
-    path: str | Path, n_samples: int = DEFAULT_SAMPLES, build_dir: str | Path | None = None
+    path: str | Path,
+    n_samples: int = DEFAULT_SAMPLES,
+    build_dir: str | Path | None = None,
+    key: bytes | None = None,
 ) -> VerifyReport:
     """Run every check on the export directory ``path`` (see the module docstring)."""
     p = Path(path)
@@ -172,7 +248,7 @@ def verify_export(
         raise ConfigError("--samples", "must be >= 2")
     checks: list[Check] = []
     report = VerifyReport(p, checks)
-    missing = [n for n in EXPORT_FILES if not (p / n).is_file()]
+    missing = [n for n in CONTENT_FILES if not (p / n).is_file()]
     if missing:
         checks.append(Check("files", "FAIL", f"missing: {', '.join(missing)}"))
         if GAINS_FILE in missing:
@@ -184,9 +260,22 @@ def verify_export(
         return report
     pv = gf.provenance
     origin = f"study {pv.study}, trial {pv.trial}" if pv.trial is not None else "no study"
+    if key is not None:
+        seal = "keyed seal checked below"
+    elif gf.signature is not None:
+        seal = "integrity only: signed, but no key given to check the signature"
+    else:
+        seal = "integrity only, not signed"
     checks.append(
-        Check("gains file", "PASS", f"sha256 {gf.sha256[:12]}… ok; {gf.controller}, {origin}")
+        Check(
+            "gains file",
+            "PASS",
+            f"sha256 {gf.sha256[:12]}… ok ({seal}); {gf.controller}, {c_comment_text(origin)}",
+        )
     )
+    sig = _signature_check(gf, key)
+    if sig is not None:
+        checks.append(sig)
     if missing:
         return report
     try:
@@ -198,26 +287,14 @@ def verify_export(
         checks.append(Check("scenario set", "FAIL", "does not match gains.json's digest"))
         return report
     checks.append(Check("scenario set", "PASS", f"{len(scen)} scenarios, digest matches"))
-    checks.append(_source_check(gf, p))
+    src_check, sources = _source_check(gf, p)
+    checks.append(src_check)
     with tempfile.TemporaryDirectory(prefix="ehstune-verify-") as tmp:
         native: NativeController | None = None
-        try:
-            native = NativeController(p, gf.controller, Path(build_dir or tmp))
-            obj = native.objects
-            imports = ", ".join(sorted(obj.undefined)) or "nothing"
-            detail = f"{' '.join(STRICT_FLAGS)} clean; imports {imports}"
-            if obj.writable:
-                detail += f"; WRITABLE DATA {', '.join(sorted(obj.writable))}"
-            checks.append(Check("compile", "PASS" if obj.ok else "FAIL", detail))
-            header = native.exported_gains()
-            want = {**gf.gains, "sample_time": gf.sample_time, "u_max": gf.plant.u_max}
-            want.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
-            bad = [k for k, v in header.items() if v != want[k]]
-            n_ok = f"EHS_GAINS_EXPORTED = gains.json ({len(header)} values, bit for bit)"
-            bad_s = f"EHS_GAINS_EXPORTED differs from gains.json: {', '.join(bad)}"
-            checks.append(Check("header gains", "FAIL" if bad else "PASS", bad_s if bad else n_ok))
-        except BuildError as err:
-            checks.append(Check("compile", "FAIL", str(err)))
+        if sources is None:
+            checks.append(Check("compile", "SKIP", "not built: the sources failed their check"))
+        else:
+            native = _native_checks(gf, sources, _build_root(build_dir, tmp), checks)
         obj_check, metrics = _check_objectives(gf, scen)
         checks.append(obj_check)
         i = _trace_scenario(metrics)
@@ -233,5 +310,7 @@ def verify_export(
         meas = trace[:, 1:9]
         if native is not None:
             checks.append(_compare("C code", trace, native.run(meas), what))
+        else:
+            checks.append(Check("C code", "SKIP", "no library was built or loaded"))
         checks.append(_compare("Python runtime", trace, Controller(gf).run(meas), what))
     return report
