@@ -43,8 +43,11 @@ __version__ = "0.1.0"
 _LAZY: dict[str, str] = {
     "LimitGrid": "analysis.limit", "LimitResult": "analysis.limit",
     "compute_limit": "analysis.limit", "solve_limit": "analysis.limit",
+    "write_limit": "analysis.limit",
     "SensitivityResult": "analysis.sensitivity", "sobol_sensitivity": "analysis.sensitivity",
+    "write_sensitivity": "analysis.sensitivity",
     "WorstResult": "analysis.worst", "find_worst": "analysis.worst",
+    "write_worst": "analysis.worst", "trial_gains": "tune.recommended",
     "TuneOptions": "tune.runner", "TuneSummary": "tune.runner", "tune": "tune.runner",
     "Results": "tune.results", "load_results": "tune.results", "write_report": "report.render",
     "build_report_data": "report.data",
@@ -52,12 +55,13 @@ _LAZY: dict[str, str] = {
 }  # fmt: skip
 
 if TYPE_CHECKING:
-    from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit
-    from .analysis.sensitivity import SensitivityResult, sobol_sensitivity
-    from .analysis.worst import WorstResult, find_worst
+    from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit, write_limit
+    from .analysis.sensitivity import SensitivityResult, sobol_sensitivity, write_sensitivity
+    from .analysis.worst import WorstResult, find_worst, write_worst
     from .deploy.runtime import Controller
     from .report.data import build_report_data
     from .report.render import write_report
+    from .tune.recommended import trial_gains
     from .tune.results import Results, load_results
     from .tune.runner import TuneOptions, TuneSummary, tune
 
@@ -124,6 +128,10 @@ __all__ = [
     "simulate_study",
     "sobol_sensitivity",
     "solve_limit",
+    "trial_gains",
     "tune",
+    "write_limit",
     "write_report",
+    "write_sensitivity",
+    "write_worst",
 ]

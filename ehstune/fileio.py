@@ -27,7 +27,14 @@ from .errors import EhstuneError
 
 
 class FileWriteError(EhstuneError):
-    """A file cannot be written safely (symlink, not a directory, disk full, read-only)."""
+    """A file cannot be written safely (symlink, not a directory, disk full, read-only).
+
+    ``reason`` is the cause alone (for example the OS message ``No space left on device``).
+    """
+
+    def __init__(self, message: str, reason: str = "") -> None:
+        super().__init__(message)
+        self.reason = reason or message
 
 
 def _os_message(err: OSError) -> str:
@@ -125,7 +132,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         tmp = _new_temp(target)
     except OSError as err:
-        raise FileWriteError(f"cannot write {target}: {_os_message(err)}") from None
+        raise FileWriteError(
+            f"cannot write {target}: {_os_message(err)}", _os_message(err)
+        ) from None
     try:
         yield tmp
         if tmp.is_symlink() or not tmp.is_file():
@@ -135,7 +144,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         os.replace(tmp, target)
     except OSError as err:
         _remove(tmp)
-        raise FileWriteError(f"cannot write {target}: {_os_message(err)}") from None
+        msg = _os_message(err)
+        raise FileWriteError(f"cannot write {target}: {msg}", msg) from None
     except BaseException:
         _remove(tmp)
         raise
@@ -218,7 +228,8 @@ def atomic_files(directory: str | Path) -> Iterator[Staging]:
             os.replace(staging / name, d / name)
     except OSError as err:
         _cleanup(staging, d, created)
-        raise FileWriteError(f"cannot write into {d}: {_os_message(err)}") from None
+        msg = _os_message(err)
+        raise FileWriteError(f"cannot write into {d}: {msg}", msg) from None
     except BaseException:
         _cleanup(staging, d, created)
         raise

@@ -148,7 +148,7 @@ def test_objects_rejected_by_nm_are_never_loaded(fresh: Path, tmp_path: Path) ->
     marker = tmp_path / "loaded.txt"
     _plant_constructor(d, marker)
     build = tmp_path / "build"
-    with pytest.raises(ObjectsRejected, match="imports beyond libm: .*fopen"):
+    with pytest.raises(ObjectsRejected, match=r"imports beyond libm: .*fopen"):
         NativeController(d, "stabc", build)
     assert not (build / "libehs_controller.so").exists()
     assert not marker.exists()

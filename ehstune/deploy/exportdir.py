@@ -36,7 +36,7 @@ from .. import __version__
 from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
-from ..fileio import atomic_path, atomic_write_text, ensure_dir
+from ..fileio import FileWriteError, atomic_path, atomic_write_text, ensure_dir
 from ..gainsio import resolve_gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
@@ -246,6 +246,9 @@ def write_export(
     except OSError as err:
         shutil.rmtree(tmp, ignore_errors=True)
         raise ExportError(f"cannot write the export {out}: {err.strerror or err}") from None
+    except FileWriteError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(f"cannot write the export {out}: {err.reason}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
