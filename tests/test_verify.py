@@ -10,6 +10,7 @@ import pandas as pd
 import pytest
 
 from ehstune.cli import main
+from ehstune.deploy.gainsfile import load_gains_file
 from ehstune.deploy.native import BuildError, NativeController, ObjectsRejected
 from ehstune.deploy.verify import verify_export
 
@@ -180,3 +181,68 @@ def test_missing_directory_is_a_usage_error(
 ) -> None:
     assert main(["verify", str(tmp_path / "nope")]) == 2
     assert "not an export directory" in capsys.readouterr().err
+
+
+KEY = "correct horse battery staple, 2024"
+
+
+def _signed_export(tmp: Path, key_file: Path) -> Path:
+    (tmp / "study.toml").write_text(STUDY_TOML)
+    (tmp / "g.json").write_text(json.dumps(GAINS))
+    out = tmp / "signed"
+    args = ["export", "--gains", str(tmp / "g.json"), "--controller", "stabc"]
+    assert main([*args, "--study", str(tmp / "study.toml"), "--out", str(out),
+                 "--key-file", str(key_file)]) == 0  # fmt: skip
+    return out
+
+
+def test_keyed_signature(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("EHSTUNE_SIGNING_KEY", raising=False)
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY + "\n")
+    out = _signed_export(tmp_path, key_file)
+    data = json.loads((out / "gains.json").read_text())
+    assert data["signature"].startswith("hmac-sha256:")
+    assert "signed: HMAC-SHA256" in capsys.readouterr().out
+    # the right key, from the file and from the environment
+    assert main(["verify", str(out), "--samples", "2000", "--key-file", str(key_file)]) == 0
+    assert _statuses(capsys.readouterr().out)["signature"] == "PASS"
+    monkeypatch.setenv("EHSTUNE_SIGNING_KEY", KEY)
+    assert main(["verify", str(out), "--samples", "2000"]) == 0
+    assert _statuses(capsys.readouterr().out)["signature"] == "PASS"
+    # a wrong key fails; no key says what the checksum is worth
+    monkeypatch.setenv("EHSTUNE_SIGNING_KEY", "another key of enough length")
+    assert main(["verify", str(out), "--samples", "2000"]) == 1
+    assert _statuses(capsys.readouterr().out)["signature"] == "FAIL"
+    monkeypatch.delenv("EHSTUNE_SIGNING_KEY")
+    assert main(["verify", str(out), "--samples", "2000"]) == 0
+    text = capsys.readouterr().out
+    assert "integrity only" in text and "signature" not in _statuses(text)
+    # an edit re-sealed with the unkeyed sha256 passes the checksum but not the seal
+    gf = load_gains_file(out / "gains.json")
+    edited = gf.model_copy(update={"gains": {**gf.gains, "eta1": 81.0}})
+    edited = edited.model_copy(update={"sha256": edited.compute_sha256()})
+    (out / "gains.json").write_text(edited.to_json())
+    assert load_gains_file(out / "gains.json").gains["eta1"] == 81.0  # the checksum holds
+    assert main(["verify", str(out), "--samples", "2000", "--key-file", str(key_file)]) == 1
+    st = _statuses(capsys.readouterr().out)
+    assert st["gains file"] == "PASS" and st["signature"] == "FAIL"
+
+
+def test_short_or_missing_keys_are_usage_errors(
+    fresh: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    short = tmp_path / "short"
+    short.write_text("tiny")
+    assert main(["verify", str(fresh), "--key-file", str(short)]) == 2
+    err = capsys.readouterr().err
+    assert "--key-file" in err and "16 bytes" in err and len(err.strip().splitlines()) == 1
+    assert main(["verify", str(fresh), "--key-file", str(tmp_path / "none")]) == 2
+    assert "--key-file: cannot read" in capsys.readouterr().err
+    # an unsigned export checked with a key fails: "not signed"
+    key = tmp_path / "key"
+    key.write_text(KEY)
+    assert main(["verify", str(fresh), "--samples", "2000", "--key-file", str(key)]) == 1
+    assert "not signed" in capsys.readouterr().out
