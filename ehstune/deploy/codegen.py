@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 
 from ..controllers import GAIN_NAMES, Controller
+from ..fileio import atomic_write_text
 
 if TYPE_CHECKING:
     from .gainsfile import GainsFile
@@ -337,10 +338,5 @@ def generate_sources(gf: GainsFile) -> dict[str, str]:
 
 
 def write_sources(gf: GainsFile, out_dir: str | Path) -> list[Path]:
-    """Write :func:`generate_sources` into ``out_dir``; returns the paths written."""
-    paths = []
-    for name, text in generate_sources(gf).items():
-        p = Path(out_dir) / name
-        p.write_text(text, encoding="utf-8")
-        paths.append(p)
-    return paths
+    """Write :func:`generate_sources` into ``out_dir`` (atomically); returns the paths."""
+    return [atomic_write_text(Path(out_dir) / n, t) for n, t in generate_sources(gf).items()]

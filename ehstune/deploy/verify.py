@@ -49,7 +49,7 @@ COMMAND_RTOL = 1e-9
 METRIC_RTOL = 1e-9
 DEFAULT_SAMPLES = 20_000
 
-Status = Literal["PASS", "FAIL", "WARN", "SKIP"]
+Status = Literal["PASS", "FAIL", "SKIP"]
 
 
 class Check(NamedTuple):
