@@ -5,6 +5,8 @@ The public API is listed in ``__all__``; everything else is private.
 
 from __future__ import annotations
 
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 from .analysis.stability import (
@@ -64,6 +66,25 @@ if TYPE_CHECKING:
     from .tune.recommended import trial_gains
     from .tune.results import Results, load_results
     from .tune.runner import TuneOptions, TuneSummary, tune
+
+
+class _Package(types.ModuleType):
+    """The ``ehstune`` module. ``ehstune.tune`` is the function of the public API: importing
+    any ``ehstune.tune.*`` module makes the import system bind the subpackage of the same name
+    to this attribute, which would hide the function; the setter ignores that binding."""
+
+    @property
+    def tune(self) -> Any:
+        from .tune.runner import tune
+
+        return tune
+
+    @tune.setter
+    def tune(self, value: Any) -> None:
+        pass  # the subpackage stays reachable through sys.modules / ``import ehstune.tune.x``
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:

@@ -413,3 +413,17 @@ def test_manifest_is_written_atomically_too(base_export: Path, tmp_path: Path) -
     res = _run_limited(body, 2048)  # scenarios.parquet and the C files are larger
     assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("name", ["study.db", "study.db.lock"])
+def test_tune_refuses_a_symlinked_sqlite_file(tmp_path: Path, name: str, capsys: Any) -> None:
+    toml = tmp_path / "s.toml"
+    toml.write_text('[study]\nname = "linked"\ntrials = 2\n[simulation]\nduration = 0.2\n')
+    d = tmp_path / "results" / "linked"
+    d.mkdir(parents=True)
+    outside = tmp_path / "outside" / name  # SQLite or the lock would create it through the link
+    outside.parent.mkdir()
+    (d / name).symlink_to(outside)
+    assert main(["tune", str(toml), "--results", str(tmp_path / "results")]) == 2
+    assert "symbolic link" in _one_line_error(capsys)
+    assert not outside.exists() and sorted(p.name for p in d.iterdir()) == [name]

@@ -53,3 +53,13 @@ def test_full_report_through_the_public_api(tmp_path: Path) -> None:
     assert data["study"] == "apionly" and data["rms_error_deg"] is not None
     leftovers = [p.name for p in res_dir.iterdir() if p.name.startswith(".")]
     assert leftovers == []
+
+
+def test_tune_stays_the_function_after_the_subpackage_is_imported() -> None:
+    import ehstune.tune.results  # binds the subpackage to the attribute ehstune.tune
+    from ehstune.tune import runner
+
+    assert ehstune.tune is runner.tune and callable(ehstune.tune)
+    from ehstune import tune
+
+    assert tune is runner.tune

@@ -15,6 +15,7 @@ import optuna
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
 from ..errors import ConfigError
+from ..fileio import check_target, ensure_dir
 
 if TYPE_CHECKING:
     from ..study import Study
@@ -31,7 +32,9 @@ def storage_url(study: Study, opts: TuneOptions) -> str:
     if url:
         return url
     path = Path(opts.results_root) / study.name / "study.db"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    ensure_dir(path.parent)
+    for f in (path, path.with_name("study.db.lock")):  # SQLite would write through a link
+        check_target(f)
     return f"sqlite:///{path}"
 
 
