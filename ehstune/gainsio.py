@@ -39,15 +39,24 @@ def _validated(
         ) from None
 
 
+#: Largest gains file read (an exported gains.json is about 5 kB).
+MAX_GAINS_FILE_BYTES = 1 << 20
+
+
 def read_flat_gains(path: str | Path) -> dict[str, float]:
     """Read a flat ``{name: value}`` JSON object of finite numbers; raises ConfigError."""
     p = Path(path)
     try:
+        if p.stat().st_size > MAX_GAINS_FILE_BYTES:
+            raise ConfigError("", f"larger than {MAX_GAINS_FILE_BYTES} bytes", str(p))
         data = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError) as err:
         raise ConfigError("", f"cannot read gains file ({err})", str(p)) from None
     except json.JSONDecodeError as err:
         raise ConfigError("", f"invalid JSON: {err}", str(p)) from None
+    except (ValueError, RecursionError) as err:  # 5000-digit integers, deep nesting
+        why = str(err).split(";")[0][:100] if str(err) else "nested too deeply"
+        raise ConfigError("", f"invalid JSON: {why}", str(p)) from None
     if not isinstance(data, dict):
         raise ConfigError("", "a gains file must be a JSON object {name: value}", str(p))
     if "schema_version" in data and isinstance(data.get("gains"), dict):

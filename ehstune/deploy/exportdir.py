@@ -37,7 +37,7 @@ from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_path, atomic_write_text, ensure_dir
-from ..gainsio import resolve_gains
+from ..gainsio import MAX_GAINS_FILE_BYTES, resolve_gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -399,6 +399,8 @@ def _is_exported(path: Path) -> bool:
     import json
 
     try:
+        if path.stat().st_size > MAX_GAINS_FILE_BYTES:
+            return False  # read_flat_gains refuses it with a message
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError, RecursionError):
         return False

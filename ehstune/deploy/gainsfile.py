@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
 from ..fileio import atomic_write_text
+from ..gainsio import MAX_GAINS_FILE_BYTES
 from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
@@ -264,7 +265,8 @@ def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
     except json.JSONDecodeError as err:
         raise _err("", f"invalid JSON: {err}", source) from None
     except (ValueError, RecursionError) as err:  # 5000-digit integers, deep nesting
-        raise _err("", f"invalid JSON: {str(err)[:120] or 'nested too deeply'}", source) from None
+        why = str(err).split(";")[0][:100] if str(err) else "nested too deeply"
+        raise _err("", f"invalid JSON: {why}", source) from None
     if not isinstance(data, dict):
         raise _err("", "a gains file must be a JSON object", source)
     if "schema_version" not in data:
@@ -301,6 +303,8 @@ def load_gains_file(path: str | Path) -> GainsFile:
     if p.is_dir():
         p = p / GAINS_FILE
     try:
+        if p.stat().st_size > MAX_GAINS_FILE_BYTES:
+            raise _err("", f"larger than {MAX_GAINS_FILE_BYTES} bytes", str(p))
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         raise _err(
