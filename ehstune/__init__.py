@@ -5,6 +5,8 @@ The public API is listed in ``__all__``; everything else is private.
 
 from __future__ import annotations
 
+import sys
+import types
 from typing import TYPE_CHECKING, Any
 
 from .analysis.stability import (
@@ -43,8 +45,11 @@ __version__ = "0.1.0"
 _LAZY: dict[str, str] = {
     "LimitGrid": "analysis.limit", "LimitResult": "analysis.limit",
     "compute_limit": "analysis.limit", "solve_limit": "analysis.limit",
+    "write_limit": "analysis.limit",
     "SensitivityResult": "analysis.sensitivity", "sobol_sensitivity": "analysis.sensitivity",
+    "write_sensitivity": "analysis.sensitivity",
     "WorstResult": "analysis.worst", "find_worst": "analysis.worst",
+    "write_worst": "analysis.worst", "trial_gains": "tune.recommended",
     "TuneOptions": "tune.runner", "TuneSummary": "tune.runner", "tune": "tune.runner",
     "Results": "tune.results", "load_results": "tune.results", "write_report": "report.render",
     "build_report": "report.build",
@@ -52,14 +57,34 @@ _LAZY: dict[str, str] = {
 }  # fmt: skip
 
 if TYPE_CHECKING:
-    from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit
-    from .analysis.sensitivity import SensitivityResult, sobol_sensitivity
-    from .analysis.worst import WorstResult, find_worst
+    from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit, write_limit
+    from .analysis.sensitivity import SensitivityResult, sobol_sensitivity, write_sensitivity
+    from .analysis.worst import WorstResult, find_worst, write_worst
     from .deploy.runtime import Controller
     from .report.build import build_report
     from .report.render import write_report
+    from .tune.recommended import trial_gains
     from .tune.results import Results, load_results
     from .tune.runner import TuneOptions, TuneSummary, tune
+
+
+class _Package(types.ModuleType):
+    """The ``ehstune`` module. ``ehstune.tune`` is the function of the public API: importing
+    any ``ehstune.tune.*`` module makes the import system bind the subpackage of the same name
+    to this attribute, which would hide the function; the setter ignores that binding."""
+
+    @property
+    def tune(self) -> Any:
+        from .tune.runner import tune
+
+        return tune
+
+    @tune.setter
+    def tune(self, value: Any) -> None:
+        pass  # the subpackage stays reachable through sys.modules / ``import ehstune.tune.x``
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:
@@ -124,6 +149,10 @@ __all__ = [
     "simulate_study",
     "sobol_sensitivity",
     "solve_limit",
+    "trial_gains",
     "tune",
+    "write_limit",
     "write_report",
+    "write_sensitivity",
+    "write_worst",
 ]
