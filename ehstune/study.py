@@ -206,12 +206,25 @@ class Search(BaseModel):
 
 
 class ReportConfig(BaseModel):
-    """The ``[report]`` section: how the recommended point of each front is chosen."""
+    """The ``[report]`` section: the recommended point of each front and the decision rules.
+
+    ``target_rms_deg``: tracking target [deg] whose share of the uncertainty box the decision
+    estimates from ``target_samples`` QMC scenarios (none: not estimated). A point is not
+    deployable when it saturates ``max_saturation`` or more of the samples (the study's
+    aggregate over its scenarios) or reverses the valve rail to rail (|Δu| ≥ 1.8·u_max in one
+    sample) more than ``max_rail_reversal_hz`` times per second. Recommended points whose
+    objectives differ by less than ``tie_tolerance`` (relative) count as equal.
+    """
 
     model_config = _FROZEN
 
     decision: Literal["knee", "high_tradeoff", "pseudo_weights"] = "knee"
     weights: list[float] | None = None  # for pseudo_weights, one per objective
+    target_rms_deg: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    target_samples: int = Field(256, ge=16, le=65536)
+    max_saturation: float = Field(0.5, gt=0.0, le=1.0, allow_inf_nan=False)
+    max_rail_reversal_hz: float = Field(100.0, gt=0.0, allow_inf_nan=False)
+    tie_tolerance: float = Field(0.05, ge=0.0, lt=1.0, allow_inf_nan=False)
 
     @model_validator(mode="after")
     def _check(self) -> ReportConfig:

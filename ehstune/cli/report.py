@@ -16,6 +16,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--format", default="html,md", help="comma-separated subset of html,md (default both)"
     )
+    p.add_argument(
+        "--no-worst",
+        action="store_true",
+        help="do not search the box when worst_<controller>.json is missing or stale "
+        "(the report then says so)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         )
     from ..report.render import write_report
 
-    written = write_report(args.results, args.out, formats)
+    written = write_report(args.results, args.out, formats, worst=not args.no_worst)
     for name in ("fronts.csv", "dominance.csv", "report.md"):
         if name in written:
             print(f"{name}: {written[name]}")

@@ -96,6 +96,15 @@ GAIN_NAMES: Mapping[Controller, tuple[str, ...]] = MappingProxyType({
     "bsmc": ("c", "k1", "eta1", "eta2", "k2"),
 })  # fmt: skip
 
+#: SI unit of every gain (derived ε included), as the report prints it.
+GAIN_UNITS: Mapping[Controller, Mapping[str, str]] = MappingProxyType({
+    "stabc": MappingProxyType({"c": "1/s", "k1": "1/s", "eta1": "rad/s^2",
+                               "eta2": "rad^0.5/s^2", "eta3": "rad/s^4", "lambda": "1",
+                               "eps": "1"}),
+    "bsmc": MappingProxyType({"c": "1/s", "k1": "1/s", "eta1": "rad/s^2", "eta2": "rad/s^3",
+                              "k2": "1/s"}),
+})  # fmt: skip
+
 #: Read-only; copy with ``dict(PAPER_GAINS[c])`` to modify.
 PAPER_GAINS: Mapping[Controller, Mapping[str, float]] = MappingProxyType({
     "stabc": MappingProxyType(

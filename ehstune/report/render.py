@@ -20,6 +20,7 @@ from .appendix import extras_blocks, stability_blocks
 from .blocks import Block
 from .build import Report, build_report
 from .data import ReportData
+from .decision_blocks import decision_blocks
 from .figures import draw_all
 from .resim_blocks import paired_blocks, time_domain_blocks
 
@@ -28,6 +29,7 @@ def report_blocks(rep: Report, figs: dict[str, Path]) -> list[Block]:
     """The report as blocks, in reading order."""
     d = rep.data
     return [
+        *decision_blocks(d, rep.decision),
         *rb._overview(rep),
         *rb._fronts(rep, figs),
         *rb._recommended(d),
@@ -118,14 +120,18 @@ def to_markdown(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> st
 
 
 def write_report(
-    results_dir: str | Path, out: str | Path | None = None, formats: Sequence[str] = ("html", "md")
+    results_dir: str | Path,
+    out: str | Path | None = None,
+    formats: Sequence[str] = ("html", "md"),
+    worst: bool = True,
 ) -> dict[str, Path]:
     """Build and write the report of ``results_dir`` into ``out`` (default: the same dir).
 
     Writes the PNG figures, ``fronts.csv``, ``dominance.csv`` and ``report.html`` /
-    ``report.md`` per ``formats``; returns name → path of everything written.
+    ``report.md`` per ``formats``; returns name → path of everything written. ``worst``: see
+    :func:`~ehstune.report.build.build_report`.
     """
-    rep = build_report(results_dir)
+    rep = build_report(results_dir, worst=worst)
     data = rep.data
     dest = Path(out) if out is not None else Path(results_dir)
     dest.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,184 @@
+"""The numbers behind a report's decision, measured on the results directory.
+
+For each controller with a recommended point: that point as a
+:class:`~ehstune.report.decision.Candidate`, its first objective on every scenario of the
+study's set (from the report's re-simulation) and its rail-to-rail reversal rate, from one
+full-rate run on the scenario of the set where it saturates most. A recommended point that is
+not deployable gets a deployable alternative when its front has one: the front points below
+the saturation limit, by increasing first objective, up to :data:`MAX_ALTERNATIVES` of them
+(simulated in one call), the first that also passes the reversal limit. Then the rules of
+:mod:`~ehstune.report.decision` choose, and :mod:`~ehstune.report.robustness` adds the worst
+case, the target share and the certificate counts of the choice.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pandas as pd
+
+from ..controllers import Gains
+from ..sim.metrics import METRIC_NAMES
+from ..sim.simulation import run_batch, trace_frame
+from ..tune.pareto import PairedTest, paired_test
+from .data import ReportData, _gains_of, gain_columns
+from .decision import Candidate, Choice, Thresholds, decide, rail_rates
+from .robustness import (
+    CertificateCount,
+    TargetShare,
+    WorstCase,
+    certificate_counts,
+    read_worst,
+    target_share,
+    worst_case,
+)
+from .statistics import Comparison
+
+#: Front points simulated when looking for a deployable alternative to a recommended point.
+MAX_ALTERNATIVES = 4
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The decision section's content: the rules' choice and how far to trust it.
+
+    ``worst`` and ``set_worst`` are keyed by controller (of the deployable candidates and the
+    chosen one); ``set_worst`` is the first objective's worst over the study's set (inf:
+    diverged, NaN: not simulated).
+    """
+
+    thresholds: Thresholds
+    candidates: tuple[Candidate, ...]  # recommended points, in the report's order
+    alternatives: dict[str, Candidate | None]  # controller → deployable alternative (or None)
+    choice: Choice
+    worst: dict[str, WorstCase]
+    set_worst: dict[str, float]
+    target: TargetShare | None
+    certificates: dict[str, CertificateCount]
+    gains: dict[str, Gains]  # controller → gains of its final candidate
+
+
+def _worst_of(v: np.ndarray) -> float:
+    if v.size == 0:
+        return math.nan
+    return float(np.max(np.where(np.isnan(v), np.inf, v)))
+
+
+def _candidate(
+    d: ReportData, c: str, row: pd.Series, role: str, per_scen: np.ndarray | None
+) -> Candidate:
+    return Candidate(
+        controller=c,
+        trial=int(row["trial"]),
+        role=role,
+        gains={n: float(row[n]) for n in gain_columns(row)},
+        objectives={m: float(row[m]) for m in d.objectives},
+        saturation=float(row["saturation"]),
+        per_scenario=np.zeros(0) if per_scen is None else per_scen,
+    )
+
+
+def _measured(d: ReportData, cand: Candidate, gains: Gains, metrics: np.ndarray) -> Candidate:
+    """``cand`` with its rail rates on the most saturated scenario; ``metrics`` (S, 5)."""
+    st = d.study
+    i = int(np.argmax(np.nan_to_num(metrics[:, METRIC_NAMES.index("saturation")], nan=1.0)))
+    b = run_batch(st.plant, [gains], d.scenarios.subset([i]), st.simulation, st.reference,
+                  [(0, 0)], 1)  # fmt: skip
+    tr = trace_frame(b.traces[0])
+    u = tr["u"].to_numpy()[tr["t"].to_numpy() >= st.simulation.t_skip - 1e-12]
+    rail, sign = rail_rates(u, st.simulation.sample_time, st.plant.u_max)
+    j = METRIC_NAMES.index(d.objectives[0])
+    return replace(cand, rail_reversal_hz=rail, sign_change_hz=sign, measured_on=f"scenario {i}",
+                   per_scenario=metrics[:, j])  # fmt: skip
+
+
+def _alternative(
+    d: ReportData, c: str, thr: Thresholds, skip: int
+) -> tuple[Candidate, Gains] | None:
+    """The deployable alternative of controller ``c`` (see the module docstring)."""
+    fr = d.controllers[c].front
+    fr = fr[(fr["trial"] != skip) & (fr["saturation"].astype(float) < thr.max_saturation)]
+    fr = fr.sort_values(d.objectives).iloc[:MAX_ALTERNATIVES]
+    rows: list[tuple[pd.Series, Gains]] = []
+    for _, r in fr.iterrows():
+        g = _gains_of(r, c, d.study.cross_term())
+        if g is not None:
+            rows.append((r, g))
+    if not rows:
+        return None
+    st = d.study
+    b = run_batch(st.plant, [g for _, g in rows], d.scenarios, st.simulation, st.reference)
+    for k, (r, g) in enumerate(rows):
+        cand = _measured(d, _candidate(d, c, r, "alternative", None), g, b.metrics[k])
+        if cand.deployable(thr):
+            return cand, g
+    return None
+
+
+def _paired(d: ReportData, cands: list[Candidate]) -> dict[tuple[str, str], PairedTest]:
+    out = {}
+    for i, x in enumerate(cands):
+        for y in cands[i + 1 :]:
+            if x.per_scenario.size and y.per_scenario.size:
+                t = paired_test(d.objectives[0], x.per_scenario, y.per_scenario)
+                out[(x.controller, y.controller)] = t
+    return out
+
+
+def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> Decision:
+    """Measure every candidate, apply the rules and assess the chosen point."""
+    thr = Thresholds.of(d.study.report)
+    sim = d.resim.metrics if d.resim is not None else {}
+    recs, finals, gains, alts = [], [], {}, {}
+    for c, r in d.controllers.items():
+        if r.recommended is None:
+            continue
+        cand = _candidate(d, c, r.recommended, "recommended", None)
+        g = _gains_of(r.recommended, c, d.study.cross_term())
+        if g is not None and c in sim:
+            cand = _measured(d, cand, g, sim[c])
+        recs.append(cand)
+        final, final_g = cand, g
+        if g is not None and c in sim and not cand.deployable(thr):
+            alt = _alternative(d, c, thr, cand.trial)
+            alts[c] = alt[0] if alt else None
+            if alt is not None:
+                final, final_g = alt
+        finals.append(final)
+        if final_g is not None:
+            gains[c] = final_g
+    ctrl = list(d.controllers)
+    front_better = {
+        (i, j): s.better_on_both(i, j)
+        for i in ctrl
+        for j in ctrl
+        if i != j and len(d.controllers[i].front) and len(d.controllers[j].front)
+    }
+    choice = decide(finals, d.objectives, thr, _paired(d, finals), front_better)
+    worst, set_worst = {}, {}
+    for cand in choice.deployable:
+        c = cand.controller
+        set_worst[c] = _worst_of(cand.per_scenario)
+        if c in gains:
+            chosen = choice.chosen is not None and choice.chosen.controller == c
+            worst[c] = (
+                worst_case(d, c, cand.trial, gains[c], compute_worst and d.resim is not None)
+                if chosen
+                else read_worst(d, c, cand.trial, gains[c])
+            )
+    target = None
+    if choice.chosen is not None and choice.chosen.controller in gains and d.resim is not None:
+        target = target_share(d, gains[choice.chosen.controller])
+    return Decision(
+        thresholds=thr,
+        candidates=tuple(recs),
+        alternatives=alts,
+        choice=choice,
+        worst=worst,
+        set_worst=set_worst,
+        target=target,
+        certificates=certificate_counts(d),
+        gains=gains,
+    )
