@@ -234,6 +234,9 @@ def test_cli_bounds_json_end_to_end(capsys: pytest.CaptureFixture[str]) -> None:
     assert by["stabc"]["checks"]["paper"]["ok"] is False
     assert by["stabc"]["checks"]["outer"]["margin"] == pytest.approx(math.log(70 / 75))
     assert by["stabc"]["feasible"] is False and "fails: outer" in by["stabc"]["verdict"]
+    # the BSMC is judged on its own checks under the STABC-only lmi mode
+    assert by["bsmc"]["enforced"] == ["outer", "bsmc_inner"]
+    assert "'lmi' is not a bsmc check; fails: outer)" in by["bsmc"]["verdict"]
 
 
 def test_cli_bounds_text_subprocess(tmp_path: Path) -> None:
@@ -244,7 +247,10 @@ def test_cli_bounds_text_subprocess(tmp_path: Path) -> None:
     r = subprocess.run([str(exe), "bounds", str(PAPER), "--gains", str(gains)],
                        capture_output=True, text=True, check=False)  # fmt: skip
     assert r.returncode == 0, r.stderr
-    verdict = "stabc: feasible under constraint = 'lmi'; certificate outer + lmi: yes"
+    verdict = (
+        "stabc: feasible under constraint = 'lmi' (enforced for stabc: outer, lmi); "
+        "certificate outer + lmi: yes"
+    )
     for s in ("delta2", "rad/s^4", "D2", "rad/s^3", "delta_f_switch", "stabc gains", verdict):
         assert s in r.stdout
     assert "bsmc gains" not in r.stdout  # the file holds STABC gains only

@@ -271,8 +271,25 @@ def test_assessment_verdict() -> None:
     a = assess("stabc", paper_gains("stabc"), bounds(delta0=75.0), "lmi")
     assert not a.feasible and not a.certified
     assert a.verdict() == (
-        "stabc: infeasible under constraint = 'lmi' (fails: outer); certificate outer + lmi: no"
+        "stabc: infeasible under constraint = 'lmi' (enforced for stabc: outer, lmi; fails: "
+        "outer); certificate outer + lmi: no"
     )
     ok = assess("stabc", stabc(1e9, 5e7, 1.0475, eta1=80.0), bounds(delta0=75.0), "paper")
     assert not ok.feasible and ok.certified  # the printed inequality fails, the LMI holds
     assert ok.to_dict()["enforced"] == ["outer", "paper"]
+
+
+def test_bsmc_verdict_under_lmi_uses_its_own_checks() -> None:
+    """Under the STABC-only ``lmi`` mode the BSMC is judged on outer + bsmc_inner only."""
+    g = make_gains("bsmc", {"c": 200.0, "k1": 200.0, "eta1": 80.0, "eta2": 5e10})
+    ok = assess("bsmc", g, bounds(delta0=75.0, D2=2.3e6), "lmi")
+    assert ok.feasible and ok.enforced == ("outer", "bsmc_inner")
+    assert ok.verdict() == (
+        "bsmc: feasible under constraint = 'lmi' (enforced for bsmc: outer, bsmc_inner; 'lmi' "
+        "is not a bsmc check); certificate outer + bsmc_inner: yes"
+    )
+    low = make_gains("bsmc", {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 5e10})
+    bad = assess("bsmc", low, bounds(delta0=75.0, D2=2.3e6), "both")
+    assert not bad.feasible
+    assert "'paper' is not a bsmc check; 'lmi' is not a bsmc check; fails: outer)" in bad.verdict()
+    assert "lmi" not in bad.verdict().split("fails:")[1]

@@ -312,6 +312,14 @@ def constraint_names(controller: Controller, mode: str) -> tuple[str, ...]:
     return ("outer", *({"paper": ("paper",), "lmi": ("lmi",), "both": ("paper", "lmi")}[mode]))
 
 
+#: The checks each constraint mode selects for the controllers they apply to.
+_MODE_CHECKS: dict[str, tuple[str, ...]] = {
+    "paper": ("paper",),
+    "lmi": ("lmi",),
+    "both": ("paper", "lmi"),
+    "off": (),
+}
+
 #: Checks whose conjunction is a Lyapunov certificate (continuous time, no saturation).
 CERTIFICATE: dict[Controller, tuple[str, ...]] = {
     "stabc": ("outer", "lmi"),
@@ -342,14 +350,22 @@ class Assessment(NamedTuple):
         return all(self.checks[n].ok for n in CERTIFICATE[self.controller])
 
     def verdict(self) -> str:
-        """One line: feasibility under the study's constraint mode and the certificate."""
+        """One line: feasibility under the study's constraint mode and the certificate.
+
+        Feasibility is judged on this controller's enforced checks only: a mode's check that
+        does not apply to the controller (``lmi`` for the BSMC) is named as such, not failed.
+        """
         failed = [n for n in self.enforced if not self.checks[n].ok]
         if self.mode == "off":
             feas = "no constraint enforced (constraint = 'off')"
-        elif failed:
-            feas = f"infeasible under constraint = '{self.mode}' (fails: {', '.join(failed)})"
         else:
-            feas = f"feasible under constraint = '{self.mode}'"
+            own = set(CHECKS[self.controller])
+            foreign = [n for n in _MODE_CHECKS[self.mode] if n not in own]
+            why = [f"enforced for {self.controller}: {', '.join(self.enforced)}"]
+            why += [f"'{n}' is not a {self.controller} check" for n in foreign]
+            why += [f"fails: {', '.join(failed)}"] if failed else []
+            word = "infeasible" if failed else "feasible"
+            feas = f"{word} under constraint = '{self.mode}' ({'; '.join(why)})"
         cert = " + ".join(CERTIFICATE[self.controller])
         return f"{self.controller}: {feas}; certificate {cert}: {'yes' if self.certified else 'no'}"
 

@@ -198,8 +198,8 @@ def decide(
     ok = tuple(c for c in cands if c.deployable(thr))
     bad = tuple(c for c in cands if not c.deployable(thr))
     if not ok:
-        why = "no candidate is deployable" if cands else "no controller has a recommended point"
-        return Choice(None, False, (why,), (), ok, bad)
+        none = "no candidate is deployable" if cands else "no controller has a recommended point"
+        return Choice(None, False, (none,), (), ok, bad)
     a = lexicographic_best(ok, objectives)
     order = [c.controller for c in cands]
     reasons: list[str] = []
