@@ -18,15 +18,18 @@ run: $(STAMP)
 	$(BIN)/ehstune tune studies/quickstart.toml
 	$(BIN)/ehstune limit studies/quickstart.toml
 	$(BIN)/ehstune sensitivity results/quickstart
+	$(BIN)/ehstune worst results/quickstart
 	$(BIN)/ehstune report results/quickstart
 
-# Regenerate the committed example results and reports (results/quickstart, results/paper).
+# Regenerate the committed example results and reports (results/quickstart, results/paper):
+# tune, limit, sensitivity, the worst case of each recommended point, report.
 examples: $(STAMP)
 	for s in quickstart paper; do \
 	  rm -f results/$$s/study.db results/$$s/study.db-* results/$$s/study.db.lock; \
 	  $(BIN)/ehstune tune studies/$$s.toml --quiet && \
 	  $(BIN)/ehstune limit studies/$$s.toml && \
 	  $(BIN)/ehstune sensitivity results/$$s && \
+	  $(BIN)/ehstune worst results/$$s && \
 	  $(BIN)/ehstune report results/$$s || exit 1; \
 	done
 
