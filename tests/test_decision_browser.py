@@ -1,0 +1,99 @@
+"""The decision section of the committed example reports, read from the DOM headless Chromium
+builds: present, first, naming a stored trial's gains, and its box worst case at least the
+worst case over the study's set."""
+
+from __future__ import annotations
+
+import html
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from ehstune.report.style import label
+
+ROOT = Path(__file__).resolve().parent.parent
+CHROMIUM = shutil.which("chromium")
+DEG = re.compile(r"^([0-9.eE+-]+)°")
+
+
+def _text(cell: str) -> str:
+    return html.unescape(re.sub(r"<[^>]+>", "", cell)).strip()
+
+
+def _tables(section: str) -> list[list[list[str]]]:
+    out = []
+    for t in re.findall(r"<table>(.*?)</table>", section, flags=re.S):
+        rows = re.findall(r"<tr>(.*?)</tr>", t, flags=re.S)
+        out.append([[_text(c) for c in re.findall(r"<t[dh]>(.*?)</t[dh]>", r, re.S)] for r in rows])
+    return out
+
+
+def _dom(page: Path, profile: Path) -> str:
+    r = subprocess.run(
+        [
+            str(CHROMIUM),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            f"--user-data-dir={profile}",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            "--disable-default-apps",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            page.as_uri(),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
+)
+@pytest.mark.parametrize("name", ["quickstart", "paper"])
+def test_committed_report_opens_with_a_decision(name: str, tmp_path: Path) -> None:
+    results = ROOT / "results" / name
+    dom = _dom(results / "report.html", tmp_path / "profile")
+    assert 'data-errors="0"' in dom
+    heads = [_text(h) for h in re.findall(r"<h2>(.*?)</h2>", dom, flags=re.S)]
+    assert heads[0] == "Decision" and heads.index("Verdict") > 0
+    body = dom.split("<body", 1)[1]
+    first = re.search(r"<(h2|p|table|ul)\b", body.split(">", 1)[1].split("</h1>", 1)[1])
+    assert first is not None and first.group(1) == "h2"  # nothing between the title and it
+    section = dom.split("<h2>Decision</h2>", 1)[1].split("<h2>", 1)[0]
+    headline = _text(re.search(r"<p>(.*?)</p>", section, flags=re.S).group(1))  # type: ignore[union-attr]
+    m = re.search(r"[Dd]eploy (\S+), trial (\d+)", headline)
+    assert m is not None, headline
+    trials = pd.read_parquet(results / "trials.parquet")
+    by_label = {label(c): c for c in trials["controller"].unique()}
+    controller, trial = by_label[m.group(1)], int(m.group(2))
+    row = trials[(trials["controller"] == controller) & (trials["trial"] == trial)]
+    assert len(row) == 1 and row.iloc[0]["state"] == "COMPLETE"
+    gains_table, *_, robust = _tables(section)
+    assert gains_table[0] == ["gain", "value", "unit"]
+    shown = {g: float(v) for g, v, _ in gains_table[1:]}
+    assert shown and all(
+        float(row.iloc[0][g]) == pytest.approx(v, rel=1e-5, abs=1e-12) for g, v in shown.items()
+    )
+    assert f"--controller {controller} --pick trial:{trial}" in _text(section)
+    cells = {r[0]: r[1] for r in robust[1:]}
+    set_key = next(k for k in cells if "over the study's" in k)
+    box_key = next(k for k in cells if "in the uncertainty box" in k)
+    assert "missing" not in cells[box_key] and "stale" not in cells[box_key]
+    on_set, in_box = (DEG.match(cells[k]) for k in (set_key, box_key))
+    assert on_set is not None and in_box is not None, cells
+    assert float(in_box.group(1)) >= float(on_set.group(1))
+    if name == "paper":  # the paper study's recommended points sit at ±10 V: flagged
+        text = _text(section)
+        assert "saturated on 97 % of samples" in text and "saturated on 100 % of samples" in text
+        assert text.count("not deployable") >= 2
