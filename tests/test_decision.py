@@ -157,3 +157,17 @@ def test_decision_of_a_small_real_study(small: Path) -> None:
     # constraint = "off": certificate counts use each controller's certificate
     for k in dec.certificates.values():
         assert not k.enforced and k.passing == 0  # synthetic trials store no margins
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [("target_rms_deg", -0.1), ("max_saturation", 1.5), ("max_rail_reversal_hz", 0.0),
+     ("tie_tolerance", 1.0), ("target_samples", 8)],
+)  # fmt: skip
+def test_report_keys_are_validated(key: str, value: float) -> None:
+    from ehstune.errors import ConfigError
+    from ehstune.study import parse_study
+
+    with pytest.raises(ConfigError, match=f"report.{key}"):
+        parse_study({"study": {"name": "x"}, "report": {key: value}})
+    assert parse_study({"study": {"name": "x"}}).report.target_rms_deg is None
