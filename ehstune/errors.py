@@ -28,3 +28,8 @@ class ConfigError(EhstuneError):
     def with_source(self, source: str) -> ConfigError:
         """Return a copy that names the file the value came from."""
         return ConfigError(self.key, self.message, source)
+
+
+class InputFileError(ConfigError):
+    """An input file is unreadable, too large, not UTF-8, too deeply nested, holds an integer
+    that does not fit 64 bits, a non-finite number, or is not valid JSON/TOML."""

@@ -6,7 +6,6 @@ names. Richer exported gains files are handled by :mod:`ehstune.deploy.gainsfile
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,6 +14,7 @@ from pydantic import ValidationError
 
 from .controllers import GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
 from .errors import ConfigError
+from .inputfiles import read_json
 
 
 def _validated(
@@ -42,12 +42,7 @@ def _validated(
 def read_flat_gains(path: str | Path) -> dict[str, float]:
     """Read a flat ``{name: value}`` JSON object of finite numbers; raises ConfigError."""
     p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError("", f"cannot read gains file ({err})", str(p)) from None
-    except json.JSONDecodeError as err:
-        raise ConfigError("", f"invalid JSON: {err}", str(p)) from None
+    data = read_json(p, "gains file")
     if not isinstance(data, dict):
         raise ConfigError("", "a gains file must be a JSON object {name: value}", str(p))
     if "schema_version" in data and isinstance(data.get("gains"), dict):
@@ -55,11 +50,7 @@ def read_flat_gains(path: str | Path) -> dict[str, float]:
         data = {k: v for k, v in data.items() if k != "eps"}
     out: dict[str, float] = {}
     for k, v in data.items():
-        try:
-            ok = not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
-        except OverflowError:  # an integer too large for a float
-            ok = False
-        if not ok:
+        if isinstance(v, bool) or not isinstance(v, int | float):
             raise ConfigError(str(k), f"must be a finite number (got {str(v)[:40]})", str(p))
         out[str(k)] = float(v)
     return out

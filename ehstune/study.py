@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 import re
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -24,6 +23,8 @@ from pydantic import (
 
 from .controllers import CONTROLLERS, GAIN_NAMES, Controller
 from .errors import ConfigError
+from .inputfiles import read_toml
+from .sim.memory import batch_bytes, check_memory
 from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
 from .sim.reference import Reference
@@ -31,7 +32,9 @@ from .sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
 from .sim.simulation import Simulation
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
-NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: Study names become directory names, optuna study names and C comments: a safe identifier
+#: set, matched as a whole (``fullmatch``: ``$`` would accept a trailing newline).
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 Sampler = Literal["nsga2", "tpe", "random", "gp"]
 
@@ -52,7 +55,7 @@ class StudyMeta(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> StudyMeta:
-        if not NAME_RE.match(self.name):
+        if not NAME_RE.fullmatch(self.name):
             raise ValueError("name must be 1-64 characters of letters, digits, '_', '.', '-'")
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError("controllers must not repeat")
@@ -244,6 +247,15 @@ class Study(BaseModel):
             raise ValueError(
                 f"report.weights has {len(w)} entries for {len(self.objectives.names)} objectives"
             )
+        n, pop = self.uncertainty.size(), self.study.population
+        try:
+            check_memory(
+                batch_bytes(pop, n),
+                f"a tuning round of population {pop} × {n} scenarios",
+                "uncertainty.scenarios",
+            )
+        except ConfigError as err:
+            raise ValueError(f"uncertainty.scenarios must fit in memory: {err.message}") from None
         return self
 
     @property
@@ -316,16 +328,9 @@ def parse_study(data: dict[str, Any], source: str | None = None) -> Study:
 
 
 def load_study(path: str | Path) -> Study:
-    """Read and validate a study TOML file; raises :class:`ConfigError` with file and key."""
+    """Read and validate a study TOML file; raises :class:`ConfigError` with file and key.
+
+    The file goes through :func:`ehstune.inputfiles.read_toml` (size, UTF-8, depth, integer
+    and finiteness limits)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise ConfigError(
-            "", f"cannot read study file ({err.__class__.__name__}: {err})", str(p)
-        ) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError("", f"invalid TOML: {' '.join(str(err).split())}", str(p)) from None
-    return parse_study(data, str(p))
+    return parse_study(read_toml(p, "study file"), str(p))

@@ -238,21 +238,24 @@ def _events(
     t_rev = (0.5 + np.arange(n_rev)) * math.pi / w  # θ̇d = a·w·cos(w·t) = 0
     t_rev = t_rev[t_rev < simulation.duration]
     if t_rev.size and np.any((sc.friction > 0.0) & (sc.leakage_scale > 0.0)):
-        df = np.where(t_rev[None, :] < t_sw, pc.delta_f[:, :1], pc.delta_f[:, 1:])
         s_after = np.sign(reference_derivatives(reference, t_rev)[2])  # sgn θ̇d after t_rev
-        d2_jump = (
-            along_reference(plant, reference, sc, t_rev, df, s_after).d2
-            - along_reference(plant, reference, sc, t_rev, df, -s_after).d2
-        )
-        i_s, i_t = np.unravel_index(int(np.argmax(np.abs(d2_jump))), d2_jump.shape)
-        out.append(
-            BoundEvent(
-                "friction_reversal",
-                int(i_s),
-                float(t_rev[0]),
-                float(d2_jump[i_s, i_t]),
-                int(t_rev.size),
+        best = (-1.0, 0, 0.0)  # (|jump|, scenario, jump)
+        # S × reversals grows with the duration: evaluate it in chunks of scenarios so that
+        # the memory stays bounded (65 536 scenarios × 3600 s would otherwise take 5.6 GiB)
+        per = max(1, _CHUNK_POINTS // t_rev.size)
+        for start in range(0, len(sc), per):
+            idx = np.arange(start, min(start + per, len(sc)))
+            part = sc.subset(idx)
+            df = np.where(t_rev[None, :] < t_sw[idx], pc.delta_f[idx, :1], pc.delta_f[idx, 1:])
+            d2_jump = (
+                along_reference(plant, reference, part, t_rev, df, s_after).d2
+                - along_reference(plant, reference, part, t_rev, df, -s_after).d2
             )
+            i_s, i_t = np.unravel_index(int(np.argmax(np.abs(d2_jump))), d2_jump.shape)
+            if abs(d2_jump[i_s, i_t]) > best[0]:
+                best = (abs(float(d2_jump[i_s, i_t])), int(idx[i_s]), float(d2_jump[i_s, i_t]))
+        out.append(
+            BoundEvent("friction_reversal", best[1], float(t_rev[0]), best[2], int(t_rev.size))
         )
     return out
 

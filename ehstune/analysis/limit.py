@@ -222,11 +222,16 @@ def solve_limit(
     if len(scen) != 1:
         raise ValueError("solve_limit takes a scenario set of exactly one scenario")
     hc = g.control_interval
+    if not (math.isfinite(t_end) and t_end > 0.0):
+        raise ConfigError("t_end", f"must be a finite number > 0 s (got {t_end!r})")
+    if t_end / hc > 200_000:
+        n_max = 200_000
+        raise ConfigError(
+            "t_end", f"{t_end:g} s is {t_end / hc:.4g} intervals of {hc:g} s (max {n_max})"
+        )
     n = round(t_end / hc)
     if n < 1 or abs(n * hc - t_end) > 1e-9 * max(1.0, t_end):
-        raise ConfigError("limit.t_end", f"{t_end:g} s is not a multiple of {hc:g} s")
-    if n > 200_000:
-        raise ConfigError("limit.control_interval", f"{n} intervals is too many (max 200 000)")
+        raise ConfigError("t_end", f"{t_end:g} s is not a multiple of {hc:g} s")
     k0 = math.ceil(t_skip / hc - 1e-9)
     if not 0 <= k0 < n:
         raise ConfigError("simulation.t_skip", "must lie inside the horizon")

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 from scipy.optimize import differential_evolution
 from scipy.stats import qmc
 
@@ -110,6 +111,42 @@ class WorstResult:
         )
 
 
+class WorstOptions(BaseModel):
+    """Search settings of :func:`find_worst`, validated on construction.
+
+    ``popsize`` individuals per free factor (scipy's convention) over ``maxiter`` generations;
+    ``objective`` None means the study's first.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    objective: str | None = None
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    popsize: int = Field(10, ge=1, le=1000)
+    maxiter: int = Field(30, ge=1, le=100_000)
+    include_study: bool = True
+
+    @model_validator(mode="after")
+    def _check(self) -> WorstOptions:
+        if self.objective is not None and self.objective not in METRIC_NAMES:
+            raise ValueError(
+                f"objective must be one of {', '.join(METRIC_NAMES)} (got {self.objective!r})"
+            )
+        return self
+
+    @classmethod
+    def of(cls, **values: Any) -> WorstOptions:
+        """Construct, turning a validation error into :class:`ConfigError` naming the option."""
+        try:
+            return cls(**values)
+        except ValidationError as err:
+            first = err.errors()[0]
+            key = str(first["loc"][0]) if first["loc"] else "objective"
+            msg = first["msg"].removeprefix("Value error, ").removeprefix("objective ")
+            shown = "" if key == "objective" else f" (got {first['input']!r})"
+            raise ConfigError(key, msg + shown) from None
+
+
 def find_worst(
     study: Study,
     controller: Controller,
@@ -123,14 +160,21 @@ def find_worst(
 ) -> WorstResult:
     """Search the uncertainty box for the scenario maximising ``objective`` for ``gains``.
 
-    ``objective`` defaults to the study's first; ``popsize`` is per free factor (scipy's
-    convention); ``scenarios`` defaults to the study's set.
+    The search settings are those of :class:`WorstOptions` (validated: ConfigError naming
+    ``popsize``, ``maxiter``, ``seed`` or ``objective``); ``scenarios`` defaults to the
+    study's set.
     """
+    opts = WorstOptions.of(
+        objective=objective,
+        seed=seed,
+        popsize=popsize,
+        maxiter=maxiter,
+        include_study=include_study,
+    )
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
-    name = objective or study.objectives.names[0]
-    if name not in METRIC_NAMES:
-        raise ConfigError("--objective", f"unknown objective {name!r} (known: {METRIC_NAMES})")
+    name = opts.objective or study.objectives.names[0]
+    seed, popsize, maxiter = opts.seed, opts.popsize, opts.maxiter
     col = METRIC_NAMES.index(name)
     box = factor_box(study.uncertainty)
     if len(box) == 0:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Mapping
+
+from ..errors import ConfigError
 
 
 def seed_arg(text: str) -> int:
@@ -14,3 +17,11 @@ def seed_arg(text: str) -> int:
     if not 0 <= v < 2**32:
         raise argparse.ArgumentTypeError("must be in [0, 2^32)")
     return v
+
+
+def flag_error(err: ConfigError, flags: Mapping[str, str]) -> ConfigError:
+    """``err`` with a library parameter name (``t_end``) replaced by its flag (``--t-end``);
+    errors of other keys (a study file's) are returned unchanged."""
+    if err.key in flags:
+        return ConfigError(flags[err.key], err.message, err.source)
+    return err

@@ -7,6 +7,7 @@ import json
 
 from ..errors import ConfigError
 from ..sim.bench import benchmark
+from ._args import flag_error
 
 HELP = "measure the batch kernel's throughput (scenario-steps per second)"
 
@@ -19,9 +20,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.scenarios < 1 or not args.duration > 0:
-        raise ConfigError("", "--scenarios must be >= 1 and --duration > 0")
-    r = benchmark(args.scenarios, args.duration, args.controller)
+    try:
+        r = benchmark(args.scenarios, args.duration, args.controller)
+    except ConfigError as err:
+        raise flag_error(err, {"scenarios": "--scenarios", "duration": "--duration"}) from None
     if args.json:
         print(json.dumps(r.to_dict()))
     else:

@@ -12,6 +12,7 @@ from ..analysis.limit import LimitGrid, compute_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
+from ._args import flag_error
 
 HELP = "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)"
 
@@ -61,7 +62,10 @@ def run(args: argparse.Namespace) -> int:
         e = err.errors()[0]
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
-    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    try:
+        res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    except ConfigError as err:
+        raise flag_error(err, {"t_end": "--t-end"}) from None
     d = {"study": study.name, **res.to_dict()}
     text = json.dumps(d, indent=2, allow_nan=False)
     print(text if args.json else _text(d))

@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..analysis.worst import append_fixed, find_worst
+from ..analysis.worst import WorstOptions, append_fixed, find_worst
+from ..errors import ConfigError
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
-from ._args import seed_arg
+from ._args import flag_error, seed_arg
 
 HELP = "search the uncertainty box for the worst scenario of the recommended gains"
 
@@ -29,7 +30,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON objects")
 
 
+FLAGS = {
+    "objective": "--objective",
+    "seed": "--seed",
+    "popsize": "--popsize",
+    "maxiter": "--maxiter",
+}
+
+
 def run(args: argparse.Namespace) -> int:
+    try:  # the search settings are refused before anything is loaded or simulated
+        opts = WorstOptions.of(
+            objective=args.objective, seed=args.seed, popsize=args.popsize, maxiter=args.maxiter
+        )
+    except ConfigError as err:
+        raise flag_error(err, FLAGS) from None
     res = load_results(args.results_dir)
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
     found = []
@@ -39,10 +54,10 @@ def run(args: argparse.Namespace) -> int:
             res.study,
             c,
             gains,
-            args.objective,
-            seed=args.seed,
-            popsize=args.popsize,
-            maxiter=args.maxiter,
+            opts.objective,
+            seed=opts.seed,
+            popsize=opts.popsize,
+            maxiter=opts.maxiter,
             scenarios=res.scenarios,
         )
         d = {"trial": trial, **w.to_dict()}

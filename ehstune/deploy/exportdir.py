@@ -34,6 +34,7 @@ from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError, EhstuneError
 from ..gainsio import resolve_gains
+from ..inputfiles import read_json
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -231,7 +232,7 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
     """The scenario set stored beside a gains file (``scenarios.parquet``)."""
     p = Path(path)
     try:
-        return ScenarioSet.from_frame(pd.read_parquet(p), seed)
+        return ScenarioSet.from_frame(pd.read_parquet(p), seed, str(p))
     except (OSError, KeyError, ValueError) as err:
         raise ExportError(f"{p}: cannot read the scenario set ({err})") from None
 
@@ -324,10 +325,8 @@ def export_from_gains(
 
 def _is_exported(path: Path) -> bool:
     """Whether ``path`` looks like an exported gains file (has a schema_version)."""
-    import json
-
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        data = read_json(path, "gains file")
+    except ConfigError:
         return False
     return isinstance(data, dict) and "schema_version" in data

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
+from ..inputfiles import parse_json, read_text
 from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
@@ -247,10 +248,7 @@ def _check_consistency(gf: GainsFile, source: str | None) -> None:
 
 def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
     """Validate the text of a gains file; raises :class:`GainsFileError`."""
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise _err("", f"invalid JSON: {err}", source) from None
+    data = parse_json(text, source, GainsFileError)
     if not isinstance(data, dict):
         raise _err("", "a gains file must be a JSON object", source)
     if "schema_version" not in data:
@@ -286,13 +284,7 @@ def load_gains_file(path: str | Path) -> GainsFile:
     p = Path(path)
     if p.is_dir():
         p = p / GAINS_FILE
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise _err(
-            "", f"cannot read gains file ({err.__class__.__name__}: {err})", str(p)
-        ) from None
-    return parse_gains_file(text, str(p))
+    return parse_gains_file(read_text(p, "gains file", error=GainsFileError), str(p))
 
 
 def write_gains_file(gf: GainsFile, path: str | Path) -> Path:

@@ -19,6 +19,7 @@ from ..controllers import GAIN_NAMES
 from ..sim.metrics import METRIC_NAMES, METRICS
 from ..tune.pareto import HV_REFERENCE
 from .data import ReportData
+from .escape import user_html
 from .verdict import fmt, fmt_p, pct
 
 
@@ -61,7 +62,7 @@ def _overview(d: ReportData) -> list[Block]:
     out = [
         _p(
             f"Study <b>{html.escape(d.name)}</b>"
-            + (f": {html.escape(d.description)}" if d.description else "")
+            + (f": {user_html(d.description)}" if d.description else "")
             + f". Objectives (minimised): {', '.join(d.objectives)}, aggregated as "
             f"<code>{d.aggregate}</code> over {len(d.scenarios)} scenarios "
             f"(digest {str(d.meta.get('scenario_digest', '?'))[:12]}). Simulation "

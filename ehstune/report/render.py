@@ -19,6 +19,7 @@ from . import blocks as rb
 from .appendix import extras_blocks, stability_blocks
 from .blocks import Block
 from .data import ReportData, build_report_data
+from .escape import user_markdown
 from .figures import draw_all
 
 
@@ -87,6 +88,7 @@ def to_html(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
 
 def _md_text(s: str) -> str:
     """HTML fragment → Markdown text (the few tags the blocks use)."""
+    s = user_markdown(s)  # user strings: escaped for Markdown (report.escape)
     for a, b in (("<b>", "**"), ("</b>", "**"), ("<code>", "`"), ("</code>", "`")):
         s = s.replace(a, b)
     return html.unescape(s)

@@ -10,9 +10,10 @@ from pydantic import ValidationError
 
 from ..controllers import Controller, make_gains
 from ..errors import ConfigError
+from .memory import batch_bytes, check_memory
 from .plant import PlantParams
 from .reference import Reference
-from .scenarios import Uncertainty, sample_scenarios
+from .scenarios import MAX_RANDOM_SCENARIOS, Uncertainty, sample_scenarios
 from .simulation import Simulation, run_batch
 
 #: Moderate gains that track the default random set without diverging.
@@ -47,12 +48,17 @@ def benchmark(
     ``compile_s`` is the first call on a tiny batch (JIT compile or cache load); the figure is
     the best of ``repeats`` timed calls.
     """
+    if isinstance(scenarios, bool) or not isinstance(scenarios, int) or scenarios < 1:
+        raise ConfigError("scenarios", f"must be an integer >= 1 (got {scenarios!r})")
+    check_memory(batch_bytes(1, scenarios), f"a bench of {scenarios} scenarios", "scenarios")
+    if scenarios > MAX_RANDOM_SCENARIOS:
+        raise ConfigError("scenarios", f"at most {MAX_RANDOM_SCENARIOS} (got {scenarios})")
     plant, ref = PlantParams(), Reference()
     try:  # the metric window is irrelevant here; t_skip = 0 admits any duration > Ts
         sim = Simulation(duration=duration, t_skip=0.0)
     except ValidationError as err:
         msg = err.errors()[0]["msg"].removeprefix("Value error, ")
-        raise ConfigError("--duration", f"{msg} (got {duration!r})") from None
+        raise ConfigError("duration", f"{msg} (got {duration!r})") from None
     gains = [make_gains(controller, BENCH_GAINS[controller])]
     scen = sample_scenarios(Uncertainty(scenarios=scenarios), seed)
     t0 = time.perf_counter()

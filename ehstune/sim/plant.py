@@ -11,9 +11,30 @@ import numba as nb
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+#: Admissible range [low, high] of each parameter: a factor 10³ either side of the nominal
+#: value of SPEC §1 (B, Pr and the leakage coefficients may also be 0, and c1..c3 have either
+#: sign up to 10³ times the nominal magnitude), and 1 bar ≤ Ps ≤ 10 kbar. Everything inside is
+#: a physically conceivable actuator; outside, the numbers of the stability checks overflow.
+PLANT_RANGES: dict[str, tuple[float, float]] = {
+    "A": (1.2e-7, 1.2e-1),
+    "I": (3.27e-4, 327.0),
+    "B": (0.0, 4e4),
+    "V01": (1.15e-7, 1.15e-1),
+    "V02": (1.15e-7, 1.15e-1),
+    "Ps": (1e5, 1e9),
+    "Pr": (0.0, 3e8),
+    "kt": (2.16e-11, 2.16e-5),
+    "beta": (1.25e6, 1.25e12),
+    "c1": (-7.6952e-17, 7.6952e-17),
+    "c2": (-2.7594e-9, 2.7594e-9),
+    "c3": (-2e-3, 2e-3),
+    "u_max": (1e-2, 1e4),
+}
+
 
 class PlantParams(BaseModel):
-    """Nominal plant parameters (SPEC §1 table; ``A`` corrected to 1.2e-4 m³/rad)."""
+    """Nominal plant parameters (SPEC §1 table; ``A`` corrected to 1.2e-4 m³/rad), each in
+    its :data:`PLANT_RANGES` interval."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
@@ -33,6 +54,9 @@ class PlantParams(BaseModel):
 
     @model_validator(mode="after")
     def _check_pressures(self) -> PlantParams:
+        for name, (lo, hi) in PLANT_RANGES.items():
+            if not lo <= getattr(self, name) <= hi:
+                raise ValueError(f"{name} must be in [{lo:g}, {hi:g}] (10^±3 of nominal)")
         if not self.Pr < self.Ps:
             raise ValueError("Pr must be below Ps")
         return self

@@ -18,7 +18,11 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.stats import qmc
 
+from ..errors import ConfigError
 from .plant import RELATIVE_FIELDS
+
+#: Largest random sample of ``[uncertainty].scenarios``.
+MAX_RANDOM_SCENARIOS = 65536
 
 Range = Annotated[list[float], Field(min_length=2, max_length=2)]
 
@@ -48,7 +52,7 @@ class Uncertainty(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
-    scenarios: int = Field(16, ge=0, le=65536)  # random count
+    scenarios: int = Field(16, ge=0, le=MAX_RANDOM_SCENARIOS)  # random count
     sampling: Literal["sobol", "lhs"] = "sobol"
     leakage_scale: Range = Field(default_factory=lambda: [0.0, 2.0])
     friction: Range = Field(default_factory=lambda: [0.0, 50.0])  # rad/s²
@@ -78,6 +82,11 @@ class Uncertainty(BaseModel):
                 "the scenario set is empty: set scenarios > 0, fixed, corners or paper_case"
             )
         return self
+
+    def size(self) -> int:
+        """Number of scenarios :func:`sample_scenarios` builds, without building them."""
+        corners = 2 ** (3 + len(self.relative)) if self.corners else 0
+        return len(self.fixed) + int(self.paper_case) + corners + self.scenarios
 
 
 @dataclass(frozen=True)
@@ -160,8 +169,10 @@ class ScenarioSet:
         )
 
     @classmethod
-    def from_frame(cls, df: pd.DataFrame, seed: int = 0) -> ScenarioSet:
-        """Inverse of :meth:`to_frame`."""
+    def from_frame(cls, df: pd.DataFrame, seed: int = 0, source: str | None = None) -> ScenarioSet:
+        """Inverse of :meth:`to_frame`; validates columns, dtypes and value ranges (those of
+        :class:`FixedScenario`) and raises :class:`ConfigError` naming the column."""
+        _check_frame(df, source)
         rel = np.column_stack([df[f"rel_{n}"].to_numpy(float) for n in RELATIVE_FIELDS])
         return cls(
             df["leakage_scale"].to_numpy(float),
@@ -170,9 +181,46 @@ class ScenarioSet:
             df["delta_f_after"].to_numpy(float),
             df["switch_time"].to_numpy(float),
             rel,
-            tuple(df["source"]),
+            tuple(str(x) for x in df["source"]),
             seed,
         )
+
+
+#: Column → (low, high, low open) of a stored scenario set, as in :class:`FixedScenario`.
+_FRAME_RANGES: dict[str, tuple[float, float, bool]] = {
+    "leakage_scale": (0.0, 100.0, False),
+    "friction": (0.0, 1e4, False),
+    "delta_f_before": (-1.0, 10.0, True),
+    "delta_f_after": (-1.0, 10.0, True),
+    **{f"rel_{n}": (-0.9, 10.0, False) for n in RELATIVE_FIELDS},
+}
+
+
+def _check_frame(df: pd.DataFrame, source: str | None) -> None:
+    from pandas.api import types as pt
+
+    def bad(col: str, msg: str) -> ConfigError:
+        return ConfigError(col, msg, source)
+
+    if len(df) == 0:
+        raise bad("", "the scenario set is empty")
+    for col in (*_FRAME_RANGES, "switch_time", "source"):
+        if col not in df.columns:
+            raise bad(col, "required column is missing")
+    for col, (lo, hi, open_lo) in _FRAME_RANGES.items():
+        s = df[col]
+        if not pt.is_numeric_dtype(s) or pt.is_bool_dtype(s):
+            raise bad(col, f"expected numeric values (dtype {s.dtype})")
+        x = s.to_numpy(float)
+        inside = (x > lo if open_lo else x >= lo) & (x <= hi)  # False for NaN
+        if not inside.all():
+            v, br = x[~inside][0], "(" if open_lo else "["
+            raise bad(col, f"values must be in {br}{lo:g}, {hi:g}] (got {v!r})")
+    sw = df["switch_time"]
+    if not pt.is_numeric_dtype(sw) or pt.is_bool_dtype(sw) or not (sw.to_numpy(float) >= 0).all():
+        raise bad("switch_time", "values must be >= 0 s (inf for a constant delta_f)")
+    if not df["source"].map(lambda v: isinstance(v, str)).all():
+        raise bad("source", "expected string values")
 
 
 PAPER_CASE = FixedScenario(

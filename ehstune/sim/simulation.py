@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..controllers import Controller, Gains, g_floor
 from . import kernel
+from .memory import batch_bytes, check_memory
 from .metrics import METRIC_NAMES, aggregate
 from .plant import RELATIVE_FIELDS, PlantParams
 from .reference import Reference
@@ -125,13 +126,19 @@ def run_batch(
     if decimation < 1:
         raise ValueError("decimation must be ≥ 1")
     n_s = len(scenarios)
+    n_dec = (sim.n_steps + decimation - 1) // decimation
+    check_memory(
+        batch_bytes(rows.shape[0], n_s, len(record), n_dec),
+        f"a batch of {rows.shape[0]} gain set(s) × {n_s} scenario(s)"
+        + (f" with {len(record)} trace(s) of {n_dec} samples" if record else ""),
+        "batch",
+    )
     true_p, lim = true_plant(plant, scenarios)
     rec = np.full(rows.shape[0] * n_s, -1, dtype=np.int64)
     for slot, (i_g, i_s) in enumerate(record):
         if not (0 <= i_g < rows.shape[0] and 0 <= i_s < n_s):
             raise ValueError(f"record index {(i_g, i_s)} is outside the batch")
         rec[i_g * n_s + i_s] = slot
-    n_dec = (sim.n_steps + decimation - 1) // decimation
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
     kernel._batch(

@@ -22,7 +22,8 @@ from typing import Any
 
 import pandas as pd
 
-from ..errors import EhstuneError
+from ..errors import ConfigError, EhstuneError
+from ..inputfiles import MAX_RESULTS_JSON_BYTES, read_json
 from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 
@@ -63,22 +64,126 @@ class Results:
         return self.trials[self.trials["controller"] == controller]
 
 
+#: Largest ``trials.parquet`` / ``scenarios.parquet`` that :func:`load_results` reads [bytes].
+MAX_PARQUET_BYTES = 1 << 30
+
+
+def _read_parquet(path: Path) -> pd.DataFrame:
+    """A parquet file of a results directory, or one-line :class:`ResultsError`."""
+    try:
+        size = path.stat().st_size
+        if size > MAX_PARQUET_BYTES:
+            raise ResultsError(f"{path}: {size} bytes, above the limit of {MAX_PARQUET_BYTES}")
+        return pd.read_parquet(path)
+    except ResultsError:
+        raise
+    except Exception as err:  # pyarrow raises many types for a damaged file; all mean "corrupt"
+        msg = " ".join(str(err).split())[:160]
+        raise ResultsError(
+            f"{path}: not a readable parquet file ({err.__class__.__name__}: {msg})"
+        ) from None
+
+
+def _check_trials(df: pd.DataFrame, src: Path) -> None:
+    """Required columns with their dtypes and the values the readers rely on."""
+    from pandas.api import types as pt
+
+    from ..controllers import CONTROLLERS
+    from ..sim.metrics import METRIC_NAMES
+
+    def need(cols: tuple[str, ...], ok: Any, kind: str) -> None:
+        for c in cols:
+            if c not in df.columns:
+                raise ResultsError(f"{src}: {c}: required column is missing")
+            if not ok(df[c]):
+                raise ResultsError(f"{src}: {c}: expected {kind} values (dtype {df[c].dtype})")
+
+    def strings(s: pd.Series) -> bool:
+        return bool(s.map(lambda v: isinstance(v, str)).all())
+
+    def floats(s: pd.Series) -> bool:
+        return bool(pt.is_numeric_dtype(s) and not pt.is_bool_dtype(s))
+
+    need(("controller", "state", "reason"), strings, "string")
+    need(("trial",), pt.is_integer_dtype, "integer")
+    need(("feasible", "diverged", "is_paper"), pt.is_bool_dtype, "boolean")
+    need(("duration_s", *ALL_GAIN_COLUMNS, *METRIC_NAMES), floats, "numeric")
+    need(tuple(c for c in df.columns if c.startswith("margin_")), floats, "numeric")
+    unknown = sorted(set(df["controller"]) - set(CONTROLLERS))
+    if unknown:
+        raise ResultsError(f"{src}: controller: unknown controller {unknown[0]!r}")
+    if (df["trial"] < 0).any():
+        raise ResultsError(f"{src}: trial: trial numbers must be >= 0")
+    if df.duplicated(["controller", "trial"]).any():
+        raise ResultsError(f"{src}: trial: a (controller, trial) pair repeats")
+
+
+def _check_meta(meta: Any, src: Path) -> dict[str, Any]:
+    """``study.json``: an object with a ``config`` object and well-typed known keys."""
+    if not isinstance(meta, dict):
+        raise ResultsError(f"{src}: must be a JSON object")
+    if not isinstance(meta.get("config"), dict):
+        raise ResultsError(f"{src}: config: required object is missing")
+    seed = meta.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ResultsError(f"{src}: seed: must be an integer in [0, 2^32) (got {seed!r})")
+    for key, kind in (("scenario_digest", str), ("n_scenarios", int), ("bounds", dict)):
+        v = meta.get(key)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, kind)):
+            raise ResultsError(f"{src}: {key}: expected {kind.__name__} (got {v!r:.40})")
+    created = meta.get("created_utc")
+    if created is not None:
+        from datetime import datetime
+
+        try:
+            datetime.fromisoformat(created)
+        except (TypeError, ValueError):
+            raise ResultsError(
+                f"{src}: created_utc: must be an ISO 8601 time (got {created!r:.40})"
+            ) from None
+    if meta.get("bounds") is not None:
+        from ..analysis.bounds import PerturbationBounds
+
+        try:
+            PerturbationBounds.from_dict(meta["bounds"])
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            raise ResultsError(
+                f"{src}: bounds: malformed ({err.__class__.__name__}: {err})"
+            ) from None
+    return meta
+
+
 def load_results(path: str | Path) -> Results:
-    """Load ``study.json``, ``trials.parquet`` and ``scenarios.parquet`` from ``path``."""
+    """Load and validate ``study.json``, ``trials.parquet`` and ``scenarios.parquet``.
+
+    Every defect (unreadable or corrupt file, missing column, wrong dtype, a scenario set that
+    does not match ``study.json``) is a one-line :class:`ResultsError` naming the file.
+    """
     p = Path(path)
+    if not p.is_dir():
+        raise ResultsError(f"{p}: not a results directory")
     for f in ("study.json", "trials.parquet", "scenarios.parquet"):
         if not (p / f).is_file():
             raise ResultsError(f"{p}: no {f} (run `ehstune tune` first)")
+    src = p / "study.json"
     try:
-        meta = json.loads((p / "study.json").read_text(encoding="utf-8"))
-        config = meta["config"]
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ResultsError(f"{p / 'study.json'}: unreadable ({err.__class__.__name__})") from None
-    study = parse_study(config, str(p / "study.json"))
-    trials = pd.read_parquet(p / "trials.parquet")
-    scen = ScenarioSet.from_frame(
-        pd.read_parquet(p / "scenarios.parquet"), int(meta.get("seed", 0))
-    )
+        meta = _check_meta(read_json(src, "study.json", MAX_RESULTS_JSON_BYTES), src)
+        study = parse_study(meta["config"], str(src))
+    except ConfigError as err:
+        raise ResultsError(str(err)) from None
+    trials = _read_parquet(p / "trials.parquet")
+    _check_trials(trials, p / "trials.parquet")
+    sp = p / "scenarios.parquet"
+    try:
+        scen = ScenarioSet.from_frame(_read_parquet(sp), int(meta.get("seed", 0)), str(sp))
+    except ConfigError as err:
+        raise ResultsError(str(err)) from None
+    digest = meta.get("scenario_digest")
+    if digest is not None and digest != scen.digest():
+        raise ResultsError(f"{sp}: does not match the scenario_digest of {src}")
+    n = meta.get("n_scenarios")
+    if n is not None and n != len(scen):
+        raise ResultsError(f"{sp}: holds {len(scen)} scenarios, {src} says {n}")
     return Results(p, study, meta, trials, scen)
 
 
