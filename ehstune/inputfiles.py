@@ -113,7 +113,7 @@ def check_tree(data: Any, source: str | None, error: type[ConfigError] = InputFi
         elif isinstance(v, int) and not isinstance(v, bool) and not INT_MIN <= v <= INT_MAX:
             raise error(key, "integer too large (at most 64 bits)", source)
         elif isinstance(v, float) and not math.isfinite(v):
-            raise error(key, f"must be a finite number (got {v!r})", source)
+            raise error(key, f"Input should be a finite number (got {v!r})", source)
 
 
 def _parse_int(text: str) -> int | _BigInt:

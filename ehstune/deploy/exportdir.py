@@ -233,7 +233,7 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
     p = Path(path)
     try:
         return ScenarioSet.from_frame(pd.read_parquet(p), seed, str(p))
-    except (OSError, KeyError, ValueError) as err:
+    except (OSError, KeyError, ValueError, ConfigError) as err:
         raise ExportError(f"{p}: cannot read the scenario set ({err})") from None
 
 

@@ -1,0 +1,47 @@
+"""Fixtures of the adversarial suite: a session tally and one workspace of valid inputs."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from .harness import Tally
+from .workspace import build_workspace
+
+_TALLY = pytest.StashKey[Tally]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_TALLY] = Tally()
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    tally = config.stash.get(_TALLY, None)
+    if tally is None or tally.attempts == 0:
+        return
+    terminalreporter.section("adversarial tally")
+    for line in tally.lines():
+        terminalreporter.write_line(line)
+
+
+@pytest.fixture(scope="session")
+def tally(pytestconfig: pytest.Config) -> Tally:
+    return pytestconfig.stash[_TALLY]
+
+
+@pytest.fixture(scope="session")
+def pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Valid inputs built once: study, gains file, results directory, export directory."""
+    return build_workspace(tmp_path_factory.mktemp("adv-pristine"))
+
+
+@pytest.fixture
+def ws(pristine: Path, tmp_path: Path) -> Iterator[Path]:
+    """A private copy of the pristine workspace for one case."""
+    root = tmp_path / "ws"
+    shutil.copytree(pristine, root, symlinks=True)
+    yield root
