@@ -2,6 +2,17 @@
 
 from __future__ import annotations
 
+import re
+
+#: Characters that end a line for ``str.splitlines`` (and other C0/C1 controls): a key, file
+#: name or value quoted in a message must not split the message's one line.
+_BREAKS = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def one_line(text: str) -> str:
+    """``text`` with every control or line-break character written as an escape (``\\n``)."""
+    return _BREAKS.sub(lambda m: m.group(0).encode("unicode_escape").decode("ascii"), text)
+
 
 class EhstuneError(Exception):
     """Base class of every error ehstune raises on purpose."""
@@ -23,7 +34,7 @@ class ConfigError(EhstuneError):
     def _render(self) -> str:
         where = f"{self.source}: " if self.source else ""
         key = f"{self.key}: " if self.key else ""
-        return f"{where}{key}{self.message}"
+        return one_line(f"{where}{key}{self.message}")
 
     def with_source(self, source: str) -> ConfigError:
         """Return a copy that names the file the value came from."""

@@ -11,7 +11,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from ..errors import EhstuneError
+from ..errors import EhstuneError, one_line
 
 #: Subcommand name → module under ``ehstune.cli``.
 COMMANDS: dict[str, str] = {
@@ -49,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args._run(args))
     except EhstuneError as err:
-        print(f"ehstune {args.command}: error: {err}", file=sys.stderr)
+        print(f"ehstune {args.command}: error: {one_line(str(err))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ehstune {args.command}: interrupted", file=sys.stderr)

@@ -130,12 +130,21 @@ def _alarm(seconds: float) -> Iterator[None]:
         signal.signal(signal.SIGALRM, old)
 
 
+#: Acceptable outcomes of each expectation; "any" is for fuzzed inputs that may be valid.
+EXPECTED: dict[str, tuple[str, ...]] = {
+    "error": ("clean error",),
+    "fail": ("failed verification",),
+    "ok": ("ok",),
+    "any": ("ok", "clean error", "failed verification"),
+}
+
+
 def _classify(rc: int | None, stderr: str, expect: str) -> str:
     if rc == 0:
         return "ok"
     if rc == 2 and len(stderr.strip().splitlines()) == 1:
         return "clean error"
-    if rc == 1 and expect == "fail":
+    if rc == 1 and "failed verification" in EXPECTED[expect]:
         return "failed verification"
     return "wrong exit"
 
@@ -150,7 +159,8 @@ def run_case(
 ) -> Result:
     """Run ``ehstune argv`` with ``root`` as working directory and judge it.
 
-    ``expect`` is ``error`` (exit 2, one line), ``fail`` (exit 1) or ``ok``; ``allow`` lists
+    ``expect`` is ``error`` (exit 2, one line), ``fail`` (exit 1), ``ok`` or ``any`` (one of
+    them: fuzzed input may be valid); ``allow`` lists
     the paths (relative to ``root``) that the command may create or change.
     """
     before = snapshot(root)
@@ -182,7 +192,7 @@ def run_case(
             problems.append("hang")
         except SystemExit as exc:  # argparse: usage error, exit 2 with a usage line
             rc = exc.code if isinstance(exc.code, int) else 2
-        except BaseException:  # noqa: BLE001 - anything escaping main is the finding
+        except BaseException:  # anything escaping main is the finding
             rc = None
             e.write(traceback.format_exc())
             problems.append("traceback")
@@ -201,9 +211,7 @@ def run_case(
     if new:
         problems.append("write outside")
     outcome = _classify(rc, err, expect)
-    if outcome != {"error": "clean error", "fail": "failed verification", "ok": "ok"}[expect]:
-        if outcome == "ok" or outcome == "clean error" or outcome == "failed verification":
-            problems.append("wrong exit")
-        elif "traceback" not in problems and "hang" not in problems:
-            problems.append("wrong exit")
+    wanted = EXPECTED[expect]
+    if outcome not in wanted and "traceback" not in problems and "hang" not in problems:
+        problems.append("wrong exit")
     return Result(rc, out, err, outcome, problems, lost, new)
