@@ -77,11 +77,11 @@ def test_committed_studies_are_valid() -> None:
 
 
 @pytest.mark.parametrize(("name", "bad"), [("A", 1e-30), ("beta", 1e300), ("I", 1e30),
-                                           ("kt", 1.0), ("u_max", 1e9), ("c1", -1.0)])  # fmt: skip
+                                           ("kt", 1.0), ("u_max", 1e13), ("c1", -1.0)])  # fmt: skip
 def test_plant_parameters_out_of_range_are_refused(name: str, bad: float) -> None:
     with pytest.raises(ConfigError) as info:
         parse_study({"study": {"name": "p"}, "plant": {name: bad}}, "s.toml")
-    assert info.value.key == f"plant.{name}" and "10^±3 of nominal" in str(info.value)
+    assert info.value.key == f"plant.{name}" and "must be in the physical range" in str(info.value)
 
 
 def test_plant_range_ends_keep_the_checks_finite() -> None:

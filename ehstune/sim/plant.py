@@ -13,8 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 #: Admissible range [low, high] of each parameter: a factor 10³ either side of the nominal
 #: value of SPEC §1 (B, Pr and the leakage coefficients may also be 0, and c1..c3 have either
-#: sign up to 10³ times the nominal magnitude), and 1 bar ≤ Ps ≤ 10 kbar. Everything inside is
-#: a physically conceivable actuator; outside, the numbers of the stability checks overflow.
+#: sign up to 10³ times the nominal magnitude), 1 bar ≤ Ps ≤ 10 kbar, and u_max up to 1e12 V
+#: (an unsaturated valve). Everything inside is a conceivable actuator; outside, the numbers
+#: of the stability checks overflow.
 PLANT_RANGES: dict[str, tuple[float, float]] = {
     "A": (1.2e-7, 1.2e-1),
     "I": (3.27e-4, 327.0),
@@ -28,7 +29,7 @@ PLANT_RANGES: dict[str, tuple[float, float]] = {
     "c1": (-7.6952e-17, 7.6952e-17),
     "c2": (-2.7594e-9, 2.7594e-9),
     "c3": (-2e-3, 2e-3),
-    "u_max": (1e-2, 1e4),
+    "u_max": (1e-2, 1e12),  # up to "no saturation", as analyses of the unclipped law use
 }
 
 
@@ -56,7 +57,7 @@ class PlantParams(BaseModel):
     def _check_pressures(self) -> PlantParams:
         for name, (lo, hi) in PLANT_RANGES.items():
             if not lo <= getattr(self, name) <= hi:
-                raise ValueError(f"{name} must be in [{lo:g}, {hi:g}] (10^±3 of nominal)")
+                raise ValueError(f"{name} must be in the physical range [{lo:g}, {hi:g}]")
         if not self.Pr < self.Ps:
             raise ValueError("Pr must be below Ps")
         return self
