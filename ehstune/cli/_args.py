@@ -20,12 +20,18 @@ def seed_arg(text: str) -> int:
     return v
 
 
+def flag_error(err: ConfigError, flags: Mapping[str, str]) -> ConfigError:
+    """``err`` with a library parameter name (``t_end``) replaced by its flag (``--t-end``);
+    errors of other keys (a study file's) are returned unchanged."""
+    if err.key in flags:
+        return ConfigError(flags[err.key], err.message, err.source)
+    return err
+
+
 @contextmanager
 def flags_for(params: Mapping[str, str]) -> Iterator[None]:
     """Re-raise a library ConfigError about parameter ``p`` as one about flag ``params[p]``."""
     try:
         yield
     except ConfigError as err:
-        if err.key in params:
-            raise ConfigError(params[err.key], err.message, err.source) from None
-        raise
+        raise flag_error(err, params) from None

@@ -11,6 +11,7 @@ from ..analysis.limit import LimitGrid, compute_limit, write_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
+from ._args import flags_for
 
 HELP = "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)"
 
@@ -60,7 +61,8 @@ def run(args: argparse.Namespace) -> int:
         e = err.errors()[0]
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
-    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    with flags_for({"t_end": "--t-end"}):
+        res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
     d = res.to_record(study.name)
     print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
     results = study_dir(study.name, args.results)

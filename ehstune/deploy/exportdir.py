@@ -37,7 +37,8 @@ from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_path, atomic_write_text, ensure_dir
-from ..gainsio import MAX_GAINS_FILE_BYTES, resolve_gains
+from ..gainsio import resolve_gains
+from ..inputfiles import read_json
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -285,8 +286,8 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
     """The scenario set stored beside a gains file (``scenarios.parquet``)."""
     p = Path(path)
     try:
-        return ScenarioSet.from_frame(pd.read_parquet(p), seed)
-    except (OSError, KeyError, ValueError) as err:
+        return ScenarioSet.from_frame(pd.read_parquet(p), seed, str(p))
+    except (OSError, KeyError, ValueError, ConfigError) as err:
         raise ExportError(f"{p}: cannot read the scenario set ({err})") from None
 
 
@@ -396,12 +397,8 @@ def _sign(gf: GainsFile, key: bytes | None) -> GainsFile:
 
 def _is_exported(path: Path) -> bool:
     """Whether ``path`` looks like an exported gains file (has a schema_version)."""
-    import json
-
     try:
-        if path.stat().st_size > MAX_GAINS_FILE_BYTES:
-            return False  # read_flat_gains refuses it with a message
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        data = read_json(path, "gains file")
+    except ConfigError:
         return False
     return isinstance(data, dict) and "schema_version" in data

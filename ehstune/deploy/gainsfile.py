@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
 from ..errors import ConfigError
 from ..fileio import atomic_write_text
-from ..gainsio import MAX_GAINS_FILE_BYTES
+from ..inputfiles import parse_json, read_text
 from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
@@ -260,13 +260,7 @@ def _check_consistency(gf: GainsFile, source: str | None) -> None:
 
 def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
     """Validate the text of a gains file; raises :class:`GainsFileError`."""
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise _err("", f"invalid JSON: {err}", source) from None
-    except (ValueError, RecursionError) as err:  # 5000-digit integers, deep nesting
-        why = str(err).split(";")[0][:100] if str(err) else "nested too deeply"
-        raise _err("", f"invalid JSON: {why}", source) from None
+    data = parse_json(text, source, GainsFileError)
     if not isinstance(data, dict):
         raise _err("", "a gains file must be a JSON object", source)
     if "schema_version" not in data:
@@ -302,15 +296,7 @@ def load_gains_file(path: str | Path) -> GainsFile:
     p = Path(path)
     if p.is_dir():
         p = p / GAINS_FILE
-    try:
-        if p.stat().st_size > MAX_GAINS_FILE_BYTES:
-            raise _err("", f"larger than {MAX_GAINS_FILE_BYTES} bytes", str(p))
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        raise _err(
-            "", f"cannot read gains file ({err.__class__.__name__}: {err})", str(p)
-        ) from None
-    return parse_gains_file(text, str(p))
+    return parse_gains_file(read_text(p, "gains file", error=GainsFileError), str(p))
 
 
 def write_gains_file(gf: GainsFile, path: str | Path) -> Path:

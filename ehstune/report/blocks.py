@@ -18,6 +18,7 @@ from ..sim.metrics import METRIC_NAMES, METRICS
 from ..tune.pareto import HV_REFERENCE
 from .build import Report
 from .data import ReportData, gain_columns
+from .escape import user_html
 from .fmt import fmt, pct
 from .statistics import Comparison
 from .style import label
@@ -63,7 +64,7 @@ def _overview(rep: Report) -> list[Block]:
     out = [
         _p(
             f"Study <b>{html.escape(d.name)}</b>"
-            + (f": {html.escape(d.description)}" if d.description else "")
+            + (f": {user_html(d.description)}" if d.description else "")
             + f". Objectives (minimised): {', '.join(d.objectives)}, aggregated as "
             f"<code>{d.aggregate}</code> over {len(d.scenarios)} scenarios "
             f"(digest {str(d.meta.get('scenario_digest', '?'))[:12]}). Simulation "

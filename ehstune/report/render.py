@@ -22,6 +22,7 @@ from .blocks import Block
 from .build import Report, build_report
 from .data import ReportData
 from .decision_blocks import decision_blocks
+from .escape import user_markdown
 from .figures import draw_all
 from .resim_blocks import paired_blocks, time_domain_blocks
 
@@ -93,6 +94,7 @@ def to_html(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
 
 def _md_text(s: str) -> str:
     """HTML fragment → Markdown text (the few tags the blocks use)."""
+    s = user_markdown(s)  # user strings: escaped for Markdown (report.escape)
     for a, b in (("<b>", "**"), ("</b>", "**"), ("<code>", "`"), ("</code>", "`")):
         s = s.replace(a, b)
     return html.unescape(s)
