@@ -107,6 +107,10 @@ FLAG_CASES = [
     for i, a in enumerate(
         [
             ("limit", "{S}", "--t-end", "nan"),
+            ("dashboard", "{R}"),  # a results dir without study.db
+            ("dashboard", "no-such-dir"),
+            ("dashboard", "study.toml"),  # a file, not a results dir
+            ("dashboard", "{R}", "--port", "-1"),
             ("limit", "{S}", "--t-end", "inf"),
             ("limit", "{S}", "--t-end", "-1"),
             ("limit", "{S}", "--t-end", "0"),
@@ -211,24 +215,23 @@ def _stale_running(ws: Path) -> list[str]:
 
 ELSEWHERE = [
     Case("force-deletes-results", _flag("export", "{R}", "--controller", "stabc", "--out", "{R}",
-                                        "--force"), owner="files"),
+                                        "--force")),
     Case("force-out-dot", _flag("export", "{R}", "--controller", "stabc", "--out", ".",
-                                "--force"), owner="files"),
+                                "--force")),
     Case("force-out-dotdot", _flag("export", "{R}", "--controller", "stabc", "--out", "..",
-                                   "--force"), owner="files"),
+                                   "--force")),
     Case("export-out-is-file", _flag("export", "{R}", "--controller", "stabc", "--out",
-                                     "study.toml"), owner="files"),
+                                     "study.toml")),
     Case("verify-build-dir-is-file", _flag("verify", "{E}", "--samples", "50", "--build-dir",
-                                           "study.toml"), owner="files", slow=True),
-    Case("verify-loads-edited-c", _edited_c, "fail", owner="files", slow=True),
-    Case("symlink-report-md", _symlinked("report.md", ("report", "{R}", "--format", "md")), "ok",
-         allow=(R,), owner="files", slow=True),
+                                           "study.toml"), slow=True),
+    Case("verify-loads-edited-c", _edited_c, "fail", slow=True),
+    Case("symlink-report-md", _symlinked("report.md", ("report", "{R}", "--format", "md")),
+         allow=(R,), slow=True),
     Case("symlink-worst-json", _symlinked("worst_stabc.json", ("worst", "{R}", "--controller",
-                                          "stabc", "--popsize", "1", "--maxiter", "1")), "ok",
-         allow=(R,), owner="files"),
+                                          "stabc", "--popsize", "1", "--maxiter", "1")),
+         allow=(R,)),
     Case("symlink-sensitivity-csv", _symlinked("sensitivity_stabc.csv", (
-        "sensitivity", "{R}", "--controller", "stabc", "-n", "2")), "ok", allow=(R,),
-         owner="files"),
+        "sensitivity", "{R}", "--controller", "stabc", "-n", "2")), allow=(R,)),
     Case("tune-storage-memory", _flag("tune", "{S}", "--storage", "sqlite:///:memory:",
                                       "--results", "tuned", "--quiet"), "ok",
          allow=("tuned",), owner="tune", slow=True),
