@@ -18,15 +18,18 @@ from .analysis.stability import (
     estimate_study_bounds,
 )
 from .controllers import (
-    CONTROLLERS,
-    GAIN_NAMES,
-    PAPER_GAINS,
-    BsmcGains,
+    ControllerSpec,
+    Gain,
     Gains,
-    StabcGains,
+    controller_style,
     make_gains,
     paper_gains,
+    registered,
 )
+from .controllers import get as get_controller
+from .controllers import names as controller_names
+from .controllers import register as register_controller
+from .controllers import unregister as unregister_controller
 from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
 from .errors import ConfigError, EhstuneError
 from .gainsio import resolve_gains
@@ -71,17 +74,15 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "CONTROLLERS",
-    "GAIN_NAMES",
     "METRIC_NAMES",
-    "PAPER_GAINS",
     "BatchResult",
-    "BsmcGains",
     "CheckResult",
     "ConfigError",
     "Controller",
+    "ControllerSpec",
     "EhstuneError",
     "FixedScenario",
+    "Gain",
     "Gains",
     "GainsFile",
     "GainsFileError",
@@ -96,7 +97,6 @@ __all__ = [
     "SensitivityResult",
     "Simulation",
     "SimulationResult",
-    "StabcGains",
     "Study",
     "TuneOptions",
     "TuneSummary",
@@ -109,15 +109,20 @@ __all__ = [
     "check_lmi",
     "compute_limit",
     "constraint_values",
+    "controller_names",
+    "controller_style",
     "estimate_bounds",
     "estimate_study_bounds",
     "find_worst",
+    "get_controller",
     "load_gains_file",
     "load_results",
     "load_study",
     "make_gains",
     "paper_gains",
     "parse_study",
+    "register_controller",
+    "registered",
     "resolve_gains",
     "run_batch",
     "sample_scenarios",
@@ -125,5 +130,6 @@ __all__ = [
     "sobol_sensitivity",
     "solve_limit",
     "tune",
+    "unregister_controller",
     "write_report",
 ]

@@ -8,29 +8,29 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from pydantic import ValidationError
 
-from .controllers import GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
+from .controllers import Gains, UnknownController, get
 from .errors import ConfigError
 
 
 def _validated(
-    controller: Controller, values: dict[str, float], cross_term: str, src: str
+    controller: str, values: dict[str, float], options: Mapping[str, str] | None, src: str
 ) -> Gains:
-    if "eps" in values:
-        raise ConfigError("eps", "eps is derived from eta2 and eta3 and cannot be given", src)
-    unknown = sorted(set(values) - set(GAIN_NAMES[controller]))
+    spec = get(controller)
+    for d in spec.derived:
+        if d.name in values:
+            raise ConfigError(d.name, f"{d.name} is derived ({d.formula}) and cannot be given", src)
+    unknown = sorted(set(values) - set(spec.gain_names))
     if unknown:
         raise ConfigError(
-            unknown[0],
-            f"not a gain of {controller} (gains: {', '.join(GAIN_NAMES[controller])})",
-            src,
+            unknown[0], f"not a gain of {controller} (gains: {', '.join(spec.gain_names)})", src
         )
     try:
-        return make_gains(controller, values, cross_term)
+        return spec.make_gains(values, options)
     except ValidationError as err:
         first = err.errors()[0]
         key = ".".join(str(p) for p in first["loc"]) or "gains"
@@ -83,15 +83,59 @@ def parse_assignments(items: Sequence[str]) -> dict[str, float]:
 
 
 def resolve_gains(
-    controller: Controller, source: str | None, sets: Sequence[str] = (), cross_term: str = "paper"
+    controller: str,
+    source: str | None,
+    sets: Sequence[str] = (),
+    options: Mapping[str, str] | None = None,
 ) -> Gains:
     """Gains from ``source`` (``"paper"``, a JSON file, or None = paper) with ``NAME=VALUE``
-    overrides applied on top. Raises ConfigError for anything invalid."""
+    overrides applied on top and the controller ``options``. Raises ConfigError for anything
+    invalid (a controller without paper gains and ``source`` paper included)."""
+    try:
+        spec = get(controller)
+    except UnknownController as err:
+        raise ConfigError("controller", str(err)) from None
     if source is None or source == "paper":
-        base = dict(PAPER_GAINS[controller])
+        if spec.paper is None:
+            raise ConfigError("--gains", f"{controller} has no paper gains; give a gains file")
+        base = dict(spec.paper)
         src = "--gains paper"
     else:
         base = read_flat_gains(source)
         src = str(source)
     base.update(parse_assignments(sets))
-    return _validated(controller, base, cross_term, src)
+    return _validated(controller, base, options, src)
+
+
+def parse_options(items: Sequence[str]) -> dict[str, str]:
+    """``NAME=VALUE`` controller options (``--option``); raises ConfigError naming the item."""
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, val = item.partition("=")
+        if not sep or not name.strip() or not val.strip():
+            raise ConfigError("--option", f"expected NAME=VALUE, got {item!r}")
+        out[name.strip()] = val.strip()
+    return out
+
+
+def check_options(controller: str, options: Mapping[str, str], key: str = "--option") -> None:
+    """ConfigError unless every option is one of ``controller``'s with an allowed value."""
+    spec = get(controller)
+    known = {o.name: o for o in spec.options}
+    for k, v in options.items():
+        if k not in known:
+            have = ", ".join(known) or "none"
+            raise ConfigError(key, f"{k!r} is not an option of {controller} (options: {have})")
+        if v not in known[k].choices:
+            raise ConfigError(key, f"{k} must be one of {', '.join(known[k].choices)} (got {v!r})")
+
+
+def guess_controller(names: set[str], candidates: Sequence[str]) -> str | None:
+    """The first of ``candidates`` whose gains are exactly what ``names`` can be: every name
+    one of its gains, every gain without a default present."""
+    for c in candidates:
+        spec = get(c)
+        required = {g.name for g in spec.gains if g.default is None}
+        if names <= set(spec.gain_names) and required <= names:
+            return c
+    return None

@@ -22,7 +22,7 @@ from pydantic import (
     model_validator,
 )
 
-from .controllers import CONTROLLERS, GAIN_NAMES, Controller
+from .controllers import REGISTRY, ControllerSpec, get, names
 from .errors import ConfigError
 from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
@@ -46,7 +46,7 @@ class StudyMeta(BaseModel):
     trials: int = Field(64, ge=1, le=1_000_000)  # total target per controller
     sampler: Sampler = "nsga2"
     population: int = Field(32, ge=2, le=4096)  # trials asked and evaluated per kernel call
-    controllers: list[Controller] = Field(default_factory=lambda: list(CONTROLLERS), min_length=1)
+    controllers: list[str] = Field(default_factory=lambda: list(names()), min_length=1)
     storage: str | None = None  # optuna RDB URL; default SQLite in results/<name>/study.db
     description: str = ""
 
@@ -56,6 +56,9 @@ class StudyMeta(BaseModel):
             raise ValueError("name must be 1-64 characters of letters, digits, '_', '.', '-'")
         if len(set(self.controllers)) != len(self.controllers):
             raise ValueError("controllers must not repeat")
+        for c in self.controllers:
+            if c not in REGISTRY:
+                raise ValueError(f"unknown controller {c!r} (registered: {', '.join(names())})")
         return self
 
 
@@ -151,58 +154,91 @@ class GainRange(BaseModel):
 RangeField = Annotated[GainRange, BeforeValidator(_as_range)]
 
 
-def _r(lo: float, hi: float, log: bool = True) -> GainRange:
-    return GainRange(low=lo, high=hi, log=log)
+def _default_range(spec: ControllerSpec, name: str) -> GainRange:
+    g = next(x for x in spec.gains if x.name == name)
+    lo, hi, scale = g.search
+    return GainRange(low=lo, high=hi, log=scale == "log")
 
 
-class _OuterSearch(BaseModel):
-    """Ranges of the shared backstepping outer loop: c, k1, η1."""
-
-    model_config = _FROZEN
-
-    c: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    k1: RangeField = Field(default_factory=lambda: _r(20.0, 400.0))
-    eta1: RangeField = Field(default_factory=lambda: _r(20.0, 500.0))
-
-
-class StabcSearch(_OuterSearch):
-    """``[search.stabc]``: ranges of c, k1, η1, η2, η3, λ (ε derived) and the cross term."""
-
-    eta2: RangeField = Field(default_factory=lambda: _r(1e3, 1e7))
-    eta3: RangeField = Field(default_factory=lambda: _r(1e5, 1e10))
-    lambda_: RangeField = Field(default_factory=lambda: _r(0.5, 4.0, False), alias="lambda")
-    cross_term: Literal["paper", "none"] = "paper"
-
-
-class BsmcSearch(_OuterSearch):
-    """``[search.bsmc]``: ranges of c, k1, η1, η2, k2."""
-
-    eta2: RangeField = Field(default_factory=lambda: _r(1e4, 1e8))
-    k2: RangeField = Field(default_factory=lambda: _r(0.0, 0.0, False))
-
-
-class Search(BaseModel):
-    """The ``[search.*]`` sections."""
+class ControllerSearch(BaseModel):
+    """One ``[search.<controller>]`` section: a range per gain (default: the spec's) and the
+    controller's options. Validated against the registered spec of ``controller``."""
 
     model_config = _FROZEN
 
-    stabc: StabcSearch = Field(default_factory=StabcSearch)
-    bsmc: BsmcSearch = Field(default_factory=BsmcSearch)
+    controller: str
+    ranges: dict[str, GainRange]
+    options: dict[str, str]
 
-    @model_validator(mode="after")
-    def _check(self) -> Search:
-        for c in CONTROLLERS:
-            for n, r in self.ranges(c).items():
-                if n != "k2" and r.low <= 0.0:
-                    raise ValueError(f"{c}.{n}: the gain must be > 0, so low must be > 0")
-                if n == "k2" and r.low < 0.0:
-                    raise ValueError(f"{c}.k2: low must be >= 0")
-        return self
+    @model_serializer
+    def _dump(self) -> dict[str, Any]:
+        """The study-file form: gain ranges by name, then the options."""
+        return {**{k: r._dump() for k, r in self.ranges.items()}, **self.options}
 
-    def ranges(self, controller: Controller) -> dict[str, GainRange]:
-        """Gain name (SPEC §3.4) → range for ``controller``."""
-        sec = getattr(self, controller)
-        return {n: getattr(sec, "lambda_" if n == "lambda" else n) for n in GAIN_NAMES[controller]}
+
+def _search_section(controller: str, raw: Any) -> ControllerSearch:
+    if isinstance(raw, ControllerSearch):
+        return raw
+    if not isinstance(raw, dict):
+        raise ValueError(f"search.{controller} must be a table")
+    spec = get(controller)
+    known = {*spec.gain_names, *(o.name for o in spec.options)}
+    for k in raw:
+        if k not in known:
+            raise ValueError(
+                f"search.{controller}.{k}: unknown key (gains: {', '.join(spec.gain_names)}"
+                + (
+                    f"; options: {', '.join(o.name for o in spec.options)})"
+                    if spec.options
+                    else ")"
+                )
+            )
+    ranges = {}
+    for g in spec.gains:
+        if g.name not in raw:
+            ranges[g.name] = _default_range(spec, g.name)
+            continue
+        try:
+            r = GainRange.model_validate(_as_range(raw[g.name]))
+        except (ValueError, ValidationError) as err:
+            msg = err.errors()[0]["msg"] if isinstance(err, ValidationError) else str(err)
+            raise ValueError(
+                f"search.{controller}.{g.name}: {msg.removeprefix('Value error, ')}"
+            ) from None
+        if (r.low < g.low) if g.inclusive else (r.low <= g.low):
+            rel = ">=" if g.inclusive else ">"
+            raise ValueError(
+                f"search.{controller}.{g.name}: the gain must be {rel} {g.low:g}, "
+                f"so low must be {rel} {g.low:g}"
+            )
+        ranges[g.name] = r
+    options = {}
+    for o in spec.options:
+        v = raw.get(o.name, o.default)
+        if v not in o.choices:
+            raise ValueError(
+                f"search.{controller}.{o.name}: expected one of {', '.join(o.choices)} (got {v!r})"
+            )
+        options[o.name] = v
+    return ControllerSearch(controller=controller, ranges=ranges, options=options)
+
+
+def _search(v: Any) -> Any:
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise ValueError("[search] must be a table of [search.<controller>] sections")
+    out = {}
+    for name, raw in v.items():
+        if name not in REGISTRY:
+            raise ValueError(
+                f"search.{name}: unknown controller (registered: {', '.join(names())})"
+            )
+        out[name] = _search_section(name, raw)
+    return out
+
+
+Search = Annotated[dict[str, ControllerSearch], BeforeValidator(_search)]
 
 
 class ReportConfig(BaseModel):
@@ -234,8 +270,24 @@ class Study(BaseModel):
     uncertainty: Uncertainty = Field(default_factory=Uncertainty)
     objectives: Objectives = Field(default_factory=Objectives)
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
-    search: Search = Field(default_factory=Search)
+    search: Search = Field(default_factory=dict)
     report: ReportConfig = Field(default_factory=ReportConfig)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_search(cls, data: Any) -> Any:
+        """Every controller of the study gets a ``[search.<name>]`` section (spec defaults)."""
+        if not isinstance(data, dict):
+            return data
+        meta = data.get("study")
+        ctrls = meta.get("controllers") if isinstance(meta, dict) else None
+        if ctrls is None and isinstance(meta, dict):
+            ctrls = list(names())
+        search = data.get("search", {})
+        if not isinstance(search, dict) or not isinstance(ctrls, list):
+            return data
+        extra = {c: {} for c in ctrls if isinstance(c, str) and c in REGISTRY and c not in search}
+        return {**data, "search": {**search, **extra}} if extra else data
 
     @model_validator(mode="after")
     def _check(self) -> Study:
@@ -254,8 +306,15 @@ class Study(BaseModel):
         """The study's scenario set, seeded by ``[study].seed`` (common random numbers)."""
         return sample_scenarios(self.uncertainty, self.study.seed)
 
-    def cross_term(self) -> str:
-        return self.search.stabc.cross_term
+    def ranges(self, controller: str) -> dict[str, GainRange]:
+        """Gain name (SPEC §3.4) → search range of ``controller``."""
+        return dict(self.search[controller].ranges)
+
+    def options(self, controller: str) -> dict[str, str]:
+        """The controller options of ``[search.<controller>]`` (e.g. the STABC's cross term)."""
+        if controller in self.search:
+            return dict(self.search[controller].options)
+        return get(controller).default_options()
 
 
 def _key_path(loc: tuple[int | str, ...]) -> str:
@@ -271,11 +330,15 @@ def _key_path(loc: tuple[int | str, ...]) -> str:
 
 
 _NAMED_MSG = re.compile(r"^([A-Za-z_]\w*(?:\.\w+)*) (?=must )")
+_PATH_MSG = re.compile(r"^([A-Za-z_]\w*(?:\.\w+)+): ")
 
 
 def _refine_key(key: str, msg: str, section: Any) -> tuple[str, str]:
     """A section-level check ("leakage_scale must be ...") names one of the section's keys:
     move that key into the key path and show the offending value."""
+    p = _PATH_MSG.match(msg)
+    if p:  # "search.stabc.eta2: message" names its own key path
+        return p.group(1), msg[p.end() :]
     m = _NAMED_MSG.match(msg)
     if not m or not isinstance(section, dict):
         return key, msg

@@ -18,7 +18,7 @@ from ehstune.controllers import make_gains
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
-from ehstune.tune.results import ALL_GAIN_COLUMNS, write_results
+from ehstune.tune.results import gain_columns, write_results
 
 #: Moderate gains of both controllers: they track the mild cases to well under 0.05°.
 MODERATE: dict[str, list[dict[str, float]]] = {
@@ -39,7 +39,7 @@ def make_results_dir(path: Path, config: dict[str, Any]) -> tuple[Path, Study]:
     scen = study.scenario_set()
     rows = []
     for c in study.study.controllers:
-        gains = [make_gains(c, v, study.cross_term()) for v in MODERATE[c]]
+        gains = [make_gains(c, v, study.options(c)) for v in MODERATE[c]]
         b = run_batch(study.plant, gains, scen, study.simulation, study.reference)
         agg = aggregate(np.moveaxis(b.metrics, 2, 1), study.objectives.aggregate)
         for i, g in enumerate(gains):
@@ -54,7 +54,7 @@ def make_results_dir(path: Path, config: dict[str, Any]) -> tuple[Path, Study]:
                 "is_paper": False,
                 "duration_s": 0.01,
             }
-            row.update({k: d.get(k, math.nan) for k in ALL_GAIN_COLUMNS})
+            row.update({k: d.get(k, math.nan) for k in gain_columns()})
             row.update({m: float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)})
             rows.append(row)
     meta = {

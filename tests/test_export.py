@@ -33,7 +33,7 @@ from ehstune.errors import ConfigError
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
-from ehstune.tune.results import ALL_GAIN_COLUMNS, build_meta, write_results
+from ehstune.tune.results import build_meta, gain_columns, write_results
 
 #: A short study (0.3 s, 2 fixed scenarios) so that every export re-simulates in well under 1 s.
 SMALL = {
@@ -68,7 +68,7 @@ def _trials(study: Study, bounds: Any) -> pd.DataFrame:
     scen = study.scenario_set()
     rows = []
     for ctl, sets in TRIAL_GAINS.items():
-        gains = [make_gains(ctl, g, study.cross_term()) for g in sets]  # type: ignore[arg-type]
+        gains = [make_gains(ctl, g, study.options(ctl)) for g in sets]  # type: ignore[arg-type]
         res = run_batch(study.plant, gains, scen, study.simulation, study.reference)
         agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)
         for i, g in enumerate(gains):
@@ -78,7 +78,7 @@ def _trials(study: Study, bounds: Any) -> pd.DataFrame:
                 "is_paper": False, "duration_s": 0.01,
             }  # fmt: skip
             d = g.to_dict()
-            row.update({c: d.get(c, math.nan) for c in ALL_GAIN_COLUMNS})
+            row.update({c: d.get(c, math.nan) for c in gain_columns()})
             row.update({m: float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)})
             for k, c in check_all(ctl, g, bounds).items():  # type: ignore[arg-type]
                 row[f"margin_{k}"] = c.margin
@@ -145,7 +145,7 @@ def test_pick_best_and_recommended(results_dir: Path, tmp_path: Path) -> None:
     assert s.gains_file.provenance.trial == want
     s = export_from_results(results_dir, "bsmc", tmp_path / "rec", pick="recommended")
     assert s.gains_file.provenance.trial == 0  # the only feasible bsmc trial
-    assert s.gains_file.cross_term == "none" and s.gains_file.gains["k2"] == 0.0
+    assert s.gains_file.options == {} and s.gains_file.gains["k2"] == 0.0
 
 
 def test_stale_results_are_refused(results_dir: Path, tmp_path: Path) -> None:

@@ -40,7 +40,7 @@ REF = Reference()
 
 
 def _rows(kind: str, *gains: dict[str, float]) -> np.ndarray:
-    return np.array([make_gains(kind, g).to_row() for g in gains])  # type: ignore[arg-type]
+    return np.array([make_gains(kind, g).row() for g in gains])
 
 
 @pytest.mark.parametrize(
@@ -79,7 +79,7 @@ def test_closed_loop_matches_spec_oracle(
     scen = {**PAPER_CASE, "delta_f_before": dfs[0], "delta_f_after": dfs[1], "switch_time": 0.03}
     sset = fixed_set({**scen, "relative": relative})
     sim = Simulation(duration=0.06, t_skip=0.01, substeps=substeps)
-    g = make_gains(kind, gains, "paper" if cross else "none")  # type: ignore[arg-type]
+    g = make_gains(kind, gains, {"cross_term": "paper" if cross else "none"})
     res = run_batch(PlantParams(), [g], sset, sim, REF, record=[(0, 0)], decimation=1)
     true = {
         "I": 0.327 * (1 + relative.get("I", 0.0)),
@@ -135,8 +135,10 @@ def test_divergence_is_contained(fixed_set: FixedSet) -> None:
     neg_c[0, 0] = -20.0  # an unstable sliding surface: θ runs away, states stay finite
     rows = np.vstack([good[0], absurd[0], nan_row[0], good[1], neg_c[0]])
     sim = Simulation(duration=2.0)
-    res = run_batch(plant, rows, sset, sim, REF, record=[(4, 0), (1, 1)], decimation=1)
-    alone = run_batch(plant, good, sset, sim, REF)
+    res = run_batch(
+        plant, rows, sset, sim, REF, record=[(4, 0), (1, 1)], decimation=1, controller="stabc"
+    )
+    alone = run_batch(plant, good, sset, sim, REF, controller="stabc")
     want = [[False, False], [True, True], [True, True], [False, False], [True, True]]
     assert res.diverged.tolist() == want
     for i in (1, 2, 4):
@@ -178,11 +180,13 @@ def test_batch_independence() -> None:
     assert len(scen) == 16
     sim = Simulation(duration=2.0)
     plant = PlantParams()
-    full = run_batch(plant, rows, scen, sim, REF)
+    full = run_batch(plant, rows, scen, sim, REF, controller="stabc")
     assert full.metrics.shape == (16, 16, 5)
     assert 0 < full.diverged.sum() < 20 and full.diverged[12, 5] and not full.diverged[12, 6]
     for i_g, i_s in ((0, 0), (3, 5), (7, 15), (10, 9), (12, 5), (12, 6), (15, 15)):
-        one = run_batch(plant, rows[i_g : i_g + 1], scen.subset([i_s]), sim, REF)
+        one = run_batch(
+            plant, rows[i_g : i_g + 1], scen.subset([i_s]), sim, REF, controller="stabc"
+        )
         np.testing.assert_array_equal(one.metrics[0, 0], full.metrics[i_g, i_s])
     # A repeated scenario gives the same metrics wherever it sits in the batch.
     np.testing.assert_array_equal(full.metrics[:, 0], full.metrics[:, 15])
@@ -236,21 +240,34 @@ def test_metrics_window_and_definitions(fixed_set: FixedSet) -> None:
 
 def test_bad_gain_array_is_rejected(fixed_set: FixedSet) -> None:
     sset = fixed_set({})
-    for bad in (np.zeros((0, 9)), np.zeros((2, 8)), np.zeros(9)):
+    for bad in (np.zeros((0, 6)), np.zeros((2, 5)), np.zeros(6)):
         with pytest.raises(ValueError, match="gains"):
-            run_batch(PlantParams(), bad, sset, Simulation(duration=0.01, t_skip=0.0), REF)
+            run_batch(
+                PlantParams(),
+                bad,
+                sset,
+                Simulation(duration=0.01, t_skip=0.0),
+                REF,
+                controller="stabc",
+            )
     with pytest.raises(ValueError, match="outside"):
         sim = Simulation(duration=0.01, t_skip=0.0)
-        run_batch(PlantParams(), _rows("stabc", MODERATE["stabc"]), sset, sim, REF, record=[(0, 1)])
+        run_batch(
+            PlantParams(), _rows("stabc", MODERATE["stabc"]), sset, sim, REF, record=[(0, 1)],
+            controller="stabc",
+        )  # fmt: skip
 
 
 _ASM_PROBE = """
 import re, sys
-from ehstune.sim import kernel
+from ehstune.controllers import get
+from ehstune.sim import kernel, lawloops
 from ehstune.sim.bench import benchmark
-benchmark(16, 0.01, repeats=1)
-for name in ("_control_lanes", "_plant_lanes", "_check_lanes"):
-    f = getattr(kernel, name)
+benchmark(16, 0.01, "stabc", repeats=1)
+loops = lawloops.loops(get("stabc"))
+mods = {"control_lanes": loops, "_plant_lanes": kernel, "_check_lanes": kernel}
+for name, mod in mods.items():
+    f = getattr(mod, name)
     asm = f.inspect_asm(f.signatures[0])
     print(name, len(re.findall(r"\\bv?sqrtpd\\b", asm)), len(re.findall(r"\\bv?divpd\\b", asm)),
           len(re.findall(r"\\bv?(add|mul)pd\\b", asm)))
@@ -270,7 +287,7 @@ def test_lane_loops_are_vectorised(tmp_path: Path) -> None:
     counts = {
         n: tuple(map(int, rest)) for n, *rest in (ln.split() for ln in r.stdout.split("\n") if ln)
     }
-    sqrt_c, div_c, arith_c = counts["_control_lanes"]
+    sqrt_c, div_c, arith_c = counts["control_lanes"]
     assert sqrt_c >= 3 and div_c >= 2 and arith_c > 20  # √|s2|, two √ΔP of ĝ; n/ĝ
     sqrt_p, div_p, arith_p = counts["_plant_lanes"]
     assert sqrt_p >= 8 and div_p >= 4 and arith_p > 50  # four RK4 stages

@@ -28,7 +28,7 @@ from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
 from ehstune.study import parse_study
 from ehstune.tune import pareto
-from ehstune.tune.results import ALL_GAIN_COLUMNS, write_results
+from ehstune.tune.results import gain_columns, write_results
 
 DURATION_S = 0.3
 N_TRIALS = 24
@@ -87,7 +87,7 @@ def make_results(
                 "is_paper": d["eta1"] == 70.0 and i == 0,
                 "duration_s": 0.01,
             }
-            row.update({k: d.get(k, math.nan) for k in ALL_GAIN_COLUMNS})
+            row.update({k: d.get(k, math.nan) for k in gain_columns()})
             row.update(
                 {m: math.nan if running else float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)}
             )

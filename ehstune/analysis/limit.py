@@ -34,14 +34,13 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
-import numba as nb
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
-from ..sim.kernel import rk4_step
+from ..sim.kernel import TRUE_COLUMNS, replay_command
 from ..sim.plant import PlantParams
-from ..sim.reference import Reference, reference_sine
+from ..sim.reference import Reference
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import Simulation, scenario_array, true_plant
 from ..study import Study
@@ -153,8 +152,7 @@ def _rhs(x: Any, u: Any, opdf: Any, c: dict[str, float], g: LimitGrid) -> Any:
 def _constants(plant: PlantParams, scen: ScenarioSet) -> dict[str, float]:
     """True-plant constants of the single scenario ``scen`` (relative errors applied)."""
     tp, _ = true_plant(plant, scen)
-    names = ("I", "B", "V01", "V02", "kt", "beta")
-    c = {n: float(tp[0, j]) for j, n in enumerate(names)}
+    c = {n: float(tp[0, j]) for j, n in enumerate(TRUE_COLUMNS)}
     c.update({n: float(getattr(plant, n)) for n in ("A", "Ps", "Pr", "c1", "c2", "c3")})
     c.update(leak=float(scen.leakage_scale[0]), friction=float(scen.friction[0]))
     return c
@@ -287,40 +285,18 @@ def solve_limit(
     )
 
 
-@nb.njit(cache=True)
-def _replay(
-    nom: np.ndarray, tp: np.ndarray, sc: np.ndarray, u_hold: np.ndarray, hc: float,
-    amp: float, w: float, ts: float, n_steps: int, k_skip: int,
-) -> float:  # fmt: skip
-    """Mean squared error [rad²] of the held command ``u_hold`` on the exact plant (kernel RK4)."""
-    A, Ps, Pr, c1, c2, c3 = nom[0], nom[5], nom[6], nom[9], nom[10], nom[11]
-    th, om, p1, p2 = 0.0, 0.0, 0.5 * (Ps + Pr), 0.5 * (Ps + Pr)
-    se2 = 0.0
-    for k in range(n_steps):
-        t = k * ts
-        e = th - reference_sine(t, amp, w)[0]
-        se2 += e * e if k >= k_skip else 0.0
-        u = u_hold[min(int(t / hc + 1e-9), u_hold.size - 1)]
-        opdf = 1.0 + (sc[2] if t < sc[4] else sc[3])
-        th, om, p1, p2 = rk4_step(
-            th, om, p1, p2, ts, u, u, u, opdf, sc[0], sc[1], A,
-            tp[0], tp[1], tp[2], tp[3], Ps, Pr, tp[4], tp[5], c1, c2, c3,
-        )  # fmt: skip
-    return se2 / max(n_steps - k_skip, 1)
-
-
 def replay_rms_deg(
     res: LimitResult, plant: PlantParams, ref: Reference, scen: ScenarioSet, sim: Simulation
 ) -> float:
     """RMS error [deg] of the optimal command replayed open loop on the exact simulated plant.
 
-    Uses the kernel's RK4 step (true sgn friction, exact orifice law, pressure clamps) at
+    Uses the kernel's own lane steps (true sgn friction, exact orifice law, pressure clamps) at
     ``sim.sample_time`` over ``res.horizon`` and the kernel's sample-mean metric from t_skip.
     """
     n_steps = round(res.horizon[1] / sim.sample_time)
     k_skip = math.ceil(sim.t_skip / sim.sample_time - 1e-9)
     tp, _ = true_plant(plant, scen)
-    ms = _replay(
+    ms = replay_command(
         plant.to_array(), tp[0], scenario_array(scen)[0], np.ascontiguousarray(res.u),
         res.grid.control_interval, ref.amplitude, ref.frequency, sim.sample_time, n_steps, k_skip,
     )  # fmt: skip

@@ -23,7 +23,7 @@ import pandas as pd
 from SALib.analyze import sobol as sobol_analyze
 from SALib.sample import sobol as sobol_sample
 
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..errors import EhstuneError
 from ..sim.factors import FactorBox, factor_box
 from ..sim.metrics import METRIC_NAMES
@@ -127,7 +127,7 @@ def sobol_indices(
 
 def sobol_sensitivity(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     n: int = 1024,
     seed: int = 0,

@@ -7,7 +7,7 @@ time — SPEC §9 — so a passed check is not a tracking guarantee):
 
 - ``outer`` (η1 > δ0): with the corrected virtual control of SPEC §3.1,
   ṡ1 = s2 − k1·s1 − η1·sgn(s1) + d1, so V1 = s1²/2 decreases whenever s2 = 0: s1 reaches zero
-  in finite time and then e → 0 at rate c. Both controllers need it.
+  in finite time and then e → 0 at rate c. Every backstepping controller needs it.
 - ``bsmc_inner`` (η2 > D2): with V = (s1² + s2²)/2 the BSMC gives
   V̇ ≤ −k1·s1² − k2·s2² − (η1 − δ0)·|s1| − (η2 − D2)·|s2| < 0, so (with ``outer``) both
   surfaces reach zero in finite time.
@@ -40,24 +40,27 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ..controllers import BsmcGains, Controller, Gains, StabcGains
+from ..controllers import Gains, get
 from .bounds import BoundEvent, PerturbationBounds, estimate_bounds, estimate_study_bounds
 
 __all__ = [
-    "CERTIFICATE",
-    "CHECKS",
+    "CHECK_FUNCTIONS",
     "FAILED_CONSTRAINT",
+    "MODES",
+    "SIMULATION_ONLY",
     "Assessment",
     "BoundEvent",
     "CheckResult",
     "LmiResult",
     "PerturbationBounds",
     "assess",
+    "certificate_of",
     "check_all",
     "check_bsmc_inner",
     "check_lmi",
     "check_outer",
     "check_paper_inequality",
+    "checks_of",
     "constraint_names",
     "constraint_values",
     "estimate_bounds",
@@ -68,11 +71,8 @@ __all__ = [
     "solve_lmi",
 ]
 
-#: Checks that apply to each controller (the keys of :func:`check_all`).
-CHECKS: dict[Controller, tuple[str, ...]] = {
-    "stabc": ("outer", "paper", "lmi"),
-    "bsmc": ("outer", "bsmc_inner"),
-}
+#: Words used where a controller has no analytic check (its spec lists none).
+SIMULATION_ONLY = "no analytic stability certificate: simulation only"
 #: Constraint value used when a check cannot be evaluated (solver failure): infeasible.
 FAILED_CONSTRAINT = 100.0
 _CAP = 100.0  # constraint values are clipped to [−_CAP, _CAP]
@@ -120,23 +120,21 @@ def _log_margin(value: float, bound: float) -> float:
 
 def check_outer(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
     """Outer loop η1 > δ0 [rad/s²]; margin log(η1/δ0)."""
-    m = _log_margin(gains.eta1, bounds.delta0)
+    eta1 = gains["eta1"]
+    m = _log_margin(eta1, bounds.delta0)
     ok = m > 0.0
     return CheckResult(
-        m,
-        ok,
-        f"eta1 = {gains.eta1:.4g} {'>' if ok else '<='} delta0 = {bounds.delta0:.4g} rad/s^2",
+        m, ok, f"eta1 = {eta1:.4g} {'>' if ok else '<='} delta0 = {bounds.delta0:.4g} rad/s^2"
     )
 
 
 def check_bsmc_inner(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
-    """BSMC inner loop η2 > D2 [rad/s³]; margin log(η2/D2)."""
-    if not isinstance(gains, BsmcGains):
-        raise ValueError("the inner-loop condition eta2 > D2 applies to bsmc gains")
-    m = _log_margin(gains.eta2, bounds.D2)
+    """First-order sliding inner loop η2 > D2 [rad/s³] (SPEC §6); margin log(η2/D2)."""
+    eta2 = gains["eta2"]
+    m = _log_margin(eta2, bounds.D2)
     ok = m > 0.0
     return CheckResult(
-        m, ok, f"eta2 = {gains.eta2:.4g} {'>' if ok else '<='} D2 = {bounds.D2:.4g} rad/s^3"
+        m, ok, f"eta2 = {eta2:.4g} {'>' if ok else '<='} D2 = {bounds.D2:.4g} rad/s^3"
     )
 
 
@@ -156,16 +154,15 @@ def check_paper_inequality(gains: Gains, bounds: PerturbationBounds) -> CheckRes
 
     Not a proof by itself (see the module docstring); reported because users ask for it.
     """
-    if not isinstance(gains, StabcGains):
-        raise ValueError("the paper's inequality applies to stabc gains")
-    bound = paper_bound(gains.eps, gains.lambda_, bounds.delta1, bounds.delta2)
-    m = _log_margin(gains.eta2, bound)
+    eta2, eps, lam = gains["eta2"], gains["eps"], gains["lambda"]
+    bound = paper_bound(eps, lam, bounds.delta1, bounds.delta2)
+    m = _log_margin(eta2, bound)
     ok = m > 0.0
     return CheckResult(
         m,
         ok,
-        f"eta2 = {gains.eta2:.4g} {'>' if ok else '<='} printed bound {bound:.4g} "
-        f"(eps = {gains.eps:.4g}, lambda = {gains.lambda_:.4g})",
+        f"eta2 = {eta2:.4g} {'>' if ok else '<='} printed bound {bound:.4g} "
+        f"(eps = {eps:.4g}, lambda = {lam:.4g})",
     )
 
 
@@ -275,54 +272,54 @@ def solve_lmi(
 
 
 def check_lmi(gains: Gains, bounds: PerturbationBounds) -> LmiResult:
-    """The four-vertex LMI certificate of SPEC §6 for the STABC's super-twisting pair."""
-    if not isinstance(gains, StabcGains):
-        raise ValueError("the LMI certificate applies to stabc gains")
-    return solve_lmi(*lmi_normalise(gains.eta2, gains.eta3, bounds.delta1, bounds.delta2))
+    """The four-vertex LMI certificate of SPEC §6 for a super-twisting pair (η2, η3)."""
+    return solve_lmi(*lmi_normalise(gains["eta2"], gains["eta3"], bounds.delta1, bounds.delta2))
 
 
-def check_all(
-    controller: Controller, gains: Gains, bounds: PerturbationBounds
-) -> dict[str, CheckResult]:
-    """Every check that applies to ``controller`` (keys :data:`CHECKS`), in that order."""
+#: Check name → function(gains, bounds): the vocabulary a spec's ``checks`` draw from.
+CHECK_FUNCTIONS: dict[str, Any] = {
+    "outer": check_outer,
+    "bsmc_inner": check_bsmc_inner,
+    "paper": check_paper_inequality,
+    "lmi": lambda g, b: check_lmi(g, b).as_check(),
+}
+#: The ``[stability].constraint`` modes.
+MODES: tuple[str, ...] = ("paper", "lmi", "both", "off")
+
+
+def checks_of(controller: str) -> tuple[str, ...]:
+    """The checks that apply to ``controller`` (its spec's ``checks``; empty: simulation only)."""
+    return get(controller).checks
+
+
+def check_all(controller: str, gains: Gains, bounds: PerturbationBounds) -> dict[str, CheckResult]:
+    """Every check that applies to ``controller`` (:func:`checks_of`), in that order."""
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
-    fns: dict[str, Any] = {
-        "outer": check_outer,
-        "bsmc_inner": check_bsmc_inner,
-        "paper": check_paper_inequality,
-        "lmi": lambda g, b: check_lmi(g, b).as_check(),
-    }
-    return {name: fns[name](gains, bounds) for name in CHECKS[controller]}
+    return {name: CHECK_FUNCTIONS[name](gains, bounds) for name in checks_of(controller)}
 
 
-def constraint_names(controller: Controller, mode: str) -> tuple[str, ...]:
+def constraint_names(controller: str, mode: str) -> tuple[str, ...]:
     """Checks enforced as constraints for ``mode`` (paper | lmi | both | off).
 
-    ``off`` enforces nothing. Otherwise ``outer`` is always enforced, and the BSMC's own
-    inner-loop condition ``bsmc_inner`` whatever the mode (the paper/LMI choice concerns the
-    STABC's super-twisting loop); the STABC gets ``paper``, ``lmi`` or both.
+    ``off`` enforces nothing; otherwise the controller's spec says (for example the STABC
+    gets ``outer`` and ``paper``, ``lmi`` or both, the BSMC ``outer`` and ``bsmc_inner`` in
+    every mode, a controller without checks nothing).
     """
-    if mode not in ("paper", "lmi", "both", "off"):
+    if mode not in MODES:
         raise ValueError(f"unknown constraint mode {mode!r}")
-    if mode == "off":
-        return ()
-    if controller == "bsmc":
-        return ("outer", "bsmc_inner")
-    return ("outer", *({"paper": ("paper",), "lmi": ("lmi",), "both": ("paper", "lmi")}[mode]))
+    return () if mode == "off" else get(controller).enforced(mode)
 
 
-#: Checks whose conjunction is a Lyapunov certificate (continuous time, no saturation).
-CERTIFICATE: dict[Controller, tuple[str, ...]] = {
-    "stabc": ("outer", "lmi"),
-    "bsmc": ("outer", "bsmc_inner"),
-}
+def certificate_of(controller: str) -> tuple[str, ...]:
+    """Checks whose conjunction is a Lyapunov certificate (continuous time, no saturation)."""
+    return get(controller).certificate
 
 
 class Assessment(NamedTuple):
     """Every check of one gain set, the study's enforced constraints and the verdict."""
 
-    controller: Controller
+    controller: str
     gains: Gains
     mode: str
     checks: dict[str, CheckResult]
@@ -338,8 +335,9 @@ class Assessment(NamedTuple):
 
     @property
     def certified(self) -> bool:
-        """The checks of :data:`CERTIFICATE` hold."""
-        return all(self.checks[n].ok for n in CERTIFICATE[self.controller])
+        """The controller has a certificate (:func:`certificate_of`) and its checks hold."""
+        cert = certificate_of(self.controller)
+        return bool(cert) and all(self.checks[n].ok for n in cert)
 
     def verdict(self) -> str:
         """One line: feasibility under the study's constraint mode and the certificate."""
@@ -350,7 +348,10 @@ class Assessment(NamedTuple):
             feas = f"infeasible under constraint = '{self.mode}' (fails: {', '.join(failed)})"
         else:
             feas = f"feasible under constraint = '{self.mode}'"
-        cert = " + ".join(CERTIFICATE[self.controller])
+        names = certificate_of(self.controller)
+        if not names:
+            return f"{self.controller}: {feas}; {SIMULATION_ONLY}"
+        cert = " + ".join(names)
         return f"{self.controller}: {feas}; certificate {cert}: {'yes' if self.certified else 'no'}"
 
     def to_dict(self) -> dict[str, Any]:
@@ -381,13 +382,13 @@ class Assessment(NamedTuple):
         ]
         for k, c in self.checks.items():
             lines.append(f"  {k:<11} {c.margin:>11.4g}  {'yes' if c.ok else 'no':<5}  {c.detail}")
+        if not self.checks:
+            lines.append(f"  ({SIMULATION_ONLY})")
         lines.append(f"  verdict {self.verdict()}")
         return "\n".join(lines)
 
 
-def assess(
-    controller: Controller, gains: Gains, bounds: PerturbationBounds, mode: str
-) -> Assessment:
+def assess(controller: str, gains: Gains, bounds: PerturbationBounds, mode: str) -> Assessment:
     """:func:`check_all` plus the verdict under constraint ``mode``."""
     constraint_names(controller, mode)  # validates the mode
     return Assessment(controller, gains, mode, check_all(controller, gains, bounds))
@@ -401,7 +402,7 @@ def _value(name: str, res: CheckResult) -> float:
 
 
 def constraint_values(
-    controller: Controller, gains: Gains, bounds: PerturbationBounds, mode: str
+    controller: str, gains: Gains, bounds: PerturbationBounds, mode: str
 ) -> list[float]:
     """Optuna-style constraints (≤ 0 feasible) in the order of :func:`constraint_names`.
 
@@ -414,7 +415,7 @@ def constraint_values(
 
 
 def constraints_from_checks(
-    controller: Controller, checks: dict[str, CheckResult], mode: str
+    controller: str, checks: dict[str, CheckResult], mode: str
 ) -> list[float]:
     """:func:`constraint_values` from checks already computed by :func:`check_all`."""
     return [_value(n, checks[n]) for n in constraint_names(controller, mode)]

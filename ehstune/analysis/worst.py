@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import differential_evolution
 from scipy.stats import qmc
 
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..errors import ConfigError, EhstuneError
 from ..sim.factors import factor_box
 from ..sim.metrics import METRIC_NAMES
@@ -112,7 +112,7 @@ class WorstResult:
 
 def find_worst(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     objective: str | None = None,
     seed: int = 0,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from ..controllers import names
 from ..errors import ConfigError
 from ..sim.bench import benchmark
 
@@ -14,7 +15,7 @@ HELP = "measure the batch kernel's throughput (scenario-steps per second)"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=int, default=256, help="number of scenarios (default 256)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
-    p.add_argument("--controller", choices=("bsmc", "stabc"), default="stabc")
+    p.add_argument("--controller", choices=names(), default=names()[0], help="default: %(default)s")
     p.add_argument("--json", action="store_true")
 
 

@@ -6,8 +6,9 @@ import argparse
 import json
 
 from ..analysis.stability import assess, estimate_study_bounds
-from ..controllers import CONTROLLERS, Controller, Gains
-from ..gainsio import read_flat_gains, resolve_gains
+from ..controllers import Gains, names
+from ..errors import ConfigError
+from ..gainsio import guess_controller, read_flat_gains, resolve_gains
 from ..study import Study, load_study
 
 HELP = "perturbation bounds of a study (SPEC §6) and the stability checks of gains"
@@ -22,22 +23,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--controller",
-        choices=CONTROLLERS,
+        choices=names(),
         help="check this controller only (default: the study's controllers for 'paper'; "
         "for a file, the controller its gain names belong to)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
-def _gains(study: Study, source: str, controller: Controller | None) -> dict[Controller, Gains]:
+def _gains(study: Study, source: str, controller: str | None) -> dict[str, Gains]:
     """Controller → gains for ``--gains``; a file holds one controller's gains."""
     if source == "paper":
         wanted = [controller] if controller else list(study.study.controllers)
-        return {c: resolve_gains(c, "paper", (), study.cross_term()) for c in wanted}
+        return {
+            c: resolve_gains(c, "paper", (), study.options(c))
+            for c in wanted
+            if controller or study_has_paper(c)
+        }
     if controller is None:
-        names = set(read_flat_gains(source))
-        controller = "stabc" if names & {"eta3", "lambda"} else "bsmc"
-    return {controller: resolve_gains(controller, source, (), study.cross_term())}
+        given = set(read_flat_gains(source))
+        order = [*study.study.controllers, *names()]
+        controller = guess_controller(given, order)
+        if controller is None:
+            raise ConfigError("--controller", f"no controller has exactly the gains of {source}")
+    return {controller: resolve_gains(controller, source, (), study.options(controller))}
+
+
+def study_has_paper(controller: str) -> bool:
+    """Whether ``controller`` has paper gains (controllers without are skipped for 'paper')."""
+    from ..controllers import get
+
+    return get(controller).paper is not None
 
 
 def run(args: argparse.Namespace) -> int:

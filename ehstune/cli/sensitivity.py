@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..analysis.sensitivity import sobol_sensitivity
+from ..controllers import names
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
@@ -14,7 +15,7 @@ HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
-    p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
+    p.add_argument("--controller", choices=names(), help="default: every controller")
     p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
     p.add_argument(
         "-n", type=int, default=1024, help="Saltelli base sample N, a power of 2 (default 1024)"

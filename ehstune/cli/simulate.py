@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..controllers import names
 from ..gainsio import resolve_gains
 from ..sim.simulation import simulate_study
 from ..study import load_study
@@ -13,7 +14,7 @@ HELP = "simulate one controller and gain set over a study's scenarios"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")
-    p.add_argument("--controller", choices=("bsmc", "stabc"), required=True)
+    p.add_argument("--controller", choices=names(), required=True)
     p.add_argument(
         "--gains", default="paper", help="'paper' (default) or a JSON file {name: value}"
     )
@@ -34,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
         check_figure_path(args.plot)  # before the simulation, not after it
     study = load_study(args.study)
-    gains = resolve_gains(args.controller, args.gains, args.set, study.cross_term())
+    gains = resolve_gains(args.controller, args.gains, args.set, study.options(args.controller))
     result = simulate_study(study, args.controller, gains, trace_first=bool(args.plot))
     print(result.to_json() if args.json else result.to_table())
     if args.plot:

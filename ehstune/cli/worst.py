@@ -6,6 +6,7 @@ import argparse
 import json
 
 from ..analysis.worst import append_fixed, find_worst
+from ..controllers import names
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
@@ -15,7 +16,7 @@ HELP = "search the uncertainty box for the worst scenario of the recommended gai
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
-    p.add_argument("--controller", choices=("bsmc", "stabc"), help="default: every controller")
+    p.add_argument("--controller", choices=names(), help="default: every controller")
     p.add_argument("--objective", help="metric to maximise (default: the study's first objective)")
     p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
     p.add_argument(

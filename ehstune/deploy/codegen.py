@@ -1,23 +1,23 @@
 """C99 code of an exported controller: the SPEC §3 law in CasADi, generated to C, plus a wrapper.
 
-The law (surfaces, f̂, ĝ with its branch and floor, u_cmd, clipping to u_max and the STABC
-integrator update) is written once, symbolically, in :func:`law_function` and turned into C
-by CasADi's ``CodeGenerator`` (``ehs_law.c``/``.h``). It mirrors
-:func:`ehstune.controllers.control_law` operation by operation, in the same order, so that
-IEEE double arithmetic gives the same bits:
-the terms that the simulator's uniform gain row zeroes out (for example ``k2·s2`` of the STABC)
-are left out here, which is exact (x − 0·y = x for finite y).
+The law (for the sliding-mode laws: surfaces, f̂, ĝ with its branch and floor, u_cmd, the
+state update) is the controller spec's ``casadi_law``; :func:`law_function` adds the clipping
+to u_max and CasADi's ``CodeGenerator`` turns it into C (``ehs_law.c``/``.h``). Each CasADi
+law mirrors the spec's numba law operation by operation, in the same order, so that IEEE
+double arithmetic gives the same bits up to CasADi's own simplifications.
 
 What CasADi cannot express is a hand-written template (``templates/ehs_controller.*.in``): C
 types (the gains struct and the controller struct that owns the integrator state ``v``), the
 init/reset/step API with scalar arguments, argument validation in ``init`` and the pointer
 marshalling into the generated function, and one fault policy (a non-finite u_cmd gives
-0 V, rather than the full-scale command fmin/fmax would make of it, and the integrator is
-not advanced). No law arithmetic lives in
+0 V, rather than the full-scale command fmin/fmax would make of it, and the controller state
+is not advanced). No law arithmetic lives in
 the template.
 
 CasADi's ``sign`` returns ±0 for ±0 where the simulator's ``sgn`` returns +0; a gain times
-either is a zero, which changes no sum that is not itself zero.
+either is a zero, which changes no sum that is not itself zero. Which gains and options a
+controller has, its state and its joint validity conditions (checked by ``init``) all come
+from its spec.
 """
 
 from __future__ import annotations
@@ -31,16 +31,17 @@ from typing import TYPE_CHECKING
 
 import casadi as ca
 
-from ..controllers import GAIN_NAMES, Controller
+from ..controllers import ControllerSpec, get
+from ..controllers.base import MEASUREMENTS, REFERENCE
+from ..controllers.outer import clip_casadi
 
 if TYPE_CHECKING:
     from .gainsfile import GainsFile
 
-#: Measurement and reference arguments of the step function, in order (SI units).
-MEASUREMENTS: tuple[str, ...] = ("theta", "omega", "p1", "p2")
-REFERENCE: tuple[str, ...] = ("theta_d", "theta_d1", "theta_d2", "theta_d3")
 #: Nominal plant parameters the law uses (SPEC §1 names).
 LAW_PLANT: tuple[str, ...] = ("A", "I", "B", "V01", "V02", "Ps", "Pr", "kt", "beta")
+#: Plant parameters that may be zero (the init check is ``>= 0`` for them).
+_MAY_BE_ZERO = frozenset({"B", "Pr"})
 
 #: Generated (CasADi) and hand-written (template) files of an export directory.
 LAW_FILES: tuple[str, ...] = ("ehs_law.c", "ehs_law.h")
@@ -52,15 +53,7 @@ C_FILES: tuple[str, ...] = (*LAW_FILES, *WRAPPER_FILES)
 STRICT_FLAGS: tuple[str, ...] = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-O2")
 GENERATED_EXTRA_FLAGS: tuple[str, ...] = ("-Wno-unused-parameter",)
 
-_UNITS = {
-    "c": "1/s",
-    "k1": "1/s",
-    "eta1": "rad/s^2",
-    "eta2": "STABC: rad^0.5/s^2, BSMC: rad/s^3",
-    "eta3": "rad/s^4",
-    "lambda": "1",
-    "k2": "1/s",
-    "eps": "1 (derived: eta3/(2*eta2))",
+_PLANT_UNITS = {
     "sample_time": "s",
     "u_max": "V",
     "A": "m^3/rad",
@@ -75,83 +68,57 @@ _UNITS = {
 }
 
 
-def gains_fields(controller: Controller) -> tuple[str, ...]:
+def units(controller: str) -> dict[str, str]:
+    """Unit of every gain, derived gain, state and plant field of ``controller``'s export."""
+    spec = get(controller)
+    out = dict(spec.units)
+    for d in spec.derived:
+        out[d.name] = f"{d.unit} (derived: {d.formula})"
+    return {**out, **_PLANT_UNITS}
+
+
+def gains_fields(controller: str) -> tuple[str, ...]:
     """Fields of the C ``ehs_gains`` struct, in order (all ``double``)."""
-    return (*GAIN_NAMES[controller], "sample_time", "u_max", *LAW_PLANT)
+    return (*get(controller).gain_names, "sample_time", "u_max", *LAW_PLANT)
 
 
-def has_integrator(controller: Controller) -> bool:
-    """Whether the law carries the super-twisting integrator state ``v``."""
-    return controller == "stabc"
+def state_names(controller: str) -> tuple[str, ...]:
+    """The controller state carried by ``ehs_controller`` (its spec's ``state``)."""
+    return get(controller).state_names
 
 
-def law_inputs(controller: Controller) -> tuple[str, ...]:
-    """Scalar inputs of the generated function: measurements, reference, [v], gains struct."""
-    state = ("v",) if has_integrator(controller) else ()
-    return (*MEASUREMENTS, *REFERENCE, *state, *gains_fields(controller))
+def law_inputs(controller: str) -> tuple[str, ...]:
+    """Scalar inputs of the generated function: measurements, reference, state, gains struct."""
+    return (*MEASUREMENTS, *REFERENCE, *state_names(controller), *gains_fields(controller))
 
 
-def law_outputs(controller: Controller) -> tuple[str, ...]:
-    """Scalar outputs: applied command u [V], u_cmd [V], s1, s2 and, for STABC, v after the step."""
-    return ("u", "u_cmd", "s1", "s2", *(("v_next",) if has_integrator(controller) else ()))
+def law_outputs(controller: str) -> tuple[str, ...]:
+    """Scalar outputs: applied command u [V], u_cmd [V], the two diagnostics (s1, s2) and the
+    state after the step (``<name>_next``)."""
+    return ("u", "u_cmd", "s1", "s2", *(f"{z}_next" for z in state_names(controller)))
 
 
-def law_function(controller: Controller, cross_term: str = "paper") -> ca.Function:
-    """The SPEC §3 law of ``controller`` as a CasADi SX function named ``ehs_law``.
+def _options(spec: ControllerSpec, options: dict[str, str] | None) -> dict[str, str]:
+    opts = {**spec.default_options(), **(options or {})}
+    for o in spec.options:
+        if opts[o.name] not in o.choices:
+            raise ValueError(f"{o.name} must be one of {o.choices}, got {opts[o.name]!r}")
+    return opts
+
+
+def law_function(controller: str, options: dict[str, str] | None = None) -> ca.Function:
+    """The law of ``controller`` (its spec's ``casadi_law``) as a CasADi SX function ``ehs_law``.
 
     Inputs and outputs are scalars named by :func:`law_inputs` and :func:`law_outputs`. The
-    expression order is that of :func:`ehstune.controllers.control_law` (see module docstring).
+    expression order is that of the spec's numba law (see the module docstring).
     """
-    if controller not in GAIN_NAMES:
-        raise ValueError(f"unknown controller {controller!r}")
-    if controller == "stabc" and cross_term not in ("paper", "none"):
-        raise ValueError(f"cross_term must be 'paper' or 'none', got {cross_term!r}")
-    x = {n: ca.SX.sym(n) for n in law_inputs(controller)}
-    th, om, p1, p2 = (x[n] for n in MEASUREMENTS)
-    thd, thd1, thd2, thd3 = (x[n] for n in REFERENCE)
-    c, k1, eta1, eta2 = x["c"], x["k1"], x["eta1"], x["eta2"]
-    A, I, B, V01, V02 = x["A"], x["I"], x["B"], x["V01"], x["V02"]
-    Ps, Pr, kt, beta = x["Ps"], x["Pr"], x["kt"], x["beta"]
-    # SPEC §3.1, shared outer loop
-    b_i = B / I
-    e = th - thd
-    de = om - thd1
-    s1 = de + c * e
-    x3 = A * (p1 - p2) / I
-    x3d = b_i * om + thd2 - c * de - k1 * s1 - eta1 * ca.sign(s1)
-    s2 = x3 - x3d
-    acc = x3 - b_i * om
-    dx3d = b_i * acc + thd3 - c * (acc - thd2) - k1 * (acc - thd2 + c * de)
-    v1 = V01 + A * th
-    v2 = V02 - A * th
-    f_hat = -om * beta * A * A / I * (1.0 / v1 + 1.0 / v2)
-    abs_s2 = ca.fabs(s2)
-    sg2 = ca.sign(s2)
-    if controller == "stabc":  # SPEC §3.2; the uniform row has a0 = 0, st = 1, k2 = 0
-        eps = x["eta3"] / (2.0 * eta2)
-        if cross_term == "paper":
-            a1 = 1.0 / (x["lambda"] + 4.0 * eps * eps - 2.0 * eps)
-            # CasADi simplifies (1/d)·|s2| to |s2|/d: at most one rounding apart from the
-            # simulator's precomputed reciprocal, in a term that does not feed s2 or v.
-            n = -s1 * (a1 * abs_s2) - f_hat
-        else:
-            n = -f_hat
-        n = n + dx3d - eta2 * sg2 * ca.sqrt(abs_s2) + x["v"]
-    else:  # SPEC §3.3; the uniform row has a0 = 1, a1 = 0, st = 0, v = 0
-        n = -s1 - f_hat + dx3d - eta2 * sg2 - x["k2"] * s2
-    # ĝ evaluated on the branch of sgn N (SPEC §3.1), floored at 1 % of its mid-stroke value
-    pos = n >= 0.0
-    dp1 = ca.if_else(pos, Ps - p1, p1 - Pr)
-    dp2 = ca.if_else(pos, p2 - Pr, Ps - p2)
-    g = beta * A / I * kt * (ca.sqrt(ca.fmax(dp1, 0.0)) / v1 + ca.sqrt(ca.fmax(dp2, 0.0)) / v2)
-    half = ca.sqrt(0.5 * (Ps - Pr))
-    g_min = 0.01 * beta * A / I * kt * (half / V01 + half / V02)  # = controllers.g_floor
-    u_cmd = n / ca.fmax(g, g_min)
-    u = ca.fmin(ca.fmax(u_cmd, -x["u_max"]), x["u_max"])  # SPEC §3.5
-    outs = [u, u_cmd, s1, s2]
-    if has_integrator(controller):  # v ← v − η3·sgn(s2)·Ts, after u (SPEC §3.2)
-        outs.append(x["v"] - x["eta3"] * sg2 * x["sample_time"])
+    spec = get(controller)
+    opts = _options(spec, options)
     names_in = list(law_inputs(controller))
+    x = {n: ca.SX.sym(n) for n in names_in}
+    u_cmd, s1, s2, z_next = spec.casadi_law(x, opts)
+    u = clip_casadi(x, u_cmd)  # SPEC §3.5
+    outs = [u, u_cmd, s1, s2, *z_next]
     return ca.Function(
         "ehs_law", [x[n] for n in names_in], outs, names_in, list(law_outputs(controller))
     )
@@ -169,7 +136,9 @@ def comment_block(gf: GainsFile) -> list[str]:
     """Gains, law constants, objectives, margins and provenance as C comment lines."""
     pv = gf.provenance
     lines = [
-        f"Exported {gf.controller} controller (SPEC §3), cross term: {gf.cross_term}.",
+        f"Exported {gf.controller} controller (SPEC §3), options: "
+        + (", ".join(f"{k} = {v}" for k, v in gf.options.items()) or "none")
+        + ".",
         f"Generated by ehstune {pv.ehstune_version} from gains.json, sha256 {gf.sha256}.",
         "Do not edit: re-export instead (`ehstune export`), then `ehstune verify`.",
         "",
@@ -186,14 +155,15 @@ def comment_block(gf: GainsFile) -> list[str]:
     ]
     values = {**gf.gains, "sample_time": gf.sample_time, "u_max": gf.plant.u_max}
     values.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
+    unit = units(gf.controller)
     for k, v in values.items():
-        lines.append(f"  {k:<12} = {c_literal(v):<24} {_UNITS.get(k, '')}")
+        lines.append(f"  {k:<12} = {c_literal(v):<24} {unit.get(k, '')}")
     agg = gf.evaluation.aggregate
     lines += ["", f"Objectives at export ({agg} over {gf.evaluation.n_scenarios} scenarios):"]
     for k, val in gf.objectives.values.items():
         lines.append(f"  {k:<15} = {'diverged' if val is None else f'{val:.6g}'}")
     lines += ["", "Stability margins at export (positive = condition holds):"]
-    if gf.stability.margins is None:
+    if not gf.stability.margins:
         lines.append(f"  not computed: {gf.stability.note}")
     else:
         for k, m in gf.stability.margins.items():
@@ -214,52 +184,54 @@ def _template(name: str) -> Template:
 
 
 def _wrapper_sources(gf: GainsFile, law: ca.Function) -> dict[str, str]:
-    ctl: Controller = gf.controller
+    ctl = gf.controller
+    spec = get(ctl)
+    unit = units(ctl)
     fields = gains_fields(ctl)
+    state = state_names(ctl)
     values = {**gf.gains, "sample_time": gf.sample_time, "u_max": gf.plant.u_max}
     values.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
-    struct = "\n".join(f"    double {f + ';':<12} /* {_UNITS[f]} */" for f in fields)
+    struct = "\n".join(f"    double {f + ';':<12} /* {unit[f]} */" for f in fields)
     init = ", \\\n".join(f"    .{f} = {c_literal(values[f])}" for f in fields)
-    ge0 = {"k2", "B", "Pr"}  # may be zero
+    low = {g.name: (g.low, g.inclusive) for g in spec.gains}
+    low.update({f: (0.0, f in _MAY_BE_ZERO) for f in fields if f not in low})
     checks = [
-        f"    if (!(isfinite(g->{f}) && g->{f} {'>=' if f in ge0 else '>'} 0.0)) return -{i + 1};"
+        f"    if (!(isfinite(g->{f}) && g->{f} {'>=' if low[f][1] else '>'} "
+        f"{c_literal(low[f][0])})) return -{i + 1};"
         for i, f in enumerate(fields)
     ]
-    checks.append(f"    if (!(g->Pr < g->Ps)) return -{len(fields) + 1};")
-    if ctl == "stabc" and gf.cross_term == "paper":
-        checks.append(
-            "    if (!(g->lambda + 4.0 * (g->eta3 / (2.0 * g->eta2)) * (g->eta3 / (2.0 * g->eta2))"
-            f" - 2.0 * (g->eta3 / (2.0 * g->eta2)) > 0.0)) return -{len(fields) + 2};"
-        )
-    state = "\n    double v;           /* super-twisting integrator state [rad/s^3] */"
+    conds = ["g->Pr < g->Ps", *(spec.c_conditions(gf.options) if spec.c_conditions else ())]
+    checks += [f"    if (!({c})) return -{len(fields) + 1 + k};" for k, c in enumerate(conds)]
+    state_fields = "".join(
+        f"\n    double {z + ';':<12} /* controller state [{unit[z]}] */" for z in state
+    )
     args = [f"    arg[{i}] = &{n};" for i, n in enumerate(MEASUREMENTS + REFERENCE)]
+    args += [f"    arg[{len(args) + i}] = &ctl->{z};" for i, z in enumerate(state)]
     j = len(args)
-    if has_integrator(ctl):
-        args.append(f"    arg[{j}] = &ctl->v;")
-        j += 1
     args += [f"    arg[{j + i}] = &g->{f};" for i, f in enumerate(fields)]
     outs = {"u": "&u", "u_cmd": "&ctl->u_cmd", "s1": "&ctl->s1", "s2": "&ctl->s2"}
-    outs["v_next"] = "&v_next"
+    outs.update({f"{z}_next": f"&{z}_next" for z in state})
     res = [f"    res[{i}] = {outs[n]};" for i, n in enumerate(law_outputs(ctl))]
+    defines = "".join(f'#define EHS_OPTION_{k.upper()} "{v}"\n' for k, v in gf.options.items())
     subs = {
         "comment": _c_comment(comment_block(gf)),
         "controller": ctl,
-        "cross_term": gf.cross_term,
+        "option_defines": defines,
         "sha256": gf.sha256,
-        "has_integrator": "1" if has_integrator(ctl) else "0",
+        "n_state": str(len(state)),
         "gains_struct": struct,
         "gains_init": init,
-        "state_fields": state if has_integrator(ctl) else "",
+        "state_fields": state_fields,
         "checks": "\n".join(checks),
-        "reset_state": "    ctl->v = 0.0;\n" if has_integrator(ctl) else "",
+        "reset_state": "".join(f"    ctl->{z} = 0.0;\n" for z in state),
         "n_arg": str(law.sz_arg()),
         "n_res": str(law.sz_res()),
         "n_iw": str(max(1, law.sz_iw())),
         "n_w": str(max(1, law.sz_w())),
         "args": "\n".join(args),
         "res": "\n".join(res),
-        "v_next_decl": "    double v_next = 0.0;\n" if has_integrator(ctl) else "",
-        "v_store": "    ctl->v = v_next;\n" if has_integrator(ctl) else "",
+        "v_next_decl": "".join(f"    double {z}_next = 0.0;\n" for z in state),
+        "v_store": "".join(f"    ctl->{z} = {z}_next;\n" for z in state),
     }
     return {
         "ehs_controller.h": _template("ehs_controller.h.in").substitute(subs),
@@ -269,7 +241,7 @@ def _wrapper_sources(gf: GainsFile, law: ca.Function) -> dict[str, str]:
 
 def generate_sources(gf: GainsFile) -> dict[str, str]:
     """The four C files of an export (name → text) for the gains file ``gf``; deterministic."""
-    law = law_function(gf.controller, gf.cross_term)
+    law = law_function(gf.controller, gf.options)
     head = _c_comment(comment_block(gf))
     with tempfile.TemporaryDirectory(prefix="ehstune-cg-") as tmp:
         cg = ca.CodeGenerator("ehs_law.c", {"with_header": True})

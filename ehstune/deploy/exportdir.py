@@ -30,10 +30,10 @@ from typing import Any
 import pandas as pd
 
 from .. import __version__
-from ..analysis.stability import PerturbationBounds, check_all, estimate_bounds
-from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
+from ..analysis.stability import SIMULATION_ONLY, PerturbationBounds, check_all, estimate_bounds
+from ..controllers import Gains, g_floor, get
 from ..errors import ConfigError, EhstuneError
-from ..gainsio import resolve_gains
+from ..gainsio import check_options, resolve_gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -100,7 +100,7 @@ def parse_pick(pick: str) -> tuple[str, Any]:
     )
 
 
-def pick_trial(results: Results, controller: Controller, pick: str) -> int:
+def pick_trial(results: Results, controller: str, pick: str) -> int:
     """Trial number of ``controller`` chosen by ``pick`` (see :func:`parse_pick`)."""
     from ..tune.pareto import (  # pymoo: only --pick needs it
         NoFeasibleTrial,
@@ -140,10 +140,13 @@ def evaluate_gains(
 
 
 def stability_at_export(
-    controller: Controller, gains: Gains, bounds: PerturbationBounds
+    controller: str, gains: Gains, bounds: PerturbationBounds
 ) -> dict[str, Any]:
-    """The ``stability`` section: the bounds and every check of ``ehstune.analysis.stability``."""
+    """The ``stability`` section: the bounds and every check of ``ehstune.analysis.stability``
+    (a controller without checks: no margins, and the note says so)."""
     checks = check_all(controller, gains, bounds)
+    if not checks:
+        return {"bounds": bounds.to_dict(), "margins": None, "note": SIMULATION_ONLY}
     margins = {
         k: {
             "margin": float(c.margin) if math.isfinite(c.margin) else None,
@@ -157,7 +160,7 @@ def stability_at_export(
 
 def _seal(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     scenarios: ScenarioSet,
     stability: dict[str, Any],
@@ -169,7 +172,7 @@ def _seal(
     return make_gains_file(
         schema_version=SCHEMA_VERSION,
         controller=controller,
-        cross_term=gains.cross_term if controller == "stabc" else "none",  # type: ignore[union-attr]
+        options=gains.options(),
         gains=gains_table(gains),
         sample_time=study.simulation.sample_time,
         plant=plant,
@@ -238,7 +241,7 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
 
 def export_from_results(
     results_dir: str | Path,
-    controller: Controller,
+    controller: str,
     out: str | Path,
     pick: str = "recommended",
     force: bool = False,
@@ -257,8 +260,9 @@ def export_from_results(
     if row["state"] != "COMPLETE" or bool(row["diverged"]):
         why = "diverged" if row["state"] == "COMPLETE" else f"is {row['state']}"
         raise ExportError(f"{res.path}: {controller} trial {number} {why}; refusing to export it")
-    gains = make_gains(
-        controller, {n: float(row[n]) for n in GAIN_NAMES[controller]}, res.study.cross_term()
+    spec = get(controller)
+    gains = spec.make_gains(
+        {n: float(row[n]) for n in spec.gain_names}, res.study.options(controller)
     )
     if res.meta.get("scenario_digest") not in (None, res.scenarios.digest()):
         raise ExportError(f"{res.path}: scenarios.parquet does not match study.json's digest")
@@ -273,7 +277,7 @@ def export_from_results(
                 f"{res.path}: {controller} trial {number}: {name} re-simulates to {v!r}, "
                 f"stored {stored!r} (results from another code version or scenario set?)"
             )
-    study_name = f"{res.study.name}/{controller}"  # = tuning.study_name(study, controller)
+    study_name = f"{res.study.name}/{controller}"  # = tune.runner.study_name(study, controller)
     prov = {"study": res.study.name, "controller_study": study_name, "trial": number}
     bounds = res.meta.get("bounds")
     stab = (
@@ -292,17 +296,17 @@ def default_study() -> Study:
 
 def export_from_gains(
     source: str | Path,
-    controller: Controller,
+    controller: str,
     out: str | Path,
     study: Study | None = None,
-    cross_term: str | None = None,
+    options: dict[str, str] | None = None,
     force: bool = False,
 ) -> ExportSummary:
     """Export gains given without a results directory (see the module docstring)."""
     _check_out(Path(out), force)
     src = Path(str(source))
     if str(source) != "paper" and src.is_file() and _is_exported(src):
-        if study is not None or cross_term is not None:
+        if study is not None or options is not None:
             raise ConfigError("--gains", "an exported gains file carries its own study context")
         gf = load_gains_file(src)
         if gf.controller != controller:
@@ -312,7 +316,11 @@ def export_from_gains(
         scen = load_scenarios(src.parent / SCENARIOS_FILE, gf.provenance.seed)
         return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
     ctx = study or default_study()
-    gains = resolve_gains(controller, str(source), (), cross_term or ctx.cross_term())
+    if options is not None:
+        check_options(controller, options)
+    gains = resolve_gains(
+        controller, str(source), (), {**ctx.options(controller), **(options or {})}
+    )
     scen = ctx.scenario_set()
     bounds = estimate_bounds(ctx.plant, ctx.reference, ctx.simulation, scen, ctx.stability)
     values, diverged = evaluate_gains(ctx, gains, scen)

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from ..controllers import GAIN_NAMES, Controller, Gains, g_floor, make_gains
+from ..controllers import REGISTRY, Gains, g_floor, get, names
 from ..errors import ConfigError
 from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
@@ -27,7 +27,7 @@ from ..sim.reference import Reference
 from ..sim.simulation import Simulation
 from ..study import config_error
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: ``options`` (the controller options) replaces ``cross_term``
 GAINS_FILE = "gains.json"
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
@@ -141,14 +141,14 @@ class Provenance(BaseModel):
 
 
 class GainsFile(BaseModel):
-    """A validated exported gains file (schema version 1). Every value is SI."""
+    """A validated exported gains file (schema version 2). Every value is SI."""
 
     model_config = _FROZEN
 
-    schema_version: Literal[1]
-    controller: Controller
-    cross_term: Literal["paper", "none"]  # always "none" for the BSMC
-    gains: dict[str, _Finite]  # GAIN_NAMES[controller], plus the derived eps for the STABC
+    schema_version: Literal[2]
+    controller: str  # a registered controller
+    options: dict[str, str]  # the controller's options (e.g. the STABC cross term), may be {}
+    gains: dict[str, _Finite]  # the spec's free gains, then its derived ones (e.g. STABC eps)
     sample_time: float = Field(gt=0.0, le=1.0, allow_inf_nan=False)  # s
     plant: PlantParams  # nominal; the law uses A, I, B, V01, V02, Ps, Pr, kt, beta, u_max
     g_floor: float = Field(gt=0.0, allow_inf_nan=False)  # derived: controllers.g_floor(plant)
@@ -173,10 +173,18 @@ class GainsFile(BaseModel):
         """The file text: indented JSON in schema order, newline-terminated."""
         return json.dumps(self.model_dump(mode="json"), indent=2, allow_nan=False) + "\n"
 
+    @field_validator("controller")
+    @classmethod
+    def _registered(cls, v: str) -> str:
+        if v not in REGISTRY:
+            raise ValueError(f"unknown controller {v!r} (registered: {', '.join(names())})")
+        return v
+
     def law_gains(self) -> Gains:
         """The gain object of the simulator (``controllers``) for these gains."""
-        free = {k: v for k, v in self.gains.items() if k != "eps"}
-        return make_gains(self.controller, free, self.cross_term)
+        spec = get(self.controller)
+        free = {k: v for k, v in self.gains.items() if k in spec.gain_names}
+        return spec.make_gains(free, self.options)
 
     def simulation(self) -> Simulation:
         return self.evaluation.simulation
@@ -191,10 +199,9 @@ def canonical_json(data: Any) -> bytes:
 
 
 def gains_table(gains: Gains) -> dict[str, float]:
-    """The ``gains`` object of a gains file: GAIN_NAMES order, then ``eps`` for the STABC."""
+    """The ``gains`` object of a gains file: free gains in spec order, then the derived ones."""
     d = gains.to_dict()
-    names = [*GAIN_NAMES[gains.kind], *(["eps"] if gains.kind == "stabc" else [])]
-    return {n: float(d[n]) for n in names}
+    return {n: float(d[n]) for n in gains.spec.all_gain_names}
 
 
 def make_gains_file(**fields: Any) -> GainsFile:
@@ -211,7 +218,8 @@ def _err(key: str, message: str, source: str | None) -> GainsFileError:
 def _check_consistency(gf: GainsFile, source: str | None) -> None:
     """Gains valid for the controller, derived values equal to their recomputation."""
     ctl = gf.controller
-    expected = [*GAIN_NAMES[ctl], *(["eps"] if ctl == "stabc" else [])]
+    spec = get(ctl)
+    expected = list(spec.all_gain_names)
     for name in expected:
         if name not in gf.gains:
             raise _err(f"gains.{name}", "required key is missing", source)
@@ -220,19 +228,30 @@ def _check_consistency(gf: GainsFile, source: str | None) -> None:
             raise _err(
                 f"gains.{name}", f"unknown key (gains of {ctl}: {', '.join(expected)})", source
             )
-    if ctl == "bsmc" and gf.cross_term != "none":
-        raise _err("cross_term", "the BSMC has no cross term: must be 'none'", source)
+    want = spec.default_options()
+    for name, value in gf.options.items():
+        if name not in want:
+            have = ", ".join(want) or "none"
+            raise _err(f"options.{name}", f"not an option of {ctl} (options: {have})", source)
+        choices = next(o.choices for o in spec.options if o.name == name)
+        if value not in choices:
+            raise _err(f"options.{name}", f"must be one of {', '.join(choices)}", source)
+    for name in want:
+        if name not in gf.options:
+            raise _err(f"options.{name}", "required key is missing", source)
     try:
         gains = gf.law_gains()
     except ValidationError as err:
         e = config_error(err, source)
         key = "gains" if not e.key else f"gains.{e.key}"
         raise _err(key, e.message, source) from None
-    derived = {"eps": gains.to_dict()["eps"]} if ctl == "stabc" else {}
-    for name, value in derived.items():
-        if gf.gains[name] != value:
+    values = gains.to_dict()
+    for d in spec.derived:
+        if gf.gains[d.name] != values[d.name]:
             raise _err(
-                f"gains.{name}", f"derived value must equal eta3/(2*eta2) = {value!r}", source
+                f"gains.{d.name}",
+                f"derived value must equal {d.formula} = {values[d.name]!r}",
+                source,
             )
     if gf.g_floor != g_floor(gf.plant):
         raise _err(

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..controllers import Controller
+from ..controllers import get
 from ..errors import EhstuneError
 from .codegen import GENERATED_EXTRA_FLAGS, LAW_FILES, STRICT_FLAGS, WRAPPER_FILES, gains_fields
 
@@ -35,7 +35,7 @@ size_t ehs_driver_sizeof_gains(void) { return sizeof(ehs_gains); }
 void ehs_driver_exported(ehs_gains *out) { const ehs_gains g = EHS_GAINS_EXPORTED; *out = g; }
 
 /* x: n rows of (theta, omega, p1, p2, theta_d, theta_d1, theta_d2, theta_d3);
- * y: n rows of (u, u_cmd, s1, s2, v after the step). */
+ * y: n rows of (u, u_cmd, s1, s2, then the controller state after the step). */
 int ehs_driver_run(const ehs_gains *g, long n, const double *x, double *y)
 {
     ehs_controller ctl;
@@ -44,17 +44,12 @@ int ehs_driver_run(const ehs_gains *g, long n, const double *x, double *y)
     if (rc != 0) return rc;
     for (k = 0; k < n; ++k) {
         const double *r = x + 8 * k;
-        double *o = y + 5 * k;
+        double *o = y + (4 + EHS_N_STATE) * k;
         o[0] = ehs_controller_step(&ctl, r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]);
         o[1] = ctl.u_cmd;
         o[2] = ctl.s1;
         o[3] = ctl.s2;
-#if EHS_HAS_INTEGRATOR
-        o[4] = ctl.v;
-#else
-        o[4] = 0.0;
-#endif
-    }
+$state_out    }
     return 0;
 }
 """
@@ -131,14 +126,16 @@ class NativeController:
     with the strict flags.
     """
 
-    def __init__(self, src: str | Path, controller: Controller, build: str | Path) -> None:
+    def __init__(self, src: str | Path, controller: str, build: str | Path) -> None:
         src, build = Path(src).resolve(), Path(build).resolve()
         build.mkdir(parents=True, exist_ok=True)
         for name in (*LAW_FILES, *WRAPPER_FILES):
             if not (src / name).is_file():
                 raise BuildError(f"{src}: {name} is missing")
         driver = build / "ehs_driver.c"
-        driver.write_text(_DRIVER, encoding="utf-8")
+        self.state = get(controller).state_names
+        state_out = "".join(f"        o[{4 + k}] = ctl.{z};\n" for k, z in enumerate(self.state))
+        driver.write_text(_DRIVER.replace("$state_out", state_out), encoding="utf-8")
         law = compile_object(src / "ehs_law.c", build, GENERATED_EXTRA_FLAGS)
         wrapper = compile_object(src / "ehs_controller.c", build)
         self.objects = inspect_objects([law, wrapper])
@@ -175,15 +172,16 @@ class NativeController:
     def run(self, measurements: np.ndarray, gains: dict[str, float] | None = None) -> np.ndarray:
         """Init with ``gains`` (default: the header's), then one step per row.
 
-        ``measurements`` (n, 8): θ, ω, P1, P2, θd, θ̇d, θ̈d, θd⁽³⁾. Returns (n, 5): u, u_cmd,
-        s1, s2 and v after each step. Raises BuildError if init rejects the gains.
+        ``measurements`` (n, 8): θ, ω, P1, P2, θd, θ̇d, θ̈d, θd⁽³⁾. Returns (n, 4 + n_state):
+        u, u_cmd, s1, s2 and the state after each step. Raises BuildError if init rejects the
+        gains.
         """
         vals = self.exported_gains() if gains is None else gains
         g = self._gains_t(**{f: float(vals[f]) for f in self.fields})
         x = np.ascontiguousarray(measurements, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != 8:
             raise ValueError(f"measurements must have shape (n, 8), got {x.shape}")
-        y = np.zeros((x.shape[0], 5))
+        y = np.zeros((x.shape[0], 4 + len(self.state)))
         rc = self._lib.ehs_driver_run(
             ctypes.byref(g),
             x.shape[0],

@@ -12,7 +12,8 @@
    is recorded by :mod:`ehstune.sim.closedloop`, whose metrics must equal ``run_batch``'s; its
    measurements drive the compiled C code and the Python runtime
    (:mod:`ehstune.deploy.runtime`), whose
-   commands must match the simulator's to |Δu| ≤ 1e-9·max(1, |u|) at every sample.
+   commands and controller state must match the simulator's to |Δ| ≤ 1e-9·max(1, |·|) at
+   every sample.
 """
 
 from __future__ import annotations
@@ -24,12 +25,14 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from ..controllers import get
 from ..errors import ConfigError
 from ..sim.closedloop import record_closed_loop, trace_metrics
+from ..sim.kernel import R_STATE, R_U, R_UCMD
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import Simulation, run_batch
-from .codegen import LAW_PLANT, STRICT_FLAGS, generate_sources
+from .codegen import LAW_PLANT, MEASUREMENTS, REFERENCE, STRICT_FLAGS, generate_sources
 from .exportdir import EXPORT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
 from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file
 from .native import BuildError, NativeController
@@ -78,25 +81,33 @@ def _rel(a: float | None, b: float | None) -> float:
     return abs(fa - fb) / max(abs(fa), abs(fb), 1e-300)
 
 
-def _command_errors(sim_trace: np.ndarray, out: np.ndarray) -> tuple[float, float, float]:
-    """Max scaled differences of u, u_cmd and v between the simulator's trace and ``out``."""
-    u, uc, v = sim_trace[:, 11], sim_trace[:, 10], sim_trace[:, 9]
-    e_u = np.max(np.abs(out[:, 0] - u) / np.maximum(1.0, np.abs(u)), initial=0.0)
-    e_uc = np.max(np.abs(out[:, 1] - uc) / np.maximum(1.0, np.abs(uc)), initial=0.0)
-    v_next = v[1:]  # v used at k+1 = v after step k
-    e_v = np.max(np.abs(out[:-1, 4] - v_next) / np.maximum(1.0, np.abs(v_next)), initial=0.0)
-    return float(e_u), float(e_uc), float(e_v)
+def _scaled(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0))
 
 
-def _compare(name: str, sim_trace: np.ndarray, out: np.ndarray, what: str) -> Check:
-    e_u, e_uc, e_v = _command_errors(sim_trace, out)
-    worst = max(e_u, e_uc, e_v)
-    ok = bool(np.isfinite(out).all()) and worst <= COMMAND_RTOL
+def _command_errors(sim_trace: np.ndarray, out: np.ndarray) -> dict[str, float]:
+    """Max scaled differences of u, u_cmd and each state variable (after each step) between
+    the simulator's trace (:func:`ehstune.sim.closedloop.record_columns`) and ``out``."""
+    errs = {
+        "u": _scaled(out[:, 0], sim_trace[:, R_U]),
+        "u_cmd": _scaled(out[:, 1], sim_trace[:, R_UCMD]),
+    }
+    for j in range(out.shape[1] - 4):  # state used at k+1 = state after step k
+        errs[f"state[{j}]"] = _scaled(out[:-1, 4 + j], sim_trace[1:, R_STATE + j])
+    return errs
+
+
+def _compare(
+    name: str, sim_trace: np.ndarray, out: np.ndarray, what: str, state: tuple[str, ...]
+) -> Check:
+    errs = _command_errors(sim_trace, out)
+    ok = bool(np.isfinite(out).all()) and max(errs.values()) <= COMMAND_RTOL
+    shown = [f"u {errs['u']:.3g}", f"u_cmd {errs['u_cmd']:.3g}"]
+    shown += [f"{z} {errs[f'state[{j}]']:.3g}" for j, z in enumerate(state)]
     return Check(
         name,
         "PASS" if ok else "FAIL",
-        f"{what}: max |Δ|/max(1,|·|) u {e_u:.3g}, u_cmd {e_uc:.3g}, v {e_v:.3g} "
-        f"(tol {COMMAND_RTOL:g})",
+        f"{what}: max |Δ|/max(1,|·|) {', '.join(shown)} (tol {COMMAND_RTOL:g})",
     )
 
 
@@ -223,15 +234,16 @@ def verify_export(
         i = _trace_scenario(metrics)
         rec_check, trace = _check_recorder(gf, scen, i, min(n_samples, gf.simulation().n_steps))
         checks.append(rec_check)
-        uc = trace[:, 10]
+        uc = trace[:, R_UCMD]
         n_sat = int(np.count_nonzero(np.abs(uc) > gf.plant.u_max))
         n_sign = int(np.count_nonzero(np.diff(np.sign(uc)) != 0))
         what = (
             f"{trace.shape[0]} samples of scenario {i} "
             f"({n_sat} saturated, {n_sign} sign changes of N)"
         )
-        meas = trace[:, 1:9]
+        meas = trace[:, 1 : 1 + len(MEASUREMENTS) + len(REFERENCE)]
+        state = get(gf.controller).state_names
         if native is not None:
-            checks.append(_compare("C code", trace, native.run(meas), what))
-        checks.append(_compare("Python runtime", trace, Controller(gf).run(meas), what))
+            checks.append(_compare("C code", trace, native.run(meas), what, state))
+        checks.append(_compare("Python runtime", trace, Controller(gf).run(meas), what, state))
     return report

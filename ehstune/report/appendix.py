@@ -7,7 +7,7 @@ import math
 
 from .blocks import Block, _flat, _h, _p, _table, _value
 from .data import ReportData, StabilityRow
-from .verdict import fmt, limit_comparison, limit_value
+from .verdict import fmt, label, limit_comparison, limit_value
 
 BOUND_KEYS = ("delta0", "delta1", "delta2", "D2")
 
@@ -66,8 +66,7 @@ def stability_blocks(d: ReportData) -> list[Block]:
         return fmt(r.margins[k]) + mark + (" (enforced)" if k in (r.enforced or ()) else "")
 
     rows = [
-        (r.controller.upper(), r.label, r.source, *(cell(r, k) for k in checks))
-        for r in d.stability
+        (label(r.controller), r.label, r.source, *(cell(r, k) for k in checks)) for r in d.stability
     ]
     if rows:
         out.append(_table(("controller", "gains", "source", *checks), rows))
@@ -90,7 +89,7 @@ def extras_blocks(d: ReportData) -> list[Block]:
         where, got = limit_comparison(d)
         x = limit_value(d)
         if got and x > 0:
-            rows = [(c.upper(), fmt(v, "deg"), f"{v / x:.3g}") for c, v in got.items()]
+            rows = [(label(c), fmt(v, "deg"), f"{v / x:.3g}") for c, v in got.items()]
             out.append(_p(f"Recommended points against the limit, on {html.escape(where)}:"))
             out.append(_table(("controller", "rms_error_deg", "recommended / limit"), rows))
     else:
@@ -101,7 +100,7 @@ def extras_blocks(d: ReportData) -> list[Block]:
     for c, df in d.sensitivity.items():
         out.append(
             _table(
-                (f"{c.upper()} objective", "factor", "S1", "ST"),
+                (f"{label(c)} objective", "factor", "S1", "ST"),
                 [
                     (str(o), str(f), fmt(float(s1)), fmt(float(sT)))
                     for o, f, s1, sT in df[["objective", "factor", "S1", "ST"]].itertuples(
@@ -110,5 +109,5 @@ def extras_blocks(d: ReportData) -> list[Block]:
                 ],
             )
         )
-        out.append(Block("img", key=f"sensitivity_{c}", text=f"{c.upper()} sensitivity"))
+        out.append(Block("img", key=f"sensitivity_{c}", text=f"{label(c)} sensitivity"))
     return out

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..controllers import GAIN_NAMES
+from ..controllers import REGISTRY
 from ..sim.metrics import METRIC_NAMES, METRICS
 from ..tune.pareto import HV_REFERENCE
 from .data import ReportData
-from .verdict import fmt, fmt_p, pct
+from .verdict import fmt, fmt_p, label, pct
 
 
 @dataclass(frozen=True)
@@ -95,7 +95,7 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
         k = r.counts
         rows.append(
             (
-                c.upper(),
+                label(c),
                 f"{k['complete']} / {k['target']}",
                 str(k["running"]),
                 str(k["failed"]),
@@ -135,12 +135,14 @@ def _fronts(d: ReportData, figs: dict[str, Path]) -> list[Block]:
                 "each normalised objective."
             )
         )
-    if d.dominance:
-        sb, bs = d.dominance[("stabc", "bsmc")], d.dominance[("bsmc", "stabc")]
+    pair = list(d.controllers)[:2]
+    if len(pair) == 2 and tuple(pair) in d.dominance:
+        a, b = pair
+        na, nb = label(a), label(b)
         out.append(
             _p(
-                f"Share of BSMC's front dominated by STABC's: {pct(sb)}; "
-                f"share of STABC's front dominated by BSMC's: {pct(bs)}."
+                f"Share of {nb}'s front dominated by {na}'s: {pct(d.dominance[(a, b)])}; "
+                f"share of {na}'s front dominated by {nb}'s: {pct(d.dominance[(b, a)])}."
             )
         )
     return out
@@ -162,7 +164,7 @@ def _flat(v: object) -> str:
 
 
 def _gain_cells(row: object, c: str) -> str:
-    names = [*GAIN_NAMES[c], *(["eps"] if c == "stabc" else [])]  # type: ignore[index]
+    names = REGISTRY.get(c).all_gain_names if c in REGISTRY else ()
     return ", ".join(f"{n} = {float(row[n]):.4g}" for n in names if n in row)  # type: ignore[index, operator]
 
 
@@ -175,7 +177,7 @@ def _recommended(d: ReportData) -> list[Block]:
         rec = r.recommended
         rows.append(
             (
-                c.upper(),
+                label(c),
                 str(int(rec["trial"])),
                 html.escape(r.rule),
                 _gain_cells(rec, c),
@@ -196,7 +198,7 @@ def _recommended(d: ReportData) -> list[Block]:
             continue
         out.append(
             _p(
-                f"<b>{c.upper()} has no feasible trial</b> ({r.counts['complete']} "
+                f"<b>{label(c)} has no feasible trial</b> ({r.counts['complete']} "
                 "completed)."
                 + (
                     " Constraints violated, by number of trials: "
@@ -212,7 +214,7 @@ def _recommended(d: ReportData) -> list[Block]:
             mcols = [m for m in li.columns if m.startswith("margin_") and li[m].notna().any()]
             out.append(
                 _p(
-                    f"Least-infeasible {c.upper()} trials (not diverged first, then by the "
+                    f"Least-infeasible {label(c)} trials (not diverged first, then by the "
                     "largest constraint violation):"
                 )
             )
@@ -244,7 +246,7 @@ def _front_tables(d: ReportData) -> list[Block]:
         more = f" (first {MAX_FRONT_ROWS} of {len(r.front)}; all in fronts.csv)"
         out.append(
             _p(
-                f"{c.upper()} front, sorted by {d.objectives[0]}"
+                f"{label(c)} front, sorted by {d.objectives[0]}"
                 + (more if len(r.front) > MAX_FRONT_ROWS else "")
                 + "; ◆ marks the recommended point:"
             )
@@ -263,13 +265,15 @@ def _front_tables(d: ReportData) -> list[Block]:
 
 def _paired(d: ReportData) -> list[Block]:
     out = [_h("Paired comparison of the recommended points")]
-    if not d.paired:
+    pair = d.pair()
+    if not d.paired or pair is None:
         return [*out, _p("Not available: it needs a recommended point of both controllers.")]
     n = len(d.scenarios)
+    na, nb = label(pair[0]), label(pair[1])
     out.append(
         _p(
             f"Both recommended points re-simulated on the same {n} scenarios; difference "
-            "STABC − BSMC per scenario; two-sided Wilcoxon signed-rank test (scipy, zero "
+            f"{na} − {nb} per scenario; two-sided Wilcoxon signed-rank test (scipy, zero "
             "differences dropped)."
         )
     )
@@ -291,10 +295,10 @@ def _paired(d: ReportData) -> list[Block]:
             (
                 "metric",
                 "n",
-                "STABC lower",
-                "STABC higher",
+                f"{na} lower",
+                f"{na} higher",
                 "equal",
-                "median STABC − BSMC",
+                f"median {na} − {nb}",
                 "median ratio",
                 "Wilcoxon",
             ),
@@ -312,7 +316,7 @@ def _time_domain(d: ReportData) -> list[Block]:
         out.append(Block("img", key=case.key, text=html.escape(case.label)))
     rs = d.resim
     rows = [
-        (c.upper(), m, fmt(rs.stored[c].get(m, math.nan)), fmt(rs.recomputed[c][m]))
+        (label(c), m, fmt(rs.stored[c].get(m, math.nan)), fmt(rs.recomputed[c][m]))
         for c in rs.metrics
         for m in d.objectives
     ]

@@ -19,7 +19,7 @@ from typing import Any
 
 import pandas as pd
 
-from ..controllers import GAIN_NAMES, Controller, Gains, make_gains, paper_gains
+from ..controllers import REGISTRY, Gains, get
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
@@ -41,7 +41,7 @@ class ControllerReport:
     most frequent first; "diverged" counts divergence.
     """
 
-    controller: Controller
+    controller: str
     counts: dict[str, int]
     trials: pd.DataFrame
     front: pd.DataFrame
@@ -81,9 +81,9 @@ class ReportData:
     scenarios: ScenarioSet
     normalisation: pareto.Normalisation | None
     dominance: dict[tuple[str, str], float]  # (by, of) → share of front ``of`` dominated
-    chatter_ratio: float  # BSMC / STABC chattering at equal RMS error (NaN if undefined)
+    chatter_ratio: float  # pair[1] / pair[0] chattering at equal RMS error (NaN if undefined)
     resim: Resimulation | None
-    paired: list[pareto.PairedTest]  # x = stabc, y = bsmc
+    paired: list[pareto.PairedTest]  # x = pair()[0], y = pair()[1]
     stability: list[StabilityRow]
     bounds: dict[str, Any]
     limit: dict[str, Any] | None
@@ -92,16 +92,22 @@ class ReportData:
     verdict: list[str] = field(default_factory=list)
 
     def pair(self) -> tuple[str, str] | None:
-        """("stabc", "bsmc") when both have a recommended point, else None."""
-        c = self.controllers
-        if all(k in c and c[k].recommended is not None for k in ("stabc", "bsmc")):
-            return "stabc", "bsmc"
-        return None
+        """The first two controllers of the report (study order) when both have a recommended
+        point, else None: the pair the pairwise sentences compare."""
+        return _pair(self.controllers)
 
 
-def _gains_of(row: pd.Series, controller: Controller, cross_term: str) -> Gains:
-    vals = {n: float(row[n]) for n in GAIN_NAMES[controller] if n in row and pd.notna(row[n])}
-    return make_gains(controller, vals, cross_term)
+def _pair(reps: dict[str, ControllerReport]) -> tuple[str, str] | None:
+    first = list(reps)[:2]
+    if len(first) == 2 and all(reps[k].recommended is not None for k in first):
+        return first[0], first[1]
+    return None
+
+
+def _gains_of(row: pd.Series, controller: str, options: dict[str, str]) -> Gains:
+    spec = get(controller)
+    vals = {n: float(row[n]) for n in spec.gain_names if n in row and pd.notna(row[n])}
+    return spec.make_gains(vals, options)
 
 
 def _reason_parts(reason: str) -> list[str]:
@@ -128,7 +134,7 @@ def _violation(df: pd.DataFrame) -> pd.Series:
     return (-df[cols].astype(float)).clip(lower=0.0).fillna(0.0).sum(axis=1)
 
 
-def _controller_report(res: Results, c: Controller, objectives: list[str]) -> ControllerReport:
+def _controller_report(res: Results, c: str, objectives: list[str]) -> ControllerReport:
     t = res.controller_trials(c)
     done = t[t["state"] == "COMPLETE"] if len(t) else t
     counts = {
@@ -175,7 +181,7 @@ def _controller_report(res: Results, c: Controller, objectives: list[str]) -> Co
     )
 
 
-def _enforced(controller: Controller, mode: str) -> tuple[str, ...] | None:
+def _enforced(controller: str, mode: str) -> tuple[str, ...] | None:
     try:
         from ..analysis.stability import constraint_names
     except ImportError:
@@ -201,17 +207,17 @@ def _stability_rows(res: Results, reps: dict[str, ControllerReport]) -> list[Sta
     return rows
 
 
-def _computed_paper_margins(res: Results, c: Controller) -> StabilityRow:
+def _computed_paper_margins(res: Results, c: str) -> StabilityRow:
     """Margins of the paper's gains (:mod:`ehstune.analysis.stability`) if tuning stored none."""
     try:
         from ..analysis.stability import PerturbationBounds, check_all
 
         bounds = PerturbationBounds.from_dict(res.meta["bounds"])
-        checks = check_all(c, paper_gains(c, res.study.cross_term()), bounds)
+        checks = check_all(c, get(c).paper_gains(res.study.options(c)), bounds)
         return StabilityRow(
             c, "paper gains", {k: float(v.margin) for k, v in checks.items()}, "computed"
         )
-    except (ImportError, KeyError, TypeError, ValueError, AttributeError):
+    except (ImportError, KeyError, TypeError, ValueError, AttributeError):  # no paper gains too
         return StabilityRow(c, "paper gains", {}, "unavailable")
 
 
@@ -235,8 +241,8 @@ def build_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
     st = res.study
     objectives = list(st.objectives.names)
     present = sorted(set(res.trials["controller"])) if len(res.trials) else []
-    order: list[Controller] = [
-        c for c in ("stabc", "bsmc") if c in set(st.study.controllers) | set(present)
+    order: list[str] = list(st.study.controllers) + [
+        c for c in present if c not in st.study.controllers and c in REGISTRY
     ]
     reps: dict[str, ControllerReport] = {c: _controller_report(res, c, objectives) for c in order}
     fronts = [r.front[objectives].to_numpy(float) for r in reps.values() if len(r.front)]
@@ -248,20 +254,20 @@ def build_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         }
     dom: dict[tuple[str, str], float] = {}
     ratio = math.nan
-    if {"stabc", "bsmc"} <= set(reps):
-        fa, fb = (reps[k].front[objectives].to_numpy(float) for k in ("stabc", "bsmc"))
-        dom = {
-            ("stabc", "bsmc"): pareto.dominated_share(fa, fb),
-            ("bsmc", "stabc"): pareto.dominated_share(fb, fa),
-        }
-        if {"rms_error_deg", "chattering"} <= set(objectives):
-            cols = ["rms_error_deg", "chattering"]
-            ratio = pareto.ratio_at_equal_x(
-                reps["stabc"].front[cols].to_numpy(float), reps["bsmc"].front[cols].to_numpy(float)
-            )
+    for a in reps:
+        for b in reps:
+            if a != b:
+                fa, fb = (reps[k].front[objectives].to_numpy(float) for k in (a, b))
+                dom[(a, b)] = pareto.dominated_share(fa, fb)
+    first = list(reps)[:2]
+    if len(first) == 2 and {"rms_error_deg", "chattering"} <= set(objectives):
+        cols = ["rms_error_deg", "chattering"]
+        ratio = pareto.ratio_at_equal_x(
+            reps[first[0]].front[cols].to_numpy(float), reps[first[1]].front[cols].to_numpy(float)
+        )
     notes = _notes(list(st.study.controllers), reps, res)
     recs: dict[str, Gains] = {
-        r.controller: _gains_of(r.recommended, r.controller, st.cross_term())
+        r.controller: _gains_of(r.recommended, r.controller, st.options(r.controller))
         for r in reps.values()
         if r.recommended is not None
     }
@@ -269,11 +275,10 @@ def build_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
     rows = {c: r.recommended for c, r in reps.items() if r.recommended is not None}
     resim = report_resim.resimulate(res, recs, rows, worst_metric) if recs and resimulate else None
     paired = []
-    if resim is not None and {"stabc", "bsmc"} <= set(resim.metrics):
-        paired = [
-            pareto.paired_test(m, resim.metrics["stabc"][:, k], resim.metrics["bsmc"][:, k])
-            for k, m in enumerate(METRIC_NAMES)
-        ]
+    pair = _pair(reps)
+    if resim is not None and pair is not None and set(pair) <= set(resim.metrics):
+        x, y = (resim.metrics[c] for c in pair)
+        paired = [pareto.paired_test(m, x[:, k], y[:, k]) for k, m in enumerate(METRIC_NAMES)]
     limit, sens = _read_extras(res.path)
     data = ReportData(
         name=st.name,
@@ -305,17 +310,21 @@ def _notes(
     study_controllers: list[str], reps: dict[str, ControllerReport], res: Results
 ) -> list[str]:
     """What is missing: controllers without trials, incomplete or running studies."""
+    from .verdict import label
+
     notes = []
-    for c in ("stabc", "bsmc"):
-        if c not in study_controllers:
-            notes.append(f"{c.upper()} is not part of this study; no comparison with it.")
-        elif c not in reps or reps[c].counts["trials"] == 0:
-            notes.append(f"{c.upper()} has no stored trials yet.")
+    if len(study_controllers) < 2:
+        for c in REGISTRY:
+            if c not in study_controllers:
+                notes.append(f"{label(c)} is not part of this study; no comparison with it.")
+    for c in study_controllers:
+        if c not in reps or reps[c].counts["trials"] == 0:
+            notes.append(f"{label(c)} has no stored trials yet.")
     for c, r in reps.items():
         k = r.counts
         if k["complete"] < k["target"] or k["running"]:
             notes.append(
-                f"{c.upper()}: {k['complete']} of {k['target']} trials complete"
+                f"{label(c)}: {k['complete']} of {k['target']} trials complete"
                 + (f", {k['running']} running" if k["running"] else "")
                 + " — the study is still running or was stopped; this report is provisional."
             )

@@ -19,13 +19,12 @@ import pandas as pd
 
 from ..sim.metrics import METRICS
 from ..tune import pareto
-from .verdict import limit_comparison, limit_value
+from .verdict import colour, label, limit_comparison, limit_value
 
 if TYPE_CHECKING:
     from .data import ReportData
     from .resim import TraceCase
 
-COLOURS = {"stabc": "#1f5fbf", "bsmc": "#c8322b"}
 DPI = 90
 
 
@@ -61,8 +60,8 @@ def log_axes(data: ReportData) -> dict[str, bool]:
 
 
 def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]) -> None:
-    for c, r in data.controllers.items():
-        col = COLOURS[c]
+    for k, (c, r) in enumerate(data.controllers.items()):
+        col = colour(c)
         t = r.trials[r.trials["state"] == "COMPLETE"] if len(r.trials) else r.trials
         if t.empty:
             continue
@@ -77,11 +76,11 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             edgecolors=col,
             alpha=0.22,
             lw=0.6,
-            label=f"{c.upper()} infeasible ({len(bad)} drawn, {n_div} diverged not drawn)",
+            label=f"{label(c)} infeasible ({len(bad)} drawn, {n_div} diverged not drawn)",
         )
         ok = _finite(t[feas], [x, y])
         ax.scatter(
-            ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{c.upper()} feasible ({len(ok)})"
+            ok[x], ok[y], s=7, color=col, alpha=0.3, lw=0, label=f"{label(c)} feasible ({len(ok)})"
         )
         fr = _finite(r.front, [x, y])
         if len(fr) and x != "trial":
@@ -96,7 +95,7 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
                 edgecolors="white",
                 lw=0.5,
                 zorder=3,
-                label=f"{c.upper()} Pareto front ({len(fr)})",
+                label=f"{label(c)} Pareto front ({len(fr)})",
             )
         if r.recommended is not None:
             ax.scatter(
@@ -108,20 +107,20 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
                 edgecolors="black",
                 lw=1.4,
                 zorder=5,
-                label=f"{c.upper()} recommended",
+                label=f"{label(c)} recommended",
             )
         p = r.paper
         if p is not None and math.isfinite(float(p[x])) and math.isfinite(float(p[y])):
             ax.scatter(
                 [p[x]],
                 [p[y]],
-                s=380 if c == "stabc" else 170,  # both visible where they coincide
+                s=max(380 - 210 * k, 90),  # all visible where they coincide
                 marker="*",
                 color=col,
                 edgecolors="black",
                 lw=0.8,
-                zorder=6 if c == "stabc" else 7,
-                label=f"{c.upper()} paper gains" + ("" if bool(p["feasible"]) else " (infeasible)"),
+                zorder=6 + k,
+                label=f"{label(c)} paper gains" + ("" if bool(p["feasible"]) else " (infeasible)"),
             )
     ax.set_xscale("log" if logs.get(x) else "linear")
     ax.set_yscale("log" if logs.get(y) else "linear")
@@ -205,10 +204,10 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
                 ax.plot(
                     xs,
                     zz,
-                    color=COLOURS[c],
+                    color=colour(c),
                     alpha=0.35,
                     lw=0.8,
-                    label=f"{c.upper()} front ({len(f)})" if k == 0 else None,
+                    label=f"{label(c)} front ({len(f)})" if k == 0 else None,
                 )
             rec = data.controllers[c].recommended
             if rec is not None:
@@ -216,11 +215,11 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
                 ax.plot(
                     xs,
                     zr,
-                    color=COLOURS[c],
+                    color=colour(c),
                     lw=3.0,
                     marker="D",
                     mec="black",
-                    label=f"{c.upper()} recommended",
+                    label=f"{label(c)} recommended",
                 )
         for k, m in enumerate(objs):
             lo, hi = norm.ideal[k], norm.nadir[k]
@@ -265,25 +264,25 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
     first = case.traces[ctrls[0]]
     ax[0].plot(first["t"], np.degrees(first["theta_d"]), "k--", lw=1.0, label="θd")
     for k, c in enumerate(ctrls):
-        z = len(ctrls) - k  # the first controller (STABC) on top, the rest beneath it
+        z = len(ctrls) - k  # the first controller on top, the rest beneath it
         tr, m = case.traces[c], case.metrics[c]
         lab = (
-            f"{c.upper()}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
+            f"{label(c)}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
             f"chattering {m['chattering']:.3g} V²"
         )
-        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=COLOURS[c], lw=0.8, label=lab, zorder=z)
-        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=COLOURS[c], lw=0.6, alpha=0.85, zorder=z)
-        ax[2].plot(tr["t"], tr["tau_L"], color=COLOURS[c], lw=0.5, alpha=0.7, zorder=z)
+        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=colour(c), lw=0.8, label=lab, zorder=z)
+        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=colour(c), lw=0.6, alpha=0.85, zorder=z)
+        ax[2].plot(tr["t"], tr["tau_L"], color=colour(c), lw=0.5, alpha=0.7, zorder=z)
     ax[0].set_ylabel("θ, θd [deg]")
     ax[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
     ax[1].set_ylabel("error e [deg]")
     ax[2].set_ylabel("torque τL [N·m]")
     for k, c in enumerate(ctrls):
         tr, a = case.traces[c], ax[3 + k]
-        a.plot(tr["t"], tr["u"], color=COLOURS[c], lw=0.4)
+        a.plot(tr["t"], tr["u"], color=colour(c), lw=0.4)
         a.axhline(u_max, color="0.4", lw=0.6, ls=":")
         a.axhline(-u_max, color="0.4", lw=0.6, ls=":")
-        a.set_ylabel(f"u {c.upper()} [V]")
+        a.set_ylabel(f"u {label(c)} [V]")
         peak = float(np.nanmax(np.abs(tr["u_cmd"]))) if len(tr) else math.nan
         sat = case.metrics[c]["saturation"]
         a.set_title(
@@ -315,13 +314,13 @@ def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
     for ax, o in zip(axes[0], objs, strict=True):
         sub = df[df["objective"] == o]
         y = np.arange(len(sub))
-        ax.barh(y + 0.2, sub["ST"], height=0.4, color=COLOURS.get(controller, "C0"), label="ST")
+        ax.barh(y + 0.2, sub["ST"], height=0.4, color=colour(controller), label="ST")
         ax.barh(
             y - 0.2,
             sub["S1"],
             height=0.4,
             color="white",
-            edgecolor=COLOURS.get(controller, "C0"),
+            edgecolor=colour(controller),
             hatch="///",
             label="S1",
         )
@@ -330,7 +329,7 @@ def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
         ax.set_xlim(left=min(0.0, float(np.nanmin(sub[["S1", "ST"]].to_numpy(float)))))
         ax.grid(True, axis="x", alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    fig.suptitle(f"{controller.upper()}: Sobol sensitivity of the objectives", fontsize=10)
+    fig.suptitle(f"{label(controller)}: Sobol sensitivity of the objectives", fontsize=10)
     return _save(fig, path)
 
 

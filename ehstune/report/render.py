@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..controllers import REGISTRY
 from ..sim.metrics import METRIC_NAMES
-from ..tune.results import ALL_GAIN_COLUMNS
+from ..tune.results import gain_columns
 from . import blocks as rb
 from .appendix import extras_blocks, stability_blocks
 from .blocks import Block
@@ -152,7 +153,7 @@ def fronts_table(data: ReportData) -> pd.DataFrame:
     if not frames:
         return pd.DataFrame(columns=["controller", "trial", *data.objectives, "recommended"])
     out = pd.concat(frames, ignore_index=True)
-    gains = [g for g in ALL_GAIN_COLUMNS if g in out]
+    gains = [g for g in gain_columns([c for c in data.controllers if c in REGISTRY]) if g in out]
     margins = [m for m in out.columns if m.startswith("margin_")]
     metrics = [m for m in METRIC_NAMES if m in out and m not in data.objectives]
     cols = ["controller", "trial", "recommended", *data.objectives, *metrics, *gains, *margins]

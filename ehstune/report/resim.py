@@ -19,6 +19,7 @@ from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import run_batch, trace_frame
 from ..tune.results import Results
+from .verdict import label
 
 #: Largest number of trace samples kept per run (decimation is chosen to stay below it).
 MAX_TRACE_SAMPLES = 20_000
@@ -99,9 +100,11 @@ def resimulate(
     # Scenarios to trace: the paper's case, then each controller's worst one (deduplicated).
     wanted: list[tuple[str, str, ScenarioSet, int]] = []
     ip = paper_case_index(scen)
-    worst_of = {i: [c.upper() for c, w in worst.items() if w == i] for i in worst.values()}
+    worst_of = {i: [c for c, w in worst.items() if w == i] for i in worst.values()}
     if ip is not None:
-        also = f"; also the worst of {', '.join(worst_of[ip])}" if ip in worst_of else ""
+        also = (
+            f"; also the worst of {', '.join(map(label, worst_of[ip]))}" if ip in worst_of else ""
+        )
         wanted.append(("paper_case", f"paper's case (scenario {ip}{also})", scen, ip))
     else:
         extra = sample_scenarios(Uncertainty(scenarios=0, paper_case=True), 0)
@@ -114,16 +117,17 @@ def resimulate(
         wanted.append(("paper_case", f"paper's case (not in the study's set{beyond})", extra, 0))
     for i, names in worst_of.items():
         if i != ip:
-            key = "worst_" + "_".join(n.lower() for n in names)
-            wanted.append((key, f"worst scenario of {', '.join(names)} (scenario {i})", scen, i))
+            key = "worst_" + "_".join(names)
+            shown = ", ".join(map(label, names))
+            wanted.append((key, f"worst scenario of {shown} (scenario {i})", scen, i))
     dec = max(1, st.simulation.n_steps // MAX_TRACE_SAMPLES)
     cases = []
-    for key, label, sset, i in wanted:
+    for key, title, sset, i in wanted:
         sub = sset.subset([i])
         traces, mets = {}, {}
         for c, g in recs.items():
             b = run_batch(st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec)
             traces[c] = trace_frame(b.traces[0])
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
-        cases.append(TraceCase(key, label, sub.record(0), traces, mets))
+        cases.append(TraceCase(key, title, sub.record(0), traces, mets))
     return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)

@@ -48,8 +48,22 @@ def fmt_p(p: float) -> str:
     return "p < 0.001" if p < 0.001 else f"p = {p:.2g}"
 
 
-def _name(c: str) -> str:
-    return c.upper()
+def label(c: str) -> str:
+    """The report label of controller ``c`` (its spec's ``label``; the name upper-cased if
+    the controller is not registered in this process)."""
+    from ..controllers import REGISTRY
+
+    return REGISTRY.get(c).label if c in REGISTRY else c.upper()
+
+
+def colour(c: str) -> str:
+    """The report colour of controller ``c`` (its spec's ``color``; grey if unregistered)."""
+    from ..controllers import REGISTRY
+
+    return REGISTRY.get(c).color if c in REGISTRY else "#555555"
+
+
+_name = label
 
 
 def _fronts(d: ReportData) -> list[str]:
@@ -66,57 +80,64 @@ def _fronts(d: ReportData) -> list[str]:
             "Neither controller has a feasible trial, so no gains can be recommended.",
             *binding,
         ]
-    if len(ok) == 1 or d.pair() is None:
+    pair = d.pair()
+    if len(ok) == 1 or pair is None:
         c = ok[0]
-        other = [k for k in ("stabc", "bsmc") if k != c]
-        why = (
-            "has no feasible trial"
-            if other[0] in reps and reps[other[0]].counts["trials"] > 0
-            else "has no trials in this study"
-        )
+        others = [k for k in reps if k != c]
+        if not others:
+            tail = "no other controller is part of this study, so there is no comparison."
+        else:
+            tried = [k for k in others if reps[k].counts["trials"] > 0]
+            why = "has no feasible trial" if tried else "has no trials in this study"
+            tail = f"{_name(others[0])} {why}, so there is no comparison."
         return [
             f"Only {_name(c)} has feasible trials ({reps[c].counts['feasible']} of "
-            f"{reps[c].counts['complete']}); {_name(other[0])} {why}, so there is no comparison.",
+            f"{reps[c].counts['complete']}); {tail}",
             *binding,
         ]
-    s_of_b = d.dominance[("stabc", "bsmc")]
-    b_of_s = d.dominance[("bsmc", "stabc")]
-    hs, hb = reps["stabc"].hypervolume, reps["bsmc"].hypervolume
+    a, b = pair
+    na, nb = _name(a), _name(b)
+    a_of_b = d.dominance[(a, b)]
+    b_of_a = d.dominance[(b, a)]
+    ha, hb = reps[a].hypervolume, reps[b].hypervolume
     nums = (
-        f"STABC's front dominates {pct(s_of_b)} of BSMC's and BSMC's dominates {pct(b_of_s)} of "
-        f"STABC's; hypervolume {fmt(hs)} (STABC) vs {fmt(hb)} (BSMC), common normalisation"
+        f"{na}'s front dominates {pct(a_of_b)} of {nb}'s and {nb}'s dominates {pct(b_of_a)} of "
+        f"{na}'s; hypervolume {fmt(ha)} ({na}) vs {fmt(hb)} ({nb}), common normalisation"
     )
-    if s_of_b > b_of_s and hs > hb:
-        return [f"STABC's front is better on both indicators: {nums}."]
-    if b_of_s > s_of_b and hb > hs:
-        return [f"BSMC's front is better on both indicators: {nums}."]
+    if a_of_b > b_of_a and ha > hb:
+        return [f"{na}'s front is better on both indicators: {nums}."]
+    if b_of_a > a_of_b and hb > ha:
+        return [f"{nb}'s front is better on both indicators: {nums}."]
     return [f"Neither front is better on both indicators: {nums}."]
 
 
 def _ratio(d: ReportData) -> list[str]:
     r = d.chatter_ratio
-    if math.isnan(r) or d.pair() is None:
+    pair = d.pair()
+    if math.isnan(r) or pair is None:
         return []
+    na, nb = _name(pair[0]), _name(pair[1])
     if abs(math.log(r)) < math.log(1.05):
         return [
             "At equal RMS error both fronts reach about the same chattering energy "
-            f"(ratio BSMC/STABC {r:.2f})."
+            f"(ratio {nb}/{na} {r:.2f})."
         ]
-    lo, hi, k = ("STABC", "BSMC", r) if r > 1 else ("BSMC", "STABC", 1.0 / r)
+    lo, hi, k = (na, nb, r) if r > 1 else (nb, na, 1.0 / r)
     return [
         f"At equal RMS error {lo}'s chattering energy is {times(k)} lower than {hi}'s "
         "(geometric mean over the RMS range both fronts reach)."
     ]
 
 
-def paired_sentence(t: PairedTest) -> str:
-    """One sentence for the paired comparison of the recommended STABC (x) and BSMC (y)."""
+def paired_sentence(t: PairedTest, pair: tuple[str, str]) -> str:
+    """One sentence for the paired comparison of the recommended points of ``pair`` (x, y)."""
     unit = METRICS[t.metric][0]
     if t.n == 0:
         return f"{t.metric}: no scenario where both recommended points stayed finite."
+    na, nb = _name(pair[0]), _name(pair[1])
     s = (
-        f"{t.metric}: STABC lower in {t.wins}, higher in {t.losses}, equal in {t.ties} of "
-        f"{t.n} scenarios (median STABC − BSMC {fmt(t.median_diff, unit)}"
+        f"{t.metric}: {na} lower in {t.wins}, higher in {t.losses}, equal in {t.ties} of "
+        f"{t.n} scenarios (median {na} − {nb} {fmt(t.median_diff, unit)}"
     )
     if not math.isnan(t.median_ratio):
         s += f", median ratio {t.median_ratio:.3g}"
@@ -132,7 +153,10 @@ def paired_sentence(t: PairedTest) -> str:
 
 def _paired(d: ReportData) -> list[str]:
     by = {t.metric: t for t in d.paired}
-    return [paired_sentence(by[m]) for m in d.objectives if m in by]
+    pair = d.pair()
+    if pair is None:
+        return []
+    return [paired_sentence(by[m], pair) for m in d.objectives if m in by]
 
 
 def _scenario_text(rec: dict[str, object]) -> str:

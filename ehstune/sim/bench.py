@@ -8,18 +8,12 @@ from typing import NamedTuple
 import numba
 from pydantic import ValidationError
 
-from ..controllers import Controller, make_gains
+from ..controllers import get, names
 from ..errors import ConfigError
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import Uncertainty, sample_scenarios
 from .simulation import Simulation, run_batch
-
-#: Moderate gains that track the default random set without diverging.
-BENCH_GAINS: dict[Controller, dict[str, float]] = {
-    "stabc": {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0475},
-    "bsmc": {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e6},
-}
 
 
 class BenchResult(NamedTuple):
@@ -38,22 +32,26 @@ class BenchResult(NamedTuple):
 def benchmark(
     scenarios: int = 256,
     duration: float = 10.0,
-    controller: Controller = "stabc",
+    controller: str | None = None,
     repeats: int = 3,
     seed: int = 0,
 ) -> BenchResult:
     """Time the kernel on the paper's plant with ``scenarios`` random scenarios.
 
     ``compile_s`` is the first call on a tiny batch (JIT compile or cache load); the figure is
-    the best of ``repeats`` timed calls.
+    the best of ``repeats`` timed calls. ``controller`` (default: the first registered) runs
+    its spec's ``example`` gains.
     """
+    spec = get(controller if controller is not None else names()[0])
+    if spec.example is None:
+        raise ConfigError("--controller", f"{spec.name} has no example gains to benchmark")
     plant, ref = PlantParams(), Reference()
     try:  # the metric window is irrelevant here; t_skip = 0 admits any duration > Ts
         sim = Simulation(duration=duration, t_skip=0.0)
     except ValidationError as err:
         msg = err.errors()[0]["msg"].removeprefix("Value error, ")
         raise ConfigError("--duration", f"{msg} (got {duration!r})") from None
-    gains = [make_gains(controller, BENCH_GAINS[controller])]
+    gains = [spec.make_gains(spec.example)]
     scen = sample_scenarios(Uncertainty(scenarios=scenarios), seed)
     t0 = time.perf_counter()
     run_batch(plant, gains, scen.subset([0]), Simulation(duration=0.01, t_skip=0.0), ref)
@@ -71,5 +69,5 @@ def benchmark(
         numba.get_num_threads(),
         compile_s,
         best,
-        controller,
+        spec.name,
     )

@@ -1,4 +1,7 @@
-"""The compiled batch simulator: S scenarios × G gain sets of one controller in one call.
+"""The compiled batch simulator's controller-independent parts: RK4, lane steps, metrics.
+
+The time loops that call a controller's law (the batch kernel and the recorder) are built per
+controller by :mod:`ehstune.sim.lawloops` from these pieces.
 
 Runs are processed in blocks of :data:`LANES` independent closed loops. Inside a block the
 state lives in one flat workspace and every per-sample loop over lanes is branch-free, so
@@ -14,8 +17,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ..controllers import control_law
-from .plant import plant_rhs, sgn
+from .plant import PLANT_FIELDS, plant_rhs
 from .reference import reference_sine
 
 LANES = 16  # runs per block: 4 ymm registers of float64 per quantity
@@ -32,6 +34,16 @@ METRIC_COLUMNS: tuple[str, ...] = (
 
 #: Channels of a trace row: t, θ, θd, e [rad], u_cmd, u [V], τL = A·PL [N·m], s1, s2.
 TRACE_CHANNELS: tuple[str, ...] = ("t", "theta", "theta_d", "e", "u_cmd", "u", "tau_L", "s1", "s2")
+
+#: Columns of a recorded closed-loop trace (SI units): time, measurements (θ, ω, P1, P2) at t_k,
+#: reference and its three derivatives, u_cmd and the applied u; then the controller's state
+#: used at t_k (its spec's ``state`` names).
+RECORD_BASE: tuple[str, ...] = (
+    "t", "theta", "omega", "p1", "p2", "theta_d", "theta_d1", "theta_d2", "theta_d3",
+    "u_cmd", "u",
+)  # fmt: skip
+R_UCMD, R_U = RECORD_BASE.index("u_cmd"), RECORD_BASE.index("u")
+R_STATE = len(RECORD_BASE)
 
 #: Columns of the per-scenario true-plant array: nominal values with relative errors applied.
 TRUE_COLUMNS: tuple[str, ...] = ("I", "B", "V01", "V02", "kt", "beta")
@@ -154,190 +166,194 @@ def rk4_step(
     return th, om, p1, p2
 
 
-# Workspace of a block: one flat float64 array, row j of lane l at w[j * LANES + l]. One base
-# pointer with constant row offsets lets LLVM prove that the rows do not alias, which it
-# needs to vectorise the lane loops (separate small arrays defeat its alias analysis).
-_TH, _OM, _P1, _P2, _V, _U, _UC, _OPDF, _S1, _S2 = 0, 1, 2, 3, 4, 5, 6, 7, 8, 9
-_SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = 10, 11, 12, 13, 14, 15
-_G = 16  # 9 rows: the kernel gain row (GAIN_ROW)
-_TP = _G + 9  # 6 rows: TRUE_COLUMNS
-_SC = _TP + 6  # 5 rows: SCEN_COLUMNS
-_LIM = _SC + 5  # divergence limit on |θ|
-_NW = _LIM + 1
+# Workspace of a block: one flat float64 array, row j of lane l at w[j * L + l] (L = LANES in
+# the kernel, 1 in the recorder and the limit replay). One base pointer with constant row
+# offsets lets LLVM prove that the rows do not alias, which it needs to vectorise the lane
+# loops (separate small arrays defeat its alias analysis). The controller's rows (its state,
+# then its kernel gain row) follow the fixed rows; their layout is in ehstune.sim.lawloops.
+
+#: Fixed rows of a lane: plant state, applied and unclipped command, 1 + δ_f of the current
+#: interval, the law's two diagnostics, the online metric accumulators and the dead flag.
+LANE_ROWS: tuple[str, ...] = (
+    "theta", "omega", "p1", "p2", "u", "u_cmd", "one_plus_df", "s1", "s2",
+    "se2", "emax", "sdu2", "nsat", "peak", "dead",
+)  # fmt: skip
+_TH, _OM, _P1, _P2, _U, _UC, _OPDF, _S1, _S2 = (LANE_ROWS.index(n) for n in LANE_ROWS[:9])
+_SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:])
+_TP = len(LANE_ROWS)  # TRUE_COLUMNS rows
+_SC = _TP + len(TRUE_COLUMNS)  # SCEN_COLUMNS rows
+_LIM = _SC + len(SCEN_COLUMNS)  # divergence limit on |θ|
+CTRL_ROW = _LIM + 1  # first row of the controller (state, then gains)
+# Columns of the plant array (PLANT_FIELDS) and of the true-plant and scenario rows.
+_NA, _NPS, _NPR, _NC1, _NC2, _NC3 = (
+    PLANT_FIELDS.index(n) for n in ("A", "Ps", "Pr", "c1", "c2", "c3")
+)
+_TI, _TB, _TV1, _TV2, _TKT, _TBETA = (TRUE_COLUMNS.index(n) for n in TRUE_COLUMNS)
+_SLEAK, _SFRIC, _SDFB, _SDFA, _SSW = (SCEN_COLUMNS.index(n) for n in SCEN_COLUMNS)
 
 # Lane loops are separate functions: inlined into the time loop, Python's scoping keeps the
 # loop's last values alive after it, and LLVM refuses to vectorise such loops. They compile
 # without fastmath, so the vector code computes exactly the bits of the scalar code
-# (closedloop.py, deploy.py); error_model="numpy" drops the division-by-zero branches.
+# (recorder, runtime); error_model="numpy" drops the division-by-zero branches.
 
 
-@nb.njit(cache=True, error_model="numpy", boundscheck=False)
-def _control_lanes(
-    w: np.ndarray,
-    t: float,
-    thd: float,
-    thd1: float,
-    thd2: float,
-    thd3: float,
-    wk: float,
-    ts: float,
-    nom: np.ndarray,
-    gmin: float,
+@nb.njit(cache=True, inline="always")
+def init_lane(
+    w: np.ndarray, l: int, L: int, tp: np.ndarray, sc: np.ndarray, lim: float, pm: float
 ) -> None:
-    """Controller, valve clip, STABC integrator and online metrics of one sample, all lanes."""
-    A, I_n, B_n, V01n, V02n = nom[0], nom[1], nom[2], nom[3], nom[4]
-    Ps, Pr, kt_n, beta_n, umax = nom[5], nom[6], nom[7], nom[8], nom[12]
-    L = LANES
-    for l in range(L):
-        th = w[_TH * L + l]
-        uc, s1, s2 = control_law(
-            th, w[_OM * L + l], w[_P1 * L + l], w[_P2 * L + l], thd, thd1, thd2, thd3,
-            w[_V * L + l], w[_G * L + l], w[(_G + 1) * L + l], w[(_G + 2) * L + l],
-            w[(_G + 3) * L + l], w[(_G + 5) * L + l], w[(_G + 6) * L + l],
-            w[(_G + 7) * L + l], w[(_G + 8) * L + l],
-            A, I_n, B_n, V01n, V02n, Ps, Pr, kt_n, beta_n, gmin,
-        )  # fmt: skip
-        ua = min(max(uc, -umax), umax)
-        w[_V * L + l] = w[_V * L + l] - w[(_G + 4) * L + l] * sgn(s2) * ts
-        e = th - thd
-        w[_SE2 * L + l] += wk * (e * e)
-        w[_EMAX * L + l] = max(w[_EMAX * L + l], wk * abs(e))
-        du = ua - w[_U * L + l]
-        w[_SDU2 * L + l] += wk * (du * du)
-        w[_NSAT * L + l] += wk * (1.0 if abs(uc) > umax else 0.0)
-        w[_PEAK * L + l] = max(w[_PEAK * L + l], wk * abs(uc))
-        w[_U * L + l] = ua
-        w[_UC * L + l] = uc
-        w[_S1 * L + l] = s1
-        w[_S2 * L + l] = s2
-        # δ_f of the interval that starts at t. A blend of the two (finite) values, exact for
-        # a 0/1 weight: a select between two loads becomes a load from a selected address,
-        # which the vectoriser cannot analyse.
-        before = 1.0 if t < w[(_SC + 4) * L + l] else 0.0
-        w[_OPDF * L + l] = 1.0 + (
-            before * w[(_SC + 2) * L + l] + (1.0 - before) * w[(_SC + 3) * L + l]
-        )
+    """Initial state of one lane (SPEC §1): θ = ω = 0, P1 = P2 = ``pm``, controller state 0.
+
+    ``w`` must be zero on entry; ``tp``, ``sc`` are the lane's true-plant and scenario rows.
+    """
+    for j in range(tp.shape[0]):
+        w[(_TP + j) * L + l] = tp[j]
+    for j in range(sc.shape[0]):
+        w[(_SC + j) * L + l] = sc[j]
+    w[_LIM * L + l] = lim
+    w[_P1 * L + l] = pm
+    w[_P2 * L + l] = pm
+    w[_OPDF * L + l] = 1.0
+
+
+@nb.njit(cache=True, inline="always")
+def set_interval(w: np.ndarray, l: int, L: int, t: float) -> None:
+    """1 + δ_f of the sample interval that starts at ``t`` [s] (SPEC §1)."""
+    # A blend of the two (finite) values, exact for a 0/1 weight: a select between two loads
+    # becomes a load from a selected address, which the vectoriser cannot analyse.
+    before = 1.0 if t < w[(_SC + _SSW) * L + l] else 0.0
+    w[_OPDF * L + l] = 1.0 + (
+        before * w[(_SC + _SDFB) * L + l] + (1.0 - before) * w[(_SC + _SDFA) * L + l]
+    )
+
+
+@nb.njit(cache=True, inline="always")
+def plant_consts(nom: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """(A, Ps, Pr, c1, c2, c3) of the plant array: the parameters no scenario perturbs.
+
+    Read once per call, outside the lane loops: loads from a second array inside them would
+    make LLVM doubt that ``w`` and ``nom`` do not alias, and it would not vectorise."""
+    return nom[_NA], nom[_NPS], nom[_NPR], nom[_NC1], nom[_NC2], nom[_NC3]
+
+
+@nb.njit(cache=True, inline="always")
+def plant_lane(
+    w: np.ndarray, l: int, L: int, h: float, pc: tuple[float, float, float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """One RK4 step of length ``h`` [s] of one lane's true plant, the command u held; returns
+    the new (θ, ω, P1, P2) for :func:`set_plant`. ``pc`` from :func:`plant_consts`.
+
+    Computing and storing are two inlined functions: with the stores inside the computing
+    one, LLVM does not vectorise the lane loop (checked with inspect_asm)."""
+    A, Ps, Pr, c1, c2, c3 = pc
+    u = w[_U * L + l]
+    th, om, p1, p2 = rk4_step(
+        w[_TH * L + l], w[_OM * L + l], w[_P1 * L + l], w[_P2 * L + l], h, u, u, u,
+        w[_OPDF * L + l], w[(_SC + _SLEAK) * L + l], w[(_SC + _SFRIC) * L + l], A,
+        w[(_TP + _TI) * L + l], w[(_TP + _TB) * L + l], w[(_TP + _TV1) * L + l],
+        w[(_TP + _TV2) * L + l], Ps, Pr, w[(_TP + _TKT) * L + l],
+        w[(_TP + _TBETA) * L + l], c1, c2, c3,
+    )  # fmt: skip
+    return th, om, p1, p2
+
+
+@nb.njit(cache=True, inline="always")
+def set_plant(w: np.ndarray, l: int, L: int, x: tuple[float, float, float, float]) -> None:
+    """Store a lane's plant state (θ, ω, P1, P2)."""
+    w[_TH * L + l] = x[0]
+    w[_OM * L + l] = x[1]
+    w[_P1 * L + l] = x[2]
+    w[_P2 * L + l] = x[3]
+
+
+@nb.njit(cache=True, inline="always")
+def lane_bad(w: np.ndarray, l: int, L: int) -> bool:
+    """Divergence rule (SPEC §1): a non-finite state or |θ| at the limit."""
+    th = w[_TH * L + l]
+    x = th + w[_OM * L + l] + w[_P1 * L + l] + w[_P2 * L + l]
+    return (x - x != 0.0) | (abs(th) >= w[_LIM * L + l])
+
+
+@nb.njit(cache=True, inline="always")
+def accumulate(
+    w: np.ndarray, l: int, L: int, e: float, uc: float, ua: float, wk: float, umax: float
+) -> None:
+    """Online metrics of one sample (SPEC §4) with weight ``wk`` (1 inside the window)."""
+    # Running maxima as selects: the builtin max() of an inlined function stays a branch
+    # that LLVM's vectoriser cannot turn into a blend (checked with inspect_asm).
+    w[_SE2 * L + l] += wk * (e * e)
+    m = wk * abs(e)
+    w[_EMAX * L + l] = m if m > w[_EMAX * L + l] else w[_EMAX * L + l]
+    du = ua - w[_U * L + l]
+    w[_SDU2 * L + l] += wk * (du * du)
+    w[_NSAT * L + l] += wk * (1.0 if abs(uc) > umax else 0.0)
+    m = wk * abs(uc)
+    w[_PEAK * L + l] = m if m > w[_PEAK * L + l] else w[_PEAK * L + l]
 
 
 @nb.njit(cache=True, error_model="numpy", boundscheck=False)
 def _plant_lanes(w: np.ndarray, h: float, substeps: int, nom: np.ndarray) -> None:
     """``substeps`` RK4 steps of length ``h`` [s] of every lane's true plant, u held."""
-    A, Ps, Pr, c1, c2, c3 = nom[0], nom[5], nom[6], nom[9], nom[10], nom[11]
-    L = LANES
+    pc = plant_consts(nom)
     for _ in range(substeps):
-        for l in range(L):
-            u = w[_U * L + l]
-            th, om, p1, p2 = rk4_step(
-                w[_TH * L + l], w[_OM * L + l], w[_P1 * L + l], w[_P2 * L + l], h, u, u, u,
-                w[_OPDF * L + l], w[_SC * L + l], w[(_SC + 1) * L + l], A, w[_TP * L + l],
-                w[(_TP + 1) * L + l], w[(_TP + 2) * L + l], w[(_TP + 3) * L + l], Ps, Pr,
-                w[(_TP + 4) * L + l], w[(_TP + 5) * L + l], c1, c2, c3,
-            )  # fmt: skip
-            w[_TH * L + l] = th
-            w[_OM * L + l] = om
-            w[_P1 * L + l] = p1
-            w[_P2 * L + l] = p2
+        for l in range(LANES):
+            set_plant(w, l, LANES, plant_lane(w, l, LANES, h, pc))
 
 
 @nb.njit(cache=True, error_model="numpy", boundscheck=False)
-def _check_lanes(w: np.ndarray, pm: float) -> int:
-    """Divergence rule (SPEC §1): mark and freeze diverged lanes; returns how many are dead."""
+def _check_lanes(w: np.ndarray, pm: float, z0: int, nz: int) -> int:
+    """Mark and freeze diverged lanes; returns how many are dead. ``z0``, ``nz``: the rows
+    of the controller state, reset to 0 in a dead lane (a harmless state for the block)."""
     L = LANES
     n_dead = 0
     for l in range(L):
-        th = w[_TH * L + l]
-        x = th + w[_OM * L + l] + w[_P1 * L + l] + w[_P2 * L + l]
-        bad = (x - x != 0.0) | (abs(th) >= w[_LIM * L + l]) | (w[_DEAD * L + l] > 0.0)
+        bad = lane_bad(w, l, L) | (w[_DEAD * L + l] > 0.0)
         w[_DEAD * L + l] = 1.0 if bad else 0.0
         n_dead += 1 if bad else 0
-        w[_TH * L + l] = 0.0 if bad else th  # a harmless state for the rest of the block
+        w[_TH * L + l] = 0.0 if bad else w[_TH * L + l]
         w[_OM * L + l] = 0.0 if bad else w[_OM * L + l]
         w[_P1 * L + l] = pm if bad else w[_P1 * L + l]
         w[_P2 * L + l] = pm if bad else w[_P2 * L + l]
-        w[_V * L + l] = 0.0 if bad else w[_V * L + l]
+    for j in range(nz):
+        for l in range(L):
+            w[(z0 + j) * L + l] = 0.0 if w[_DEAD * L + l] > 0.0 else w[(z0 + j) * L + l]
     return n_dead
 
 
-@nb.njit(cache=True, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
-def _batch(
-    nom: np.ndarray,
-    gmin: float,
-    true_p: np.ndarray,
-    scen: np.ndarray,
-    gains: np.ndarray,
-    amp: float,
-    w_ref: float,
-    ts: float,
-    n_steps: int,
-    substeps: int,
-    k_skip: int,
-    theta_lim: np.ndarray,
-    rec: np.ndarray,
-    decim: int,
-    trace: np.ndarray,
-    out: np.ndarray,
-) -> None:
-    n_s = scen.shape[0]
-    n_runs = n_s * gains.shape[0]
-    L = LANES
-    n_blocks = (n_runs + L - 1) // L
-    A, Ps, Pr = nom[0], nom[5], nom[6]
-    pm = 0.5 * (Ps + Pr)
-    h = ts / substeps
-    for blk in nb.prange(n_blocks):
-        w = np.zeros(_NW * L)
-        slot = np.full(L, -1, np.int64)
-        any_rec = False
-        for l in range(L):
-            r = blk * L + l
-            r0 = r if r < n_runs else blk * L  # padding lanes repeat the block's first run
-            i_g, i_s = r0 // n_s, r0 % n_s
-            for j in range(9):
-                w[(_G + j) * L + l] = gains[i_g, j]
-            for j in range(6):
-                w[(_TP + j) * L + l] = true_p[i_s, j]
-            for j in range(5):
-                w[(_SC + j) * L + l] = scen[i_s, j]
-            w[_LIM * L + l] = theta_lim[i_s]
-            w[_P1 * L + l] = pm
-            w[_P2 * L + l] = pm
-            w[_OPDF * L + l] = 1.0
-            if r < n_runs and rec[r] >= 0:
-                slot[l] = rec[r]
-                any_rec = True
-        for k in range(n_steps):
-            t = k * ts
-            thd, thd1, thd2, thd3 = reference_sine(t, amp, w_ref)
-            wk = 1.0 if k >= k_skip else 0.0
-            _control_lanes(w, t, thd, thd1, thd2, thd3, wk, ts, nom, gmin)
-            if any_rec and k % decim == 0:
-                for l in range(L):
-                    if slot[l] >= 0 and w[_DEAD * L + l] == 0.0:  # a diverged run's trace stops
-                        row = trace[slot[l], k // decim]
-                        th = w[_TH * L + l]
-                        row[0], row[1], row[2] = t, th, thd
-                        row[3], row[4], row[5] = th - thd, w[_UC * L + l], w[_U * L + l]
-                        row[6] = A * (w[_P1 * L + l] - w[_P2 * L + l])
-                        row[7], row[8] = w[_S1 * L + l], w[_S2 * L + l]
-            _plant_lanes(w, h, substeps, nom)
-            if _check_lanes(w, pm) == L:
-                break
-        n_m = max(n_steps - k_skip, 1)
-        for l in range(L):
-            r = blk * L + l
-            if r >= n_runs:
-                continue
-            if w[_DEAD * L + l] > 0.0:
-                for j in range(5):
-                    out[r, j] = math.inf
-                out[r, 5] = 1.0
-            else:
-                out[r, 0] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
-                out[r, 1] = math.degrees(w[_EMAX * L + l])
-                out[r, 2] = w[_SDU2 * L + l] / n_m
-                out[r, 3] = w[_NSAT * L + l] / n_m
-                out[r, 4] = w[_PEAK * L + l]
-                out[r, 5] = 0.0
+@nb.njit(cache=True)
+def finish_lane(w: np.ndarray, l: int, L: int, n_m: int, out: np.ndarray) -> None:
+    """Metrics of a finished lane into ``out`` (METRIC_COLUMNS); +inf when it diverged."""
+    if w[_DEAD * L + l] > 0.0:
+        for j in range(5):
+            out[j] = math.inf
+        out[5] = 1.0
+    else:
+        out[0] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
+        out[1] = math.degrees(w[_EMAX * L + l])
+        out[2] = w[_SDU2 * L + l] / n_m
+        out[3] = w[_NSAT * L + l] / n_m
+        out[4] = w[_PEAK * L + l]
+        out[5] = 0.0
+
+
+@nb.njit(cache=True)
+def replay_command(
+    nom: np.ndarray, tp: np.ndarray, sc: np.ndarray, u_hold: np.ndarray, hc: float,
+    amp: float, w_ref: float, ts: float, n_steps: int, k_skip: int,
+) -> float:  # fmt: skip
+    """Mean squared error [rad²] of the held command ``u_hold`` (one value per ``hc`` s) on
+    the exact plant of one scenario, with the kernel's own lane steps (one lane)."""
+    w = np.zeros(CTRL_ROW)
+    init_lane(w, 0, 1, tp, sc, 0.0, 0.5 * (nom[_NPS] + nom[_NPR]))
+    pc = plant_consts(nom)
+    se2 = 0.0
+    for k in range(n_steps):
+        t = k * ts
+        e = w[_TH] - reference_sine(t, amp, w_ref)[0]
+        se2 += e * e if k >= k_skip else 0.0
+        w[_U] = u_hold[min(int(t / hc + 1e-9), u_hold.size - 1)]
+        set_interval(w, 0, 1, t)
+        set_plant(w, 0, 1, plant_lane(w, 0, 1, ts, pc))
+    return se2 / max(n_steps - k_skip, 1)
 
 
 @nb.njit(cache=True)
@@ -356,13 +372,14 @@ def integrate_open_loop(
     ``true_p`` shape (6,) and ``scen`` shape (5,) as one row of the batch arrays. Returns the
     states at t = 0, h, …, n_steps·h; shape (n_steps + 1, 4).
     """
-    A, Ps, Pr, c1, c2, c3 = nom[0], nom[5], nom[6], nom[9], nom[10], nom[11]
+    A, Ps, Pr = nom[_NA], nom[_NPS], nom[_NPR]
+    c1, c2, c3 = nom[_NC1], nom[_NC2], nom[_NC3]
     x = np.empty((n_steps + 1, 4))
     th, om, p1, p2 = 0.0, 0.0, 0.5 * (Ps + Pr), 0.5 * (Ps + Pr)
     x[0] = (th, om, p1, p2)
     for k in range(n_steps):
         t = k * h
-        opdf = 1.0 + (scen[2] if t < scen[4] else scen[3])
+        opdf = 1.0 + (scen[_SDFB] if t < scen[_SSW] else scen[_SDFA])
         th, om, p1, p2 = rk4_step(
             th,
             om,
@@ -373,17 +390,17 @@ def integrate_open_loop(
             u_amp * math.sin(u_w * (t + 0.5 * h)),
             u_amp * math.sin(u_w * (t + h)),
             opdf,
-            scen[0],
-            scen[1],
+            scen[_SLEAK],
+            scen[_SFRIC],
             A,
-            true_p[0],
-            true_p[1],
-            true_p[2],
-            true_p[3],
+            true_p[_TI],
+            true_p[_TB],
+            true_p[_TV1],
+            true_p[_TV2],
             Ps,
             Pr,
-            true_p[4],
-            true_p[5],
+            true_p[_TKT],
+            true_p[_TBETA],
             c1,
             c2,
             c3,

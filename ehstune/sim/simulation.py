@@ -15,8 +15,8 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..controllers import Controller, Gains, g_floor
-from . import kernel
+from ..controllers import ControllerSpec, Gains, get, law_plant
+from . import kernel, lawloops
 from .metrics import METRIC_NAMES, aggregate
 from .plant import RELATIVE_FIELDS, PlantParams
 from .reference import Reference
@@ -101,6 +101,18 @@ def scenario_array(scenarios: ScenarioSet) -> np.ndarray:
     ).astype(np.float64)
 
 
+def _spec_of(gains: np.ndarray | Sequence[Gains], controller: str | None) -> ControllerSpec:
+    kinds = {g.kind for g in gains} if not isinstance(gains, np.ndarray) else set()
+    if len(kinds) > 1:
+        raise ValueError(f"gains of one controller per batch, got {sorted(kinds)}")
+    name = controller if controller is not None else next(iter(kinds), None)
+    if name is None:
+        raise ValueError("an array of gain rows needs controller=")
+    if kinds and kinds != {name}:
+        raise ValueError(f"gains are for {kinds.pop()}, not {name}")
+    return get(name)
+
+
 def run_batch(
     plant: PlantParams,
     gains: np.ndarray | Sequence[Gains],
@@ -109,19 +121,22 @@ def run_batch(
     ref: Reference,
     record: Sequence[tuple[int, int]] = (),
     decimation: int = 10,
+    controller: str | None = None,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
-    ``gains`` is a sequence of gain objects or an array of kernel gain rows (G, 9);
-    ``record`` lists (gain index, scenario index) pairs whose traces are kept every
-    ``decimation`` samples.
+    ``gains`` is a sequence of gain objects of one controller or an array of its kernel gain
+    rows (G, len(spec.row_names)) with ``controller`` naming it; ``record`` lists (gain index,
+    scenario index) pairs whose traces are kept every ``decimation`` samples.
     """
+    spec = _spec_of(gains, controller)
     rows = np.ascontiguousarray(
-        gains if isinstance(gains, np.ndarray) else np.array([g.to_row() for g in gains]),
+        gains if isinstance(gains, np.ndarray) else np.array([g.row() for g in gains]),
         dtype=np.float64,
     )
-    if rows.ndim != 2 or rows.shape[1] != 9 or rows.shape[0] == 0:
-        raise ValueError(f"gains must be a non-empty (G, 9) array, got shape {rows.shape}")
+    n_row = len(spec.row_names)
+    if rows.ndim != 2 or rows.shape[1] != n_row or rows.shape[0] == 0:
+        raise ValueError(f"gains must be a non-empty (G, {n_row}) array, got shape {rows.shape}")
     if decimation < 1:
         raise ValueError("decimation must be ≥ 1")
     n_s = len(scenarios)
@@ -134,9 +149,9 @@ def run_batch(
     n_dec = (sim.n_steps + decimation - 1) // decimation
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
-    kernel._batch(
+    lawloops.loops(spec).batch(
         plant.to_array(),
-        g_floor(plant),
+        law_plant(plant, sim.sample_time),
         true_p,
         scenario_array(scenarios),
         rows,
@@ -153,7 +168,8 @@ def run_batch(
         out,
     )
     out = out.reshape(rows.shape[0], n_s, -1)
-    return BatchResult(out[:, :, :5], out[:, :, 5] > 0.5, trace)
+    n_metrics = kernel.METRIC_COLUMNS.index("diverged")
+    return BatchResult(out[:, :, :n_metrics], out[:, :, n_metrics] > 0.5, trace)
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -163,7 +179,7 @@ def _finite_or_none(x: float) -> float | None:
 class SimulationResult(NamedTuple):
     """One gain set over a scenario set: per-scenario metrics and their aggregate."""
 
-    controller: Controller
+    controller: str
     gains: Gains
     scenarios: ScenarioSet
     metrics: np.ndarray  # (S, 5), METRIC_NAMES order
@@ -237,7 +253,7 @@ def trace_frame(trace: np.ndarray) -> pd.DataFrame:
 
 def simulate_study(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     trace_first: bool = False,
     decimation: int = 10,

@@ -21,7 +21,7 @@ from ..analysis.stability import (
     constraint_names,
     constraints_from_checks,
 )
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -54,7 +54,7 @@ def _reason(diverged: bool, n_div: int, n_s: int, names: Sequence[str], cons: li
 
 def evaluate_batch(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Sequence[Gains],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,

@@ -12,7 +12,6 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 if TYPE_CHECKING:
     import optuna
 
-    from ..controllers import Controller
     from ..study import Study
 
 
@@ -56,7 +55,7 @@ class TuneProgress:
         self._progress.__exit__(et, ev, tb)
 
     def update(
-        self, controller: Controller, done: int, target: int, feasible: int, s: optuna.Study
+        self, controller: str, done: int, target: int, feasible: int, s: optuna.Study
     ) -> None:
         if self.quiet:
             return

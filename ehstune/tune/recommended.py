@@ -11,7 +11,7 @@ import math
 import pandas as pd
 from pydantic import ValidationError
 
-from ..controllers import CONTROLLERS, GAIN_NAMES, Controller, Gains, make_gains
+from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError
 from .pareto import recommend
 from .results import Results
@@ -23,11 +23,12 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
     Raises :class:`ConfigError` for an unknown controller or trial, and
     ``pareto.NoFeasibleTrial`` when there is nothing to recommend.
     """
-    if controller not in CONTROLLERS or controller not in res.study.study.controllers:
+    if controller not in REGISTRY or controller not in res.study.study.controllers:
         raise ConfigError(
             "--controller", f"{controller!r} is not a controller of study {res.study.name}"
         )
-    c: Controller = controller
+    c = controller
+    spec = get(c)
     rows = res.controller_trials(c)
     if trial is None:
         trial = recommend(rows, list(res.study.objectives.names), res.study.report)
@@ -35,9 +36,9 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
     if hit.empty:
         raise ConfigError("--trial", f"{controller} has no trial {trial}")
     row = hit.iloc[0]
-    vals = {n: float(row[n]) for n in GAIN_NAMES[c] if n in row.index and _present(row[n])}
+    vals = {n: float(row[n]) for n in spec.gain_names if n in row.index and _present(row[n])}
     try:
-        return int(trial), make_gains(c, vals, res.study.cross_term())
+        return int(trial), spec.make_gains(vals, res.study.options(c))
     except ValidationError:
         raise ConfigError("--trial", f"{controller} trial {trial} has no valid gains") from None
 

@@ -7,8 +7,8 @@ Written by :mod:`ehstune.tune.runner`, read by the report, export and analysis s
   ``versions``, ``git_commit``, ``created_utc``, ``storage``, ``controllers``.
 - ``scenarios.parquet``: :meth:`ScenarioSet.to_frame`.
 - ``trials.parquet`` / ``trials.csv``: one row per trial of every controller. Columns
-  :data:`TRIAL_BASE_COLUMNS`, one column per gain name (``c``, ``k1``, ``eta1``, ``eta2``,
-  ``eta3``, ``lambda``, ``eps``, ``k2``; NaN where a gain does not apply), one column per metric
+  :data:`TRIAL_BASE_COLUMNS`, one column per gain name of the study's controllers (free then
+  derived, :func:`gain_columns`; NaN where a gain does not apply), one column per metric
   of ``METRIC_NAMES`` (aggregated over the scenario set; +inf when diverged), and one
   ``margin_<check>`` column per stability check (NaN where it does not apply).
 """
@@ -16,18 +16,20 @@ Written by :mod:`ehstune.tune.runner`, read by the report, export and analysis s
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from ..controllers import all_gain_columns
 from ..errors import EhstuneError
 from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
-    "controller",  # "bsmc" | "stabc"
+    "controller",  # a registered controller name
     "trial",  # optuna trial number within the controller's study
     "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...
     "feasible",  # all enforced constraints <= 0 and not diverged
@@ -36,7 +38,12 @@ TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "is_paper",  # the enqueued paper gains
     "duration_s",  # wall time of the batch evaluation share of this trial
 )
-ALL_GAIN_COLUMNS: tuple[str, ...] = ("c", "k1", "eta1", "eta2", "eta3", "lambda", "eps", "k2")
+
+
+def gain_columns(controllers: Sequence[str] | None = None) -> tuple[str, ...]:
+    """Gain columns of a trials table: free and derived gains of ``controllers`` (default:
+    every registered one), first seen first."""
+    return all_gain_columns(list(controllers) if controllers is not None else None)
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:

@@ -29,14 +29,14 @@ from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
-from ..controllers import CONTROLLERS, GAIN_NAMES, PAPER_GAINS, Controller, Gains, make_gains
+from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError, EhstuneError
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .evaluation import DIVERGED_PENALTY, Evaluation, evaluate_batch
 from .progress import TuneProgress
-from .results import ALL_GAIN_COLUMNS, TRIAL_BASE_COLUMNS, build_meta, write_results
+from .results import TRIAL_BASE_COLUMNS, build_meta, gain_columns, write_results
 from .storage import HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage, storage_url
 from .workers import run_processes
 
@@ -57,7 +57,7 @@ class TuneOptions:
             raise ConfigError("--seed", "must be in [0, 2^32)")
 
 
-def study_name(study: Study, controller: Controller) -> str:
+def study_name(study: Study, controller: str) -> str:
     """Name of the optuna study of ``controller``: ``<study>/<controller>``."""
     return f"{study.name}/{controller}"
 
@@ -67,17 +67,17 @@ def trial_info(t: FrozenTrial) -> dict[str, Any]:
     return dict(t.user_attrs.get("ehstune") or {})
 
 
-def sampler_seed(seed: int, controller: Controller, worker: int, n_before: int) -> int:
+def sampler_seed(seed: int, controller: str, worker: int, n_before: int) -> int:
     """Sampler seed of one worker: distinct per controller, worker and resume point.
 
     A fresh single-worker run (worker 0, no trials yet) is reproducible from ``seed``; parallel
     workers and resumed runs do not repeat each other's proposals.
     """
-    ss = np.random.SeedSequence([seed, CONTROLLERS.index(controller), worker, n_before])
+    ss = np.random.SeedSequence([seed, REGISTRY.index(controller), worker, n_before])
     return int(ss.generate_state(1)[0])
 
 
-def make_sampler(study: Study, controller: Controller, seed: int) -> BaseSampler:
+def make_sampler(study: Study, controller: str, seed: int) -> BaseSampler:
     """The study's sampler with the given seed (constraints come from ``set_constraint``)."""
     s = seed
     kind = study.study.sampler
@@ -96,18 +96,20 @@ def make_sampler(study: Study, controller: Controller, seed: int) -> BaseSampler
     return optuna.samplers.GPSampler(seed=s)
 
 
-def suggest_gains(trial: Trial, study: Study, controller: Controller) -> Gains:
-    """Suggest the free gains of ``controller`` from its ``[search]`` ranges (ε derived)."""
+def suggest_gains(trial: Trial, study: Study, controller: str) -> Gains:
+    """Suggest the free gains of ``controller`` from its ``[search]`` ranges (derived ones
+    such as ε follow)."""
     values = {}
-    for name, r in study.search.ranges(controller).items():
+    for name, r in study.ranges(controller).items():
         fixed = r.fixed
         values[name] = r.low if fixed else trial.suggest_float(name, r.low, r.high, log=r.log)
-    return make_gains(controller, values, study.cross_term())
+    return get(controller).make_gains(values, study.options(controller))
 
 
-def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna.Study]:
-    """Create (or load) one optuna study per controller; enqueue the paper's gains first."""
-    out: dict[Controller, optuna.Study] = {}
+def create_studies(study: Study, storage: RDBStorage) -> dict[str, optuna.Study]:
+    """Create (or load) one optuna study per controller; enqueue the paper's gains first
+    (for a controller that has paper gains)."""
+    out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
     for c in study.study.controllers:
         s = optuna.create_study(
@@ -117,11 +119,13 @@ def create_studies(study: Study, storage: RDBStorage) -> dict[Controller, optuna
             load_if_exists=True,
         )
         if not s.trials:
-            free = {n for n, r in study.search.ranges(c).items() if not r.fixed}
-            params = {k: v for k, v in PAPER_GAINS[c].items() if k in free}
-            s.enqueue_trial(params, user_attrs={"is_paper": True}, skip_if_exists=True)
+            spec = get(c)
+            if spec.paper is not None:
+                free = {n for n, r in study.ranges(c).items() if not r.fixed}
+                params = {k: v for k, v in spec.paper.items() if k in free}
+                s.enqueue_trial(params, user_attrs={"is_paper": True}, skip_if_exists=True)
             s.set_user_attr("objectives", list(study.objectives.names))
-            s.set_user_attr("gain_names", list(GAIN_NAMES[c]))
+            s.set_user_attr("gain_names", list(spec.gain_names))
         out[c] = s
     return out
 
@@ -162,7 +166,7 @@ def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
         raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
 
 
-Progress = Callable[[Controller, int, int, int, optuna.Study], None]
+Progress = Callable[[str, int, int, int, optuna.Study], None]
 
 
 def run_worker(
@@ -227,7 +231,7 @@ def _round(
     s: optuna.Study,
     storage: RDBStorage,
     study: Study,
-    c: Controller,
+    c: str,
     asked: list[Trial],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
@@ -267,8 +271,9 @@ def _round(
         raise
 
 
-def trials_frame(studies: dict[Controller, optuna.Study]) -> pd.DataFrame:
+def trials_frame(studies: dict[str, optuna.Study]) -> pd.DataFrame:
     """All trials of every controller as one table (the ``trials.parquet`` contract)."""
+    gain_cols = gain_columns(list(studies))
     rows = []
     for c, s in studies.items():
         for t in s.get_trials(deepcopy=False):
@@ -284,7 +289,7 @@ def trials_frame(studies: dict[Controller, optuna.Study]) -> pd.DataFrame:
                 "duration_s": float(ua.get("duration_s", math.nan)),
             }
             gains = ua.get("gains") or {}
-            for g in ALL_GAIN_COLUMNS:
+            for g in gain_cols:
                 row[g] = float(gains[g]) if g in gains else float(t.params.get(g, math.nan))
             metrics = ua.get("metrics") or {}
             for m in METRIC_NAMES:
@@ -294,7 +299,7 @@ def trials_frame(studies: dict[Controller, optuna.Study]) -> pd.DataFrame:
             cons = t.constraints
             row["constraint_max"] = float(max(cons.values())) if cons else math.nan
             rows.append(row)
-    cols = [*TRIAL_BASE_COLUMNS, *ALL_GAIN_COLUMNS, *METRIC_NAMES]
+    cols = [*TRIAL_BASE_COLUMNS, *gain_cols, *METRIC_NAMES]
     df = pd.DataFrame(rows)
     if df.empty:
         return pd.DataFrame(columns=cols)
@@ -307,7 +312,7 @@ class TuneSummary(NamedTuple):
 
     results_dir: Path
     storage: str
-    counts: dict[Controller, tuple[int, int]]  # controller → (complete, feasible)
+    counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
     wall_s: float
     files: list[Path]
 
@@ -344,7 +349,7 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
 
-def _check_same_evaluation(studies: dict[Controller, optuna.Study], digest: str) -> None:
+def _check_same_evaluation(studies: dict[str, optuna.Study], digest: str) -> None:
     for s in studies.values():
         old = s.user_attrs.get("evaluation_digest")
         if old is None:

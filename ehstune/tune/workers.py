@@ -13,7 +13,6 @@ from ..errors import EhstuneError
 if TYPE_CHECKING:
     import optuna
 
-    from ..controllers import Controller
     from ..study import Study
     from .progress import TuneProgress
 
@@ -42,7 +41,7 @@ def run_processes(
     target: int,
     seed: int,
     workers: int,
-    studies: dict[Controller, optuna.Study],
+    studies: dict[str, optuna.Study],
     bar: TuneProgress,
 ) -> None:
     """Start ``workers`` processes on ``url`` and poll the storage for progress until done.
