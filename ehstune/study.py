@@ -286,7 +286,9 @@ class Study(BaseModel):
         search = data.get("search", {})
         if not isinstance(search, dict) or not isinstance(ctrls, list):
             return data
-        extra = {c: {} for c in ctrls if isinstance(c, str) and c in REGISTRY and c not in search}
+        extra: dict[str, dict[str, Any]] = {
+            c: {} for c in ctrls if isinstance(c, str) and c in REGISTRY and c not in search
+        }
         return {**data, "search": {**search, **extra}} if extra else data
 
     @model_validator(mode="after")

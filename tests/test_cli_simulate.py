@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from ehstune.cli import main
-from ehstune.controllers import GAIN_NAMES, make_gains
+from ehstune.controllers import get, make_gains
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.simulation import simulate_study
 from ehstune.study import load_study
@@ -44,7 +44,7 @@ def test_simulate_json_is_the_spec_object() -> None:
     out = json.loads(r.stdout)  # stdout is exactly one JSON object
     assert list(out) == ["controller", "gains", "scenarios", "aggregate"]
     assert out["controller"] == "stabc"
-    assert list(out["gains"]) == [*GAIN_NAMES["stabc"], "eps"]
+    assert list(out["gains"]) == list(get("stabc").all_gain_names)
     assert out["gains"]["eps"] == pytest.approx(0.025)
     assert len(out["scenarios"]) == 1
     sc = out["scenarios"][0]

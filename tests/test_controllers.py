@@ -11,17 +11,7 @@ from spec_oracle import NOM as P
 from spec_oracle import g_hat, sgn
 from spec_oracle import spec_law as hand_law
 
-from ehstune.controllers import (
-    GAIN_NAMES,
-    GAIN_ROW,
-    PAPER_GAINS,
-    BsmcGains,
-    StabcGains,
-    control_law,
-    g_floor,
-    make_gains,
-    paper_gains,
-)
+from ehstune.controllers import get, g_floor, law_plant, make_gains, paper_gains
 
 A, I, B, V01, V02 = P.A, P.I, P.B, P.V01, P.V02
 PS, PR, KT, BETA = P.Ps, P.Pr, P.kt, P.beta
@@ -35,12 +25,11 @@ def kernel_law(
     v: float = 0.0,
     cross: bool = True,
 ) -> tuple[float, float, float]:
-    gains = make_gains(kind, g, "paper" if cross else "none")  # type: ignore[arg-type]
-    row = dict(zip(GAIN_ROW, gains.to_row(), strict=True))
-    return control_law(
-        *x, *ref, v, row["c"], row["k1"], row["eta1"], row["eta2"], row["a0"], row["a1"],
-        row["k2"], row["st"], A, I, B, V01, V02, PS, PR, KT, BETA, g_floor(P),
-    )  # fmt: skip
+    """(u_cmd, s1, s2) of the spec's numba law (the one the kernel inlines)."""
+    gains = make_gains(kind, g, {"cross_term": "paper" if cross else "none"})
+    z = (v,) if get(kind).state else ()
+    uc, s1, s2, _ = get(kind).law(x, ref, gains.row(), z, law_plant(P, 1e-4))
+    return uc, s1, s2
 
 
 REF = (math.radians(17) * math.sin(1.3), 2.9 * math.cos(1.3), -29.7 * math.sin(1.3), -297 * 0.26)
@@ -127,27 +116,26 @@ def test_g_floor() -> None:
 
 def test_stabc_gains_derive_eps() -> None:
     g = paper_gains("stabc")
-    assert isinstance(g, StabcGains)
-    assert g.eps == pytest.approx(0.025)  # SPEC §3.2: ε = η3/(2η2) = 5e7 / 2e9
-    assert g.eta3 == pytest.approx(2 * g.eps * g.eta2)
+    assert g.kind == "stabc" and type(g).__name__ == "StabcGains"
+    assert g["eps"] == pytest.approx(0.025)  # SPEC §3.2: ε = η3/(2η2) = 5e7 / 2e9
+    assert g["eta3"] == pytest.approx(2 * g["eps"] * g["eta2"])
     d = g.to_dict()
-    assert list(d) == [*GAIN_NAMES["stabc"], "eps"]
+    assert list(d) == [*get("stabc").gain_names, "eps"]
     assert d["lambda"] == 1.0475
     den = 1.0475 + 4 * 0.025**2 - 2 * 0.025
-    row = dict(zip(GAIN_ROW, g.to_row(), strict=True))
+    row = dict(zip(get("stabc").row_names, g.row(), strict=True))
     assert row == pytest.approx(
-        {"c": 200, "k1": 200, "eta1": 70, "eta2": 1e9, "eta3": 5e7, "a0": 0, "a1": 1 / den,
-         "k2": 0, "st": 1}
-    )  # fmt: skip
-    assert make_gains("stabc", PAPER_GAINS["stabc"], "none").to_row()[6] == 0.0
+        {"c": 200, "k1": 200, "eta1": 70, "eta2": 1e9, "eta3": 5e7, "cross": 1 / den}
+    )
+    none = make_gains("stabc", get("stabc").paper or {}, {"cross_term": "none"})
+    assert dict(zip(get("stabc").row_names, none.row(), strict=True))["cross"] == 0.0
 
 
 def test_bsmc_gains() -> None:
     g = paper_gains("bsmc")
-    assert isinstance(g, BsmcGains)
-    assert g.k2 == 0.0
+    assert g.kind == "bsmc" and g["k2"] == 0.0
     assert g.to_dict() == {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 5e10, "k2": 0.0}
-    np.testing.assert_array_equal(g.to_row(), [200, 200, 70, 5e10, 0, 1, 0, 0, 0])
+    np.testing.assert_array_equal(g.row(), [200, 200, 70, 5e10, 0])
 
 
 @pytest.mark.parametrize(
@@ -167,9 +155,9 @@ def test_bsmc_gains() -> None:
 )
 def test_invalid_gains_are_rejected(kind: str, values: dict[str, float]) -> None:
     with pytest.raises(ValidationError):
-        make_gains(kind, values)  # type: ignore[arg-type]
+        make_gains(kind, values)
 
 
 def test_small_lambda_is_fine_without_cross_term() -> None:
     vals = {**STABC, "eta2": 1e4, "eta3": 5e3, "lambda": 0.2}
-    assert make_gains("stabc", vals, "none").to_row()[6] == 0.0
+    assert make_gains("stabc", vals, {"cross_term": "none"}).row()[5] == 0.0

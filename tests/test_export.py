@@ -13,7 +13,7 @@ import pytest
 
 from ehstune.analysis.stability import check_all, estimate_study_bounds
 from ehstune.cli import main
-from ehstune.controllers import GAIN_NAMES, make_gains
+from ehstune.controllers import get, make_gains
 from ehstune.deploy.codegen import C_FILES
 from ehstune.deploy.exportdir import (
     EXPORT_FILES,
@@ -228,7 +228,8 @@ REJECTIONS = [
     ("NaN", _set(["gains", "eta2"], math.nan), r"gains\.eta2: Input should be a finite number"),
     ("infinity", _set(["plant", "beta"], math.inf), r"plant\.beta: Input should be a finite"),
     ("out of range", _set(["gains", "k1"], -5.0), r"gains\.k1: Input should be greater than 0"),
-    ("schema version", _set(["schema_version"], 2), r"unsupported schema version 2"),
+    ("schema version", _set(["schema_version"], 1), r"unsupported schema version 1"),
+    ("unknown option", _set(["options", "cross_term"], "x"), r"options\.cross_term: must be one"),
     ("derived eps", _set(["gains", "eps"], 0.3), r"gains\.eps: derived value"),
 ]  # fmt: skip
 
@@ -297,6 +298,6 @@ def test_flat_gains_without_study(tmp_path: Path) -> None:
     assert gf.evaluation.n_scenarios == 2
     assert set(gf.objectives.values) == set(METRIC_NAMES)
     assert gf.stability.margins is not None and set(gf.stability.margins) == {"outer", "bsmc_inner"}
-    assert list(gf.gains) == list(GAIN_NAMES["bsmc"])
+    assert list(gf.gains) == list(get("bsmc").gain_names)
     with pytest.raises(Exception, match="holds bsmc gains"):
         export_from_gains(tmp_path / "e" / "gains.json", "stabc", tmp_path / "f")

@@ -14,7 +14,7 @@ from synthetic_results import MODERATE
 from ehstune.analysis.flowbudget import flow_demand, pick_scenario
 from ehstune.analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit
 from ehstune.cli import main
-from ehstune.controllers import PAPER_GAINS, make_gains
+from ehstune.controllers import get, make_gains
 from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
 
@@ -112,7 +112,7 @@ def test_no_simulated_controller_beats_the_bound(
     study, res = request.getfixturevalue(which)
     i = res.scenario_index
     for c in ("stabc", "bsmc"):
-        gains = [make_gains(c, v) for v in [PAPER_GAINS[c], *MODERATE[c]]]  # type: ignore[arg-type]
+        gains = [make_gains(c, v) for v in [get(c).paper or {}, *MODERATE[c]]]
         b = run_batch(study.plant, gains, study.scenario_set(), study.simulation, study.reference)
         rms = b.metrics[:, i, 0]
         assert np.all(np.isfinite(rms))

@@ -20,7 +20,7 @@ import pandas as pd
 import pytest
 
 from ehstune.cli import report as report_cmd
-from ehstune.controllers import PAPER_GAINS, make_gains
+from ehstune.controllers import get, make_gains
 from ehstune.report.data import build_report_data
 from ehstune.report.render import fronts_table, write_report
 from ehstune.report.verdict import times
@@ -36,7 +36,7 @@ N_TRIALS = 24
 
 def make_results(
     path: Path,
-    controllers: tuple[str, ...] = ("bsmc", "stabc"),
+    controllers: tuple[str, ...] = ("stabc", "bsmc"),
     eta1_low: float = 30.0,
     n_running: int = 0,
 ) -> Path:
@@ -58,10 +58,10 @@ def make_results(
     rng = np.random.default_rng(11)
     rows = []
     for c in controllers:
-        values = [dict(PAPER_GAINS[c])] if eta1_low <= 70.0 else []
+        values = [dict(get(c).paper or {})] if eta1_low <= 70.0 else []
         while len(values) < N_TRIALS:
             v = {}
-            for k, r in study.search.ranges(c).items():  # type: ignore[arg-type]
+            for k, r in study.ranges(c).items():
                 lo, hi = (np.log(r.low), np.log(r.high)) if r.log else (r.low, r.high)
                 u = rng.uniform(lo, hi)
                 v[k] = r.low if r.fixed else float(np.exp(u) if r.log else u)
@@ -114,7 +114,13 @@ def tuned_report(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     study = parse_study(
         {
-            "study": {"name": "tinytune", "seed": 2, "trials": 16, "population": 16},
+            "study": {
+                "name": "tinytune",
+                "seed": 2,
+                "trials": 16,
+                "population": 16,
+                "controllers": ["stabc", "bsmc"],
+            },
             "simulation": {"duration": 0.4, "sample_time": 1e-4},
             "uncertainty": {"scenarios": 5, "paper_case": True, "delta_f": [-0.3, 0.3]},
             "stability": {"constraint": "off"},

@@ -38,7 +38,7 @@ def bounds(delta0: float = 75.0, delta1: float = 0.0, delta2: float = 2.4e7,
 def stabc(eta2: float, eta3: float, lam: float = 1.0, eta1: float = 80.0) -> object:
     return make_gains(
         "stabc", {"c": 200, "k1": 200, "eta1": eta1, "eta2": eta2, "eta3": eta3, "lambda": lam},
-        cross_term="none",
+        {"cross_term": "none"},
     )  # fmt: skip
 
 

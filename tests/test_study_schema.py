@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ehstune.controllers import names
 from ehstune.errors import ConfigError
 from ehstune.study import Study, load_study, parse_study
 
@@ -49,7 +50,8 @@ def test_paper_study_is_the_papers_case() -> None:
 def test_minimal_study_takes_defaults() -> None:
     s = parse_study({"study": {"name": "m"}})
     assert s.simulation.duration == 10.0 and s.uncertainty.scenarios == 16
-    assert s.study.controllers == ["bsmc", "stabc"] and s.objectives.aggregate == "max"
+    assert s.study.controllers == list(names()) and s.objectives.aggregate == "max"
+    assert names()[:2] == ("bsmc", "stabc")  # registration order, which seeds the samplers
 
 
 def test_study_round_trips_through_json() -> None:

@@ -146,9 +146,9 @@ class ControllerSpec:
     (a missing mode enforces nothing). ``validate`` raises ``ValueError`` for gains that are in
     range one by one but invalid together; ``c_conditions`` gives the same conditions as C
     expressions over ``g->field`` for the exported ``init``. ``casadi_law`` builds the law for
-    code generation: it takes a dict of CasADi symbols (measurements, reference, state, free gains, plant, u_max,
-    sample_time) and the options, and returns (u_cmd, s1, s2, z_next) with the same operations
-    in the same order as ``law``.
+    code generation: it takes a dict of CasADi symbols (measurements, reference, state, free
+    gains, plant, u_max, sample_time) and the options, and returns (u_cmd, s1, s2, z_next) with
+    the same operations in the same order as ``law``.
     """
 
     name: str
@@ -217,7 +217,7 @@ class ControllerSpec:
     @property
     def model(self) -> type[GainSet]:
         """The pydantic model of this controller's gains."""
-        return self._model  # type: ignore[attr-defined, no-any-return]
+        return self._model  # type: ignore[attr-defined]
 
     def default_options(self) -> dict[str, str]:
         return {o.name: o.default for o in self.options}
@@ -254,12 +254,12 @@ def _gain_model(spec: ControllerSpec) -> type[GainSet]:
 
     fields: dict[str, Any] = {}
     for g in spec.gains:
-        bound = {"ge": g.low} if g.inclusive else {"gt": g.low}
+        bound: dict[str, Any] = {"ge": g.low} if g.inclusive else {"gt": g.low}
         alias = g.name if g.field_name != g.name else None
-        default = ... if g.default is None else g.default
+        default: Any = ... if g.default is None else g.default
         fields[g.field_name] = (float, Field(default, alias=alias, allow_inf_nan=False, **bound))
     for o in spec.options:
-        fields[o.name] = (Literal[o.choices], o.default)  # type: ignore[valid-type]
+        fields[o.name] = (Literal[o.choices], o.default)
 
     def _check(self: GainSet) -> GainSet:
         d = self.free()
@@ -271,13 +271,9 @@ def _gain_model(spec: ControllerSpec) -> type[GainSet]:
         return self
 
     cls_name = "".join(p.capitalize() for p in spec.name.split("_")) + "Gains"
-    model = create_model(  # type: ignore[call-overload]
-        cls_name,
-        __base__=GainSet,
-        __validators__={"_check": model_validator(mode="after")(_check)},
-        **fields,
-    )
+    validators: dict[str, Any] = {"_check": model_validator(mode="after")(_check)}
+    model = create_model(cls_name, __base__=GainSet, __validators__=validators, **fields)
     model.controller = spec.name
     model.controller_spec = spec
     model.__doc__ = f"Validated gains of {spec.label} ({spec.name})."
-    return model  # type: ignore[no-any-return]
+    return model

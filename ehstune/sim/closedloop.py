@@ -3,7 +3,8 @@
 It is the batch kernel's loop for a single (gain set, scenario) pair, built from the same
 lane steps (:mod:`ehstune.sim.kernel`) and the same per-controller ``control`` step
 (:mod:`ehstune.sim.lawloops`) in the same order, so its metrics equal ``run_batch``'s. It
-records what a deployed controller sees and does at each sample, which is what :mod:`ehstune.deploy.verify` feeds to the exported C code and to the Python runtime.
+records what a deployed controller sees and does at each sample, which is what
+:mod:`ehstune.deploy.verify` feeds to the exported C code and to the Python runtime.
 """
 
 from __future__ import annotations

@@ -196,7 +196,7 @@ def cache_dir() -> Path:
     env = os.environ.get("EHSTUNE_CACHE_DIR")
     if env:
         return Path(env)
-    nb_dir = numba.config.CACHE_DIR
+    nb_dir = getattr(numba.config, "CACHE_DIR", "")
     return (Path(nb_dir) if nb_dir else Path.home() / ".cache") / "ehstune"
 
 
