@@ -11,7 +11,7 @@ from spec_oracle import NOM as P
 from spec_oracle import g_hat, sgn
 from spec_oracle import spec_law as hand_law
 
-from ehstune.controllers import get, g_floor, law_plant, make_gains, paper_gains
+from ehstune.controllers import g_floor, get, law_plant, make_gains, paper_gains
 
 A, I, B, V01, V02 = P.A, P.I, P.B, P.V01, P.V02
 PS, PR, KT, BETA = P.Ps, P.Pr, P.kt, P.beta

@@ -19,12 +19,16 @@ from ..sim.plant import sgn
 from .base import ControllerSpec, Gain
 from .outer import A_, KT_, PR_, PS_, TS_, UMAX_
 
+# Default search ranges from 512 random gain sets on studies/quickstart.toml (max over its 8
+# scenarios): the RMS error stays within 2x the best (0.085 deg, set by the saturating
+# scenario) for kp 500-2e4 V/rad, ki 1e3-5e6, kd 0.2-100, kff 0-1.5, kpl 0-30 V, with the
+# chattering spread over four decades inside that region.
 GAINS: tuple[Gain, ...] = (
-    Gain("kp", "V/rad", (10.0, 1e4, "log"), inclusive=True, description="proportional gain"),
-    Gain("ki", "V/(rad*s)", (0.0, 1e5, "lin"), inclusive=True, description="integral gain"),
-    Gain("kd", "V*s/rad", (0.0, 100.0, "lin"), inclusive=True, description="derivative gain"),
+    Gain("kp", "V/rad", (100.0, 3e4, "log"), inclusive=True, description="proportional gain"),
+    Gain("ki", "V/(rad*s)", (10.0, 1e7, "log"), inclusive=True, description="integral gain"),
+    Gain("kd", "V*s/rad", (0.1, 300.0, "log"), inclusive=True, description="derivative gain"),
     Gain("kff", "1", (0.0, 1.5, "lin"), inclusive=True, description="velocity feed-forward"),
-    Gain("kpl", "V", (0.0, 20.0, "lin"), inclusive=True, description="load-pressure feedback"),
+    Gain("kpl", "V", (0.0, 50.0, "lin"), inclusive=True, description="load-pressure feedback"),
 )
 ROW_NAMES: tuple[str, ...] = ("kp", "ki", "kd", "kff", "kpl")
 
@@ -82,7 +86,7 @@ SPEC = ControllerSpec(
     law=pidf_law,
     casadi_law=pidf_casadi,
     state=(("z", "rad*s"),),
-    example={"kp": 1000.0, "ki": 1e4, "kd": 5.0, "kff": 1.0, "kpl": 2.0},
+    example={"kp": 1800.0, "ki": 1.3e5, "kd": 5.0, "kff": 1.1, "kpl": 4.5},
     checks=(),  # no analytic certificate: reports say "simulation only"
     diagnostics=("e", "de"),
 )
