@@ -6,7 +6,7 @@ import argparse
 import json
 
 from ..analysis.stability import assess, estimate_study_bounds
-from ..controllers import Gains, names
+from ..controllers import Gains, get, names
 from ..errors import ConfigError
 from ..gainsio import guess_controller, read_flat_gains, resolve_gains
 from ..study import Study, load_study
@@ -37,7 +37,7 @@ def _gains(study: Study, source: str, controller: str | None) -> dict[str, Gains
         return {
             c: resolve_gains(c, "paper", (), study.options(c))
             for c in wanted
-            if controller or study_has_paper(c)
+            if controller or get(c).paper is not None  # the PIDF has no paper gains
         }
     if controller is None:
         given = set(read_flat_gains(source))
@@ -46,13 +46,6 @@ def _gains(study: Study, source: str, controller: str | None) -> dict[str, Gains
         if controller is None:
             raise ConfigError("--controller", f"no controller has exactly the gains of {source}")
     return {controller: resolve_gains(controller, source, (), study.options(controller))}
-
-
-def study_has_paper(controller: str) -> bool:
-    """Whether ``controller`` has paper gains (controllers without are skipped for 'paper')."""
-    from ..controllers import get
-
-    return get(controller).paper is not None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,8 +32,15 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "diverged",
 )
 
+_M_RMS, _M_MAX, _M_CHAT, _M_SAT, _M_PEAK, _M_DIV = (METRIC_COLUMNS.index(n) for n in METRIC_COLUMNS)
+assert METRIC_COLUMNS[-1] == "diverged"  # the metrics proper come first
+
 #: Channels of a trace row: t, θ, θd, e [rad], u_cmd, u [V], τL = A·PL [N·m], s1, s2.
 TRACE_CHANNELS: tuple[str, ...] = ("t", "theta", "theta_d", "e", "u_cmd", "u", "tau_L", "s1", "s2")
+
+#: Positions of the trace channels (the batch kernel writes them by these names).
+TRACE_INDEX: dict[str, int] = {n: j for j, n in enumerate(TRACE_CHANNELS)}
+T_T, T_TH, T_THD, T_E, T_UC, T_U, T_TAU, T_S1, T_S2 = (TRACE_INDEX[n] for n in TRACE_CHANNELS)
 
 #: Columns of a recorded closed-loop trace (SI units): time, measurements (θ, ω, P1, P2) at t_k,
 #: reference and its three derivatives, u_cmd and the applied u; then the controller's state
@@ -42,6 +49,7 @@ RECORD_BASE: tuple[str, ...] = (
     "t", "theta", "omega", "p1", "p2", "theta_d", "theta_d1", "theta_d2", "theta_d3",
     "u_cmd", "u",
 )  # fmt: skip
+R_T, R_X, R_REF = RECORD_BASE.index("t"), RECORD_BASE.index("theta"), RECORD_BASE.index("theta_d")
 R_UCMD, R_U = RECORD_BASE.index("u_cmd"), RECORD_BASE.index("u")
 R_STATE = len(RECORD_BASE)
 
@@ -180,6 +188,7 @@ LANE_ROWS: tuple[str, ...] = (
 )  # fmt: skip
 _TH, _OM, _P1, _P2, _U, _UC, _OPDF, _S1, _S2 = (LANE_ROWS.index(n) for n in LANE_ROWS[:9])
 _SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:])
+assert LANE_ROWS[:4] == RECORD_BASE[R_X : R_X + 4]  # the recorder copies them as a block
 _TP = len(LANE_ROWS)  # TRUE_COLUMNS rows
 _SC = _TP + len(TRUE_COLUMNS)  # SCEN_COLUMNS rows
 _LIM = _SC + len(SCEN_COLUMNS)  # divergence limit on |θ|
@@ -323,16 +332,16 @@ def _check_lanes(w: np.ndarray, pm: float, z0: int, nz: int) -> int:
 def finish_lane(w: np.ndarray, l: int, L: int, n_m: int, out: np.ndarray) -> None:
     """Metrics of a finished lane into ``out`` (METRIC_COLUMNS); +inf when it diverged."""
     if w[_DEAD * L + l] > 0.0:
-        for j in range(5):
+        for j in range(_M_DIV):
             out[j] = math.inf
-        out[5] = 1.0
+        out[_M_DIV] = 1.0
     else:
-        out[0] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
-        out[1] = math.degrees(w[_EMAX * L + l])
-        out[2] = w[_SDU2 * L + l] / n_m
-        out[3] = w[_NSAT * L + l] / n_m
-        out[4] = w[_PEAK * L + l]
-        out[5] = 0.0
+        out[_M_RMS] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
+        out[_M_MAX] = math.degrees(w[_EMAX * L + l])
+        out[_M_CHAT] = w[_SDU2 * L + l] / n_m
+        out[_M_SAT] = w[_NSAT * L + l] / n_m
+        out[_M_PEAK] = w[_PEAK * L + l]
+        out[_M_DIV] = 0.0
 
 
 @nb.njit(cache=True)

@@ -115,10 +115,11 @@ def batch(nom, p, true_p, scen, gains, amp, w_ref, ts, n_steps, substeps, k_skip
                     if slot[l] >= 0 and w[K._DEAD * L + l] == 0.0:  # a diverged run stops
                         row = trace[slot[l], k // decim]
                         th = w[K._TH * L + l]
-                        row[0], row[1], row[2] = t, th, ref[0]
-                        row[3], row[4], row[5] = th - ref[0], w[K._UC * L + l], w[K._U * L + l]
-                        row[6] = A * (w[K._P1 * L + l] - w[K._P2 * L + l])
-                        row[7], row[8] = w[K._S1 * L + l], w[K._S2 * L + l]
+                        row[K.T_T], row[K.T_TH], row[K.T_THD] = t, th, ref[0]
+                        row[K.T_E] = th - ref[0]
+                        row[K.T_UC], row[K.T_U] = w[K._UC * L + l], w[K._U * L + l]
+                        row[K.T_TAU] = A * (w[K._P1 * L + l] - w[K._P2 * L + l])
+                        row[K.T_S1], row[K.T_S2] = w[K._S1 * L + l], w[K._S2 * L + l]
             K._plant_lanes(w, h, substeps, nom)
             if K._check_lanes(w, pm, Z0, NZ) == L:
                 break
@@ -142,8 +143,10 @@ def record(nom, p, tp, sc, g, amp, w_ref, ts, n_steps, substeps, lim, out):
         t = k * ts
         ref = reference_sine(t, amp, w_ref)
         row = out[k]
-        row[0], row[1], row[2], row[3], row[4] = t, w[K._TH], w[K._OM], w[K._P1], w[K._P2]
-        row[5], row[6], row[7], row[8] = ref
+        row[K.R_T] = t
+        for j in range(4):  # theta, omega, p1, p2 are consecutive rows and columns
+            row[K.R_X + j] = w[K._TH + j]
+            row[K.R_REF + j] = ref[j]
         for j in range(NZ):
             row[K.R_STATE + j] = w[Z0 + j]
         uc, ua, _s1, _s2, zn = control(w, 0, 1, ref, p)
