@@ -20,15 +20,18 @@ from .analysis.stability import (
     estimate_study_bounds,
 )
 from .controllers import (
-    CONTROLLERS,
-    GAIN_NAMES,
-    PAPER_GAINS,
-    BsmcGains,
+    ControllerSpec,
+    Gain,
     Gains,
-    StabcGains,
+    controller_style,
     make_gains,
     paper_gains,
+    registered,
 )
+from .controllers import get as get_controller
+from .controllers import names as controller_names
+from .controllers import register as register_controller
+from .controllers import unregister as unregister_controller
 from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
 from .errors import ConfigError, EhstuneError
 from .gainsio import resolve_gains
@@ -96,17 +99,15 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "CONTROLLERS",
-    "GAIN_NAMES",
     "METRIC_NAMES",
-    "PAPER_GAINS",
     "BatchResult",
-    "BsmcGains",
     "CheckResult",
     "ConfigError",
     "Controller",
+    "ControllerSpec",
     "EhstuneError",
     "FixedScenario",
+    "Gain",
     "Gains",
     "GainsFile",
     "GainsFileError",
@@ -121,7 +122,6 @@ __all__ = [
     "SensitivityResult",
     "Simulation",
     "SimulationResult",
-    "StabcGains",
     "Study",
     "TuneOptions",
     "TuneSummary",
@@ -134,15 +134,20 @@ __all__ = [
     "check_lmi",
     "compute_limit",
     "constraint_values",
+    "controller_names",
+    "controller_style",
     "estimate_bounds",
     "estimate_study_bounds",
     "find_worst",
+    "get_controller",
     "load_gains_file",
     "load_results",
     "load_study",
     "make_gains",
     "paper_gains",
     "parse_study",
+    "register_controller",
+    "registered",
     "resolve_gains",
     "run_batch",
     "sample_scenarios",
@@ -151,6 +156,7 @@ __all__ = [
     "solve_limit",
     "trial_gains",
     "tune",
+    "unregister_controller",
     "write_limit",
     "write_report",
     "write_sensitivity",

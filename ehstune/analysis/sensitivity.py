@@ -24,7 +24,7 @@ import pandas as pd
 from SALib.analyze import sobol as sobol_analyze
 from SALib.sample import sobol as sobol_sample
 
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..errors import EhstuneError
 from ..fileio import atomic_path, name_part
 from ..sim.factors import FactorBox, factor_box
@@ -145,7 +145,7 @@ def sobol_indices(
 
 def sobol_sensitivity(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     n: int = 1024,
     seed: int = 0,

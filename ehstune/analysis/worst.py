@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from scipy.optimize import differential_evolution
 from scipy.stats import qmc
 
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..errors import ConfigError, EhstuneError
 from ..fileio import atomic_write_text, name_part
 from ..sim.factors import factor_box
@@ -171,7 +171,7 @@ class WorstOptions(BaseModel):
 
 def find_worst(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Gains,
     objective: str | None = None,
     seed: int = 0,

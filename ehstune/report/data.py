@@ -11,6 +11,7 @@ assembled :class:`~ehstune.report.build.Report`) â†’ blocks, appendix, figures â
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -18,19 +19,11 @@ from typing import Any
 import pandas as pd
 from pydantic import ValidationError
 
-from ..controllers import (
-    CONTROLLERS,
-    GAIN_NAMES,
-    PAPER_GAINS,
-    Controller,
-    Gains,
-    make_gains,
-    paper_gains,
-)
+from ..controllers import REGISTRY, Gains, all_gain_columns, get
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from ..tune import pareto
-from ..tune.results import ALL_GAIN_COLUMNS, Results, load_results
+from ..tune.results import Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
 from .style import label, report_order
@@ -99,17 +92,17 @@ class ReportData:
 
 def gain_columns(row: pd.Series) -> list[str]:
     """The gain columns of a stored trial row that hold a value (derived gains included)."""
-    return [n for n in ALL_GAIN_COLUMNS if n in row.index and pd.notna(row[n])]
+    return [n for n in all_gain_columns() if n in row.index and pd.notna(row[n])]
 
 
-def _gains_of(row: pd.Series, controller: str, cross_term: str) -> Gains | None:
+def _gains_of(row: pd.Series, controller: str, options: Mapping[str, str]) -> Gains | None:
     """The gains of a stored row, or None when this installation has no such controller."""
-    if controller not in CONTROLLERS:
+    if controller not in REGISTRY:
         return None
-    c: Controller = controller
-    vals = {n: float(row[n]) for n in GAIN_NAMES[c] if n in row and pd.notna(row[n])}
+    spec = get(controller)
+    vals = {n: float(row[n]) for n in spec.gain_names if n in row and pd.notna(row[n])}
     try:
-        return make_gains(c, vals, cross_term)
+        return spec.make_gains(vals, options)
     except (ValidationError, ValueError):
         return None
 
@@ -185,7 +178,7 @@ def _controller_report(res: Results, c: str, objectives: list[str]) -> Controlle
 
 
 def _enforced(controller: str, mode: str) -> tuple[str, ...] | None:
-    if controller not in CONTROLLERS:
+    if controller not in REGISTRY:
         return None
     try:
         from ..analysis.stability import constraint_names
@@ -207,7 +200,7 @@ def _stability_rows(res: Results, reps: dict[str, ControllerReport]) -> list[Sta
                     if k.startswith("margin_") and pd.notna(row[k])
                 }
                 rows.append(StabilityRow(c, kind, m, "stored", enforced))
-            elif kind == "paper gains" and c in PAPER_GAINS:
+            elif kind == "paper gains" and c in REGISTRY and get(c).paper is not None:
                 rows.append(replace(_computed_paper_margins(res, c), enforced=enforced))
     return rows
 
@@ -218,7 +211,7 @@ def _computed_paper_margins(res: Results, c: str) -> StabilityRow:
         from ..analysis.stability import PerturbationBounds, check_all
 
         bounds = PerturbationBounds.from_dict(res.meta["bounds"])
-        checks = check_all(c, paper_gains(c, res.study.cross_term()), bounds)  # type: ignore[arg-type]
+        checks = check_all(c, get(c).paper_gains(res.study.options(c)), bounds)
         return StabilityRow(
             c, "paper gains", {k: float(v.margin) for k, v in checks.items()}, "computed"
         )
@@ -249,7 +242,7 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
     rows = {c: r.recommended for c, r in reps.items() if r.recommended is not None}
     recs: dict[str, Gains] = {}
     for c, row in rows.items() if resimulate else ():
-        g = _gains_of(row, c, st.cross_term())
+        g = _gains_of(row, c, st.options(c))
         if g is not None:
             recs[c] = g
     notes = _notes(list(st.study.controllers), reps, res)
@@ -293,7 +286,10 @@ def _notes(
 ) -> list[str]:
     """What is missing: controllers without trials, incomplete or running studies."""
     notes = []
-    absent = [label(c) for c in report_order(CONTROLLERS) if c not in reps]
+    # with a single controller, name the registered ones it could have been compared with
+    absent = (
+        [label(c) for c in report_order(REGISTRY.names()) if c not in reps] if len(reps) < 2 else []
+    )
     if len(absent) == 1:
         notes.append(f"{absent[0]} is not part of this study; no comparison with it.")
     elif absent:

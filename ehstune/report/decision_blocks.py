@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from ..controllers import GAIN_UNITS
+from ..controllers import REGISTRY, get
 from ..sim.metrics import METRICS
 from .blocks import Block, _h, _p, _table
 from .data import ReportData
@@ -82,7 +82,7 @@ def _rejected(dec: Decision) -> list[str]:
 
 
 def _gains_table(a: Candidate) -> Block:
-    units = GAIN_UNITS.get(a.controller, {})  # type: ignore[call-overload]
+    units = get(a.controller).units if a.controller in REGISTRY else {}
     rows = [(n, f"{v:.6g}", html.escape(str(units.get(n, "?")))) for n, v in a.gains.items()]
     return _table(("gain", "value", "unit"), rows)
 

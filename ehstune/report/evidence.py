@@ -103,7 +103,7 @@ def _alternative(
     fr = fr.sort_values(d.objectives).iloc[:MAX_ALTERNATIVES]
     rows: list[tuple[pd.Series, Gains]] = []
     for _, r in fr.iterrows():
-        g = _gains_of(r, c, d.study.cross_term())
+        g = _gains_of(r, c, d.study.options(c))
         if g is not None:
             rows.append((r, g))
     if not rows:
@@ -136,7 +136,7 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
         if r.recommended is None:
             continue
         cand = _candidate(d, c, r.recommended, "recommended", None)
-        g = _gains_of(r.recommended, c, d.study.cross_term())
+        g = _gains_of(r.recommended, c, d.study.options(c))
         if g is not None and c in sim:
             cand = _measured(d, cand, g, sim[c])
         recs.append(cand)

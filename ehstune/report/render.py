@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import pandas as pd
 
+from ..analysis.worst import worst_file
+from ..controllers import all_gain_columns
 from ..fileio import atomic_files
 from ..sim.metrics import METRIC_NAMES
-from ..tune.results import ALL_GAIN_COLUMNS
 from . import blocks as rb
 from .appendix import extras_blocks, stability_blocks
 from .blocks import Block
@@ -148,6 +150,11 @@ def write_report(
         fronts_table(data).to_csv(stage.path("fronts.csv"), index=False)
         staged["fronts.csv"] = stage.path("fronts.csv")
         staged["dominance.csv"] = dominance_csv(rep, stage.path("dominance.csv"))
+        for w in rep.decision.worst.values():
+            if w.record is not None:  # a worst case searched by this report: cache it
+                name = worst_file(w.controller)
+                text = json.dumps(w.record, indent=2, allow_nan=False) + "\n"
+                staged[name] = stage.write_text(name, text)
         blocks = report_blocks(rep, figs)
         if "md" in formats:
             staged["report.md"] = stage.write_text("report.md", to_markdown(data, blocks, figs))
@@ -184,7 +191,7 @@ def fronts_table(data: ReportData) -> pd.DataFrame:
     if not frames:
         return pd.DataFrame(columns=["controller", "trial", *data.objectives, "recommended"])
     out = pd.concat(frames, ignore_index=True)
-    gains = [g for g in ALL_GAIN_COLUMNS if g in out]
+    gains = [g for g in all_gain_columns() if g in out]
     margins = [m for m in out.columns if m.startswith("margin_")]
     metrics = [m for m in METRIC_NAMES if m in out and m not in data.objectives]
     cols = ["controller", "trial", "recommended", *data.objectives, *metrics, *gains, *margins]

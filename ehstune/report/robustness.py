@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 from scipy.stats import qmc
 
-from ..analysis.stability import CERTIFICATE, CHECKS
-from ..analysis.worst import worst_file, write_worst
-from ..controllers import Gains
+from ..analysis.stability import certificate_of, checks_of
+from ..analysis.worst import worst_file
+from ..controllers import REGISTRY, Gains
 from ..errors import EhstuneError
 from ..sim.factors import factor_box
 from ..sim.metrics import METRIC_NAMES
@@ -49,6 +49,7 @@ class WorstCase:
     source: str = ""  # "search" or "study set #i"
     scenario: dict[str, Any] | None = None
     note: str = ""  # why stale / failed, in words
+    record: dict[str, Any] | None = None  # a new search's worst_<controller>.json, to write
 
 
 def _num(v: object) -> float:
@@ -96,7 +97,12 @@ def read_worst(d: ReportData, controller: str, trial: int, gains: Gains) -> Wors
 def worst_case(
     d: ReportData, controller: str, trial: int, gains: Gains, compute: bool
 ) -> WorstCase:
-    """The cached worst case of a point, searched anew when missing or stale and ``compute``."""
+    """The cached worst case of a point, searched anew when missing or stale and ``compute``.
+
+    A new search is not written here: its result rides on the :class:`WorstCase`
+    (``result``) and the report writes ``worst_<controller>.json`` together with its other
+    files (:func:`ehstune.report.render.write_report`), so a report that fails writes nothing.
+    """
     got = read_worst(d, controller, trial, gains)
     if got.status == "ok" or not compute:
         return got
@@ -106,14 +112,18 @@ def worst_case(
         w = find_worst(d.study, gains.kind, gains, None, scenarios=d.scenarios)
     except (EhstuneError, ValueError) as err:
         return WorstCase(controller, trial, "failed", got.objective, note=f"{got.note}; {err}")
-    note = f"{got.note}: searched by this report"
-    try:
-        path = write_worst(d.path, w, trial)
-        note += f" and written to {path.name}"
-    except (OSError, EhstuneError) as err:
-        note += f" (not cached: {getattr(err, 'strerror', None) or err})"
+    note = f"{got.note}: searched by this report and written to {worst_file(controller)}"
     return WorstCase(
-        controller, trial, "computed", w.objective, w.value, w.study_max, w.source, w.scenario, note
+        controller,
+        trial,
+        "computed",
+        w.objective,
+        w.value,
+        w.study_max,
+        w.source,
+        w.scenario,
+        note,
+        w.to_record(trial),
     )
 
 
@@ -196,8 +206,9 @@ def certificate_counts(d: ReportData) -> dict[str, CertificateCount]:
     out = {}
     for c, r in d.controllers.items():
         enforced = _enforced(c, d.study.stability.constraint) or ()
-        basis = enforced or tuple(CERTIFICATE.get(c, ()))  # type: ignore[call-overload]
-        if not CHECKS.get(c, ()):  # type: ignore[call-overload]
+        known = c in REGISTRY
+        basis = enforced or (certificate_of(c) if known else ())
+        if not known or not checks_of(c):
             basis = ()
         t = r.trials
         done = t[t["state"] == "COMPLETE"] if len(t) else t

@@ -1,24 +1,21 @@
 """How a controller is shown in a report: its label and colour, and the order of controllers.
 
 Every label and colour in ``ehstune.report`` comes from :func:`controller_style`, and every
-ordering of controllers from :func:`report_order`. Until the controller registry provides them,
-the names of today's controllers have fixed entries and any other name gets its upper-cased
-name and a colour from a fixed palette, chosen by a stable hash of the name.
+ordering of controllers from :func:`report_order`. A registered controller has its spec's label
+and colour (``ehstune.controllers``); a controller that only appears in stored trials (a
+plug-in this installation does not have) gets its upper-cased name and a colour from a fixed
+palette, chosen by a stable hash of the name.
 """
 
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterable, Mapping
-from types import MappingProxyType
+from collections.abc import Iterable
 
-#: Label and colour of the controllers that have them; also the report's order of controllers.
-KNOWN_STYLES: Mapping[str, tuple[str, str]] = MappingProxyType({
-    "stabc": ("STABC", "#1f5fbf"),
-    "bsmc": ("BSMC", "#c8322b"),
-})  # fmt: skip
+from ..controllers import REGISTRY, report_rank
+from ..controllers import controller_style as _registered_style
 
-#: Colours for any other controller (matplotlib's tab10 without its blue and red).
+#: Colours for controllers this installation does not know (matplotlib's tab10).
 PALETTE: tuple[str, ...] = (
     "#2ca02c",
     "#ff7f0e",
@@ -33,8 +30,8 @@ PALETTE: tuple[str, ...] = (
 
 def controller_style(name: str) -> tuple[str, str]:
     """(label, colour) of controller ``name``; the same name always gets the same pair."""
-    if name in KNOWN_STYLES:
-        return KNOWN_STYLES[name]
+    if name in REGISTRY:
+        return _registered_style(name)
     return name.upper(), PALETTE[zlib.crc32(name.encode("utf-8")) % len(PALETTE)]
 
 
@@ -49,7 +46,8 @@ def colour(name: str) -> str:
 
 
 def report_order(names: Iterable[str]) -> list[str]:
-    """``names`` without repeats: the styled controllers first (in their order), then the rest."""
+    """``names`` without repeats: registered controllers first (in their report order), then
+    the rest in the order given."""
     unique = list(dict.fromkeys(names))
-    known = [n for n in KNOWN_STYLES if n in unique]
-    return known + [n for n in unique if n not in KNOWN_STYLES]
+    known = sorted((n for n in unique if n in REGISTRY), key=report_rank)
+    return known + [n for n in unique if n not in REGISTRY]

@@ -21,7 +21,7 @@ from ..analysis.stability import (
     constraint_names,
     constraints_from_checks,
 )
-from ..controllers import Controller, Gains
+from ..controllers import Gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -61,7 +61,7 @@ def diverged_values(study: Study, finite: Mapping[str, float] | None = None) -> 
     return [max(ceil[n], extra.get(n, -math.inf)) for n in study.objectives.names]
 
 
-def constraint_keys(study: Study, controller: Controller) -> list[str]:
+def constraint_keys(study: Study, controller: str) -> list[str]:
     """Names of a trial's constraints in the order :func:`evaluate_batch` stores them."""
     return [*constraint_names(controller, study.stability.constraint), "divergence"]
 
@@ -89,7 +89,7 @@ def _reason(diverged: bool, n_div: int, n_s: int, names: Sequence[str], cons: li
 
 def evaluate_batch(
     study: Study,
-    controller: Controller,
+    controller: str,
     gains: Sequence[Gains],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,

@@ -10,12 +10,14 @@ Every file of the directory, its writer and its schema are documented in one pla
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 
+from ..controllers import all_gain_columns
 from ..errors import ConfigError, EhstuneError
 from ..fileio import atomic_files
 from ..inputfiles import MAX_RESULTS_JSON_BYTES, read_json
@@ -23,7 +25,7 @@ from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
-    "controller",  # "bsmc" | "stabc"
+    "controller",  # a registered controller name
     "trial",  # optuna trial number within the controller's study
     "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...
     "feasible",  # all enforced constraints <= 0 and not diverged
@@ -32,7 +34,13 @@ TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "is_paper",  # the enqueued paper gains
     "duration_s",  # wall time of the batch evaluation share of this trial
 )
-ALL_GAIN_COLUMNS: tuple[str, ...] = ("c", "k1", "eta1", "eta2", "eta3", "lambda", "eps", "k2")
+
+
+def gain_columns(controllers: Sequence[str] | None = None) -> tuple[str, ...]:
+    """Gain columns of a trials table: free and derived gains of ``controllers`` (default:
+    every registered one), first seen first."""
+    return all_gain_columns(list(controllers) if controllers is not None else None)
+
 
 STUDY_FILE = "study.json"
 SCENARIOS_FILE = "scenarios.parquet"
@@ -88,7 +96,7 @@ def _check_trials(df: pd.DataFrame, src: Path) -> None:
     """Required columns with their dtypes and the values the readers rely on."""
     from pandas.api import types as pt
 
-    from ..controllers import CONTROLLERS
+    from ..controllers import REGISTRY
     from ..sim.metrics import METRIC_NAMES
 
     def need(cols: tuple[str, ...], ok: Any, kind: str) -> None:
@@ -107,11 +115,11 @@ def _check_trials(df: pd.DataFrame, src: Path) -> None:
     need(("controller", "state", "reason"), strings, "string")
     need(("trial",), pt.is_integer_dtype, "integer")
     need(("feasible", "diverged", "is_paper"), pt.is_bool_dtype, "boolean")
-    need(("duration_s", *ALL_GAIN_COLUMNS, *METRIC_NAMES), floats, "numeric")
+    # a controller this installation does not know (a plug-in registered elsewhere) is read as
+    # stored; its gain columns are not required
+    known = [c for c in dict.fromkeys(df["controller"]) if c in REGISTRY]
+    need(("duration_s", *gain_columns(known), *METRIC_NAMES), floats, "numeric")
     need(tuple(c for c in df.columns if c.startswith("margin_")), floats, "numeric")
-    unknown = sorted(set(df["controller"]) - set(CONTROLLERS))
-    if unknown:
-        raise ResultsError(f"{src}: controller: unknown controller {unknown[0]!r}")
     if (df["trial"] < 0).any():
         raise ResultsError(f"{src}: trial: trial numbers must be >= 0")
     if df.duplicated(["controller", "trial"]).any():
