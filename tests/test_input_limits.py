@@ -13,6 +13,7 @@ import pytest
 from ehstune.analysis.bounds import estimate_bounds
 from ehstune.analysis.stability import assess, estimate_study_bounds
 from ehstune.analysis.worst import WorstOptions
+from ehstune.controllers import get as get_controller
 from ehstune.errors import ConfigError, InputFileError
 from ehstune.gainsio import resolve_gains
 from ehstune.inputfiles import read_json, read_toml
@@ -102,7 +103,12 @@ def test_plant_range_ends_keep_the_checks_finite() -> None:
             assert PlantParams.model_validate(st.plant.model_dump()) == st.plant
             b = estimate_study_bounds(st)
             for c in st.study.controllers:
-                g = resolve_gains(c, "paper", (), st.cross_term())
+                spec = get_controller(c)
+                g = (
+                    resolve_gains(c, "paper", (), st.options(c))
+                    if spec.paper is not None
+                    else spec.make_gains(spec.example or {}, st.options(c))
+                )
                 assess(c, g, b, "both").to_dict()
                 r = simulate_study(st, c, g)
                 assert r.metrics.shape == (len(r.scenarios), 5)

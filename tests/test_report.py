@@ -20,7 +20,7 @@ import pandas as pd
 import pytest
 
 from ehstune.cli import report as report_cmd
-from ehstune.controllers import PAPER_GAINS, make_gains
+from ehstune.controllers import get, make_gains
 from ehstune.report.build import build_report
 from ehstune.report.render import fronts_table, write_report
 from ehstune.report.verdict import times
@@ -28,7 +28,7 @@ from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
 from ehstune.study import parse_study
 from ehstune.tune import pareto
-from ehstune.tune.results import ALL_GAIN_COLUMNS, write_results
+from ehstune.tune.results import gain_columns, write_results
 
 DURATION_S = 0.3
 N_TRIALS = 24
@@ -58,16 +58,16 @@ def make_results(
     rng = np.random.default_rng(11)
     rows = []
     for c in controllers:
-        values = [dict(PAPER_GAINS[c])] if eta1_low <= 70.0 else []
+        values = [dict(get(c).paper or {})] if eta1_low <= 70.0 else []
         while len(values) < N_TRIALS:
             v = {}
-            for k, r in study.search.ranges(c).items():  # type: ignore[arg-type]
+            for k, r in study.ranges(c).items():
                 lo, hi = (np.log(r.low), np.log(r.high)) if r.log else (r.low, r.high)
                 u = rng.uniform(lo, hi)
                 v[k] = r.low if r.fixed else float(np.exp(u) if r.log else u)
             v["eta1"] = float(rng.uniform(eta1_low, 300.0))
             values.append(v)
-        gains = [make_gains(c, v) for v in values]  # type: ignore[arg-type]
+        gains = [make_gains(c, v) for v in values]
         b = run_batch(study.plant, gains, scen, study.simulation, study.reference)
         agg = aggregate(np.moveaxis(b.metrics, 2, 1), "max")
         for i, g in enumerate(gains):
@@ -87,7 +87,7 @@ def make_results(
                 "is_paper": d["eta1"] == 70.0 and i == 0,
                 "duration_s": 0.01,
             }
-            row.update({k: d.get(k, math.nan) for k in ALL_GAIN_COLUMNS})
+            row.update({k: d.get(k, math.nan) for k in gain_columns()})
             row.update(
                 {m: math.nan if running else float(agg[i, j]) for j, m in enumerate(METRIC_NAMES)}
             )
@@ -114,7 +114,13 @@ def tuned_report(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
     study = parse_study(
         {
-            "study": {"name": "tinytune", "seed": 2, "trials": 16, "population": 16},
+            "study": {
+                "name": "tinytune",
+                "seed": 2,
+                "trials": 16,
+                "population": 16,
+                "controllers": ["stabc", "bsmc"],
+            },
             "simulation": {"duration": 0.4, "sample_time": 1e-4},
             "uncertainty": {"scenarios": 5, "paper_case": True, "delta_f": [-0.3, 0.3]},
             "stability": {"constraint": "off"},

@@ -18,13 +18,13 @@ import pandas as pd
 import pytest
 from synthetic_results import make_results_dir
 
-from ehstune.controllers import PAPER_GAINS
+from ehstune.controllers import get, names
 from ehstune.report.build import build_report
 from ehstune.report.statistics import best_controller, comparison_pairs, paired_tests
 from ehstune.report.style import controller_style, report_order
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.study import parse_study
-from ehstune.tune.results import ALL_GAIN_COLUMNS, load_results, write_results
+from ehstune.tune.results import gain_columns, load_results, write_results
 
 #: Feasible points (rms_error_deg, chattering) of four fronts on the grid [0, 10]².
 KNOWN_FRONTS: dict[str, list[tuple[float, float]]] = {
@@ -54,8 +54,8 @@ def _row(
         "is_paper": False,
         "duration_s": 0.01,
     }
-    gains = dict(PAPER_GAINS.get(c, {}))  # type: ignore[call-overload]
-    row.update({g: float(gains.get(g, math.nan)) for g in ALL_GAIN_COLUMNS})
+    gains = dict((get(c).paper or {}) if c in names() else {})
+    row.update({g: float(gains.get(g, math.nan)) for g in gain_columns()})
     row.update({m: 0.5 for m in METRIC_NAMES})
     row["rms_error_deg"], row["chattering"] = float(f[0]), float(f[1])
     return row
@@ -175,7 +175,7 @@ def three(tmp_path_factory: pytest.TempPathFactory) -> Path:
     copy = res.trials[res.trials["controller"] == "stabc"].copy()
     copy["controller"] = "ctl_x"
     copy[list(METRIC_NAMES)] = copy[list(METRIC_NAMES)] * 1.25
-    copy[list(ALL_GAIN_COLUMNS)] = math.nan
+    copy[list(gain_columns())] = math.nan
     trials = pd.concat([res.trials, copy], ignore_index=True)
     write_results(path, res.study, trials, res.scenarios, res.meta)
     return path
@@ -280,7 +280,7 @@ def test_report_imports_form_one_way_layers() -> None:
 def test_no_report_module_names_a_controller() -> None:
     import ast
 
-    from ehstune.controllers import CONTROLLERS
+    from ehstune.controllers import names as controller_names
 
     for f in sorted(REPORT_DIR.glob("*.py")):
         if f.stem == "style":  # the one fallback table, until the registry provides styles
@@ -290,6 +290,6 @@ def test_no_report_module_names_a_controller() -> None:
             n.value
             for n in ast.walk(tree)
             if isinstance(n, ast.Constant) and isinstance(n.value, str)
-            and n.value.lower() in CONTROLLERS
+            and n.value.lower() in controller_names()
         }  # fmt: skip
         assert not named, (f.name, named)
