@@ -338,9 +338,12 @@ class Study(BaseModel):
         return dict(self.search[controller].ranges)
 
     def options(self, controller: str) -> dict[str, str]:
-        """The controller options of ``[search.<controller>]`` (e.g. the STABC's cross term)."""
+        """The controller options of ``[search.<controller>]`` (e.g. the STABC's cross term);
+        none for a controller this installation does not have (stored trials only)."""
         if controller in self.search:
             return dict(self.search[controller].options)
+        if controller not in REGISTRY:
+            return {}
         return get(controller).default_options()
 
 

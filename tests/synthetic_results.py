@@ -20,7 +20,7 @@ from ehstune.sim.simulation import run_batch
 from ehstune.study import Study, parse_study
 from ehstune.tune.results import gain_columns, write_results
 
-#: Moderate gains of both controllers: they track the mild cases to well under 0.05°.
+#: Moderate gains of every built-in controller: they track the mild cases to well under 0.05°.
 MODERATE: dict[str, list[dict[str, float]]] = {
     "stabc": [
         {"c": 100.0, "k1": 100.0, "eta1": 80.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0},
@@ -29,6 +29,14 @@ MODERATE: dict[str, list[dict[str, float]]] = {
     "bsmc": [
         {"c": 100.0, "k1": 100.0, "eta1": 80.0, "eta2": 1e6},
         {"c": 50.0, "k1": 45.0, "eta1": 150.0, "eta2": 1.3e6},
+    ],
+    "stabc_aw": [
+        {"c": 100.0, "k1": 100.0, "eta1": 80.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0},
+        {"c": 60.0, "k1": 150.0, "eta1": 60.0, "eta2": 2e5, "eta3": 4e6, "lambda": 2.0},
+    ],
+    "pidf": [
+        {"kp": 3000.0, "ki": 3e4, "kd": 5.0, "kff": 1.0, "kpl": 5.0},
+        {"kp": 1000.0, "ki": 1e4, "kd": 1.0, "kff": 0.9, "kpl": 0.0},
     ],
 }
 

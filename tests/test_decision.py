@@ -17,6 +17,7 @@ from synthetic_results import make_results_dir
 
 from ehstune.report.build import build_report
 from ehstune.report.decision import Candidate, Thresholds, decide, rail_rates, tradeoff
+from ehstune.report.render import write_report
 from ehstune.report.robustness import wilson_interval
 from ehstune.tune.pareto import paired_test
 
@@ -136,6 +137,8 @@ def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_decision_of_a_small_real_study(small: Path) -> None:
     rep = build_report(small)
     dec = rep.decision
+    assert not list(small.glob("worst_*.json"))  # building computes; only writing writes
+    write_report(small, formats=("md",))
     a = dec.choice.chosen
     assert a is not None and a.role == "recommended"
     assert a.trial == int(rep.data.controllers[a.controller].recommended["trial"])  # type: ignore[index]

@@ -270,7 +270,7 @@ def test_single_controller_and_running_study(tmp_path: Path) -> None:
     assert "report.html" not in w
     rep = build_report(res)
     d = rep.data
-    assert "BSMC is not part of this study; no comparison with it." in d.notes
+    assert "BSMC, STABC-AW, PIDF are not part of this study; no comparison with them." in d.notes
     assert any("STABC: 21 of 24 trials complete, 3 running" in n for n in d.notes)
     assert rep.verdict[0].startswith("Only STABC has feasible trials")
     assert not rep.stats.paired and not rep.stats.pairs

@@ -166,7 +166,7 @@ def three(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path, _ = make_results_dir(
         tmp_path_factory.mktemp("three") / "three",
         {
-            "study": {"name": "three", "seed": 4, "trials": 2},
+            "study": {"name": "three", "seed": 4, "trials": 2, "controllers": ["stabc", "bsmc"]},
             "simulation": {"duration": 0.3},
             "uncertainty": {"scenarios": 5, "paper_case": True},
         },
