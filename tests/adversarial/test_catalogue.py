@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from ehstune.controllers import names as controller_names
+
 from .cases import (
     GAINS,
     GAINS_COMMANDS,
@@ -169,7 +171,7 @@ OK_CASES = [
     Case("ok-bounds", _flag("bounds", "{S}", "--gains", "paper"), "ok"),
     Case("ok-simulate", _flag("simulate", "{S}", "--controller", "stabc", "--gains", "{G}"), "ok"),
     Case("ok-worst", _flag("worst", "{R}", "--popsize", "2", "--maxiter", "2"), "ok",
-         allow=(f"{R}/worst_stabc.json", f"{R}/worst_bsmc.json")),
+         allow=tuple(f"{R}/worst_{c}.json" for c in controller_names())),
     Case("ok-bench", _flag("bench", "--scenarios", "2", "--duration", "0.01"), "ok"),
 ]  # fmt: skip
 

@@ -18,6 +18,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from ehstune.controllers import names as controller_names
 from ehstune.deploy.gainsfile import canonical_json
 
 from .harness import Result, Tally, run_case
@@ -142,7 +143,7 @@ def test_fuzz_results_dir(
                 b[int(pos * len(b))] ^= x
             p.write_bytes(bytes(b))
         argv = ["worst", str(ws / R), "--popsize", "1", "--maxiter", "1"]
-        allow = (f"{R}/worst_stabc.json", f"{R}/worst_bsmc.json")
+        allow = tuple(f"{R}/worst_{c}.json" for c in controller_names())
         _judge(run_case(argv, ws, "any", allow=allow, timeout=60), tally)
 
 
