@@ -28,3 +28,15 @@ class ConfigError(EhstuneError):
     def with_source(self, source: str) -> ConfigError:
         """Return a copy that names the file the value came from."""
         return ConfigError(self.key, self.message, source)
+
+
+class Interrupted(EhstuneError):
+    """A run stopped on SIGINT or SIGTERM after saving what it had (see ``signum``).
+
+    The CLI prints ``str(err)`` as one line and exits with ``128 + signum`` (130, 143).
+    """
+
+    def __init__(self, signum: int, message: str) -> None:
+        self.signum = signum
+        self.exit_status = 128 + signum
+        super().__init__(message)

@@ -71,13 +71,13 @@ def parse_assignments(items: Sequence[str]) -> dict[str, float]:
     for item in items:
         name, sep, val = item.partition("=")
         if not sep or not name:
-            raise ConfigError("--set", f"expected NAME=VALUE, got {item!r}")
+            raise ConfigError("sets", f"expected NAME=VALUE, got {item!r}")
         try:
             x = float(val)
         except ValueError:
-            raise ConfigError(f"--set {name}", f"not a number: {val!r}") from None
+            raise ConfigError(f"sets {name}", f"not a number: {val!r}") from None
         if not math.isfinite(x):
-            raise ConfigError(f"--set {name}", "must be finite")
+            raise ConfigError(f"sets {name}", "must be finite")
         out[name.strip()] = x
     return out
 
@@ -89,7 +89,7 @@ def resolve_gains(
     overrides applied on top. Raises ConfigError for anything invalid."""
     if source is None or source == "paper":
         base = dict(PAPER_GAINS[controller])
-        src = "--gains paper"
+        src = "the paper's gains"
     else:
         base = read_flat_gains(source)
         src = str(source)

@@ -344,11 +344,9 @@ def resolve_scenario(study: Study, which: str | None) -> tuple[ScenarioSet, int 
         try:
             i = int(which)
         except ValueError:
-            raise ConfigError(
-                "--scenario", f"expected an index or 'paper', got {which!r}"
-            ) from None
+            raise ConfigError("scenario", f"expected an index or 'paper', got {which!r}") from None
         if not 0 <= i < len(full):
-            raise ConfigError("--scenario", f"index {i} outside the set of {len(full)} scenarios")
+            raise ConfigError("scenario", f"index {i} outside the set of {len(full)} scenarios")
     return full.subset([i]), i
 
 

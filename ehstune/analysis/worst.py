@@ -130,7 +130,7 @@ def find_worst(
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
     name = objective or study.objectives.names[0]
     if name not in METRIC_NAMES:
-        raise ConfigError("--objective", f"unknown objective {name!r} (known: {METRIC_NAMES})")
+        raise ConfigError("objective", f"unknown objective {name!r} (known: {METRIC_NAMES})")
     col = METRIC_NAMES.index(name)
     box = factor_box(study.uncertainty)
     if len(box) == 0:
@@ -217,7 +217,7 @@ def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str =
     """
     p = Path(path)
     if not p.is_file():
-        raise ConfigError("--append", f"{p} does not exist (copy the study file there first)")
+        raise ConfigError("path", f"{p} does not exist (copy the study file there first)")
     old = p.read_text(encoding="utf-8")
     blocks = []
     for e in entries:

@@ -1,7 +1,11 @@
 """The ``ehstune`` command line: a registry of thin subcommands over the public API.
 
 Each module in :data:`COMMANDS` defines ``HELP``, ``add_arguments(parser)`` and
-``run(args) -> int``. Configuration errors print one line and exit with status 2.
+``run(args) -> int``, and optionally ``FLAG_NAMES`` (library parameter → flag, where the two
+differ). Library errors name parameters (``ConfigError("workers", ...)``); the CLI names the
+flag instead (``--workers``): a parameter that is an argument's ``dest`` maps to its flag, the
+others through ``FLAG_NAMES``. Errors print one line and exit with status 2; SIGINT/SIGTERM
+exit with 130/143.
 """
 
 from __future__ import annotations
@@ -11,7 +15,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from ..errors import EhstuneError
+from ..errors import ConfigError, EhstuneError, Interrupted
 
 #: Subcommand name → module under ``ehstune.cli``.
 COMMANDS: dict[str, str] = {
@@ -38,8 +42,24 @@ def build_parser() -> argparse.ArgumentParser:
         mod = importlib.import_module(f"{__name__}.{mod_name}")
         p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _flags=flag_names(p, getattr(mod, "FLAG_NAMES", {})))
     return parser
+
+
+def flag_names(p: argparse.ArgumentParser, extra: dict[str, str]) -> dict[str, str]:
+    """Library parameter name → the flag of ``p`` that sets it (options only)."""
+    out = {a.dest: a.option_strings[-1] for a in p._actions if a.option_strings}
+    return {**out, **extra}
+
+
+def _render(err: EhstuneError, flags: dict[str, str]) -> str:
+    """The message of ``err`` with a parameter name replaced by its flag."""
+    if not isinstance(err, ConfigError) or err.source or not err.key:
+        return str(err)
+    head, sep, rest = err.key.partition(" ")
+    if head not in flags:
+        return str(err)
+    return str(ConfigError(flags[head] + sep + rest, err.message))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -48,8 +68,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args._run(args))
+    except Interrupted as err:
+        print(f"ehstune {args.command}: {err}", file=sys.stderr)
+        return err.exit_status
     except EhstuneError as err:
-        print(f"ehstune {args.command}: error: {err}", file=sys.stderr)
+        print(f"ehstune {args.command}: error: {_render(err, args._flags)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ehstune {args.command}: interrupted", file=sys.stderr)

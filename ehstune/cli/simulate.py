@@ -8,6 +8,9 @@ from ..gainsio import resolve_gains
 from ..sim.simulation import simulate_study
 from ..study import load_study
 
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"out": "--plot", "sets": "--set"}
+
 HELP = "simulate one controller and gain set over a study's scenarios"
 
 

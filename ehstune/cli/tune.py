@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import argparse
 
+import optuna
+
 from ..study import load_study
 from ..tune.runner import TuneOptions, tune
 from ._args import seed_arg
+
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"results_root": "--results"}
 
 HELP = "run or resume a tuning study; --trials is the total target per controller"
 
@@ -22,6 +27,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # the bar shows progress
     study = load_study(args.study)
     opts = TuneOptions(
         trials=args.trials, storage=args.storage, seed=args.seed, results_root=args.results

@@ -6,6 +6,9 @@ import argparse
 
 from ..deploy.verify import DEFAULT_SAMPLES, verify_export
 
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"n_samples": "--samples"}
+
 HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
 
 

@@ -10,6 +10,9 @@ from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
 
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"path": "--append"}
+
 HELP = "search the uncertainty box for the worst scenario of the recommended gains"
 
 

@@ -96,7 +96,7 @@ def parse_pick(pick: str) -> tuple[str, Any]:
     if sep and kind == "best" and arg in METRIC_NAMES:
         return "best", arg
     raise ConfigError(
-        "--pick", f"expected recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}"
+        "pick", f"expected recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}"
     )
 
 
@@ -303,12 +303,10 @@ def export_from_gains(
     src = Path(str(source))
     if str(source) != "paper" and src.is_file() and _is_exported(src):
         if study is not None or cross_term is not None:
-            raise ConfigError("--gains", "an exported gains file carries its own study context")
+            raise ConfigError("source", "an exported gains file carries its own study context")
         gf = load_gains_file(src)
         if gf.controller != controller:
-            raise ConfigError(
-                "--controller", f"{src} holds {gf.controller} gains, not {controller}"
-            )
+            raise ConfigError("controller", f"{src} holds {gf.controller} gains, not {controller}")
         scen = load_scenarios(src.parent / SCENARIOS_FILE, gf.provenance.seed)
         return ExportSummary(Path(out), gf, write_export(gf, scen, out, force))
     ctx = study or default_study()

@@ -169,7 +169,7 @@ def verify_export(
     if not p.is_dir():
         raise ConfigError("", "not an export directory", str(p))
     if n_samples < 2:
-        raise ConfigError("--samples", "must be >= 2")
+        raise ConfigError("n_samples", "must be >= 2")
     checks: list[Check] = []
     report = VerifyReport(p, checks)
     missing = [n for n in EXPORT_FILES if not (p / n).is_file()]

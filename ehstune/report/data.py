@@ -24,7 +24,7 @@ from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from ..tune import pareto
-from ..tune.results import Results, load_results
+from ..tune.results import BASELINE_STATE, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
 
@@ -129,7 +129,11 @@ def _violation(df: pd.DataFrame) -> pd.Series:
 
 
 def _controller_report(res: Results, c: Controller, objectives: list[str]) -> ControllerReport:
-    t = res.controller_trials(c)
+    rows = res.controller_trials(c)
+    t = rows[rows["state"] != BASELINE_STATE] if len(rows) else rows  # the optuna trials
+    # The paper baseline row; results of older versions flag a COMPLETE trial instead.
+    paper = rows[rows["is_paper"].astype(bool) & rows["state"].isin([BASELINE_STATE, "COMPLETE"])]
+    paper = paper.sort_values("state", key=lambda s: s != BASELINE_STATE, kind="stable")
     done = t[t["state"] == "COMPLETE"] if len(t) else t
     counts = {
         "trials": len(t),
@@ -145,7 +149,6 @@ def _controller_report(res: Results, c: Controller, objectives: list[str]) -> Co
     if len(fr):
         i, rule = pareto.choose(fr[objectives].to_numpy(dtype=float), res.study.report)
         rec = fr.iloc[i]
-    paper = done[done["is_paper"].astype(bool)] if len(done) else done
     infeas = done[~done["feasible"].astype(bool)] if len(done) else done
     tally: dict[str, int] = {}
     for r in infeas["reason"] if len(infeas) else []:

@@ -49,7 +49,7 @@ def check_figure_path(out: str | Path) -> Path:
     plt.close("all")
     if path.suffix.lstrip(".").lower() not in kinds:
         msg = f"unsupported figure type {path.suffix!r} (use .png, .pdf or .svg)"
-        raise ConfigError("--plot", msg)
+        raise ConfigError("out", msg)
     return path
 
 

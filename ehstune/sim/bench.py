@@ -52,7 +52,7 @@ def benchmark(
         sim = Simulation(duration=duration, t_skip=0.0)
     except ValidationError as err:
         msg = err.errors()[0]["msg"].removeprefix("Value error, ")
-        raise ConfigError("--duration", f"{msg} (got {duration!r})") from None
+        raise ConfigError("duration", f"{msg} (got {duration!r})") from None
     gains = [make_gains(controller, BENCH_GAINS[controller])]
     scen = sample_scenarios(Uncertainty(scenarios=scenarios), seed)
     t0 = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from types import TracebackType
 from typing import TYPE_CHECKING
 
@@ -41,6 +42,7 @@ class TuneProgress:
             TimeRemainingColumn(),
             disable=quiet,
         )
+        self._last_note = ""
         self._tasks = {
             c: self._progress.add_task(c, total=target, feasible=0, best="")
             for c in study.study.controllers
@@ -54,6 +56,16 @@ class TuneProgress:
         self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
     ) -> None:
         self._progress.__exit__(et, ev, tb)
+
+    def note(self, text: str) -> None:
+        """Print ``text`` once (above the bar; on stderr when quiet); repeats are dropped."""
+        if text == self._last_note:
+            return
+        self._last_note = text
+        if self.quiet:
+            print(f"ehstune tune: {text}", file=sys.stderr, flush=True)
+        else:
+            self._progress.console.print(text)
 
     def update(
         self, controller: Controller, done: int, target: int, feasible: int, s: optuna.Study

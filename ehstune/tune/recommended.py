@@ -25,7 +25,7 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
     """
     if controller not in CONTROLLERS or controller not in res.study.study.controllers:
         raise ConfigError(
-            "--controller", f"{controller!r} is not a controller of study {res.study.name}"
+            "controller", f"{controller!r} is not a controller of study {res.study.name}"
         )
     c: Controller = controller
     rows = res.controller_trials(c)
@@ -33,13 +33,13 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
         trial = recommend(rows, list(res.study.objectives.names), res.study.report)
     hit = rows[rows["trial"] == trial]
     if hit.empty:
-        raise ConfigError("--trial", f"{controller} has no trial {trial}")
+        raise ConfigError("trial", f"{controller} has no trial {trial}")
     row = hit.iloc[0]
     vals = {n: float(row[n]) for n in GAIN_NAMES[c] if n in row.index and _present(row[n])}
     try:
         return int(trial), make_gains(c, vals, res.study.cross_term())
     except ValidationError:
-        raise ConfigError("--trial", f"{controller} trial {trial} has no valid gains") from None
+        raise ConfigError("trial", f"{controller} trial {trial} has no valid gains") from None
 
 
 def _present(v: object) -> bool:

@@ -6,7 +6,9 @@ Written by :mod:`ehstune.tune.runner`, read by the report, export and analysis s
   ``scenario_digest``, ``n_scenarios``, ``bounds`` (stability bounds with their origin),
   ``versions``, ``git_commit``, ``created_utc``, ``storage``, ``controllers``.
 - ``scenarios.parquet``: :meth:`ScenarioSet.to_frame`.
-- ``trials.parquet`` / ``trials.csv``: one row per trial of every controller. Columns
+- ``trials.parquet`` / ``trials.csv``: one row per trial of every controller, plus one row per
+  controller with paper gains for the paper baseline (``trial`` = :data:`BASELINE_TRIAL`,
+  ``state`` = :data:`BASELINE_STATE`, ``is_paper`` true; never on a front). Columns
   :data:`TRIAL_BASE_COLUMNS`, one column per gain name (``c``, ``k1``, ``eta1``, ``eta2``,
   ``eta3``, ``lambda``, ``eps``, ``k2``; NaN where a gain does not apply), one column per metric
   of ``METRIC_NAMES`` (aggregated over the scenario set; +inf when diverged), and one
@@ -16,6 +18,8 @@ Written by :mod:`ehstune.tune.runner`, read by the report, export and analysis s
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,20 +27,24 @@ from typing import Any
 import pandas as pd
 
 from ..errors import EhstuneError
+from ..fileio import atomic_path
 from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
-    "controller",  # "bsmc" | "stabc"
-    "trial",  # optuna trial number within the controller's study
-    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...
+    "controller",  # a controller of the study
+    "trial",  # optuna trial number within the controller's study; -1 for the paper baseline
+    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...; BASELINE for the paper baseline
     "feasible",  # all enforced constraints <= 0 and not diverged
     "diverged",  # any scenario diverged
-    "reason",  # why infeasible ("" when feasible)
-    "is_paper",  # the enqueued paper gains
+    "reason",  # why infeasible ("" when feasible); for FAIL why ehstune failed it
+    "is_paper",  # the paper baseline row
     "duration_s",  # wall time of the batch evaluation share of this trial
 )
 ALL_GAIN_COLUMNS: tuple[str, ...] = ("c", "k1", "eta1", "eta2", "eta3", "lambda", "eps", "k2")
+#: ``trial`` and ``state`` of the paper baseline row (not an optuna trial).
+BASELINE_TRIAL = -1
+BASELINE_STATE = "BASELINE"
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:
@@ -133,18 +141,23 @@ def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) 
 def write_results(
     out: Path, study: Study, trials: pd.DataFrame, scenarios: ScenarioSet, meta: dict[str, Any]
 ) -> list[Path]:
-    """Write ``trials.parquet``/``.csv``, ``scenarios.parquet`` and ``study.json`` atomically."""
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
+    """Write ``trials.parquet``/``.csv``, ``scenarios.parquet`` and ``study.json`` atomically.
 
-    def _atomic(name: str, write: Any) -> None:
-        tmp = out / f".{name}.tmp"
-        write(tmp)
-        tmp.replace(out / name)
-        files.append(out / name)
-
-    _atomic("trials.parquet", lambda p: trials.to_parquet(p, index=False))
-    _atomic("trials.csv", lambda p: trials.to_csv(p, index=False))
-    _atomic("scenarios.parquet", lambda p: scenarios.to_frame().to_parquet(p))
-    _atomic("study.json", lambda p: p.write_text(json.dumps(meta, indent=2, allow_nan=False)))
-    return files
+    Every file is written to a temporary file first; only when all four are written are they
+    moved into place, so a failed write (full disk) leaves the previous results intact and no
+    temporary file behind. Raises :class:`ResultsError` (one line) when writing fails.
+    """
+    writers: dict[str, Callable[[Path], object]] = {
+        "trials.parquet": lambda p: trials.to_parquet(p, index=False),
+        "trials.csv": lambda p: trials.to_csv(p, index=False),
+        "scenarios.parquet": lambda p: scenarios.to_frame().to_parquet(p),
+        "study.json": lambda p: p.write_text(json.dumps(meta, indent=2, allow_nan=False)),
+    }
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with ExitStack() as stack:
+            for name, write in writers.items():
+                write(stack.enter_context(atomic_path(out / name)))
+    except OSError as err:
+        raise ResultsError(f"cannot write the results to {out}: {err.strerror or err}") from None
+    return [out / name for name in writers]

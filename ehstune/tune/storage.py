@@ -1,4 +1,4 @@
-"""Optuna storage for tuning studies: URLs, SQLite tuning, heartbeats for batches."""
+"""Optuna storage for tuning studies: URLs, SQLite tuning, heartbeats for batches, claim lock."""
 
 from __future__ import annotations
 
@@ -12,37 +12,83 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import optuna
+import sqlalchemy.exc
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
-from ..errors import ConfigError
+from ..errors import ConfigError, EhstuneError
 
 if TYPE_CHECKING:
     from ..study import Study
-    from .runner import TuneOptions
 
 HEARTBEAT_S = 2  # worker heartbeat interval [s]
-GRACE_S = 10  # a RUNNING trial without heartbeat for this long is failed and retried [s]
+GRACE_S = 10  # a RUNNING trial without a heartbeat for this long is failed and retried [s]
 MAX_RETRY = 3
 
 
-def storage_url(study: Study, opts: TuneOptions) -> str:
-    """The storage URL: command line, then study file, then ``results/<name>/study.db``."""
-    url = opts.storage or study.study.storage
+class StorageError(EhstuneError):
+    """The storage cannot be read or written (damaged database, full disk, lost server)."""
+
+
+def storage_url(study: Study, storage: str | None, results_root: str | Path) -> str:
+    """The storage URL: ``storage``, then the study file, then ``<results_root>/<name>/study.db``.
+
+    Creates the results directory for the default SQLite file; raises ``ConfigError`` naming
+    ``results_root`` when it cannot.
+    """
+    url = storage or study.study.storage
     if url:
+        _refuse_memory(url)
         return url
-    path = Path(opts.results_root) / study.name / "study.db"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = Path(results_root) / study.name / "study.db"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError("results_root", f"cannot create {path.parent}: {err.strerror}") from None
     return f"sqlite:///{path}"
 
 
+def _refuse_memory(url: str) -> None:
+    """An in-memory SQLite database lives in one connection: the heartbeat thread, the workers
+    and the results would each see another (empty) database, and nothing would survive."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        u = make_url(url)
+    except sqlalchemy.exc.ArgumentError:
+        return  # open_storage reports it
+    if u.get_backend_name() == "sqlite" and (
+        u.database in (None, "", ":memory:") or "mode=memory" in str(u.query)
+    ):
+        raise ConfigError(
+            "storage", f"{url!r} is an in-memory database; use a file, e.g. sqlite:///study.db"
+        )
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """``err`` as one short line (SQLAlchemy messages span several lines)."""
+    orig = getattr(err, "orig", None)  # the DB-API error inside SQLAlchemy's wrapper
+    text = " ".join(str(orig if orig is not None else err).split())
+    return text[:limit] or err.__class__.__name__
+
+
+@contextmanager
+def storage_errors(url: str) -> Iterator[None]:
+    """Turn the database errors raised inside the block into one-line :class:`StorageError`."""
+    try:
+        yield
+    except sqlalchemy.exc.SQLAlchemyError as err:
+        raise StorageError(f"storage {url!r}: {one_line(err)}") from None
+
+
 def open_storage(url: str) -> RDBStorage:
-    """An RDB storage with heartbeat-based stale-trial failure and retry."""
+    """An RDB storage with heartbeats; stale trials are retried with the same parameters."""
+    _refuse_memory(url)
     kwargs: dict[str, Any] = {"pool_pre_ping": True}
     if url.startswith("sqlite"):
         kwargs["connect_args"] = {"timeout": 120}
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
             storage = RDBStorage(
                 url,
                 engine_kwargs=kwargs,
@@ -53,10 +99,10 @@ def open_storage(url: str) -> RDBStorage:
                 ),
             )
     except Exception as err:  # sqlalchemy raises many kinds; report them as one line
-        msg = " ".join(str(err).split())[:200]
-        raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
+        raise ConfigError("storage", f"cannot open storage {url!r}: {one_line(err)}") from None
     if url.startswith("sqlite"):
-        _fast_sqlite(storage)
+        with storage_errors(url):
+            _fast_sqlite(storage)
     return storage
 
 

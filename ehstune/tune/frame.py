@@ -1,0 +1,81 @@
+"""All trials of a study as one table: the rows of ``trials.parquet`` (see :mod:`.results`).
+
+Optuna trials keep their number and state. The paper baseline of a controller
+(:mod:`.baseline`) is one more row with ``trial = -1`` (:data:`BASELINE_TRIAL`),
+``state = "BASELINE"`` and ``is_paper = True``; optuna trials have ``is_paper = False``.
+A FAIL row's ``reason`` says why ehstune failed it (stale, interrupted) when it did.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import optuna
+import pandas as pd
+from optuna.trial import FrozenTrial, TrialState
+
+from ..controllers import Controller
+from ..sim.metrics import METRIC_NAMES
+from .baseline import baseline_record
+from .records import trial_info, unjson
+from .results import ALL_GAIN_COLUMNS, BASELINE_STATE, BASELINE_TRIAL, TRIAL_BASE_COLUMNS
+from .stale import FAIL_REASON
+
+
+def _row(c: Controller, info: dict[str, Any], complete: bool) -> dict[str, Any]:
+    """The columns an info record decides (metrics only for complete evaluations)."""
+    row: dict[str, Any] = {
+        "controller": c,
+        "feasible": bool(info.get("feasible", False)) and complete,
+        "diverged": bool(info.get("diverged", False)),
+        "reason": str(info.get("reason", "")),
+        "duration_s": float(info.get("duration_s", math.nan)),
+    }
+    metrics = info.get("metrics") or {}
+    for m in METRIC_NAMES:
+        row[m] = unjson(metrics.get(m)) if complete else math.nan
+    for k, v in (info.get("margins") or {}).items():
+        row[f"margin_{k}"] = unjson(v)
+    return row
+
+
+def _trial_row(c: Controller, t: FrozenTrial) -> dict[str, Any]:
+    info = trial_info(t)
+    row = _row(c, info, t.state == TrialState.COMPLETE)
+    row.update(trial=t.number, state=t.state.name, is_paper=False)
+    if t.state == TrialState.FAIL and not row["reason"]:
+        row["reason"] = str(t.system_attrs.get(FAIL_REASON, ""))
+    gains = info.get("gains") or {}
+    for g in ALL_GAIN_COLUMNS:
+        row[g] = float(gains[g]) if g in gains else float(t.params.get(g, math.nan))
+    cons = t.constraints
+    row["constraint_max"] = float(max(cons.values())) if cons else math.nan
+    return row
+
+
+def _baseline_row(c: Controller, rec: dict[str, Any]) -> dict[str, Any]:
+    row = _row(c, rec, True)
+    row.update(trial=BASELINE_TRIAL, state=BASELINE_STATE, is_paper=True)
+    gains = rec.get("gains") or {}
+    for g in ALL_GAIN_COLUMNS:
+        row[g] = float(gains.get(g, math.nan))
+    cons = [unjson(v) for v in (rec.get("constraints") or {}).values()]
+    row["constraint_max"] = max(cons) if cons else math.nan
+    return row
+
+
+def trials_frame(studies: dict[Controller, optuna.Study]) -> pd.DataFrame:
+    """All trials of every controller, each baseline first, as one table."""
+    rows = []
+    for c, s in studies.items():
+        rec = baseline_record(s)
+        if rec is not None:
+            rows.append(_baseline_row(c, rec))
+        rows += [_trial_row(c, t) for t in s.get_trials(deepcopy=False)]
+    cols = [*TRIAL_BASE_COLUMNS, *ALL_GAIN_COLUMNS, *METRIC_NAMES]
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return pd.DataFrame(columns=cols)
+    margin_cols = sorted(c for c in df.columns if c.startswith("margin_"))
+    return df[[*cols, *margin_cols, "constraint_max"]]

@@ -1,0 +1,130 @@
+"""Stale RUNNING trials: failed (and retried) whether or not they ever sent a heartbeat.
+
+Optuna's own ``fail_stale_trials`` skips RUNNING trials that have no heartbeat row, which a kill
+between ``ask()`` and the first heartbeat (or a full disk) leaves behind; a resume would then
+wait for them forever. Here a RUNNING trial is stale when its last heartbeat, or its start when
+it has none, is older than the grace period. The reason is stored on the trial (system
+attribute :data:`FAIL_REASON`) before it is failed, and the storage's stale-trial callback
+(a retry with the same parameters) runs as in optuna.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as dt
+import os
+import socket
+from typing import NamedTuple
+
+import optuna
+import sqlalchemy
+from optuna.storages import RDBStorage
+from optuna.storages._rdb import models
+from optuna.trial import TrialState
+
+#: Trial system attribute: who asked the trial (``host:pid``).
+WORKER = "ehstune:worker"
+#: Trial system attribute: why ehstune failed the trial (stale, interrupted, ...).
+FAIL_REASON = "ehstune:fail_reason"
+
+
+def worker_tag(pid: int | None = None) -> str:
+    """A process of this host (default: this one) as the owner of trials: ``host:pid``."""
+    return f"{socket.gethostname()}:{os.getpid() if pid is None else pid}"
+
+
+class Running(NamedTuple):
+    """A RUNNING trial and how long it has been silent."""
+
+    trial_id: int
+    number: int
+    worker: str  # WORKER attribute, "?" if unset
+    idle_s: float  # since the last heartbeat, or since the start when it has none [s]
+    has_heartbeat: bool
+
+
+def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
+    """The RUNNING trials of one study with their silence (heartbeats on the storage clock)."""
+    trials = storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,))
+    if not trials:
+        return []
+    ids = [t._trial_id for t in trials]
+    hb = models.TrialHeartbeatModel
+    with storage.engine.connect() as conn:
+        db_now = conn.execute(sqlalchemy.select(sqlalchemy.func.now())).scalar_one()
+        rows = conn.execute(
+            sqlalchemy.select(hb.trial_id, hb.heartbeat).where(hb.trial_id.in_(ids))
+        ).all()
+    db_now = db_now.replace(tzinfo=None)  # as optuna does (PostgreSQL returns an aware time)
+    beats = {int(tid): beat.replace(tzinfo=None) for tid, beat in rows}
+    local_now = dt.datetime.now()  # optuna stamps datetime_start with the asker's local clock
+    out = []
+    for t in trials:
+        beat = beats.get(t._trial_id)
+        if beat is not None:
+            idle = (db_now - beat).total_seconds()
+        elif t.datetime_start is not None:
+            idle = (local_now - t.datetime_start).total_seconds()
+        else:
+            idle = 0.0
+        worker = str(t.system_attrs.get(WORKER, "?"))
+        out.append(Running(t._trial_id, t.number, worker, idle, beat is not None))
+    return out
+
+
+def fail_stale_trials(s: optuna.Study, storage: RDBStorage, grace_s: float) -> list[int]:
+    """Fail the RUNNING trials of ``s`` silent for more than ``grace_s``; their numbers.
+
+    A trial another process finishes (or fails) first is skipped.
+    """
+    failed = []
+    for r in running_trials(storage, s._study_id):
+        if r.idle_s <= grace_s:
+            continue
+        since = "heartbeat" if r.has_heartbeat else "heartbeat (none sent since its start)"
+        why = f"stale: no {since} for {r.idle_s:.0f} s from worker {r.worker}"
+        try:
+            storage.set_trial_system_attr(r.trial_id, FAIL_REASON, why)
+            if storage.set_trial_state_values(r.trial_id, state=TrialState.FAIL):
+                failed.append(r.trial_id)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            continue  # finished or failed elsewhere meanwhile
+    callback = storage.get_heartbeat_stale_trial_callback()
+    numbers = []
+    for tid in failed:
+        frozen = copy.deepcopy(storage.get_trial(tid))
+        numbers.append(frozen.number)
+        if callback is not None:
+            callback(s, frozen)
+    return numbers
+
+
+def fail_trials_of(storage: RDBStorage, study_id: int, workers: set[str], reason: str) -> int:
+    """Fail the RUNNING trials of one study owned by ``workers`` (dead for sure); how many."""
+    n = 0
+    for r in running_trials(storage, study_id):
+        if r.worker not in workers:
+            continue
+        try:
+            storage.set_trial_system_attr(r.trial_id, FAIL_REASON, reason)
+            n += bool(storage.set_trial_state_values(r.trial_id, state=TrialState.FAIL))
+        except optuna.exceptions.UpdateFinishedTrialError:
+            continue
+    return n
+
+
+def waiting_note(running: list[Running], grace_s: float, quiet_s: float) -> str | None:
+    """What a worker with nothing to ask waits for, or None while every trial is beating.
+
+    ``quiet_s``: silence that is still normal (a heartbeat interval or two).
+    """
+    silent = [r for r in running if r.idle_s > quiet_s]
+    if not silent:
+        return None
+    workers = sorted({r.worker for r in silent})
+    left = max(0.0, grace_s - max(r.idle_s for r in silent))
+    n = len(silent)
+    return (
+        f"waiting for {n} RUNNING trial{'s' if n > 1 else ''} of worker "
+        f"{', '.join(workers)} (silent, stale in {left:.0f} s)"
+    )
