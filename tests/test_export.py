@@ -109,7 +109,7 @@ def test_pick_parsing() -> None:
     assert parse_pick("trial:12") == ("trial", 12)
     assert parse_pick("best:chattering") == ("best", "chattering")
     for bad in ("trial:x", "best:speed", "first", "trial:-1"):
-        with pytest.raises(ConfigError, match="--pick"):
+        with pytest.raises(ConfigError, match=r"^pick: expected"):
             parse_pick(bad)
 
 

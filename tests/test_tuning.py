@@ -94,8 +94,10 @@ def test_determinism_same_seed(tmp_path: Path) -> None:
     ]
     a, b = (f[cols].sort_values(["controller", "trial"]).reset_index(drop=True) for f in frames)
     pd.testing.assert_frame_equal(a, b)
-    assert len(a) == 20  # exactly the target per controller
-    assert a.loc[a["trial"] == 0, "eta2"].tolist() == [5e10, 1e9]  # paper gains enqueued first
+    assert len(a) == 22  # exactly the target per controller, plus one paper baseline each
+    base = frames[0][frames[0]["is_paper"]]
+    assert base["trial"].tolist() == [-1, -1] and set(base["state"]) == {"BASELINE"}
+    assert base["eta2"].tolist() == [5e10, 1e9]  # the paper's gains, η2 outside the range
 
 
 @pytest.mark.parametrize("sampler", ["tpe", "random", "gp"])
@@ -109,6 +111,7 @@ def test_other_samplers(tmp_path: Path, sampler: str) -> None:
     s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
     assert s.counts["stabc"][0] == 6
     trials = load_results(tmp_path / "r" / "tiny").trials
+    trials = trials[trials["state"] == "COMPLETE"]
     assert trials["eta2"].nunique() == 6  # the sampler proposed distinct points
 
 
@@ -139,7 +142,7 @@ def test_results_files_and_target_is_total(tmp_path: Path) -> None:
     s2 = tune(load_study(path), TuneOptions(results_root=root), quiet=True)  # nothing to add
     assert {c: n for c, (n, _) in s2.counts.items()} == {"bsmc": 6, "stabc": 6}
     res = load_results(Path(root) / "tiny")
-    assert len(res.trials) == 12
+    assert len(res.trials) == 14  # 6 trials per controller and one paper baseline each
     assert set(res.meta) >= {"config", "seed", "scenario_digest", "versions", "bounds"}
     assert res.meta["scenario_digest"] == res.scenarios.digest()
     for f in ("trials.parquet", "trials.csv", "scenarios.parquet", "study.json", "study.db"):
@@ -179,7 +182,7 @@ def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
     assert "no trial is feasible" in proc.stdout
     res = load_results(root / "tiny")
     assert not res.trials["feasible"].any()
-    assert (res.trials["margin_paper"] < 0).all()
+    assert (res.trials["margin_paper"] < 0).all()  # the paper baseline's too
 
 
 def test_lmi_constraint_has_feasible_front(tmp_path: Path) -> None:

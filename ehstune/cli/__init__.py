@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from collections.abc import Sequence
+from types import FrameType
 
 from ..errors import ConfigError, EhstuneError, Interrupted
 
@@ -66,6 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ehstune`` console script; returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    old = signal.signal(signal.SIGTERM, _terminate)  # a command may install its own meanwhile
     try:
         return int(args._run(args))
     except Interrupted as err:
@@ -77,6 +80,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"ehstune {args.command}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _terminate(signum: int, _frame: FrameType | None) -> None:
+    """SIGTERM outside a command's own handling: stop like Ctrl-C (exit 143, no traceback)."""
+    raise Interrupted(signum, "interrupted by SIGTERM")
 
 
 if __name__ == "__main__":  # pragma: no cover

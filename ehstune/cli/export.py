@@ -40,13 +40,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("export", "give either RESULTS_DIR or --gains FILE")
     if args.results is not None:
         if args.study or args.cross_term:
-            raise ConfigError("study", "--study and --cross-term apply to --gains only")
+            raise ConfigError("--study", "--study and --cross-term apply to --gains only")
         summary = export_from_results(
             args.results, args.controller, args.out, args.pick or "recommended", args.force
         )
     else:
         if args.pick:
-            raise ConfigError("pick", "--pick applies to RESULTS_DIR only")
+            raise ConfigError("--pick", "--pick applies to RESULTS_DIR only")
         study = load_study(args.study) if args.study else None
         summary = export_from_gains(
             args.gains, args.controller, args.out, study, args.cross_term, args.force

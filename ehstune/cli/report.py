@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     bad = sorted(set(formats) - set(FORMATS))
     if bad or not formats:
         raise ConfigError(
-            "format", f"expected a comma-separated subset of html,md, got {args.format!r}"
+            "--format", f"expected a comma-separated subset of html,md, got {args.format!r}"
         )
     from ..report.render import write_report
 

@@ -175,7 +175,7 @@ def fail_unfinished(s: optuna.Study, trials: list[Trial], reason: str) -> int:
                 n += 1
         except optuna.exceptions.UpdateFinishedTrialError:
             continue
-        except sqlalchemy.exc.SQLAlchemyError:
+        except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError):
             break
     return n
 

@@ -65,10 +65,14 @@ def _refuse_memory(url: str) -> None:
 
 
 def one_line(err: BaseException, limit: int = 200) -> str:
-    """``err`` as one short line (SQLAlchemy messages span several lines)."""
-    orig = getattr(err, "orig", None)  # the DB-API error inside SQLAlchemy's wrapper
-    text = " ".join(str(orig if orig is not None else err).split())
-    return text[:limit] or err.__class__.__name__
+    """``err`` as one short line: the database's own message where optuna or SQLAlchemy
+    wrapped it (their messages span several lines)."""
+    inner: BaseException = err
+    while isinstance(inner, optuna.exceptions.StorageInternalError) and inner.__cause__:
+        inner = inner.__cause__
+    orig = getattr(inner, "orig", None)  # the DB-API error inside SQLAlchemy's wrapper
+    text = " ".join(str(orig if orig is not None else inner).split())
+    return text[:limit] or inner.__class__.__name__
 
 
 @contextmanager
@@ -76,7 +80,7 @@ def storage_errors(url: str) -> Iterator[None]:
     """Turn the database errors raised inside the block into one-line :class:`StorageError`."""
     try:
         yield
-    except sqlalchemy.exc.SQLAlchemyError as err:
+    except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
         raise StorageError(f"storage {url!r}: {one_line(err)}") from None
 
 
