@@ -58,8 +58,9 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) -> int:
-    """``ROUNDS`` killed runs and the final resume; returns the rounds survived."""
+def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) -> tuple[int, int]:
+    """``ROUNDS`` runs killed at random (some finish first) and the final resume; returns
+    (rounds survived, rounds killed)."""
     name = f"fi_{uuid.uuid4().hex[:8]}"
     path = write_study(
         tmp, name=name, trials=6, population=4, controllers='["bsmc", "stabc"]', duration=0.15
@@ -72,7 +73,7 @@ def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) ->
     if workers > 1:
         base_cmd += ["--workers", str(workers)]
     rng = random.Random(20240610)
-    survived, target, before, base0 = 0, 6, {}, {}
+    survived, killed, target, before, base0 = 0, 0, 6, {}, {}
     for r in range(ROUNDS):
         target += 2
         proc = subprocess.Popen(
@@ -86,6 +87,7 @@ def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) ->
             _, err = proc.communicate(timeout=rng.uniform(0.0, delay_s))
             assert proc.returncode == 0, f"round {r}: {err}"
         except subprocess.TimeoutExpired:
+            killed += 1
             family = _descendants(proc.pid)
             os.kill(proc.pid, signal.SIGKILL)
             proc.communicate()
@@ -120,14 +122,14 @@ def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) ->
     if storage:
         for c in CONTROLLERS:
             optuna.delete_study(study_name=f"{name}/{c}", storage=storage)
-    return survived
+    return survived, killed
 
 
 @pytest.mark.slow
 def test_kill9_rounds_on_sqlite(tmp_path: Path) -> None:
-    n = _run_rounds(tmp_path, None, 1, delay_s=7.0)
-    print(f"fault injection, SQLite, 1 worker: {n} kill -9 rounds survived")
-    assert n == ROUNDS
+    n, killed = _run_rounds(tmp_path, None, 1, delay_s=7.0)
+    print(f"fault injection, SQLite, 1 worker: {n} rounds survived ({killed} killed by -9)")
+    assert n == ROUNDS and killed >= ROUNDS // 2
 
 
 @pytest.mark.slow
@@ -135,6 +137,6 @@ def test_kill9_rounds_on_postgresql_with_workers(tmp_path: Path) -> None:
     url = os.environ.get("EHSTUNE_TEST_PG_URL")
     if not url:
         pytest.skip("EHSTUNE_TEST_PG_URL is not set (.ci/run sets it to the local PostgreSQL)")
-    n = _run_rounds(tmp_path, url, 2, delay_s=12.0)
-    print(f"fault injection, PostgreSQL, 2 workers: {n} kill -9 rounds survived")
-    assert n == ROUNDS
+    n, killed = _run_rounds(tmp_path, url, 2, delay_s=12.0)
+    print(f"fault injection, PostgreSQL, 2 workers: {n} rounds survived ({killed} killed by -9)")
+    assert n == ROUNDS and killed >= ROUNDS // 2

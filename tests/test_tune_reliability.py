@@ -141,7 +141,8 @@ def test_signal_fails_the_round_and_exits_with_one_line(
     assert err.startswith(f"ehstune tune: interrupted by {sig.name}")
     st = by_state(url, "rel/bsmc")
     assert set(st) <= {"COMPLETE", "FAIL"}
-    assert all(t.system_attrs[FAIL_REASON] == f"interrupted by {sig.name}" for t in st.get("FAIL", []))
+    reasons = {t.system_attrs[FAIL_REASON] for t in st.get("FAIL", [])}
+    assert reasons <= {f"interrupted by {sig.name}"}
     trials = load_results(root / "rel").trials
     assert (trials["state"] == "COMPLETE").sum() == len(st["COMPLETE"])  # results written
 
