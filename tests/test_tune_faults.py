@@ -61,7 +61,7 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _run_rounds(tmp: Path, storage: str | None, workers: int, delay_s: float) -> tuple[int, int]:
+def _run_rounds(tmp: Path, storage: str | None, workers: int) -> tuple[int, int]:
     """``ROUNDS`` runs killed at random (some finish first) and the final resume; returns
     (rounds survived, rounds killed)."""
     name = f"fi_{uuid.uuid4().hex[:8]}"

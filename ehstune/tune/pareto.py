@@ -184,7 +184,7 @@ def choose(F: np.ndarray, config: ReportConfig) -> tuple[int, str]:
     if config.decision == "high_tradeoff" and m >= 2 and n >= 3:
         with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
             # pymoo calls warnings.filterwarnings("ignore") inside; catch_warnings restores it.
-            warnings.simplefilter("ignore")  # also pymoo's scipy.spatial.ckdtree deprecation
+            warnings.filterwarnings("ignore", category=DeprecationWarning)  # scipy's ckdtree
             from pymoo.mcdm.high_tradeoff import HighTradeoffPoints
 
             found = HighTradeoffPoints().do(Fn)
@@ -279,7 +279,9 @@ def paired_test(metric: str, x: np.ndarray, y: np.ndarray) -> PairedTest:
     p = math.nan
     if n > 0 and np.any(d != 0.0):
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # small-sample / normal-approximation notices
+            # scipy's small-sample / zeros / normal-approximation notices
+            warnings.filterwarnings("ignore", category=UserWarning)
+            warnings.filterwarnings("ignore", category=RuntimeWarning)
             p = float(stats.wilcoxon(d, zero_method="wilcox").pvalue)
     return PairedTest(
         metric=metric,

@@ -113,12 +113,14 @@ def run_processes(
         ctx.Process(target=_worker_main, args=({**payload, "worker": i},), daemon=False)
         for i in range(workers)
     ]
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited: workers ignore Ctrl-C
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None  # inherited by workers
     try:
         for p in procs:
             p.start()
     finally:
-        signal.signal(signal.SIGINT, old)
+        if main:
+            signal.signal(signal.SIGINT, old)
     try:
         while any(p.is_alive() for p in procs):
             stop.check()
