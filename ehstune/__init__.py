@@ -28,7 +28,7 @@ from .controllers import (
     paper_gains,
 )
 from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
-from .errors import ConfigError, EhstuneError
+from .errors import ConfigError, EhstuneError, Interrupted
 from .gainsio import resolve_gains
 from .sim.metrics import METRIC_NAMES, aggregate
 from .sim.plant import PlantParams
@@ -85,6 +85,7 @@ __all__ = [
     "Gains",
     "GainsFile",
     "GainsFileError",
+    "Interrupted",
     "LimitGrid",
     "LimitResult",
     "LmiResult",

@@ -31,7 +31,7 @@ from ehstune.tune.results import load_results
 ROUNDS = 20
 #: Kill delays are uniform in [0, SPREAD × the wall time of a first, unkilled run], so they
 #: cover start-up to the final write on a fast or a loaded machine alike.
-SPREAD = 1.3
+SPREAD = 1.0
 CONTROLLERS = ("bsmc", "stabc")
 Snapshot = dict[tuple[str, int], tuple[tuple[float, ...], tuple[tuple[str, float], ...]]]
 

@@ -93,6 +93,25 @@ def test_paper_baseline_is_stored_beside_the_study_not_as_a_trial(tmp_path: Path
     assert again["metrics"] == rec["metrics"] and again["gains"] == rec["gains"]
 
 
+def test_report_takes_the_paper_gains_from_the_baseline_and_keeps_it_off_fronts(
+    tmp_path: Path,
+) -> None:
+    from ehstune.report.data import build_report_data
+    from ehstune.report.verdict import write_verdict
+
+    path = write_study(tmp_path, trials=6, controllers='["bsmc", "stabc"]')
+    root = tmp_path / "res"
+    tune(load_study(path), TuneOptions(results_root=str(root)), quiet=True)
+    d = build_report_data(root / "rel")
+    for r in d.controllers.values():
+        assert r.paper is not None and int(r.paper["trial"]) == -1
+        assert r.counts["trials"] == 6 and r.counts["complete"] == 6  # the baseline is no trial
+        assert -1 not in set(r.front["trial"])
+        assert r.recommended is None or int(r.recommended["trial"]) >= 0
+    verdict = " ".join(write_verdict(d))
+    assert "The paper's BSMC gains" in verdict and "The paper's STABC gains" in verdict
+
+
 def test_baseline_gains_without_paper_values_take_defaults(tmp_path: Path) -> None:
     study = load_study(write_study(tmp_path, extra="\n[search.bsmc]\nk2 = [0.0, 5.0]\n"))
     g = baseline_gains(study, "bsmc")
