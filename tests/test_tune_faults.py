@@ -1,12 +1,13 @@
-"""Fault injection (issue 10): kill -9 the tuner at random moments, then resume.
+"""Fault injection (issue 10): kill -9 the tuner at many moments, then resume.
 
-Each round runs ``ehstune tune`` with a slightly higher target and kills it with SIGKILL after a
-random wall-clock delay (seeded), so over the rounds the kill lands in every phase: start-up,
-storage creation, the baseline, ``ask``, a batch, ``tell``, waiting for stale trials and
-writing the results (a round that finishes first writes them). There are no test hooks in the
-library. After every kill: no COMPLETE trial is lost or changed (values and parameters by trial
-number), the paper baseline once stored never changes, no process of the run is left (with
-``--workers`` the workers die with their parent) and an existing results directory loads.
+Each round runs ``ehstune tune`` with a slightly higher target and kills it with SIGKILL: while
+it writes the results (a temporary results file is seen), right after it created a trial
+(inside ``ask``, before the first heartbeat), or after a seeded random delay, which lands in
+start-up, storage creation, the baseline, batches, ``tell`` and waiting for stale trials. The
+moments are observed from outside; there are no test hooks in the library. After every kill:
+no COMPLETE trial is lost or changed (values and parameters by trial number), the paper
+baseline once stored never changes, no process of the run is left (with ``--workers`` the
+workers die with their parent) and an existing results directory loads.
 A final resume must reach exactly the target with nothing RUNNING or WAITING.
 """
 
@@ -23,24 +24,24 @@ from typing import Any
 
 import optuna
 import pytest
+import sqlalchemy
 from tuning_helpers import alive, by_state, children, cli, write_study
 
 from ehstune.tune.baseline import BASELINE
 from ehstune.tune.results import load_results
 
 ROUNDS = 20
-#: Kill delays are uniform in [0, SPREAD × the wall time of a first, unkilled run], so they
-#: cover start-up to the final write on a fast or a loaded machine alike.
+#: Random kill delays are uniform in [0, SPREAD × the wall time of a first, unkilled run], so
+#: they cover start-up to the end on a fast or a loaded machine alike.
 SPREAD = 1.0
-CONTROLLERS = ("bsmc", "stabc")
 Snapshot = dict[tuple[str, int], tuple[tuple[float, ...], tuple[tuple[str, float], ...]]]
 
 
-def _snapshot(url: str, name: str) -> tuple[Snapshot, dict[str, Any]]:
+def _snapshot(url: str, name: str, controllers: tuple[str, ...]) -> tuple[Snapshot, dict[str, Any]]:
     """COMPLETE trials (values, params) by (controller, number) and the baseline records."""
     snap: Snapshot = {}
     base: dict[str, Any] = {}
-    for c in CONTROLLERS:
+    for c in controllers:
         try:
             s = optuna.load_study(study_name=f"{name}/{c}", storage=url)
         except KeyError:  # not created yet
@@ -61,26 +62,84 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _run_rounds(tmp: Path, storage: str | None, workers: int) -> tuple[int, int]:
-    """``ROUNDS`` runs killed at random (some finish first) and the final resume; returns
-    (rounds survived, rounds killed)."""
-    name = f"fi_{uuid.uuid4().hex[:8]}"
-    path = write_study(
-        tmp, name=name, trials=6, population=4, controllers='["bsmc", "stabc"]', duration=0.15
+def _n_trials(engine: sqlalchemy.Engine, name: str) -> int:
+    """Trial rows of every ``<name>/*`` study, read with plain SQL (0 before the schema)."""
+    q = sqlalchemy.text(
+        "SELECT count(*) FROM trials JOIN studies ON trials.study_id = studies.study_id "
+        "WHERE studies.study_name LIKE :n"
     )
+    try:
+        with engine.connect() as conn:
+            return int(conn.execute(q, {"n": f"{name}/%"}).scalar_one())
+    except sqlalchemy.exc.DBAPIError:
+        return 0
+
+
+def _tmp_files(d: Path) -> set[str]:
+    return {f for f in os.listdir(d) if f.endswith(".tmp")} if d.is_dir() else set()
+
+
+def _await_phase(
+    proc: subprocess.Popen[str], phase: str, engine: sqlalchemy.Engine, name: str, out: Path
+) -> bool:
+    """Wait (≤ 120 s) until the run is in ``phase``: ``ask`` (a new trial row appeared) or
+    ``write`` (a temporary results file exists); False if it ended first."""
+    n0 = _n_trials(engine, name) if phase == "ask" else 0
+    old = _tmp_files(out)  # left by an earlier kill while writing: not this run's
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if phase == "ask" and _n_trials(engine, name) > n0:
+            return True
+        if phase == "write" and _tmp_files(out) - old:
+            return True
+        time.sleep(0.002 if phase == "write" else 0.01)
+    return proc.poll() is None
+
+
+def _kill(proc: subprocess.Popen[str], group: bool) -> None:
+    """SIGKILL the tuner (``group``: with its workers) and wait until none of them is left."""
+    family = _descendants(proc.pid)
+    if group:
+        os.killpg(proc.pid, signal.SIGKILL)
+    else:
+        os.kill(proc.pid, signal.SIGKILL)  # the workers must die with it by themselves
+    proc.communicate()
+    deadline = time.monotonic() + 60
+    while any(alive(p) for p in family) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(p) for p in family), f"orphans {family}"
+
+
+def _run_rounds(
+    tmp: Path, storage: str | None, workers: int, controllers: tuple[str, ...]
+) -> dict[str, int]:
+    """``ROUNDS`` runs killed with SIGKILL (some finish first), then the final resume.
+
+    Rounds cycle through the kill moments: during the results write, right after a trial is
+    created (inside ``ask``; the whole process group, workers included), and at a random delay
+    in [0, SPREAD × the wall time of a first, unkilled run] (the parent only). Returns how
+    many rounds survived, were killed at each moment, or finished first.
+    """
+    name = f"fi_{uuid.uuid4().hex[:8]}"
+    listed = "[" + ", ".join(f'"{c}"' for c in controllers) + "]"
+    path = write_study(tmp, name=name, trials=6, population=4, controllers=listed, duration=0.15)
     root = tmp / "res"
     url = storage or f"sqlite:///{root / name / 'study.db'}"
+    # Polling must never create the SQLite file or its schema: a read-only URI.
+    db = root / name / "study.db"
+    engine = sqlalchemy.create_engine(storage or f"sqlite:///file:{db}?mode=ro&uri=true")
     base_cmd = cli("tune", str(path), "--results", str(root), "--quiet")
     if storage:
         base_cmd += ["--storage", storage]
     if workers > 1:
         base_cmd += ["--workers", str(workers)]
     rng = random.Random(20240610)
-    t0 = time.monotonic()  # an unkilled first run sets the time scale of the kills
+    t0 = time.monotonic()
     first = subprocess.run([*base_cmd, "--trials", "6"], capture_output=True, text=True)
     assert first.returncode == 0, first.stderr
     scale = SPREAD * (time.monotonic() - t0)
-    survived, killed, target, (before, base0) = 0, 0, 6, _snapshot(url, name)
+    tally = {"survived": 0, "write": 0, "ask": 0, "random": 0, "finished": 0}
+    target, (before, base0) = 6, _snapshot(url, name, controllers)
     for r in range(ROUNDS):
         target += 2
         proc = subprocess.Popen(
@@ -90,53 +149,58 @@ def _run_rounds(tmp: Path, storage: str | None, workers: int) -> tuple[int, int]
             text=True,
             start_new_session=True,
         )
-        try:
-            _, err = proc.communicate(timeout=rng.uniform(0.0, scale))
+        phase = ("write", "ask", "random", "random")[r % 4]
+        if phase == "random":
+            try:
+                proc.wait(timeout=rng.uniform(0.0, scale))
+            except subprocess.TimeoutExpired:
+                pass
+            hit = proc.poll() is None
+        else:
+            hit = _await_phase(proc, phase, engine, name, root / name)
+        if hit:
+            _kill(proc, group=phase == "ask")
+            tally[phase] += 1
+        else:
+            _, err = proc.communicate(timeout=600)
             assert proc.returncode == 0, f"round {r}: {err}"
-        except subprocess.TimeoutExpired:
-            killed += 1
-            family = _descendants(proc.pid)
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.communicate()
-            deadline = time.monotonic() + 60
-            while any(alive(p) for p in family) and time.monotonic() < deadline:
-                time.sleep(0.1)
-            assert not any(alive(p) for p in family), f"round {r}: orphans {family}"
-        after, base = _snapshot(url, name)
+            tally["finished"] += 1
+        after, base = _snapshot(url, name, controllers)
         lost = {k for k, v in before.items() if after.get(k) != v}
         assert not lost, f"round {r}: COMPLETE trials lost or changed: {sorted(lost)}"
         assert all(base.get(c) == rec for c, rec in base0.items()), f"round {r}: baseline changed"
         if (root / name / "study.json").exists():
             load_results(root / name)  # a kill while writing leaves the previous files whole
         before, base0 = after, base
-        survived += 1
+        tally["survived"] += 1
+    engine.dispose()
     final = subprocess.run(
         [*base_cmd, "--trials", str(target)], capture_output=True, text=True, timeout=600
     )
     assert final.returncode == 0, final.stderr
-    for c in CONTROLLERS:
+    for c in controllers:
         st = by_state(url, f"{name}/{c}")
         assert len(st["COMPLETE"]) == target, c
         assert set(st) <= {"COMPLETE", "FAIL"}, sorted(st)
-    after, base = _snapshot(url, name)
+    after, base = _snapshot(url, name, controllers)
     assert all(after.get(k) == v for k, v in before.items())
-    assert set(base) == set(CONTROLLERS)  # both have paper gains
+    assert set(base) == set(controllers)  # all have paper gains
     res = load_results(root / name)
     paper = res.trials[res.trials["is_paper"]]
-    assert sorted(paper["controller"]) == sorted(CONTROLLERS)
+    assert sorted(paper["controller"]) == sorted(controllers)
     assert set(paper["state"]) == {"BASELINE"}
-    assert (res.trials["state"] == "COMPLETE").sum() == len(CONTROLLERS) * target
+    assert (res.trials["state"] == "COMPLETE").sum() == len(controllers) * target
     if storage:
-        for c in CONTROLLERS:
+        for c in controllers:
             optuna.delete_study(study_name=f"{name}/{c}", storage=storage)
-    return survived, killed
+    return tally
 
 
 @pytest.mark.slow
 def test_kill9_rounds_on_sqlite(tmp_path: Path) -> None:
-    n, killed = _run_rounds(tmp_path, None, 1)
-    print(f"fault injection, SQLite, 1 worker: {n} rounds survived ({killed} killed by -9)")
-    assert n == ROUNDS and killed >= ROUNDS // 3
+    tally = _run_rounds(tmp_path, None, 1, ("bsmc", "stabc"))
+    print(f"fault injection, SQLite, 1 worker: {tally}")
+    assert tally["survived"] == ROUNDS and tally["write"] + tally["ask"] >= ROUNDS // 4
 
 
 @pytest.mark.slow
@@ -144,6 +208,6 @@ def test_kill9_rounds_on_postgresql_with_workers(tmp_path: Path) -> None:
     url = os.environ.get("EHSTUNE_TEST_PG_URL")
     if not url:
         pytest.skip("EHSTUNE_TEST_PG_URL is not set (.ci/run sets it to the local PostgreSQL)")
-    n, killed = _run_rounds(tmp_path, url, 2)
-    print(f"fault injection, PostgreSQL, 2 workers: {n} rounds survived ({killed} killed by -9)")
-    assert n == ROUNDS and killed >= ROUNDS // 3
+    tally = _run_rounds(tmp_path, url, 2, ("bsmc",))  # one: workers share it
+    print(f"fault injection, PostgreSQL, 2 workers: {tally}")
+    assert tally["survived"] == ROUNDS and tally["write"] + tally["ask"] >= ROUNDS // 4
