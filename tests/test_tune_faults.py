@@ -111,14 +111,18 @@ def _kill(proc: subprocess.Popen[str], group: bool) -> None:
 
 
 def _run_rounds(
-    tmp: Path, storage: str | None, workers: int, controllers: tuple[str, ...]
+    tmp: Path,
+    storage: str | None,
+    workers: int,
+    controllers: tuple[str, ...],
+    phases: tuple[str, ...],
 ) -> dict[str, int]:
     """``ROUNDS`` runs killed with SIGKILL (some finish first), then the final resume.
 
-    Rounds cycle through the kill moments: during the results write, right after a trial is
-    created (inside ``ask``; the whole process group, workers included), and at a random delay
-    in [0, SPREAD × the wall time of a first, unkilled run] (the parent only). Returns how
-    many rounds survived, were killed at each moment, or finished first.
+    Rounds cycle through ``phases``, the kill moments: ``write`` (during the results write),
+    ``ask`` (right after a trial is created; the whole process group, workers included) and
+    ``random`` (a delay in [0, SPREAD × the wall time of a first, unkilled run]; the parent
+    only). Returns how many rounds survived, were killed at each moment, or finished first.
     """
     name = f"fi_{uuid.uuid4().hex[:8]}"
     listed = "[" + ", ".join(f'"{c}"' for c in controllers) + "]"
@@ -149,7 +153,7 @@ def _run_rounds(
             text=True,
             start_new_session=True,
         )
-        phase = ("write", "ask", "random", "random")[r % 4]
+        phase = phases[r % len(phases)]
         if phase == "random":
             try:
                 proc.wait(timeout=rng.uniform(0.0, scale))
@@ -198,7 +202,7 @@ def _run_rounds(
 
 @pytest.mark.slow
 def test_kill9_rounds_on_sqlite(tmp_path: Path) -> None:
-    tally = _run_rounds(tmp_path, None, 1, ("bsmc", "stabc"))
+    tally = _run_rounds(tmp_path, None, 1, ("bsmc", "stabc"), ("write", "ask", "random", "random"))
     print(f"fault injection, SQLite, 1 worker: {tally}")
     assert tally["survived"] == ROUNDS and tally["write"] + tally["ask"] >= ROUNDS // 4
 
@@ -208,6 +212,9 @@ def test_kill9_rounds_on_postgresql_with_workers(tmp_path: Path) -> None:
     url = os.environ.get("EHSTUNE_TEST_PG_URL")
     if not url:
         pytest.skip("EHSTUNE_TEST_PG_URL is not set (.ci/run sets it to the local PostgreSQL)")
-    tally = _run_rounds(tmp_path, url, 2, ("bsmc",))  # one: workers share it
+    # One controller and few write kills (the write does not depend on the storage): a round
+    # with workers starts three interpreters.
+    phases = ("ask", "random", "random", "write", "random", "ask", "random", "random", "random")
+    tally = _run_rounds(tmp_path, url, 2, ("bsmc",), phases)
     print(f"fault injection, PostgreSQL, 2 workers: {tally}")
-    assert tally["survived"] == ROUNDS and tally["write"] + tally["ask"] >= ROUNDS // 4
+    assert tally["survived"] == ROUNDS and tally["ask"] >= 3
