@@ -33,7 +33,7 @@ from .controllers import names as controller_names
 from .controllers import register as register_controller
 from .controllers import unregister as unregister_controller
 from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
-from .errors import ConfigError, EhstuneError
+from .errors import ConfigError, EhstuneError, Interrupted
 from .gainsio import resolve_gains
 from .sim.metrics import METRIC_NAMES, aggregate
 from .sim.plant import PlantParams
@@ -111,6 +111,7 @@ __all__ = [
     "Gains",
     "GainsFile",
     "GainsFileError",
+    "Interrupted",
     "LimitGrid",
     "LimitResult",
     "LmiResult",

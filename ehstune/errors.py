@@ -44,3 +44,15 @@ class ConfigError(EhstuneError):
 class InputFileError(ConfigError):
     """An input file is unreadable, too large, not UTF-8, too deeply nested, holds an integer
     that does not fit 64 bits, a non-finite number, or is not valid JSON/TOML."""
+
+
+class Interrupted(EhstuneError):
+    """A run stopped on SIGINT or SIGTERM after saving what it had (see ``signum``).
+
+    The CLI prints ``str(err)`` as one line and exits with ``128 + signum`` (130, 143).
+    """
+
+    def __init__(self, signum: int, message: str) -> None:
+        self.signum = signum
+        self.exit_status = 128 + signum
+        super().__init__(message)

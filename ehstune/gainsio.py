@@ -66,13 +66,13 @@ def parse_assignments(items: Sequence[str]) -> dict[str, float]:
     for item in items:
         name, sep, val = item.partition("=")
         if not sep or not name:
-            raise ConfigError("--set", f"expected NAME=VALUE, got {item!r}")
+            raise ConfigError("sets", f"expected NAME=VALUE, got {item!r}")
         try:
             x = float(val)
         except ValueError:
-            raise ConfigError(f"--set {name}", f"not a number: {val!r}") from None
+            raise ConfigError(f"sets {name}", f"not a number: {val!r}") from None
         if not math.isfinite(x):
-            raise ConfigError(f"--set {name}", "must be finite")
+            raise ConfigError(f"sets {name}", "must be finite")
         out[name.strip()] = x
     return out
 
@@ -92,9 +92,9 @@ def resolve_gains(
         raise ConfigError("controller", str(err)) from None
     if source is None or source == "paper":
         if spec.paper is None:
-            raise ConfigError("--gains", f"{controller} has no paper gains; give a gains file")
+            raise ConfigError("gains", f"{controller} has no paper gains; give a gains file")
         base = dict(spec.paper)
-        src = "--gains paper"
+        src = "the paper's gains"
     else:
         base = read_flat_gains(source)
         src = str(source)

@@ -291,7 +291,7 @@ def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str =
     """
     p = Path(path)
     if not p.is_file():
-        raise ConfigError("--append", f"{p} does not exist (copy the study file there first)")
+        raise ConfigError("path", f"{p} does not exist (copy the study file there first)")
     old = p.read_text(encoding="utf-8")
     blocks = []
     for e in entries:

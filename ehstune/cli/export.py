@@ -14,6 +14,10 @@ from ..study import load_study
 from ._args import flags_for
 
 FLAGS = {"key_file": "--key-file", "out": "--out", "results_dir": "RESULTS_DIR"}
+
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"source": "--gains"}
+
 HELP = "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code"
 
 

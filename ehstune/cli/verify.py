@@ -11,6 +11,9 @@ from ._args import flags_for
 
 FLAGS = {"key_file": "--key-file", "build_dir": "--build-dir"}
 
+#: Library parameters whose flag has another name.
+FLAG_NAMES = {"n_samples": "--samples"}
+
 HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
 
 

@@ -25,7 +25,7 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
     """
     if controller not in REGISTRY or controller not in res.study.study.controllers:
         raise ConfigError(
-            "--controller", f"{controller!r} is not a controller of study {res.study.name}"
+            "controller", f"{controller!r} is not a controller of study {res.study.name}"
         )
     c = controller
     spec = get(c)
@@ -34,13 +34,13 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
         trial = recommend(rows, list(res.study.objectives.names), res.study.report)
     hit = rows[rows["trial"] == trial]
     if hit.empty:
-        raise ConfigError("--trial", f"{controller} has no trial {trial}")
+        raise ConfigError("trial", f"{controller} has no trial {trial}")
     row = hit.iloc[0]
     vals = {n: float(row[n]) for n in spec.gain_names if n in row.index and _present(row[n])}
     try:
         return int(trial), spec.make_gains(vals, res.study.options(c))
     except ValidationError:
-        raise ConfigError("--trial", f"{controller} trial {trial} has no valid gains") from None
+        raise ConfigError("trial", f"{controller} trial {trial} has no valid gains") from None
 
 
 def _present(v: object) -> bool:

@@ -5,6 +5,10 @@ Every file of the directory, its writer and its schema are documented in one pla
 :mod:`ehstune.tune.runner` (trials, scenarios, study.json), :mod:`ehstune.analysis`
 (limit, sensitivity, worst) and :mod:`ehstune.report.render`; every write goes through
 :mod:`ehstune.fileio` (atomic, never through a symlink).
+
+The trials table holds one row per trial of every controller plus, for each controller
+with paper gains, one row of the paper baseline (``trial`` = :data:`BASELINE_TRIAL`,
+``state`` = :data:`BASELINE_STATE`, ``is_paper`` true; never on a front).
 """
 
 from __future__ import annotations
@@ -26,12 +30,12 @@ from ..study import Study, parse_study
 
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "controller",  # a registered controller name
-    "trial",  # optuna trial number within the controller's study
-    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...
+    "trial",  # optuna trial number within the controller's study; -1 for the paper baseline
+    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...; BASELINE for the paper baseline
     "feasible",  # all enforced constraints <= 0 and not diverged
     "diverged",  # any scenario diverged
-    "reason",  # why infeasible ("" when feasible)
-    "is_paper",  # the enqueued paper gains
+    "reason",  # why infeasible ("" when feasible); for FAIL why ehstune failed it
+    "is_paper",  # the paper baseline row
     "duration_s",  # wall time of the batch evaluation share of this trial
 )
 
@@ -46,6 +50,9 @@ STUDY_FILE = "study.json"
 SCENARIOS_FILE = "scenarios.parquet"
 TRIALS_FILE = "trials.parquet"
 TRIALS_CSV = "trials.csv"
+#: ``trial`` and ``state`` of the paper baseline row (not an optuna trial).
+BASELINE_TRIAL = -1
+BASELINE_STATE = "BASELINE"
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:
@@ -120,8 +127,9 @@ def _check_trials(df: pd.DataFrame, src: Path) -> None:
     known = [c for c in dict.fromkeys(df["controller"]) if c in REGISTRY]
     need(("duration_s", *gain_columns(known), *METRIC_NAMES), floats, "numeric")
     need(tuple(c for c in df.columns if c.startswith("margin_")), floats, "numeric")
-    if (df["trial"] < 0).any():
-        raise ResultsError(f"{src}: trial: trial numbers must be >= 0")
+    bad = (df["trial"] < 0) & ~((df["trial"] == BASELINE_TRIAL) & (df["state"] == BASELINE_STATE))
+    if bad.any():
+        raise ResultsError(f"{src}: trial: trial numbers must be >= 0 (-1: the paper baseline)")
     if df.duplicated(["controller", "trial"]).any():
         raise ResultsError(f"{src}: trial: a (controller, trial) pair repeats")
 
