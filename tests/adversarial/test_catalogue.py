@@ -234,12 +234,12 @@ ELSEWHERE = [
          allow=(R,)),
     Case("symlink-sensitivity-csv", _symlinked("sensitivity_stabc.csv", (
         "sensitivity", "{R}", "--controller", "stabc", "-n", "2")), allow=(R,)),
+    # refused: the heartbeat thread and the workers would each see another database
     Case("tune-storage-memory", _flag("tune", "{S}", "--storage", "sqlite:///:memory:",
-                                      "--results", "tuned", "--quiet"), "ok",
-         allow=("tuned",), owner="tune", slow=True),
-    Case("tune-results-is-file", _flag("tune", "{S}", "--results", "study.toml", "--quiet"),
-         owner="tune"),
-    Case("tune-resume-stale-running", _stale_running, "ok", allow=("tuned",), owner="tune",
+                                      "--results", "tuned", "--quiet"),
+         allow=("tuned",), slow=True),
+    Case("tune-results-is-file", _flag("tune", "{S}", "--results", "study.toml", "--quiet")),
+    Case("tune-resume-stale-running", _stale_running, "ok", allow=("tuned",),
          slow=True),
 ]  # fmt: skip
 
