@@ -46,7 +46,7 @@ delta_f = [-0.3, 0.3]
 names = ["rms_error_deg", "chattering", "saturation"]
 
 [stability]
-constraint = "lmi"
+constraint = "off"  # feasible = did not diverge (the paper baseline is no longer a trial)
 
 [search.bsmc]
 eta2 = [1e4, 1e6, "log"]
@@ -93,6 +93,7 @@ def test_dashboard_reads_the_study(tuned: tuple[Path, Any]) -> None:
     pytest.importorskip("optuna_dashboard", reason="extra 'dashboard' not installed")
     results, study = tuned
     trials = pd.read_parquet(results / "trials.parquet")
+    trials = trials[trials["state"] != "BASELINE"]  # the paper baseline is not an optuna trial
     assert trials["diverged"].sum() >= 2, "the study should provoke diverging trials"
     names = list(study.objectives.names)
     ceil = metric_ceilings(study)

@@ -96,19 +96,19 @@ def test_paper_baseline_is_stored_beside_the_study_not_as_a_trial(tmp_path: Path
 def test_report_takes_the_paper_gains_from_the_baseline_and_keeps_it_off_fronts(
     tmp_path: Path,
 ) -> None:
-    from ehstune.report.data import build_report_data
-    from ehstune.report.verdict import write_verdict
+    from ehstune.report.build import build_report
 
     path = write_study(tmp_path, trials=6, controllers='["bsmc", "stabc"]')
     root = tmp_path / "res"
     tune(load_study(path), TuneOptions(results_root=str(root)), quiet=True)
-    d = build_report_data(root / "rel")
+    rep = build_report(root / "rel")
+    d = rep.data
     for r in d.controllers.values():
         assert r.paper is not None and int(r.paper["trial"]) == -1
         assert r.counts["trials"] == 6 and r.counts["complete"] == 6  # the baseline is no trial
         assert -1 not in set(r.front["trial"])
         assert r.recommended is None or int(r.recommended["trial"]) >= 0
-    verdict = " ".join(write_verdict(d))
+    verdict = " ".join(rep.verdict)
     assert "The paper's BSMC gains" in verdict and "The paper's STABC gains" in verdict
 
 
@@ -260,7 +260,7 @@ def test_read_only_results_root_is_one_line(tmp_path: Path, tmpfs: Path) -> None
 
 
 def _fill(d: Path) -> None:
-    with open(d / "filler", "wb") as fh:
+    with open(d / "filler", "wb", buffering=0) as fh:  # unbuffered: closing flushes nothing
         try:
             while True:
                 fh.write(b"\0" * 65536)
