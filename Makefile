@@ -14,12 +14,16 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The main job writes into build/results (ignored by git), so the committed examples in
+# results/ stay as committed; `make examples` regenerates those.
+RUN_ROOT := build/results
+
 run: $(STAMP)
-	$(BIN)/ehstune tune studies/quickstart.toml
-	$(BIN)/ehstune limit studies/quickstart.toml
-	$(BIN)/ehstune sensitivity results/quickstart
-	$(BIN)/ehstune worst results/quickstart
-	$(BIN)/ehstune report results/quickstart
+	$(BIN)/ehstune tune studies/quickstart.toml --results $(RUN_ROOT)
+	$(BIN)/ehstune limit studies/quickstart.toml --results $(RUN_ROOT)
+	$(BIN)/ehstune sensitivity $(RUN_ROOT)/quickstart
+	$(BIN)/ehstune worst $(RUN_ROOT)/quickstart
+	$(BIN)/ehstune report $(RUN_ROOT)/quickstart
 
 # Regenerate the committed example results and reports (results/quickstart, results/paper):
 # tune, limit, sensitivity, the worst case of each recommended point, report.

@@ -9,63 +9,114 @@ import sys
 import types
 from typing import TYPE_CHECKING, Any
 
-from .analysis.stability import (
-    CheckResult,
-    LmiResult,
-    PerturbationBounds,
-    check_all,
-    check_lmi,
-    constraint_values,
-    estimate_bounds,
-    estimate_study_bounds,
-)
-from .controllers import (
-    ControllerSpec,
-    Gain,
-    Gains,
-    controller_style,
-    make_gains,
-    paper_gains,
-    registered,
-)
-from .controllers import get as get_controller
-from .controllers import names as controller_names
-from .controllers import register as register_controller
-from .controllers import unregister as unregister_controller
-from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
-from .errors import ConfigError, EhstuneError, Interrupted
-from .gainsio import resolve_gains
-from .sim.metrics import METRIC_NAMES, aggregate
-from .sim.plant import PlantParams
-from .sim.reference import Reference
-from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
-from .sim.simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
-from .study import Study, load_study, parse_study
-
 __version__ = "0.1.0"
 
-#: Heavy parts (optuna, casadi, SALib, matplotlib) load on first use: name → module.
-_LAZY: dict[str, str] = {
-    "LimitGrid": "analysis.limit", "LimitResult": "analysis.limit",
-    "compute_limit": "analysis.limit", "solve_limit": "analysis.limit",
-    "write_limit": "analysis.limit",
-    "SensitivityResult": "analysis.sensitivity", "sobol_sensitivity": "analysis.sensitivity",
-    "write_sensitivity": "analysis.sensitivity",
-    "WorstResult": "analysis.worst", "find_worst": "analysis.worst",
-    "write_worst": "analysis.worst", "trial_gains": "tune.recommended",
-    "TuneOptions": "tune.runner", "TuneSummary": "tune.runner", "tune": "tune.runner",
-    "Results": "tune.results", "load_results": "tune.results", "write_report": "report.render",
-    "build_report": "report.build",
-    "Controller": "deploy.runtime",
-}  # fmt: skip
+#: Every public name loads on first use (``ehstune --help`` imports none of them):
+#: name → (module, attribute).
+_LAZY: dict[str, tuple[str, str]] = {
+    "CheckResult": ("analysis.stability", "CheckResult"),
+    "LmiResult": ("analysis.stability", "LmiResult"),
+    "PerturbationBounds": ("analysis.stability", "PerturbationBounds"),
+    "check_all": ("analysis.stability", "check_all"),
+    "check_lmi": ("analysis.stability", "check_lmi"),
+    "constraint_values": ("analysis.stability", "constraint_values"),
+    "estimate_bounds": ("analysis.stability", "estimate_bounds"),
+    "estimate_study_bounds": ("analysis.stability", "estimate_study_bounds"),
+    "ControllerSpec": ("controllers", "ControllerSpec"),
+    "Gain": ("controllers", "Gain"),
+    "Gains": ("controllers", "Gains"),
+    "controller_style": ("controllers", "controller_style"),
+    "make_gains": ("controllers", "make_gains"),
+    "paper_gains": ("controllers", "paper_gains"),
+    "registered": ("controllers", "registered"),
+    "get_controller": ("controllers", "get"),
+    "controller_names": ("controllers", "names"),
+    "register_controller": ("controllers", "register"),
+    "unregister_controller": ("controllers", "unregister"),
+    "GainsFile": ("deploy.gainsfile", "GainsFile"),
+    "GainsFileError": ("deploy.gainsfile", "GainsFileError"),
+    "load_gains_file": ("deploy.gainsfile", "load_gains_file"),
+    "ConfigError": ("errors", "ConfigError"),
+    "EhstuneError": ("errors", "EhstuneError"),
+    "Interrupted": ("errors", "Interrupted"),
+    "resolve_gains": ("gainsio", "resolve_gains"),
+    "METRIC_NAMES": ("sim.metrics", "METRIC_NAMES"),
+    "aggregate": ("sim.metrics", "aggregate"),
+    "PlantParams": ("sim.plant", "PlantParams"),
+    "Reference": ("sim.reference", "Reference"),
+    "FixedScenario": ("sim.scenarios", "FixedScenario"),
+    "ScenarioSet": ("sim.scenarios", "ScenarioSet"),
+    "Uncertainty": ("sim.scenarios", "Uncertainty"),
+    "sample_scenarios": ("sim.scenarios", "sample_scenarios"),
+    "BatchResult": ("sim.simulation", "BatchResult"),
+    "Simulation": ("sim.simulation", "Simulation"),
+    "SimulationResult": ("sim.simulation", "SimulationResult"),
+    "run_batch": ("sim.simulation", "run_batch"),
+    "simulate_study": ("sim.simulation", "simulate_study"),
+    "Study": ("study", "Study"),
+    "load_study": ("study", "load_study"),
+    "parse_study": ("study", "parse_study"),
+    "LimitGrid": ("analysis.limit", "LimitGrid"),
+    "LimitResult": ("analysis.limit", "LimitResult"),
+    "compute_limit": ("analysis.limit", "compute_limit"),
+    "solve_limit": ("analysis.limit", "solve_limit"),
+    "write_limit": ("analysis.limit", "write_limit"),
+    "SensitivityResult": ("analysis.sensitivity", "SensitivityResult"),
+    "sobol_sensitivity": ("analysis.sensitivity", "sobol_sensitivity"),
+    "write_sensitivity": ("analysis.sensitivity", "write_sensitivity"),
+    "WorstResult": ("analysis.worst", "WorstResult"),
+    "find_worst": ("analysis.worst", "find_worst"),
+    "write_worst": ("analysis.worst", "write_worst"),
+    "trial_gains": ("tune.recommended", "trial_gains"),
+    "TuneOptions": ("tune.runner", "TuneOptions"),
+    "TuneSummary": ("tune.runner", "TuneSummary"),
+    "tune": ("tune.runner", "tune"),
+    "Results": ("tune.results", "Results"),
+    "load_results": ("tune.results", "load_results"),
+    "write_report": ("report.render", "write_report"),
+    "build_report": ("report.build", "build_report"),
+    "Controller": ("deploy.runtime", "Controller"),
+}
 
 if TYPE_CHECKING:
     from .analysis.limit import LimitGrid, LimitResult, compute_limit, solve_limit, write_limit
     from .analysis.sensitivity import SensitivityResult, sobol_sensitivity, write_sensitivity
+    from .analysis.stability import (
+        CheckResult,
+        LmiResult,
+        PerturbationBounds,
+        check_all,
+        check_lmi,
+        constraint_values,
+        estimate_bounds,
+        estimate_study_bounds,
+    )
     from .analysis.worst import WorstResult, find_worst, write_worst
+    from .controllers import (
+        ControllerSpec,
+        Gain,
+        Gains,
+        controller_style,
+        make_gains,
+        paper_gains,
+        registered,
+    )
+    from .controllers import get as get_controller
+    from .controllers import names as controller_names
+    from .controllers import register as register_controller
+    from .controllers import unregister as unregister_controller
+    from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
     from .deploy.runtime import Controller
+    from .errors import ConfigError, EhstuneError, Interrupted
+    from .gainsio import resolve_gains
     from .report.build import build_report
     from .report.render import write_report
+    from .sim.metrics import METRIC_NAMES, aggregate
+    from .sim.plant import PlantParams
+    from .sim.reference import Reference
+    from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
+    from .sim.simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
+    from .study import Study, load_study, parse_study
     from .tune.recommended import trial_gains
     from .tune.results import Results, load_results
     from .tune.runner import TuneOptions, TuneSummary, tune
@@ -94,7 +145,8 @@ def __getattr__(name: str) -> Any:
     if name in _LAZY:
         import importlib
 
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(f".{module}", __name__), attr)
     raise AttributeError(f"module 'ehstune' has no attribute {name!r}")
 
 

@@ -19,34 +19,85 @@ from types import FrameType
 
 from ..errors import ConfigError, EhstuneError, Interrupted, one_line
 
-#: Subcommand name → module under ``ehstune.cli``.
-COMMANDS: dict[str, str] = {
-    "simulate": "simulate",
-    "bench": "bench",
-    "bounds": "bounds",
-    "report": "report",
-    "tune": "tune",
-    "export": "export",
-    "verify": "verify",
-    "limit": "limit",
-    "sensitivity": "sensitivity",
-    "worst": "worst",
-    "dashboard": "dashboard",
+DESCRIPTION = (
+    "Gain tuning and optimisation workbench for robust sliding-mode control of "
+    "electro-hydraulic servo actuators (docs/ has the manual)."
+)
+
+#: Subcommand name → (module under ``ehstune.cli``, one-line help). The help lives here so
+#: that ``ehstune --help`` imports no command module (and so none of the heavy libraries).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": (
+        "simulate",
+        "simulate one controller and gain set over a study's scenarios",
+    ),
+    "bench": (
+        "bench",
+        "measure the batch kernel's throughput (scenario-steps per second)",
+    ),
+    "bounds": (
+        "bounds",
+        "perturbation bounds of a study and the stability checks of gains",
+    ),
+    "report": (
+        "report",
+        "write the report of a tuning study: a decision, then Pareto fronts and statistics",
+    ),
+    "tune": (
+        "tune",
+        "run or resume a tuning study; --trials is the total target per controller",
+    ),
+    "export": (
+        "export",
+        "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code",
+    ),
+    "verify": (
+        "verify",
+        "verify an export: checksum, C build, C and Python runtime against the simulator",
+    ),
+    "limit": (
+        "limit",
+        "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)",
+    ),
+    "sensitivity": (
+        "sensitivity",
+        "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains",
+    ),
+    "worst": (
+        "worst",
+        "search the uncertainty box for the worst scenario of the recommended gains",
+    ),
+    "dashboard": (
+        "dashboard",
+        "serve optuna-dashboard on a study's storage (RESULTS_DIR or --storage URL)",
+    ),
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ehstune", description=__doc__.splitlines()[0])
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand; with ``command``, only that one's arguments are added
+    (its module is the only one imported), the others are listed by name and help."""
+    parser = argparse.ArgumentParser(prog="ehstune", description=DESCRIPTION)
     from .. import __version__
 
     parser.add_argument("--version", action="version", version=f"ehstune {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, mod_name in COMMANDS.items():
+    for name, (mod_name, text) in COMMANDS.items():
+        p = sub.add_parser(name, help=text, description=text)
+        if command is not None and name != command:
+            continue
         mod = importlib.import_module(f"{__name__}.{mod_name}")
-        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run, _flags=flag_names(p, getattr(mod, "FLAG_NAMES", {})))
     return parser
+
+
+def _command_of(argv: Sequence[str]) -> str:
+    """The subcommand named in ``argv`` ("" when there is none: top-level help or usage)."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in COMMANDS else ""
+    return ""
 
 
 def flag_names(p: argparse.ArgumentParser, extra: dict[str, str]) -> dict[str, str]:
@@ -67,7 +118,8 @@ def _render(err: EhstuneError, flags: dict[str, str]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ehstune`` console script; returns the exit status."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     old = signal.signal(signal.SIGTERM, _terminate)  # a command may install its own meanwhile
     try:

@@ -10,8 +10,6 @@ from ..errors import ConfigError
 from ..sim.bench import benchmark
 from ._args import flag_error
 
-HELP = "measure the batch kernel's throughput (scenario-steps per second)"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=int, default=256, help="number of scenarios (default 256)")

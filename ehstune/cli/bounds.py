@@ -11,8 +11,6 @@ from ..errors import ConfigError
 from ..gainsio import guess_controller, read_flat_gains, resolve_gains
 from ..study import Study, load_study
 
-HELP = "perturbation bounds of a study (SPEC §6) and the stability checks of gains"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "serve optuna-dashboard on a study's storage (RESULTS_DIR or --storage URL)"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(

@@ -18,8 +18,6 @@ FLAGS = {"key_file": "--key-file", "out": "--out", "results_dir": "RESULTS_DIR"}
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"source": "--gains"}
 
-HELP = "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results", nargs="?", metavar="RESULTS_DIR", help="a tuning results directory")

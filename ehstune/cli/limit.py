@@ -13,8 +13,6 @@ from ..study import load_study
 from ..tune.results import study_dir
 from ._args import flags_for
 
-HELP = "lower bound on the RMS error of any controller for one scenario (CasADi/IPOPT)"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")

@@ -6,7 +6,6 @@ import argparse
 
 from ..errors import ConfigError
 
-HELP = "write the Pareto report (report.html, report.md, figures, fronts.csv) of a tuning study"
 FORMATS = ("html", "md")
 
 

@@ -10,8 +10,6 @@ from ..tune.recommended import trial_gains
 from ..tune.results import load_results
 from ._args import seed_arg
 
-HELP = "Sobol sensitivity of the objectives to the uncertainty factors, for the recommended gains"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")

@@ -12,8 +12,6 @@ from ..study import load_study
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"out": "--plot", "sets": "--set"}
 
-HELP = "simulate one controller and gain set over a study's scenarios"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")

@@ -13,8 +13,6 @@ from ._args import seed_arg
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"results_root": "--results"}
 
-HELP = "run or resume a tuning study; --trials is the total target per controller"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")

@@ -14,8 +14,6 @@ FLAGS = {"key_file": "--key-file", "build_dir": "--build-dir"}
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"n_samples": "--samples"}
 
-HELP = "verify an export: checksum, C build, C and Python runtime against the simulator"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dir", metavar="DIR", help="export directory (from `ehstune export`)")

@@ -15,8 +15,6 @@ from ._args import flag_error, seed_arg
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"path": "--append"}
 
-HELP = "search the uncertainty box for the worst scenario of the recommended gains"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
