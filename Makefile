@@ -26,7 +26,8 @@ run: $(STAMP)
 	$(BIN)/ehstune report $(RUN_ROOT)/quickstart
 
 # Regenerate the committed example results and reports (results/quickstart, results/paper):
-# tune, limit, sensitivity, the worst case of each recommended point, report.
+# tune, limit, sensitivity, the worst case of each recommended point, report; then
+# docs/findings.md from those results (tests/test_findings.py checks it against them).
 examples: $(STAMP)
 	for s in quickstart paper; do \
 	  rm -f results/$$s/study.db results/$$s/study.db-* results/$$s/study.db.lock; \
@@ -36,6 +37,8 @@ examples: $(STAMP)
 	  $(BIN)/ehstune worst results/$$s && \
 	  $(BIN)/ehstune report results/$$s || exit 1; \
 	done
+	$(BIN)/python -m ehstune.report.findings results/quickstart results/paper > docs/findings.md.tmp
+	mv docs/findings.md.tmp docs/findings.md
 
 lint: $(STAMP)
 	$(BIN)/ruff check ehstune tests
