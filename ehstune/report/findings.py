@@ -265,12 +265,13 @@ def _dominance_lines(directory: Path, controllers: list[str]) -> list[str]:
     path = directory / "dominance.csv"
     if not path.is_file():
         return [*out, "No `dominance.csv`: not computed.", ""]
-    dom = pd.read_csv(path).set_index("controller")
+    dom = pd.read_csv(path)
     others = [c for c in controllers if c in dom.columns]
     rows = []
-    for c in dom.index:
-        cells = [pct(float(dom.at[c, o])) if o != c else "—" for o in others]
-        rows.append([f"`{c}`", fmt(float(dom.at[c, "hypervolume"])), *cells])
+    for rec in dom.to_dict("records"):
+        c = str(rec["controller"])
+        cells = [pct(float(rec[o])) if o != c else "—" for o in others]
+        rows.append([f"`{c}`", fmt(float(rec["hypervolume"])), *cells])
     out += _table(
         ["front", "hypervolume", *(f"share of `{o}`'s front it dominates" for o in others)], rows
     )
@@ -292,7 +293,8 @@ def _sensitivity_lines(directory: Path, controllers: list[str]) -> list[str]:
                 continue
             grp = grp.sort_values("ST", ascending=False, kind="stable")
             cells = [
-                f"{r.factor} {fmt(float(r.ST))} ± {fmt(float(r.ST_conf))}" for r in grp.itertuples()
+                f"{r['factor']} {fmt(float(r['ST']))} ± {fmt(float(r['ST_conf']))}"
+                for r in grp.to_dict("records")
             ]
             rows.append([f"`{c}`", f"`{obj}`", ", ".join(cells)])
     out += ["Total Sobol indices ST with their 95 % half-widths, largest first:", ""]
