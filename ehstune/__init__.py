@@ -36,6 +36,11 @@ _LAZY: dict[str, tuple[str, str]] = {
     "GainsFile": ("deploy.gainsfile", "GainsFile"),
     "GainsFileError": ("deploy.gainsfile", "GainsFileError"),
     "load_gains_file": ("deploy.gainsfile", "load_gains_file"),
+    "ExportSummary": ("deploy.exportdir", "ExportSummary"),
+    "export_from_gains": ("deploy.exportdir", "export_from_gains"),
+    "export_from_results": ("deploy.exportdir", "export_from_results"),
+    "VerifyReport": ("deploy.verify", "VerifyReport"),
+    "verify_export": ("deploy.verify", "verify_export"),
     "ConfigError": ("errors", "ConfigError"),
     "EhstuneError": ("errors", "EhstuneError"),
     "Interrupted": ("errors", "Interrupted"),
@@ -105,8 +110,10 @@ if TYPE_CHECKING:
     from .controllers import names as controller_names
     from .controllers import register as register_controller
     from .controllers import unregister as unregister_controller
+    from .deploy.exportdir import ExportSummary, export_from_gains, export_from_results
     from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
     from .deploy.runtime import Controller
+    from .deploy.verify import VerifyReport, verify_export
     from .errors import ConfigError, EhstuneError, Interrupted
     from .gainsio import resolve_gains
     from .report.build import build_report
@@ -158,6 +165,7 @@ __all__ = [
     "Controller",
     "ControllerSpec",
     "EhstuneError",
+    "ExportSummary",
     "FixedScenario",
     "Gain",
     "Gains",
@@ -179,6 +187,7 @@ __all__ = [
     "TuneOptions",
     "TuneSummary",
     "Uncertainty",
+    "VerifyReport",
     "WorstResult",
     "__version__",
     "aggregate",
@@ -191,6 +200,8 @@ __all__ = [
     "controller_style",
     "estimate_bounds",
     "estimate_study_bounds",
+    "export_from_gains",
+    "export_from_results",
     "find_worst",
     "get_controller",
     "load_gains_file",
@@ -210,6 +221,7 @@ __all__ = [
     "trial_gains",
     "tune",
     "unregister_controller",
+    "verify_export",
     "write_limit",
     "write_report",
     "write_sensitivity",
