@@ -61,7 +61,7 @@ def test_pure_delta_f_matches_the_closed_form() -> None:
     assert b.delta2 == pytest.approx(d2_dot_max, rel=1e-4)
     assert b.delta0 == 0.0 and b.delta1 == 0.0
     assert b.events == []  # nothing jumps: no switch, no friction
-    assert (b.D2, b.delta2) == pytest.approx((1.4202e6, 1.5708e7), rel=1e-4)  # README numbers
+    assert (b.D2, b.delta2) == pytest.approx((1.4202e6, 1.5708e7), rel=1e-4)  # docs/stability.md
 
 
 def test_switch_event_is_the_closed_form_jump() -> None:

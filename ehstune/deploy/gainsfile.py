@@ -1,6 +1,6 @@
 """The exported gains file (``gains.json``): schema, canonical serialisation, SHA-256, loading.
 
-The file is one JSON object (schema version :data:`SCHEMA_VERSION`, documented in the README).
+The file is one JSON object (schema version :data:`SCHEMA_VERSION`, documented in docs/export.md).
 Its ``sha256`` is the SHA-256 of the *canonical serialisation* of every other field: the
 validated content as JSON with keys sorted, no whitespace, ASCII only, numbers in Python's
 shortest round-trip form. Loading rejects, each with its own message, a missing or unknown
