@@ -19,16 +19,11 @@ from typing import Any
 
 import pandas as pd
 
+from ..sim.metrics import METRICS
 from .fmt import fmt, pct, times
 
-#: Metric columns shown for a point, in this order when present (others follow as stored).
-_METRIC_ORDER = ("rms_error_deg", "chattering", "saturation", "max_error_deg", "peak_command_V")
-_UNITS = {
-    "rms_error_deg": "deg",
-    "max_error_deg": "deg",
-    "chattering": "V^2",
-    "peak_command_V": "V",
-}
+#: Metric name → unit ("1": none), for the column headers.
+_UNITS = {name: unit for name, (unit, _) in METRICS.items() if unit != "1"}
 _HEADER = """\
 # Findings
 
@@ -62,9 +57,9 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
 
 
 def _metric_columns(frame: pd.DataFrame, objectives: Sequence[str]) -> list[str]:
-    """The study's objectives first, then the other known metrics the frame holds."""
+    """The study's objectives first, then the other metrics the frame holds (METRICS order)."""
     cols = [m for m in objectives if m in frame.columns]
-    return cols + [m for m in _METRIC_ORDER if m in frame.columns and m not in cols]
+    return cols + [m for m in METRICS if m in frame.columns and m not in cols]
 
 
 def _label(m: str) -> str:
