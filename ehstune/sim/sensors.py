@@ -1,0 +1,88 @@
+"""Sensor models (SPEC §10): what the controller reads at t_k instead of the true state.
+
+- θm = q·round(θ/q) + σ_θ·n: an encoder of resolution q [rad] (q = 0: exact), rounding half
+  away from zero (C99 ``round``, so the exported C code can reproduce it bit for bit);
+- ωm: ``exact`` gives ω + σ_ω·n; ``difference`` gives the first-order low-pass of the
+  backward difference of θm, ωm_k = ωm_{k−1} + α·((θm_k − θm_{k−1})/Ts − ωm_{k−1}) with
+  α = 1 − exp(−2π·f_ω·Ts), ωm_0 = 0 and θm_{−1} = θm_0;
+- Pm_i = P_i + σ_P·n.
+
+n is a standard normal of the scenario's counter-based stream (:mod:`ehstune.sim.noise`),
+channel j of sample k at counter ``k·N_CHANNELS + j``. The functions are scalar and
+branch-free so that the kernel's lane loops stay vectorisable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .noise import N_CHANNELS, normal
+
+
+@nb.njit(cache=True, inline="always")
+def round_half_away(x: float) -> float:
+    """Nearest integer, halves away from zero (C99 ``round``).
+
+    ``a − floor(a)`` is exact in binary floating point, so unlike ``floor(a + 0.5)`` this does
+    not round 0.49999999999999994 up.
+    """
+    a = abs(x)
+    f = math.floor(a)
+    return math.copysign(f + (1.0 if a - f >= 0.5 else 0.0), x)
+
+
+@nb.njit(cache=True, inline="always")
+def quantise(x: float, q: float) -> float:
+    """``x`` on a grid of step ``q`` (q > 0) or ``x`` itself (q = 0)."""
+    on = q > 0.0
+    qq = q if on else 1.0
+    return qq * round_half_away(x / qq) if on else x
+
+
+@nb.njit(cache=True, inline="always")
+def speed_filter_alpha(f_hz: float, ts: float) -> float:
+    """α = 1 − exp(−2π·f·Ts) of the speed low-pass."""
+    return 1.0 - math.exp(-2.0 * math.pi * f_hz * ts)
+
+
+@nb.njit(cache=True, inline="always")
+def measure(
+    theta: float,
+    omega: float,
+    p1: float,
+    p2: float,
+    k: int,
+    key: np.uint64,
+    q: float,
+    sig_theta: float,
+    sig_omega: float,
+    sig_p: float,
+    noisy: bool,
+    by_difference: bool,
+    alpha: float,
+    ts: float,
+    theta_m_prev: float,
+    omega_m_prev: float,
+) -> tuple[float, float, float, float]:
+    """Measurements (θm, ωm, P1m, P2m) at sample ``k`` (SI units).
+
+    ``theta_m_prev`` and ``omega_m_prev`` are the previous sample's θm and ωm; at k = 0 pass
+    NaN for ``theta_m_prev`` (θm_{−1} = θm_0) and 0 for ``omega_m_prev``. ``noisy`` False
+    skips the draws (all σ are 0), which gives the same bits as σ·n = 0.
+    """
+    n0 = n1 = n2 = n3 = 0.0
+    if noisy:
+        c = np.uint64(k) * np.uint64(N_CHANNELS)
+        n0 = normal(key, c)
+        n1 = normal(key, c + np.uint64(1))
+        n2 = normal(key, c + np.uint64(2))
+        n3 = normal(key, c + np.uint64(3))
+    thm = quantise(theta, q) + sig_theta * n0
+    prev = thm if theta_m_prev != theta_m_prev else theta_m_prev
+    raw = (thm - prev) / ts
+    om_diff = omega_m_prev + alpha * (raw - omega_m_prev)
+    omm = om_diff if by_difference else omega + sig_omega * n1
+    return thm, omm, p1 + sig_p * n2, p2 + sig_p * n3
