@@ -28,6 +28,7 @@ from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
 from .sim.reference import Reference
 from .sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
+from .sim.sensors import Sensors
 from .sim.simulation import Simulation
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
@@ -71,6 +72,7 @@ class Objectives(BaseModel):
         default_factory=lambda: ["rms_error_deg", "chattering", "saturation"], min_length=1
     )
     aggregate: str = "max"
+    hf_cutoff_hz: float = Field(50.0, gt=0.0, le=1e7, allow_inf_nan=False)  # f_c of hf_power
 
     @model_validator(mode="after")
     def _check(self) -> Objectives:
@@ -267,6 +269,7 @@ class Study(BaseModel):
     simulation: Simulation = Field(default_factory=Simulation)
     reference: Reference = Field(default_factory=Reference)
     plant: PlantParams = Field(default_factory=PlantParams)
+    sensors: Sensors = Field(default_factory=Sensors)
     uncertainty: Uncertainty = Field(default_factory=Uncertainty)
     objectives: Objectives = Field(default_factory=Objectives)
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
@@ -291,6 +294,11 @@ class Study(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> Study:
+        if self.uncertainty.delay_samples is not None and self.sensors.delay_samples != 0:
+            raise ValueError(
+                "uncertainty.delay_samples: give delay_samples in [sensors] or in "
+                "[uncertainty], not both"
+            )
         w = self.report.weights
         if w is not None and len(w) != len(self.objectives.names):
             raise ValueError(
@@ -304,7 +312,7 @@ class Study(BaseModel):
 
     def scenario_set(self) -> ScenarioSet:
         """The study's scenario set, seeded by ``[study].seed`` (common random numbers)."""
-        return sample_scenarios(self.uncertainty, self.study.seed)
+        return sample_scenarios(self.uncertainty, self.study.seed, self.sensors.delay_samples)
 
     def ranges(self, controller: str) -> dict[str, GainRange]:
         """Gain name (SPEC §3.4) → search range of ``controller``."""

@@ -110,7 +110,7 @@ def spec_law(
 
 class LoopResult(NamedTuple):
     trace: np.ndarray  # (n_steps, 9): t, θ, θd, e, u_cmd, u, A·PL, s1, s2 at every sample
-    metrics: tuple[float, float, float, float, float]  # SPEC §4, METRIC_NAMES order
+    metrics: tuple[float, ...]  # SPEC §4 and §11 (hf_cutoff_hz 50), METRIC_NAMES order
     diverged: bool
 
 
@@ -136,7 +136,8 @@ def closed_loop(
     x = np.array([0.0, 0.0, pm, pm])
     v, u_prev = 0.0, 0.0
     rows: list[list[float]] = []
-    errs, dus, sat, peak = [], [], 0, 0.0
+    errs, dus, sat, peak, ys = [], [], 0, 0.0, []
+    y, a_hf = 0.0, 1.0 / (1.0 + 2.0 * math.pi * 50.0 * ts)
     theta_lim = 0.9 * true["V01"] / p.A
     for k in range(n_steps):
         t = k * ts
@@ -152,7 +153,9 @@ def closed_loop(
             v -= g["eta3"] * sgn(s2) * ts
         e = x[0] - ref[0]
         rows.append([t, x[0], ref[0], e, u_cmd, u, p.A * (x[2] - x[3]), s1, s2])
+        y = a_hf * (y + u - u_prev) if k > 0 else 0.0
         if k >= k_skip:
+            ys.append(y)
             errs.append(e)
             dus.append(u - u_prev)
             sat += abs(u_cmd) > p.u_max
@@ -175,7 +178,7 @@ def closed_loop(
             x[2:] = np.clip(x[2:], p.Pr, p.Ps)
         if not np.all(np.isfinite(x)) or abs(x[0]) >= theta_lim:
             inf = math.inf
-            return LoopResult(np.array(rows), (inf, inf, inf, inf, inf), True)
+            return LoopResult(np.array(rows), (inf,) * 7, True)
     ea = np.array(errs)
     metrics = (
         math.degrees(math.sqrt(float(np.mean(ea**2)))),
@@ -183,5 +186,7 @@ def closed_loop(
         float(np.mean(np.square(dus))),
         sat / len(errs),
         peak,
+        float(np.mean(np.square(ys))),
+        float(np.sum(np.abs(dus))) / (len(errs) * ts),  # travel: x_v = u, ideal valve
     )
     return LoopResult(np.array(rows), metrics, False)

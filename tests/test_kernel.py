@@ -181,7 +181,7 @@ def test_batch_independence() -> None:
     sim = Simulation(duration=2.0)
     plant = PlantParams()
     full = run_batch(plant, rows, scen, sim, REF, controller="stabc")
-    assert full.metrics.shape == (16, 16, 5)
+    assert full.metrics.shape == (16, 16, len(METRIC_NAMES))
     assert 0 < full.diverged.sum() < 20 and full.diverged[12, 5] and not full.diverged[12, 6]
     for i_g, i_s in ((0, 0), (3, 5), (7, 15), (10, 9), (12, 5), (12, 6), (15, 15)):
         one = run_batch(
@@ -234,6 +234,11 @@ def test_metrics_window_and_definitions(fixed_set: FixedSet) -> None:
         np.mean(np.abs(u_cmd) > 10.0),
         np.abs(u_cmd).max(),
     ]
+    # SPEC §11: high-pass y_k = a(y_{k-1} + u_k - u_{k-1}) from y_0 = 0; spool travel x_v = u
+    a, y = 1.0 / (1.0 + 2.0 * math.pi * 50.0 * sim.sample_time), np.zeros(u.size)
+    for k in range(1, u.size):
+        y[k] = a * (y[k - 1] + u[k] - u[k - 1])
+    want += [np.mean(y[k0:] ** 2), np.sum(np.abs(np.diff(u)[k0 - 1 :])) / (e.size * 1e-4)]
     np.testing.assert_allclose(res.metrics[0, 0], want, rtol=1e-12)
     assert 0.0 < want[3] < 1.0  # partly saturated: the share is really counted
 

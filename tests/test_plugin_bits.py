@@ -40,7 +40,8 @@ def test_batch_metrics_and_traces_equal_main(controller: str) -> None:
     want = GOLDEN["controllers"][controller]
     gains = [make_gains(controller, g["values"], g["options"]) for g in want["gains"]]
     res = run_batch(PLANT, gains, SCEN, SIM, REF, record=[(0, 0), (2, 1)], decimation=7)
-    got_hex = [[[float(v).hex() for v in row] for row in m] for m in res.metrics]
+    n_old = len(want["metrics_hex"][0][0])  # main's metrics; hf_power and travel came later
+    got_hex = [[[float(v).hex() for v in row[:n_old]] for row in m] for m in res.metrics]
     assert got_hex == want["metrics_hex"]
     assert res.diverged.tolist() == want["diverged"]
     assert _sha(res.traces) == want["trace_sha256"]

@@ -150,8 +150,9 @@ def sobol_sensitivity(
     t0 = time.perf_counter()
     x = saltelli_sample(box, n, seed)
     res = run_batch(
-        study.plant, [gains], box.scenarios(x, "saltelli"), study.simulation, study.reference
-    )
+        study.plant, [gains], box.scenarios(x, "saltelli"), study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+    )  # fmt: skip
     div = res.diverged[0]
     y = res.metrics[0][:, cols]
     if div.any():

@@ -142,7 +142,10 @@ def find_worst(
     def values(s: ScenarioSet) -> np.ndarray:
         nonlocal n_eval
         n_eval += len(s)
-        res = run_batch(study.plant, [gains], s, study.simulation, study.reference)
+        res = run_batch(
+            study.plant, [gains], s, study.simulation, study.reference,
+            sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        )  # fmt: skip
         return res.metrics[0][:, col]
 
     def negative(x: np.ndarray) -> np.ndarray:  # x: (D, S) → (S,), minimised by DE

@@ -131,7 +131,10 @@ def evaluate_gains(
     study: Study, gains: Gains, scenarios: ScenarioSet
 ) -> tuple[dict[str, float | None], bool]:
     """Aggregated metrics of ``gains`` over ``scenarios`` (``None`` when diverged)."""
-    res = run_batch(study.plant, [gains], scenarios, study.simulation, study.reference)
+    res = run_batch(
+        study.plant, [gains], scenarios, study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+    )  # fmt: skip
     agg = aggregate(res.metrics[0].T, study.objectives.aggregate)
     vals = {
         n: (float(agg[j]) if math.isfinite(agg[j]) else None) for j, n in enumerate(METRIC_NAMES)

@@ -89,7 +89,10 @@ def resimulate(
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed = {}, {}, {}, {}, {}
     for c, g in recs.items():
-        b = run_batch(st.plant, [g], scen, st.simulation, st.reference)
+        b = run_batch(
+            st.plant, [g], scen, st.simulation, st.reference,
+            sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
+        )  # fmt: skip
         metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
         worst[c] = int(
             np.argmax(np.where(np.isnan(b.metrics[0][:, j]), np.inf, b.metrics[0][:, j]))
@@ -126,7 +129,10 @@ def resimulate(
         sub = sset.subset([i])
         traces, mets = {}, {}
         for c, g in recs.items():
-            b = run_batch(st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec)
+            b = run_batch(
+                st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec,
+                sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
+            )  # fmt: skip
             traces[c] = trace_frame(b.traces[0])
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
         cases.append(TraceCase(key, title, sub.record(0), traces, mets))

@@ -3,7 +3,9 @@
 It is the batch kernel's loop for a single (gain set, scenario) pair, built from the same
 lane steps (:mod:`ehstune.sim.kernel`) and the same per-controller ``control`` step
 (:mod:`ehstune.sim.lawloops`) in the same order, so its metrics equal ``run_batch``'s. It
-records what a deployed controller sees and does at each sample, which is what :mod:`ehstune.deploy.verify` feeds to the exported C code and to the Python runtime.
+records what a deployed controller sees (the measurements, SPEC §10) and does at each
+sample, which is what :mod:`ehstune.deploy.verify` feeds to the exported C code and to the
+Python runtime.
 """
 
 from __future__ import annotations
@@ -17,13 +19,15 @@ from . import kernel, lawloops
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import ScenarioSet
-from .simulation import Simulation, scenario_array, true_plant
+from .sensors import Sensors
+from .simulation import Simulation, effect_array, loop_flags, scenario_array, true_plant
 
 
 def record_columns(controller: str) -> tuple[str, ...]:
-    """Columns of a recorded trace of ``controller``: :data:`kernel.RECORD_BASE` then the
-    controller's state used at t_k (SI units)."""
-    return (*kernel.RECORD_BASE, *get(controller).state_names)
+    """Columns of a recorded trace of ``controller``: :data:`kernel.RECORD_BASE` (θ, ω, P1,
+    P2 as the law read them, SPEC §10), the controller's state used at t_k, then
+    :data:`kernel.RECORD_PLANT` (SI units)."""
+    return (*kernel.RECORD_BASE, *get(controller).state_names, *kernel.RECORD_PLANT)
 
 
 def record_closed_loop(
@@ -34,8 +38,11 @@ def record_closed_loop(
     sim: Simulation,
     ref: Reference,
     n_samples: int | None = None,
+    sensors: Sensors | None = None,
+    hf_cutoff_hz: float = 50.0,
 ) -> tuple[np.ndarray, bool]:
-    """Run scenario ``index`` with ``gains`` for ``n_samples`` samples (default: the whole grid).
+    """Run scenario ``index`` with ``gains`` for ``n_samples`` samples (default: the whole grid),
+    with the deployment effects of ``plant``, ``sensors`` and the scenario (SPEC §10).
 
     Returns the trace, shape (n, len(record_columns)), and whether the run diverged (then n
     is the number of samples before the divergence was detected, the last included).
@@ -46,11 +53,15 @@ def record_closed_loop(
     one = scenarios.subset([index])
     tp, lim = true_plant(plant, one)
     out = np.full((n, len(record_columns(gains.kind))), np.nan)
-    done = lawloops.loops(gains.spec).record(
+    sensors = Sensors() if sensors is None else sensors
+    done = lawloops.loops(gains.spec, loop_flags(plant, sensors, one)).record(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
         np.ascontiguousarray(tp[0]),
         np.ascontiguousarray(scenario_array(one)[0]),
+        np.ascontiguousarray(effect_array(one)[0]),
+        one.keys[0],
+        sensors.to_array(sim.sample_time, hf_cutoff_hz),
         np.ascontiguousarray(gains.row(), dtype=np.float64),
         ref.amplitude,
         ref.frequency,
@@ -63,21 +74,32 @@ def record_closed_loop(
     return out[: abs(done)], done < 0
 
 
-def trace_metrics(trace: np.ndarray, sim: Simulation, u_max: float) -> dict[str, float]:
-    """The SPEC §4 metrics of a full-length recorded trace, as the kernel accumulates them."""
+def trace_metrics(
+    trace: np.ndarray, sim: Simulation, u_max: float, hf_cutoff_hz: float = 50.0
+) -> dict[str, float]:
+    """The SPEC §4 and §11 metrics of a full-length recorded trace, as the kernel
+    accumulates them (error on the true θ, increments of the acting command)."""
     if trace.shape[0] != sim.n_steps:
         raise ValueError("metrics need the whole time grid (n_samples = sim.n_steps)")
     k0 = sim.k_skip
-    col = {n: j for j, n in enumerate(kernel.RECORD_BASE)}
-    e = trace[:, col["theta"]] - trace[:, col["theta_d"]]
-    u = trace[:, kernel.R_U]
+    n_p = len(kernel.RECORD_PLANT)
+    col = {n: trace.shape[1] - n_p + j for j, n in enumerate(kernel.RECORD_PLANT)}
+    e = trace[:, col["theta_true"]] - trace[:, kernel.RECORD_BASE.index("theta_d")]
+    u = trace[:, col["u_act"]]
     uc = trace[:, kernel.R_UCMD]
     du = np.diff(u, prepend=0.0)
     n_m = max(sim.n_steps - k0, 1)
+    a = 1.0 / (1.0 + 2.0 * math.pi * hf_cutoff_hz * sim.sample_time)
+    y = np.zeros_like(u)
+    for k in range(1, u.size):  # y_0 = 0 (SPEC §11)
+        y[k] = a * (y[k - 1] + du[k])
+    dx = np.abs(np.diff(trace[:, col["x_v"]], prepend=0.0))
     return {
         "rms_error_deg": math.degrees(math.sqrt(float(np.sum(e[k0:] ** 2)) / n_m)),
         "max_error_deg": math.degrees(float(np.max(np.abs(e[k0:]), initial=0.0))),
         "chattering": float(np.sum(du[k0:] ** 2)) / n_m,
         "saturation": float(np.count_nonzero(np.abs(uc[k0:]) > u_max)) / n_m,
         "peak_command_V": float(np.max(np.abs(uc[k0:]), initial=0.0)),
+        "hf_power": float(np.sum(y[k0:] ** 2)) / n_m,
+        "travel": float(np.sum(dx[k0:])) / (n_m * sim.sample_time),
     }

@@ -29,6 +29,8 @@ METRIC_COLUMNS: tuple[str, ...] = (
     "chattering",
     "saturation",
     "peak_command_V",
+    "hf_power",
+    "travel",
     "diverged",
 )
 
@@ -44,6 +46,9 @@ RECORD_BASE: tuple[str, ...] = (
 )  # fmt: skip
 R_UCMD, R_U = RECORD_BASE.index("u_cmd"), RECORD_BASE.index("u")
 R_STATE = len(RECORD_BASE)
+#: Columns after the controller state: the true θ [rad], the command acting during
+#: [t_k, t_{k+1}) [V] (u delayed, SPEC §10) and the spool position x_v at t_k [V].
+RECORD_PLANT: tuple[str, ...] = ("theta_true", "u_act", "x_v")
 
 #: Columns of the per-scenario true-plant array: nominal values with relative errors applied.
 TRUE_COLUMNS: tuple[str, ...] = ("I", "B", "V01", "V02", "kt", "beta")
@@ -176,10 +181,17 @@ def rk4_step(
 #: interval, the law's two diagnostics, the online metric accumulators and the dead flag.
 LANE_ROWS: tuple[str, ...] = (
     "theta", "omega", "p1", "p2", "u", "u_cmd", "one_plus_df", "s1", "s2",
-    "se2", "emax", "sdu2", "nsat", "peak", "dead",
+    "se2", "emax", "sdu2", "nsat", "peak", "dead", "hf_y", "hf_sum", "travel", "xv_prev",
+    "xv", "vv", "omega_v", "zeta", "load", "load_acc", "load_time", "delay",
+    "theta_m", "omega_m", "p1_m", "p2_m",
 )  # fmt: skip
 _TH, _OM, _P1, _P2, _U, _UC, _OPDF, _S1, _S2 = (LANE_ROWS.index(n) for n in LANE_ROWS[:9])
-_SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:])
+_SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:15])
+_HFY, _HFS, _TRAV, _XVP = (LANE_ROWS.index(n) for n in LANE_ROWS[15:19])
+# Deployment effects (SPEC §10, ehstune.sim.effects): valve states x_v [V], ẋ_v [V/s], ω_v
+# [rad/s], ζ; T_L/I of the current interval, T_L/I, t_L [s], delay d; the measurements.
+_XV, _VV, _WV, _ZETA, _LOAD, _LACC, _LTIME, _DELAY = (LANE_ROWS.index(n) for n in LANE_ROWS[19:27])
+_THM = LANE_ROWS.index("theta_m")  # θm, ωm, P1m, P2m follow in the order of the state rows
 _TP = len(LANE_ROWS)  # TRUE_COLUMNS rows
 _SC = _TP + len(TRUE_COLUMNS)  # SCEN_COLUMNS rows
 _LIM = _SC + len(SCEN_COLUMNS)  # divergence limit on |θ|
@@ -275,9 +287,13 @@ def lane_bad(w: np.ndarray, l: int, L: int) -> bool:
 
 @nb.njit(cache=True, inline="always")
 def accumulate(
-    w: np.ndarray, l: int, L: int, e: float, uc: float, ua: float, wk: float, umax: float
-) -> None:
-    """Online metrics of one sample (SPEC §4) with weight ``wk`` (1 inside the window)."""
+    w: np.ndarray, l: int, L: int, e: float, uc: float, ua: float, xv: float, wk: float,
+    umax: float, hf_a: float,
+) -> None:  # fmt: skip
+    """Online metrics of one sample (SPEC §4, §11) with weight ``wk`` (1 inside the window).
+
+    ``ua`` is the command acting during [t_k, t_{k+1}), ``xv`` the spool position at t_k and
+    ``hf_a`` the high-pass coefficient a of SPEC §11 (pass 0 at k = 0: y_0 = 0)."""
     # Running maxima as selects: the builtin max() of an inlined function stays a branch
     # that LLVM's vectoriser cannot turn into a blend (checked with inspect_asm).
     w[_SE2 * L + l] += wk * (e * e)
@@ -288,6 +304,11 @@ def accumulate(
     w[_NSAT * L + l] += wk * (1.0 if abs(uc) > umax else 0.0)
     m = wk * abs(uc)
     w[_PEAK * L + l] = m if m > w[_PEAK * L + l] else w[_PEAK * L + l]
+    y = hf_a * (w[_HFY * L + l] + du)
+    w[_HFY * L + l] = y
+    w[_HFS * L + l] += wk * (y * y)
+    w[_TRAV * L + l] += wk * abs(xv - w[_XVP * L + l])
+    w[_XVP * L + l] = xv
 
 
 @nb.njit(cache=True, error_model="numpy", boundscheck=False)
@@ -320,19 +341,22 @@ def _check_lanes(w: np.ndarray, pm: float, z0: int, nz: int) -> int:
 
 
 @nb.njit(cache=True)
-def finish_lane(w: np.ndarray, l: int, L: int, n_m: int, out: np.ndarray) -> None:
-    """Metrics of a finished lane into ``out`` (METRIC_COLUMNS); +inf when it diverged."""
+def finish_lane(w: np.ndarray, l: int, L: int, n_m: int, ts: float, out: np.ndarray) -> None:
+    """Metrics of a finished lane into ``out`` (METRIC_COLUMNS); +inf when it diverged.
+    ``n_m`` samples of ``ts`` [s] in the metric window."""
     if w[_DEAD * L + l] > 0.0:
-        for j in range(5):
+        for j in range(7):
             out[j] = math.inf
-        out[5] = 1.0
+        out[7] = 1.0
     else:
         out[0] = math.degrees(math.sqrt(w[_SE2 * L + l] / n_m))
         out[1] = math.degrees(w[_EMAX * L + l])
         out[2] = w[_SDU2 * L + l] / n_m
         out[3] = w[_NSAT * L + l] / n_m
         out[4] = w[_PEAK * L + l]
-        out[5] = 0.0
+        out[5] = w[_HFS * L + l] / n_m
+        out[6] = w[_TRAV * L + l] / (n_m * ts)
+        out[7] = 0.0
 
 
 @nb.njit(cache=True)

@@ -23,7 +23,7 @@ import tempfile
 from functools import cache
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba
 
@@ -37,22 +37,30 @@ import numba as nb
 import numpy as np
 
 from ehstune.controllers.outer import UMAX_
+from ehstune.sim import effects as E
 from ehstune.sim import kernel as K
 from ehstune.sim.reference import reference_sine
 {law_import}
 
 NZ = {nz}  # state rows
 NG = {ng}  # gain rows
+ORDER = {order}  # valve order (SPEC §10)
+SENSE = {sense}  # sensor models between plant and law
+NDEL = {ndel}  # rows of the delay buffer (the batch's largest delay_samples)
+LOAD = {load}  # load torque step
+PLANT_FX = ORDER > 0 or LOAD
+MX = K._THM if SENSE else K._TH  # first of the four rows the law reads
 Z0 = K.CTRL_ROW
 G0 = Z0 + NZ
-NW = G0 + NG
+D0 = G0 + NG
+NW = D0 + NDEL
 L = K.LANES
 
 
 @nb.njit(cache={cache}, inline="always")
 def control(w, l, L, r, p):
     """Law and valve clip of lane ``l`` at one sample: (u_cmd, u, s1, s2, state after)."""
-    x = (w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l])
+    x = (w[MX * L + l], w[(MX + 1) * L + l], w[(MX + 2) * L + l], w[(MX + 3) * L + l])
     g = ({gains})
     z = ({state})
     uc, s1, s2, zn = LAW(x, r, g, z, p)
@@ -67,24 +75,45 @@ def store_state(w, l, L, zn):
 
 
 @nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
-def control_lanes(w, t, r, wk, p):
-    """Controller, valve clip, state update and online metrics of one sample, all lanes."""
+def control_lanes(w, t, r, wk, p, hf_a):
+    """Controller, valve clip, delay, state update and online metrics of one sample."""
     umax = p[UMAX_]
     for l in range(L):
         uc, ua, s1, s2, zn = control(w, l, L, r, p)
-        K.accumulate(w, l, L, w[K._TH * L + l] - r[0], uc, ua, wk, umax)
+        if NDEL > 0:
+            ua = E.delayed(w, l, L, D0, NDEL, ua)
+        xv = w[K._XV * L + l] if ORDER > 0 else ua
+        K.accumulate(w, l, L, w[K._TH * L + l] - r[0], uc, ua, xv, wk, umax, hf_a)
         w[K._U * L + l] = ua
         w[K._UC * L + l] = uc
         w[K._S1 * L + l] = s1
         w[K._S2 * L + l] = s2
         K.set_interval(w, l, L, t)
+        if LOAD:
+            E.set_load(w, l, L, t)
         # last: a state store before the loads above keeps LLVM from vectorising the loop
         store_state(w, l, L, zn)
 
 
+@nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
+def sense_lanes(w, k, keys, sens):
+    """Measurements of every lane at sample ``k`` (SPEC §10)."""
+    for l in range(L):
+        E.sense(w, l, L, k, keys[l], sens)
+
+
+@nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
+def plant_lanes_fx(w, h, substeps, nom):
+    """``substeps`` RK4 steps of every lane's plant with its valve and load, u held."""
+    pc = K.plant_consts(nom)
+    for _ in range(substeps):
+        for l in range(L):
+            E.set_plant_effects(w, l, L, E.plant_lane_effects(w, l, L, h, ORDER, pc))
+
+
 @nb.njit(cache={cache}, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
-def batch(nom, p, true_p, scen, gains, amp, w_ref, ts, n_steps, substeps, k_skip, theta_lim,
-          rec, decim, trace, out):
+def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps, substeps,
+          k_skip, theta_lim, rec, decim, trace, out):
     """S scenarios x G gain rows (run r = gain r // S, scenario r % S), blocks of L lanes."""
     n_s = scen.shape[0]
     n_runs = n_s * gains.shape[0]
@@ -92,15 +121,19 @@ def batch(nom, p, true_p, scen, gains, amp, w_ref, ts, n_steps, substeps, k_skip
     A = nom[K._NA]
     pm = 0.5 * (nom[K._NPS] + nom[K._NPR])
     h = ts / substeps
+    hf_a = sens[E.S_HFA]
     for blk in nb.prange(n_blocks):
         w = np.zeros(NW * L)
         slot = np.full(L, -1, np.int64)
+        keys_l = np.zeros(L, np.uint64)
         any_rec = False
         for l in range(L):
             r = blk * L + l
             r0 = r if r < n_runs else blk * L  # padding lanes repeat the block's first run
             i_g, i_s = r0 // n_s, r0 % n_s
             K.init_lane(w, l, L, true_p[i_s], scen[i_s], theta_lim[i_s], pm)
+            E.init_effects(w, l, L, fxs[i_s], true_p[i_s, K._TI])
+            keys_l[l] = keys[i_s]
             for j in range(NG):
                 w[(G0 + j) * L + l] = gains[i_g, j]
             if r < n_runs and rec[r] >= 0:
@@ -109,7 +142,9 @@ def batch(nom, p, true_p, scen, gains, amp, w_ref, ts, n_steps, substeps, k_skip
         for k in range(n_steps):
             t = k * ts
             ref = reference_sine(t, amp, w_ref)
-            control_lanes(w, t, ref, 1.0 if k >= k_skip else 0.0, p)
+            if SENSE:
+                sense_lanes(w, k, keys_l, sens)
+            control_lanes(w, t, ref, 1.0 if k >= k_skip else 0.0, p, hf_a if k > 0 else 0.0)
             if any_rec and k % decim == 0:
                 for l in range(L):
                     if slot[l] >= 0 and w[K._DEAD * L + l] == 0.0:  # a diverged run stops
@@ -119,21 +154,27 @@ def batch(nom, p, true_p, scen, gains, amp, w_ref, ts, n_steps, substeps, k_skip
                         row[3], row[4], row[5] = th - ref[0], w[K._UC * L + l], w[K._U * L + l]
                         row[6] = A * (w[K._P1 * L + l] - w[K._P2 * L + l])
                         row[7], row[8] = w[K._S1 * L + l], w[K._S2 * L + l]
-            K._plant_lanes(w, h, substeps, nom)
+            if PLANT_FX:
+                plant_lanes_fx(w, h, substeps, nom)
+            else:
+                K._plant_lanes(w, h, substeps, nom)
             if K._check_lanes(w, pm, Z0, NZ) == L:
                 break
         n_m = max(n_steps - k_skip, 1)
         for l in range(L):
             r = blk * L + l
             if r < n_runs:
-                K.finish_lane(w, l, L, n_m, out[r])
+                K.finish_lane(w, l, L, n_m, ts, out[r])
 
 
 @nb.njit(cache={cache})
-def record(nom, p, tp, sc, g, amp, w_ref, ts, n_steps, substeps, lim, out):
-    """One run, every sample: t, x, r, u_cmd, u, then the state used at t (RECORD_COLUMNS)."""
+def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, lim, out):
+    """One run, every sample: t, what the law read, r, u_cmd, u, the state used at t, then
+    the true θ, the acting command and x_v (RECORD_COLUMNS)."""
     w = np.zeros(NW)
     K.init_lane(w, 0, 1, tp, sc, lim, 0.5 * (nom[K._NPS] + nom[K._NPR]))
+    E.init_effects(w, 0, 1, fx, tp[K._TI])
+    rp = K.R_STATE + NZ
     for j in range(NG):
         w[G0 + j] = g[j]
     h = ts / substeps
@@ -142,17 +183,28 @@ def record(nom, p, tp, sc, g, amp, w_ref, ts, n_steps, substeps, lim, out):
         t = k * ts
         ref = reference_sine(t, amp, w_ref)
         row = out[k]
-        row[0], row[1], row[2], row[3], row[4] = t, w[K._TH], w[K._OM], w[K._P1], w[K._P2]
+        if SENSE:
+            E.sense(w, 0, 1, k, key, sens)
+        row[0], row[1], row[2], row[3], row[4] = t, w[MX], w[MX + 1], w[MX + 2], w[MX + 3]
         row[5], row[6], row[7], row[8] = ref
         for j in range(NZ):
             row[K.R_STATE + j] = w[Z0 + j]
         uc, ua, _s1, _s2, zn = control(w, 0, 1, ref, p)
         row[K.R_UCMD], row[K.R_U] = uc, ua
+        if NDEL > 0:
+            ua = E.delayed(w, 0, 1, D0, NDEL, ua)
+        row[rp], row[rp + 1] = w[K._TH], ua
+        row[rp + 2] = w[K._XV] if ORDER > 0 else ua
         w[K._U] = ua
         K.set_interval(w, 0, 1, t)
+        if LOAD:
+            E.set_load(w, 0, 1, t)
         store_state(w, 0, 1, zn)
         for _ in range(substeps):
-            K.set_plant(w, 0, 1, K.plant_lane(w, 0, 1, h, pc))
+            if PLANT_FX:
+                E.set_plant_effects(w, 0, 1, E.plant_lane_effects(w, 0, 1, h, ORDER, pc))
+            else:
+                K.set_plant(w, 0, 1, K.plant_lane(w, 0, 1, h, pc))
         if K.lane_bad(w, 0, 1):
             return -(k + 1)  # diverged during the step after sample k
     return n_steps
@@ -170,7 +222,19 @@ def _law_import(law: Any) -> str | None:
     return f"from {mod} import {name} as LAW"
 
 
-def source(spec: ControllerSpec, cache: bool = True) -> str:
+class LoopFlags(NamedTuple):
+    """Compile-time switches of the deployment effects (SPEC §10); all off = the ideal loop."""
+
+    valve_order: int = 0  # 0, 1 or 2
+    sensors: bool = False  # measurements through the sensor models
+    delay_rows: int = 0  # largest delay_samples of the batch (0: no delay buffer)
+    load: bool = False  # a load-torque step in some scenario
+
+
+IDEAL = LoopFlags()  # every effect off: the loop of SPEC §1-§4
+
+
+def source(spec: ControllerSpec, cache: bool = True, flags: LoopFlags = IDEAL) -> str:
     """The generated module of ``spec`` (``law_import`` None: LAW comes from the namespace)."""
     nz, ng = len(spec.state), len(spec.row_names)
 
@@ -188,6 +252,10 @@ def source(spec: ControllerSpec, cache: bool = True) -> str:
         gains=rows("G0", ng),
         state=rows("Z0", nz),
         store=store,
+        order=int(flags.valve_order),
+        sense=bool(flags.sensors),
+        ndel=int(flags.delay_rows),
+        load=bool(flags.load),
     )
 
 
@@ -211,10 +279,15 @@ def _write_once(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def loops(spec: ControllerSpec, flags: LoopFlags = IDEAL) -> ModuleType:
+    """The compiled loops of ``spec`` with the effects ``flags`` (module with ``batch``,
+    ``record``, ``control_lanes``)."""
+    return _loops(spec, LoopFlags(*flags))
+
+
 @cache
-def loops(spec: ControllerSpec) -> ModuleType:
-    """The compiled loops of ``spec`` (module with ``batch``, ``record``, ``control_lanes``)."""
-    text = source(spec)
+def _loops(spec: ControllerSpec, flags: LoopFlags) -> ModuleType:
+    text = source(spec, flags=flags)
     tag = hashlib.sha256(f"{text}{numba.__version__}".encode()).hexdigest()[:16]
     mod_name = f"_ehstune_loops_{spec.name}_{tag}"
     if _law_import(spec.law) is not None:
@@ -231,5 +304,6 @@ def loops(spec: ControllerSpec) -> ModuleType:
             pass  # an unwritable cache directory: compile in memory
     mod = ModuleType(mod_name)
     mod.__dict__["LAW"] = spec.law
-    exec(compile(source(spec, cache=False), f"<ehstune loops {spec.name}>", "exec"), mod.__dict__)
+    code = compile(source(spec, cache=False, flags=flags), f"<ehstune loops {spec.name}>", "exec")
+    exec(code, mod.__dict__)
     return mod

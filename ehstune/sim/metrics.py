@@ -1,4 +1,4 @@
-"""Metrics (SPEC §4) and their aggregation over a scenario set."""
+"""Metrics (SPEC §4, §11) and their aggregation over a scenario set."""
 
 from __future__ import annotations
 
@@ -7,7 +7,10 @@ from typing import Literal
 
 import numpy as np
 
-MetricName = Literal["rms_error_deg", "max_error_deg", "chattering", "saturation", "peak_command_V"]
+MetricName = Literal[
+    "rms_error_deg", "max_error_deg", "chattering", "saturation", "peak_command_V", "hf_power",
+    "travel",
+]  # fmt: skip
 
 #: Metric name → (unit, one-line meaning).
 METRICS: dict[str, tuple[str, str]] = {
@@ -16,6 +19,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "chattering": ("V^2", "mean squared sample-to-sample increment of the applied command"),
     "saturation": ("1", "fraction of samples with |u_cmd| > u_max"),
     "peak_command_V": ("V", "maximum |u_cmd| (before clipping)"),
+    "hf_power": ("V^2", "mean square of the high-passed applied command (above hf_cutoff_hz)"),
+    "travel": ("V/s", "spool travel per second, sum |x_v,k - x_v,k-1| over the window"),
 }
 METRIC_NAMES: tuple[str, ...] = tuple(METRICS)
 

@@ -6,6 +6,7 @@ State ``x = (theta, omega, P1, P2)`` in rad, rad/s, Pa, Pa. Everything is SI.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numba as nb
 import numpy as np
@@ -30,6 +31,7 @@ class PlantParams(BaseModel):
     c2: float = Field(2.7594e-12, allow_inf_nan=False)  # m³/s/Pa, leakage
     c3: float = Field(-0.2e-5, allow_inf_nan=False)  # m³/s, leakage
     u_max: float = Field(10.0, gt=0.0, allow_inf_nan=False)  # V, valve command limit
+    valve_order: Literal[0, 1, 2] = 0  # servo-valve dynamics (SPEC §10), 0 = ideal
 
     @model_validator(mode="after")
     def _check_pressures(self) -> PlantParams:

@@ -15,11 +15,55 @@ branch-free so that the kernel's lane loops stay vectorisable.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numba as nb
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from .noise import N_CHANNELS, normal
+
+#: Largest supported ``delay_samples`` (the per-lane delay buffer of the kernel).
+MAX_DELAY = 16
+
+
+class Sensors(BaseModel):
+    """The ``[sensors]`` section (SPEC §10): what the law reads and how late it acts."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    encoder_resolution: float = Field(0.0, ge=0.0, le=0.1, allow_inf_nan=False)  # rad, 0 = exact
+    speed: Literal["exact", "difference"] = "exact"
+    speed_filter_hz: float = Field(1000.0, gt=0.0, le=1e7, allow_inf_nan=False)  # Hz
+    theta_noise: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False)  # rad
+    omega_noise: float = Field(0.0, ge=0.0, le=1e3, allow_inf_nan=False)  # rad/s
+    pressure_noise: float = Field(0.0, ge=0.0, le=1e7, allow_inf_nan=False)  # Pa
+    delay_samples: int = Field(0, ge=0, le=MAX_DELAY)  # computation delay [samples]
+
+    @property
+    def noisy(self) -> bool:
+        return self.theta_noise > 0.0 or self.omega_noise > 0.0 or self.pressure_noise > 0.0
+
+    @property
+    def active(self) -> bool:
+        """Whether the law reads anything but the exact state."""
+        return self.encoder_resolution > 0.0 or self.noisy or self.speed == "difference"
+
+    def to_array(self, ts: float, hf_cutoff_hz: float) -> np.ndarray:
+        """The kernel's sensor row (``ehstune.sim.effects.SENSOR_COLUMNS``) for period ``ts``."""
+        return np.array(
+            [
+                self.encoder_resolution,
+                self.theta_noise,
+                self.omega_noise,
+                self.pressure_noise,
+                1.0 if self.noisy else 0.0,
+                1.0 if self.speed == "difference" else 0.0,
+                speed_filter_alpha(self.speed_filter_hz, ts),
+                ts,
+                1.0 / (1.0 + 2.0 * math.pi * hf_cutoff_hz * ts),
+            ]
+        )
 
 
 @nb.njit(cache=True, inline="always")

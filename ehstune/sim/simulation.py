@@ -21,6 +21,7 @@ from .metrics import METRIC_NAMES, aggregate
 from .plant import RELATIVE_FIELDS, PlantParams
 from .reference import Reference
 from .scenarios import ScenarioSet
+from .sensors import Sensors
 
 if TYPE_CHECKING:
     from ..study import Study
@@ -60,7 +61,7 @@ class Simulation(BaseModel):
 class BatchResult(NamedTuple):
     """Output of :func:`run_batch`.
 
-    ``metrics``: shape (G, S, 5) in the order of ``METRIC_NAMES`` (+inf when diverged);
+    ``metrics``: shape (G, S, M) in the order of ``METRIC_NAMES`` (+inf when diverged);
     ``diverged``: (G, S) bool; ``traces``: (n_rec, n_samples, 9) channels of
     ``kernel.TRACE_CHANNELS`` for the requested runs, in the order given.
     """
@@ -101,6 +102,25 @@ def scenario_array(scenarios: ScenarioSet) -> np.ndarray:
     ).astype(np.float64)
 
 
+def effect_array(scenarios: ScenarioSet) -> np.ndarray:
+    """Deployment columns (``effects.EFFECT_COLUMNS``: ω_v = 2π·f_v, ζ, T_L, t_L, d), (S, 5)."""
+    fx = scenarios.fx
+    # EFFECT_NAMES and EFFECT_COLUMNS are in the same order; only f_v becomes ω_v
+    out = np.array(fx, dtype=np.float64, order="C")
+    out[:, 0] *= 2.0 * math.pi
+    return out
+
+
+def loop_flags(plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet) -> lawloops.LoopFlags:
+    """The compile-time switches for a batch: only the effects that are on get compiled in."""
+    return lawloops.LoopFlags(
+        valve_order=plant.valve_order,
+        sensors=sensors.active,
+        delay_rows=int(np.max(scenarios.effect("delay_samples"), initial=0.0)),
+        load=bool(np.any(scenarios.effect("load_torque") != 0.0)),
+    )
+
+
 def _spec_of(gains: np.ndarray | Sequence[Gains], controller: str | None) -> ControllerSpec:
     kinds = {g.kind for g in gains} if not isinstance(gains, np.ndarray) else set()
     if len(kinds) > 1:
@@ -122,13 +142,18 @@ def run_batch(
     record: Sequence[tuple[int, int]] = (),
     decimation: int = 10,
     controller: str | None = None,
+    sensors: Sensors | None = None,
+    hf_cutoff_hz: float = 50.0,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
     ``gains`` is a sequence of gain objects of one controller or an array of its kernel gain
     rows (G, len(spec.row_names)) with ``controller`` naming it; ``record`` lists (gain index,
-    scenario index) pairs whose traces are kept every ``decimation`` samples.
+    scenario index) pairs whose traces are kept every ``decimation`` samples. ``sensors``
+    (default: exact) and the valve order of ``plant`` and the scenarios' deployment factors
+    switch the effects of SPEC §10 on; ``hf_cutoff_hz`` is f_c of ``hf_power`` (SPEC §11).
     """
+    sensors = Sensors() if sensors is None else sensors
     spec = _spec_of(gains, controller)
     rows = np.ascontiguousarray(
         gains if isinstance(gains, np.ndarray) else np.array([g.row() for g in gains]),
@@ -149,11 +174,14 @@ def run_batch(
     n_dec = (sim.n_steps + decimation - 1) // decimation
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
-    lawloops.loops(spec).batch(
+    lawloops.loops(spec, loop_flags(plant, sensors, scenarios)).batch(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
         true_p,
         scenario_array(scenarios),
+        effect_array(scenarios),
+        np.ascontiguousarray(scenarios.keys),
+        sensors.to_array(sim.sample_time, hf_cutoff_hz),
         rows,
         ref.amplitude,
         ref.frequency,
@@ -182,7 +210,7 @@ class SimulationResult(NamedTuple):
     controller: str
     gains: Gains
     scenarios: ScenarioSet
-    metrics: np.ndarray  # (S, 5), METRIC_NAMES order
+    metrics: np.ndarray  # (S, M), METRIC_NAMES order
     diverged: np.ndarray  # (S,) bool
     aggregate_spec: str
     trace: np.ndarray | None = None  # (n_samples, 9) of the first scenario, if requested
@@ -220,7 +248,8 @@ class SimulationResult(NamedTuple):
         """A readable fixed-width table: one line per scenario plus the aggregate."""
         head = (
             f"{'#':>3} {'leak':>5} {'F_c':>6} {'df_bef':>7} {'df_aft':>7} {'switch':>6}  "
-            f"{'rms_err°':>9} {'max_err°':>9} {'chatter V²':>11} {'sat':>6} {'peak V':>10}"
+            f"{'rms_err°':>9} {'max_err°':>9} {'chatter V²':>11} {'hf_pow V²':>10} "
+            f"{'travel V/s':>10} {'sat':>6} {'peak V':>10}"
         )
         lines = [
             f"controller {self.controller}  gains "
@@ -230,20 +259,25 @@ class SimulationResult(NamedTuple):
         for i in range(len(self.scenarios)):
             r = self.scenarios.record(i)
             sw = "-" if r["switch_time"] is None else f"{r['switch_time']:.3g}"
-            m = self.metrics[i]
+            m = dict(zip(METRIC_NAMES, self.metrics[i], strict=True))
             tail = "  DIVERGED" if self.diverged[i] else ""
             lines.append(
                 f"{i:>3} {r['leakage_scale']:>5.2f} {r['friction']:>6.1f} "
                 f"{r['delta_f_before']:>7.3f} "
-                f"{r['delta_f_after']:>7.3f} {sw:>6}  {m[0]:>9.4g} {m[1]:>9.4g} {m[2]:>11.4g} "
-                f"{m[3]:>6.3f} {m[4]:>10.4g}{tail}"
+                f"{r['delta_f_after']:>7.3f} {sw:>6}  {_row(m)}{tail}"
             )
         a = self.aggregate()
-        lines.append(
-            f"{self.aggregate_spec:>42}  {a['rms_error_deg']:>9.4g} {a['max_error_deg']:>9.4g} "
-            f"{a['chattering']:>11.4g} {a['saturation']:>6.3f} {a['peak_command_V']:>10.4g}"
-        )
+        lines.append(f"{self.aggregate_spec:>42}  {_row(a)}")
         return "\n".join(lines)
+
+
+def _row(m: dict[str, float]) -> str:
+    """The metric cells of a table row (``chattering`` next to the SPEC §11 metrics)."""
+    return (
+        f"{m['rms_error_deg']:>9.4g} {m['max_error_deg']:>9.4g} {m['chattering']:>11.4g} "
+        f"{m['hf_power']:>10.4g} {m['travel']:>10.4g} {m['saturation']:>6.3f} "
+        f"{m['peak_command_V']:>10.4g}"
+    )
 
 
 def trace_frame(trace: np.ndarray) -> pd.DataFrame:
@@ -273,6 +307,8 @@ def simulate_study(
         study.reference,
         record=[(0, 0)] if trace_first else (),
         decimation=decimation,
+        sensors=study.sensors,
+        hf_cutoff_hz=study.objectives.hf_cutoff_hz,
     )
     return SimulationResult(
         controller,

@@ -64,7 +64,10 @@ def evaluate_batch(
         return []
     mode = study.stability.constraint
     t0 = time.perf_counter()
-    res = run_batch(study.plant, gains, scenarios, study.simulation, study.reference)
+    res = run_batch(
+        study.plant, gains, scenarios, study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+    )  # fmt: skip
     share = (time.perf_counter() - t0) / len(gains)
     agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
     out = []
