@@ -109,30 +109,35 @@ def plant_lane_effects(
     I, B = w[(K._TP + K._TI) * L + l], w[(K._TP + K._TB) * L + l]
     V01, V02 = w[(K._TP + K._TV1) * L + l], w[(K._TP + K._TV2) * L + l]
     kt, beta = w[(K._TP + K._TKT) * L + l], w[(K._TP + K._TBETA) * L + l]
-    x0 = (w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l],
-          w[K._XV * L + l], w[K._VV * L + l])  # fmt: skip
-    k1 = rhs_effects(order, *x0, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps,
-                     Pr, kt, beta, c1, c2, c3)  # fmt: skip
+    th0, om0, p10, p20 = w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l]
+    xv0, vv0 = w[K._XV * L + l], w[K._VV * L + l]
+    a1, b1, c1_, d1, e1, f1 = rhs_effects(
+        order, th0, om0, p10, p20, xv0, vv0, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01,
+        V02, Ps, Pr, kt, beta, c1, c2, c3,
+    )  # fmt: skip
     hh = 0.5 * h
-    x1 = (x0[0] + hh * k1[0], x0[1] + hh * k1[1], x0[2] + hh * k1[2], x0[3] + hh * k1[3],
-          x0[4] + hh * k1[4], x0[5] + hh * k1[5])  # fmt: skip
-    k2 = rhs_effects(order, *x1, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps,
-                     Pr, kt, beta, c1, c2, c3)  # fmt: skip
-    x2 = (x0[0] + hh * k2[0], x0[1] + hh * k2[1], x0[2] + hh * k2[2], x0[3] + hh * k2[3],
-          x0[4] + hh * k2[4], x0[5] + hh * k2[5])  # fmt: skip
-    k3 = rhs_effects(order, *x2, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps,
-                     Pr, kt, beta, c1, c2, c3)  # fmt: skip
-    x3 = (x0[0] + h * k3[0], x0[1] + h * k3[1], x0[2] + h * k3[2], x0[3] + h * k3[3],
-          x0[4] + h * k3[4], x0[5] + h * k3[5])  # fmt: skip
-    k4 = rhs_effects(order, *x3, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps,
-                     Pr, kt, beta, c1, c2, c3)  # fmt: skip
+    a2, b2, c2_, d2, e2, f2 = rhs_effects(
+        order, th0 + hh * a1, om0 + hh * b1, p10 + hh * c1_, p20 + hh * d1, xv0 + hh * e1,
+        vv0 + hh * f1, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
+        c1, c2, c3,
+    )  # fmt: skip
+    a3, b3, c3_, d3, e3, f3 = rhs_effects(
+        order, th0 + hh * a2, om0 + hh * b2, p10 + hh * c2_, p20 + hh * d2, xv0 + hh * e2,
+        vv0 + hh * f2, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
+        c1, c2, c3,
+    )  # fmt: skip
+    a4, b4, c4_, d4, e4, f4 = rhs_effects(
+        order, th0 + h * a3, om0 + h * b3, p10 + h * c3_, p20 + h * d3, xv0 + h * e3,
+        vv0 + h * f3, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
+        c1, c2, c3,
+    )  # fmt: skip
     s = h / 6.0
-    th = x0[0] + s * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
-    om = x0[1] + s * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
-    p1 = min(max(x0[2] + s * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2]), Pr), Ps)
-    p2 = min(max(x0[3] + s * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3]), Pr), Ps)
-    xv = x0[4] + s * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
-    vv = x0[5] + s * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+    th = th0 + s * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    om = om0 + s * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+    p1 = min(max(p10 + s * (c1_ + 2.0 * c2_ + 2.0 * c3_ + c4_), Pr), Ps)
+    p2 = min(max(p20 + s * (d1 + 2.0 * d2 + 2.0 * d3 + d4), Pr), Ps)
+    xv = xv0 + s * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
+    vv = vv0 + s * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
     return th, om, p1, p2, xv, vv
 
 
@@ -178,3 +183,26 @@ def sense(w: np.ndarray, l: int, L: int, k: int, key: np.uint64, sens: np.ndarra
     w[(K._THM + 1) * L + l] = omm
     w[(K._THM + 2) * L + l] = p1m
     w[(K._THM + 3) * L + l] = p2m
+
+
+@nb.njit(cache=True)
+def integrate_held(
+    nom: np.ndarray, tp: np.ndarray, sc: np.ndarray, fx: np.ndarray, order: int,
+    u_hold: np.ndarray, h: float, steps_per_hold: int,
+) -> np.ndarray:  # fmt: skip
+    """Integrate one lane's plant and valve (the kernel's own steps) under the command
+    ``u_hold[i]`` held for ``steps_per_hold`` RK4 steps of ``h`` [s] each; rows of ``tp``,
+    ``sc`` and ``fx`` as in the batch arrays. Returns (θ, ω, P1, P2, x_v, ẋ_v) at the end of
+    every hold, shape (len(u_hold), 6). For tests and tools."""
+    w = np.zeros(K.CTRL_ROW)
+    K.init_lane(w, 0, 1, tp, sc, 0.0, 0.5 * (nom[K._NPS] + nom[K._NPR]))
+    init_effects(w, 0, 1, fx, tp[K._TI])
+    pc = K.plant_consts(nom)
+    out = np.empty((u_hold.size, 6))
+    for i in range(u_hold.size):
+        w[K._U] = u_hold[i]
+        for _ in range(steps_per_hold):
+            set_load(w, 0, 1, 0.0)
+            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc))
+        out[i] = (w[K._TH], w[K._OM], w[K._P1], w[K._P2], w[K._XV], w[K._VV])
+    return out
