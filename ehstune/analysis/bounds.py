@@ -27,7 +27,7 @@ import numpy as np
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
 from ..sim.scenarios import ScenarioSet
-from ..sim.simulation import Simulation
+from ..sim.simulation import Simulation, true_plant
 from .perturbations import along_reference, reference_derivatives
 
 if TYPE_CHECKING:
@@ -308,8 +308,12 @@ def estimate_bounds(
         for k, (v, i_s, t) in _maxima(plant, reference, simulation, scenarios.subset(idx)).items():
             if v > best[k][0]:
                 best[k] = (v, int(idx[i_s]), t)
+    # SPEC §10: a load-torque step adds |T_L|/I (true inertia) to d1; the largest load is
+    # added to the largest friction term, an upper bound when they sit in different scenarios
+    inertia = true_plant(plant, scenarios)[0][:, 0]
+    load = float(np.max(np.abs(scenarios.effect("load_torque")) / inertia, initial=0.0))
     estimated = {
-        "delta0": best["delta0"][0],
+        "delta0": best["delta0"][0] + load,
         "delta1": 0.0,
         "delta2": best["delta2"][0],
         "D2": best["D2"][0],

@@ -146,7 +146,7 @@ def sobol_sensitivity(
     if unknown:
         raise SensitivityError(f"unknown objective {unknown[0]!r} (known: {METRIC_NAMES})")
     cols = [METRIC_NAMES.index(o) for o in names]
-    box = factor_box(study.uncertainty)
+    box = factor_box(study.uncertainty, study.sensors.delay_samples)
     t0 = time.perf_counter()
     x = saltelli_sample(box, n, seed)
     res = run_batch(

@@ -132,7 +132,7 @@ def find_worst(
     if name not in METRIC_NAMES:
         raise ConfigError("--objective", f"unknown objective {name!r} (known: {METRIC_NAMES})")
     col = METRIC_NAMES.index(name)
-    box = factor_box(study.uncertainty)
+    box = factor_box(study.uncertainty, study.sensors.delay_samples)
     if len(box) == 0:
         raise EhstuneError("the uncertainty box has no free factor (every range is a point)")
     scen = study.scenario_set() if scenarios is None else scenarios

@@ -16,13 +16,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", type=int, default=256, help="number of scenarios (default 256)")
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds (default 10)")
     p.add_argument("--controller", choices=names(), default=names()[0], help="default: %(default)s")
+    p.add_argument(
+        "--effects", action="store_true",
+        help="also time the same run with every deployment effect on (SPEC §10)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.scenarios < 1 or not args.duration > 0:
         raise ConfigError("", "--scenarios must be >= 1 and --duration > 0")
-    r = benchmark(args.scenarios, args.duration, args.controller)
+    r = benchmark(args.scenarios, args.duration, args.controller, effects=args.effects)
     if args.json:
         print(json.dumps(r.to_dict()))
     else:
@@ -31,4 +35,10 @@ def run(args: argparse.Namespace) -> int:
             f"steps {r.steps}\nthreads {r.threads}\ncompile_s {r.compile_s:.3f}\n"
             f"best_s {r.best_s:.4f}\ncontroller {r.controller}"
         )
+        if r.effects_steps_per_s is not None:
+            print(
+                f"effects_steps_per_s {r.effects_steps_per_s:.4g}\n"
+                f"effects_best_s {r.effects_best_s:.4f}\n"
+                f"effects_ratio {r.effects_steps_per_s / r.scenario_steps_per_s:.3f}"
+            )
     return 0
