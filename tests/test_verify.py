@@ -134,3 +134,50 @@ def test_missing_directory_is_a_usage_error(
 ) -> None:
     assert main(["verify", str(tmp_path / "nope")]) == 2
     assert "not an export directory" in capsys.readouterr().err
+
+
+EFFECTS_TOML = """
+[study]
+name = "vfy-fx"
+seed = 2
+[simulation]
+duration = 0.8
+t_skip = 0.1
+[plant]
+valve_order = 2
+[sensors]
+encoder_resolution = 4.848e-5
+speed = "difference"
+theta_noise = 1e-5
+pressure_noise = 1e5
+[uncertainty]
+scenarios = 3
+valve_bandwidth = [150.0, 250.0]
+delay_samples = [0, 2]
+load_torque = [0.0, 20.0]
+load_time = 0.3
+[objectives]
+names = ["rms_error_deg", "hf_power", "travel"]
+hf_cutoff_hz = 80.0
+"""
+
+
+def test_export_and_verify_with_deployment_effects(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With every SPEC §10 effect on, the export records the sensor and grid settings, the
+    objectives re-simulate, the recorder equals run_batch, and the C code and the Python
+    runtime fed the recorded measurements reproduce the simulator's commands."""
+    (tmp_path / "study.toml").write_text(EFFECTS_TOML)
+    (tmp_path / "g.json").write_text(json.dumps(GAINS))
+    out = tmp_path / "export"
+    args = ["export", "--gains", str(tmp_path / "g.json"), "--controller", "stabc"]
+    assert main([*args, "--study", str(tmp_path / "study.toml"), "--out", str(out)]) == 0
+    gf = json.loads((out / "gains.json").read_text())
+    assert gf["plant"]["valve_order"] == 2
+    assert gf["evaluation"]["sensors"]["speed"] == "difference"
+    assert set(gf["objectives"]["values"]) >= {"hf_power", "travel"}
+    capsys.readouterr()
+    assert main(["verify", str(out), "--samples", "6000"]) == 0
+    st = _statuses(capsys.readouterr().out)
+    assert set(st.values()) == {"PASS"} and {"C code", "Python runtime", "recorder"} <= set(st)

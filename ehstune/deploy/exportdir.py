@@ -185,6 +185,13 @@ def _seal(
             "reference": study.reference,
             "aggregate": study.objectives.aggregate,
             "n_scenarios": len(scenarios),
+            **(
+                {"sensors": study.sensors, "hf_cutoff_hz": study.objectives.hf_cutoff_hz}
+                if study.sensors.active
+                or study.sensors.delay_samples
+                or study.objectives.hf_cutoff_hz != 50.0
+                else {}
+            ),
         },
         objectives={"names": list(study.objectives.names), "values": values, "diverged": diverged},
         stability=stability,

@@ -17,13 +17,22 @@ from datetime import datetime
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationError,
+    field_validator,
+    model_serializer,
+)
 
 from ..controllers import REGISTRY, Gains, g_floor, get, names
 from ..errors import ConfigError
-from ..sim.metrics import METRIC_NAMES, MetricName, parse_aggregate
+from ..sim.metrics import BASE_METRICS, METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
+from ..sim.sensors import Sensors
 from ..sim.simulation import Simulation
 from ..study import config_error
 
@@ -52,6 +61,20 @@ class Evaluation(BaseModel):
     reference: Reference
     aggregate: str
     n_scenarios: int = Field(ge=1, le=65536)
+    # SPEC §10/§11; absent (None) in files of ideal studies, which keeps their checksums
+    sensors: Sensors | None = None
+    hf_cutoff_hz: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        d: dict[str, Any] = handler(self)
+        return {k: v for k, v in d.items() if not (k in ("sensors", "hf_cutoff_hz") and v is None)}
+
+    def sensor_model(self) -> Sensors:
+        return Sensors() if self.sensors is None else self.sensors
+
+    def cutoff_hz(self) -> float:
+        return 50.0 if self.hf_cutoff_hz is None else self.hf_cutoff_hz
 
     @field_validator("aggregate")
     @classmethod
@@ -66,14 +89,14 @@ class ObjectivesAtExport(BaseModel):
     model_config = _FROZEN
 
     names: list[MetricName] = Field(min_length=1)  # the study's objectives
-    values: dict[str, _Finite | None]  # every metric of METRIC_NAMES
+    values: dict[str, _Finite | None]  # every metric of METRIC_NAMES (older files: §4's)
     diverged: bool
 
     @field_validator("values")
     @classmethod
     def _all(cls, v: dict[str, float | None]) -> dict[str, float | None]:
-        if set(v) != set(METRIC_NAMES):
-            raise ValueError(f"must hold exactly the metrics {', '.join(METRIC_NAMES)}")
+        if not set(BASE_METRICS) <= set(v) <= set(METRIC_NAMES):
+            raise ValueError(f"must hold the metrics {', '.join(METRIC_NAMES)}")
         return v
 
 

@@ -123,9 +123,13 @@ def _trace_scenario(metrics: np.ndarray) -> int:
 
 def _check_objectives(gf: GainsFile, scen: ScenarioSet) -> tuple[Check, np.ndarray]:
     ev = gf.evaluation
-    res = run_batch(gf.plant, [gf.law_gains()], scen, ev.simulation, ev.reference)
+    res = run_batch(
+        gf.plant, [gf.law_gains()], scen, ev.simulation, ev.reference,
+        sensors=ev.sensor_model(), hf_cutoff_hz=ev.cutoff_hz(),
+    )  # fmt: skip
     agg = aggregate(res.metrics[0].T, ev.aggregate)
-    worst = max(_rel(float(agg[j]), gf.objectives.values[n]) for j, n in enumerate(METRIC_NAMES))
+    vals = gf.objectives.values
+    worst = max(_rel(float(agg[j]), vals[n]) for j, n in enumerate(METRIC_NAMES) if n in vals)
     ok = worst <= METRIC_RTOL and bool(res.diverged[0].any()) == gf.objectives.diverged
     detail = (
         f"re-simulated {len(scen)} scenarios ({ev.aggregate}): max rel. difference "
@@ -143,9 +147,10 @@ def _check_recorder(gf: GainsFile, scen: ScenarioSet, i: int, n: int) -> tuple[C
         t_skip=sim.t_skip if sim.t_skip < n * sim.sample_time else 0.0,
     )
     gains, ref = gf.law_gains(), gf.evaluation.reference
-    trace, diverged = record_closed_loop(gf.plant, gains, scen, i, grid, ref)
+    sens, f_c = gf.evaluation.sensor_model(), gf.evaluation.cutoff_hz()
+    trace, diverged = record_closed_loop(gf.plant, gains, scen, i, grid, ref, None, sens, f_c)
     one = scen.subset([i])
-    batch = run_batch(gf.plant, [gains], one, grid, ref)
+    batch = run_batch(gf.plant, [gains], one, grid, ref, sensors=sens, hf_cutoff_hz=f_c)
     if diverged or batch.diverged[0, 0]:
         same = diverged == bool(batch.diverged[0, 0])
         return Check(
@@ -154,7 +159,7 @@ def _check_recorder(gf: GainsFile, scen: ScenarioSet, i: int, n: int) -> tuple[C
             f"scenario {i} diverges after {trace.shape[0]} samples"
             + (" in both the recorder and run_batch" if same else " in only one of them"),
         ), trace
-    m = trace_metrics(trace, grid, gf.plant.u_max)
+    m = trace_metrics(trace, grid, gf.plant.u_max, f_c)
     worst = max(_rel(m[k], float(batch.metrics[0, 0, j])) for j, k in enumerate(METRIC_NAMES))
     return Check(
         "recorder",

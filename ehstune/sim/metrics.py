@@ -23,6 +23,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "travel": ("V/s", "spool travel per second, sum |x_v,k - x_v,k-1| over the window"),
 }
 METRIC_NAMES: tuple[str, ...] = tuple(METRICS)
+#: The SPEC §4 metrics (files written before the SPEC §11 ones hold only these).
+BASE_METRICS: tuple[str, ...] = METRIC_NAMES[:5]
 
 
 def parse_aggregate(spec: str) -> tuple[str, float]:

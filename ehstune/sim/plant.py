@@ -10,7 +10,14 @@ from typing import Literal
 
 import numba as nb
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
+    model_validator,
+)
 
 
 class PlantParams(BaseModel):
@@ -38,6 +45,14 @@ class PlantParams(BaseModel):
         if not self.Pr < self.Ps:
             raise ValueError("Pr must be below Ps")
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """The ideal valve is not written out, so files of ideal plants keep their bytes."""
+        d: dict[str, object] = handler(self)
+        if d.get("valve_order") == 0:
+            del d["valve_order"]
+        return d
 
     @property
     def theta_limit(self) -> float:
