@@ -17,8 +17,9 @@ import numba as nb
 import numpy as np
 
 from . import kernel as K
+from .noise import N_CHANNELS, normal_pair
 from .plant import plant_rhs
-from .sensors import MAX_DELAY, measure
+from .sensors import MAX_DELAY, measure_with
 
 __all__ = ["EFFECT_COLUMNS", "MAX_DELAY", "SENSOR_COLUMNS"]
 
@@ -170,14 +171,31 @@ def delayed(w: np.ndarray, l: int, L: int, d0: int, nd: int, ua: float) -> float
 
 
 @nb.njit(cache=True, inline="always")
-def sense(w: np.ndarray, l: int, L: int, k: int, key: np.uint64, sens: np.ndarray) -> None:
-    """Measurements of lane ``l`` at sample ``k`` into its rows θm, ωm, P1m, P2m (SPEC §10)."""
-    prev = w[K._THM * L + l] if k > 0 else math.nan
-    thm, omm, p1m, p2m = measure(
-        w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l], k, key,
-        sens[S_Q], sens[S_STH], sens[S_SOM], sens[S_SP], sens[S_NOISY] > 0.0,
-        sens[S_DIFF] > 0.0, sens[S_ALPHA], sens[S_TS], prev,
-        w[(K._THM + 1) * L + l],
+def draw_noise(w: np.ndarray, l: int, L: int, k: int, key: np.uint64, mask: int) -> None:
+    """The standard normals of lane ``l`` at sample ``k`` into its noise rows (SPEC §10), for
+    the channels in ``mask`` (1 θ, 2 ω, 4 both pressures; a compile-time constant). A channel's
+    draw is at its own counter, so skipping the others does not change it."""
+    pair = np.uint64(k) * np.uint64(N_CHANNELS // 2)  # draws k·4 + j, j = 0 … 3
+    if mask & 3:
+        n0, n1 = normal_pair(key, pair)
+        w[K._NZ * L + l] = n0
+        w[(K._NZ + 1) * L + l] = n1
+    if mask & 4:
+        n2, n3 = normal_pair(key, pair + np.uint64(1))
+        w[(K._NZ + 2) * L + l] = n2
+        w[(K._NZ + 3) * L + l] = n3
+
+
+@nb.njit(cache=True, inline="always")
+def sense(w: np.ndarray, l: int, L: int, first: bool, sens: np.ndarray) -> None:
+    """Measurements of lane ``l`` into its rows θm, ωm, P1m, P2m (SPEC §10), from the state
+    and the noise rows (zero without noise); ``first`` at k = 0. Branch-free."""
+    prev = math.nan if first else w[K._THM * L + l]
+    thm, omm, p1m, p2m = measure_with(
+        w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l],
+        w[K._NZ * L + l], w[(K._NZ + 1) * L + l], w[(K._NZ + 2) * L + l],
+        w[(K._NZ + 3) * L + l], sens[S_Q], sens[S_STH], sens[S_SOM], sens[S_SP],
+        sens[S_DIFF] > 0.0, sens[S_ALPHA], sens[S_TS], prev, w[(K._THM + 1) * L + l],
     )  # fmt: skip
     w[K._THM * L + l] = thm
     w[(K._THM + 1) * L + l] = omm

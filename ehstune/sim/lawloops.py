@@ -16,6 +16,7 @@ state (``Z0``, ``NZ`` rows) then the kernel gain row (``G0``, ``NG`` rows).
 from __future__ import annotations
 
 import hashlib
+import importlib
 import importlib.util
 import os
 import sys
@@ -46,6 +47,7 @@ NZ = {nz}  # state rows
 NG = {ng}  # gain rows
 ORDER = {order}  # valve order (SPEC §10)
 SENSE = {sense}  # sensor models between plant and law
+NOISE = {noise}  # noisy channels: 1 θ, 2 ω, 4 pressures (the other noise rows stay 0)
 NDEL = {ndel}  # rows of the delay buffer (the batch's largest delay_samples)
 LOAD = {load}  # load torque step
 PLANT_FX = ORDER > 0 or LOAD
@@ -98,8 +100,12 @@ def control_lanes(w, t, r, wk, p, hf_a):
 @nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
 def sense_lanes(w, k, keys, sens):
     """Measurements of every lane at sample ``k`` (SPEC §10)."""
+    if NOISE:
+        for l in range(L):
+            E.draw_noise(w, l, L, k, keys[l], NOISE)
+    first = k == 0
     for l in range(L):
-        E.sense(w, l, L, k, keys[l], sens)
+        E.sense(w, l, L, first, sens)
 
 
 @nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
@@ -184,7 +190,9 @@ def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, 
         ref = reference_sine(t, amp, w_ref)
         row = out[k]
         if SENSE:
-            E.sense(w, 0, 1, k, key, sens)
+            if NOISE:
+                E.draw_noise(w, 0, 1, k, key, NOISE)
+            E.sense(w, 0, 1, k == 0, sens)
         row[0], row[1], row[2], row[3], row[4] = t, w[MX], w[MX + 1], w[MX + 2], w[MX + 3]
         row[5], row[6], row[7], row[8] = ref
         for j in range(NZ):
@@ -227,6 +235,7 @@ class LoopFlags(NamedTuple):
 
     valve_order: int = 0  # 0, 1 or 2
     sensors: bool = False  # measurements through the sensor models
+    noise: int = 0  # channels with σ > 0 that the law reads: 1 θ, 2 ω, 4 pressures
     delay_rows: int = 0  # largest delay_samples of the batch (0: no delay buffer)
     load: bool = False  # a load-torque step in some scenario
 
@@ -254,6 +263,7 @@ def source(spec: ControllerSpec, cache: bool = True, flags: LoopFlags = IDEAL) -
         store=store,
         order=int(flags.valve_order),
         sense=bool(flags.sensors),
+        noise=int(flags.noise),
         ndel=int(flags.delay_rows),
         load=bool(flags.load),
     )
@@ -279,6 +289,26 @@ def _write_once(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+#: Modules whose functions the generated loops inline: numba's cache does not see their edits,
+#: so their sources are part of the generated module's name.
+_INLINED = (
+    "ehstune.sim.kernel", "ehstune.sim.effects", "ehstune.sim.sensors", "ehstune.sim.noise",
+    "ehstune.sim.plant", "ehstune.sim.reference", "ehstune.controllers.outer",
+)  # fmt: skip
+
+
+def _dependency_digest(spec: ControllerSpec) -> str:
+    """SHA-256 of the sources of :data:`_INLINED` and of the module of ``spec``'s law."""
+    h = hashlib.sha256()
+    law_mod = getattr(getattr(spec.law, "py_func", None), "__module__", None)
+    for name in (*_INLINED, *([law_mod] if law_mod else [])):
+        mod = sys.modules.get(name) or importlib.import_module(name)
+        path = getattr(mod, "__file__", None)
+        if path and os.path.isfile(path):
+            h.update(Path(path).read_bytes())
+    return h.hexdigest()
+
+
 def loops(spec: ControllerSpec, flags: LoopFlags = IDEAL) -> ModuleType:
     """The compiled loops of ``spec`` with the effects ``flags`` (module with ``batch``,
     ``record``, ``control_lanes``)."""
@@ -288,7 +318,8 @@ def loops(spec: ControllerSpec, flags: LoopFlags = IDEAL) -> ModuleType:
 @cache
 def _loops(spec: ControllerSpec, flags: LoopFlags) -> ModuleType:
     text = source(spec, flags=flags)
-    tag = hashlib.sha256(f"{text}{numba.__version__}".encode()).hexdigest()[:16]
+    deps = _dependency_digest(spec)
+    tag = hashlib.sha256(f"{text}{numba.__version__}{deps}".encode()).hexdigest()[:16]
     mod_name = f"_ehstune_loops_{spec.name}_{tag}"
     if _law_import(spec.law) is not None:
         path = cache_dir() / f"{mod_name}.py"

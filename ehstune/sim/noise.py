@@ -9,7 +9,8 @@ like this inside compiled code, hence this small generator.
 Uniforms come from SplitMix64 (Steele, Lea and Flood, 2014; the finaliser of Stafford's
 "Mix13"), which is a counter-based generator by construction: its n-th output is
 ``mix(seed + n·γ)``. The key is itself mixed, so the streams of nearby seeds do not overlap by
-a shift. A standard normal is Box–Muller's cosine branch of two consecutive uniforms.
+a shift. Standard normals come in Box–Muller pairs (cosine and sine branch) of two consecutive
+uniforms; log, cos and sin are branch-free polynomial forms so that lane loops vectorise.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.cpython.unsafe.numbers import leading_zeros
 
 #: Noise channels drawn per sample, in this order: θ, ω, P1, P2.
 NOISE_CHANNELS: tuple[str, ...] = ("theta", "omega", "p1", "p2")
@@ -62,13 +64,84 @@ def uniform(key: np.uint64, counter: np.uint64) -> float:
     return (float(z >> _S11) + 1.0) * _INV53
 
 
+_LN2 = math.log(2.0)
+_SQRT2 = math.sqrt(2.0)
+
+
+@nb.njit(cache=True, inline="always")
+def log_uniform(key: np.uint64, counter: np.uint64) -> float:
+    """ln of :func:`uniform` ``(key, counter)``, branch-free and vectorisable (libm's log is a
+    call that stops LLVM from vectorising a lane loop). The draw is m·2^-53 with m in
+    [1, 2^53]: m shifted to the top bit (count of leading zeros) is x·2^52, x in [1, 2], scaled
+    to [√½, √2); then 2·atanh((x − 1)/(x + 1)) by its series to s²¹ (|error| below 2e-15)."""
+    z = mix64(key + (counter + np.uint64(1)) * _GAMMA)
+    m = (z >> _S11) + np.uint64(1)
+    lz: np.uint64 = leading_zeros(m)  # type: ignore[call-arg]  # 10 (m = 2^53) … 63
+    sh = lz - np.uint64(11) if lz > np.uint64(10) else np.uint64(0)
+    x = float(m << sh) * (1.0 / 4503599627370496.0)  # 2^-52
+    big = x > _SQRT2
+    x = 0.5 * x if big else x
+    e = float(sh) + (0.0 if big else 1.0)  # ln u = ln x − e·ln 2
+    s = (x - 1.0) / (x + 1.0)
+    z2 = s * s
+    p = 1.0 / 21.0
+    p = p * z2 + 1.0 / 19.0
+    p = p * z2 + 1.0 / 17.0
+    p = p * z2 + 1.0 / 15.0
+    p = p * z2 + 1.0 / 13.0
+    p = p * z2 + 1.0 / 11.0
+    p = p * z2 + 1.0 / 9.0
+    p = p * z2 + 1.0 / 7.0
+    p = p * z2 + 1.0 / 5.0
+    p = p * z2 + 1.0 / 3.0
+    p = p * z2 + 1.0
+    return 2.0 * s * p - e * _LN2
+
+
+@nb.njit(cache=True, inline="always")
+def sincos_turn(u: float) -> tuple[float, float]:
+    """(cos 2πu, sin 2πu) for u in [0, 1], branch-free and vectorisable: the Taylor series of
+    cos and sin of x/4 = π(u − ½)/2 in [−π/4, π/4], two double-angle steps, and a sign flip
+    (|error| below 4e-15)."""
+    y = 0.5 * math.pi * (u - 0.5)
+    z = y * y
+    c = 1.0 - z * (1.0 / (16.0 * 15.0))  # Horner of Σ_j (−z)^j/(2j)!, j ≤ 8
+    c = 1.0 - z * c * (1.0 / (14.0 * 13.0))
+    c = 1.0 - z * c * (1.0 / (12.0 * 11.0))
+    c = 1.0 - z * c * (1.0 / (10.0 * 9.0))
+    c = 1.0 - z * c * (1.0 / (8.0 * 7.0))
+    c = 1.0 - z * c * (1.0 / (6.0 * 5.0))
+    c = 1.0 - z * c * (1.0 / (4.0 * 3.0))
+    c = 1.0 - z * c * 0.5
+    s = 1.0 - z * (1.0 / (17.0 * 16.0))  # Horner of Σ_j (−z)^j/(2j + 1)!, j ≤ 8
+    s = 1.0 - z * s * (1.0 / (15.0 * 14.0))
+    s = 1.0 - z * s * (1.0 / (13.0 * 12.0))
+    s = 1.0 - z * s * (1.0 / (11.0 * 10.0))
+    s = 1.0 - z * s * (1.0 / (9.0 * 8.0))
+    s = 1.0 - z * s * (1.0 / (7.0 * 6.0))
+    s = 1.0 - z * s * (1.0 / (5.0 * 4.0))
+    s = y * (1.0 - z * s * (1.0 / (3.0 * 2.0)))
+    s, c = 2.0 * s * c, 2.0 * c * c - 1.0
+    s, c = 2.0 * s * c, 2.0 * c * c - 1.0
+    return -c, -s  # cos(x + π), sin(x + π) with x = 2π(u − ½)
+
+
+@nb.njit(cache=True, inline="always")
+def normal_pair(key: np.uint64, pair: np.uint64) -> tuple[float, float]:
+    """Draws 2·pair and 2·pair + 1 of stream ``key``: Box–Muller's two independent standard
+    normals √(−2 ln u1)·(cos 2πu2, sin 2πu2) from uniforms 2·pair, 2·pair + 1."""
+    p2 = pair + pair
+    r = math.sqrt(-2.0 * log_uniform(key, p2))
+    c, s = sincos_turn(uniform(key, p2 + np.uint64(1)))
+    return r * c, r * s
+
+
 @nb.njit(cache=True, inline="always")
 def normal(key: np.uint64, counter: np.uint64) -> float:
-    """Standard normal draw number ``counter`` of stream ``key`` (uses uniforms 2c, 2c + 1)."""
-    c2 = counter + counter
-    u1 = uniform(key, c2)
-    u2 = uniform(key, c2 + np.uint64(1))
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+    """Standard normal draw number ``counter`` of stream ``key`` (one of :func:`normal_pair`'s
+    two for pair counter // 2)."""
+    a, b = normal_pair(key, counter >> np.uint64(1))
+    return a if (counter & np.uint64(1)) == np.uint64(0) else b
 
 
 @nb.njit(cache=True)

@@ -45,6 +45,16 @@ class Sensors(BaseModel):
         return self.theta_noise > 0.0 or self.omega_noise > 0.0 or self.pressure_noise > 0.0
 
     @property
+    def noise_mask(self) -> int:
+        """Noisy channels the law reads: 1 θ, 2 ω (only with speed "exact"), 4 pressures."""
+        om = self.omega_noise > 0.0 and self.speed == "exact"
+        return (
+            (1 if self.theta_noise > 0.0 else 0)
+            | (2 if om else 0)
+            | (4 if self.pressure_noise > 0.0 else 0)
+        )
+
+    @property
     def active(self) -> bool:
         """Whether the law reads anything but the exact state."""
         return self.encoder_resolution > 0.0 or self.noisy or self.speed == "difference"
@@ -93,6 +103,33 @@ def speed_filter_alpha(f_hz: float, ts: float) -> float:
 
 
 @nb.njit(cache=True, inline="always")
+def draw(key: np.uint64, k: int) -> tuple[float, float, float, float]:
+    """The four standard normals of sample ``k`` (channels θ, ω, P1, P2) of stream ``key``."""
+    c = np.uint64(k) * np.uint64(N_CHANNELS)
+    return (
+        normal(key, c),
+        normal(key, c + np.uint64(1)),
+        normal(key, c + np.uint64(2)),
+        normal(key, c + np.uint64(3)),
+    )
+
+
+@nb.njit(cache=True, inline="always")
+def measure_with(
+    theta: float, omega: float, p1: float, p2: float, n0: float, n1: float, n2: float,
+    n3: float, q: float, sig_theta: float, sig_omega: float, sig_p: float, by_difference: bool,
+    alpha: float, ts: float, theta_m_prev: float, omega_m_prev: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """:func:`measure` with the sample's normals ``n0`` … ``n3`` given (branch-free)."""
+    thm = quantise(theta, q) + sig_theta * n0
+    prev = thm if theta_m_prev != theta_m_prev else theta_m_prev
+    raw = (thm - prev) / ts
+    om_diff = omega_m_prev + alpha * (raw - omega_m_prev)
+    omm = om_diff if by_difference else omega + sig_omega * n1
+    return thm, omm, p1 + sig_p * n2, p2 + sig_p * n3
+
+
+@nb.njit(cache=True, inline="always")
 def measure(
     theta: float,
     omega: float,
@@ -119,14 +156,8 @@ def measure(
     """
     n0 = n1 = n2 = n3 = 0.0
     if noisy:
-        c = np.uint64(k) * np.uint64(N_CHANNELS)
-        n0 = normal(key, c)
-        n1 = normal(key, c + np.uint64(1))
-        n2 = normal(key, c + np.uint64(2))
-        n3 = normal(key, c + np.uint64(3))
-    thm = quantise(theta, q) + sig_theta * n0
-    prev = thm if theta_m_prev != theta_m_prev else theta_m_prev
-    raw = (thm - prev) / ts
-    om_diff = omega_m_prev + alpha * (raw - omega_m_prev)
-    omm = om_diff if by_difference else omega + sig_omega * n1
-    return thm, omm, p1 + sig_p * n2, p2 + sig_p * n3
+        n0, n1, n2, n3 = draw(key, k)
+    return measure_with(
+        theta, omega, p1, p2, n0, n1, n2, n3, q, sig_theta, sig_omega, sig_p, by_difference,
+        alpha, ts, theta_m_prev, omega_m_prev,
+    )  # fmt: skip

@@ -116,6 +116,7 @@ def loop_flags(plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet) -> 
     return lawloops.LoopFlags(
         valve_order=plant.valve_order,
         sensors=sensors.active,
+        noise=sensors.noise_mask,
         delay_rows=int(np.max(scenarios.effect("delay_samples"), initial=0.0)),
         load=bool(np.any(scenarios.effect("load_torque") != 0.0)),
     )
