@@ -262,3 +262,40 @@ def test_every_controller_runs_with_all_effects(controller: str) -> None:
     res = run_batch(plant, [spec.make_gains(spec.example)], scen, Simulation(duration=0.2),
                     REF, sensors=ALL_ON)  # fmt: skip
     assert res.metrics.shape == (1, 1, len(METRIC_NAMES))
+
+
+def test_load_torque_enters_delta0() -> None:
+    """SPEC §10: a load step adds |T_L|/I (true inertia) to δ0 = safety·sup|d1|."""
+    from ehstune.analysis.bounds import estimate_bounds
+    from ehstune.study import StabilityConfig
+
+    grid, cfg = Simulation(duration=1.0), StabilityConfig(safety=1.5)
+    base = make_fixed_set({"friction": 30.0}, {"friction": 10.0, "relative": {"I": 0.5}})
+    loaded = make_fixed_set(
+        {"friction": 30.0}, {"friction": 10.0, "relative": {"I": 0.5}, "load_torque": -40.0}
+    )
+    b0 = estimate_bounds(PLANT, REF, grid, base, cfg)
+    b1 = estimate_bounds(PLANT, REF, grid, loaded, cfg)
+    assert b0.delta0 == pytest.approx(1.5 * 30.0)
+    assert b1.delta0 == pytest.approx(1.5 * (30.0 + 40.0 / (PLANT.I * 1.5)))
+
+
+def test_randomised_effects_are_factors_of_the_box() -> None:
+    """Ranged deployment factors are free factors of the sensitivity/worst-case box; the delay
+    comes out as an integer, and a box point's scenario carries the factors to the kernel."""
+    from ehstune.sim.factors import factor_box
+
+    u = Uncertainty(valve_bandwidth=[150.0, 250.0], delay_samples=[0, 2], load_torque=5.0)
+    box = factor_box(u)
+    assert {"valve_bandwidth", "delay_samples"} <= set(box.names)
+    assert "load_torque" not in box.names and ("load_torque", 5.0) in box.held
+    x = np.array([[0.5 * (lo + hi) for lo, hi in box.bounds], [lo for lo, _ in box.bounds]])
+    x[0, box.names.index("delay_samples")] = 1.4
+    scen = box.scenarios(x)
+    assert scen.effect("delay_samples").tolist() == [1.0, 0.0]
+    assert scen.effect("valve_bandwidth").tolist() == [200.0, 150.0]
+    pts, ok = box.points(scen)
+    assert ok.all()
+    sampled = sample_scenarios(Uncertainty(scenarios=32, delay_samples=[0, 2]), 1)
+    d = sampled.effect("delay_samples")
+    assert set(d.tolist()) == {0.0, 1.0, 2.0} and np.all(d == np.round(d))
