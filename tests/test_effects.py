@@ -295,6 +295,7 @@ def test_randomised_effects_are_factors_of_the_box() -> None:
     assert scen.effect("delay_samples").tolist() == [1.0, 0.0]
     assert scen.effect("valve_bandwidth").tolist() == [200.0, 150.0]
     pts, ok = box.points(scen)
+    assert pts.shape == (2, len(box))
     assert ok.all()
     sampled = sample_scenarios(Uncertainty(scenarios=32, delay_samples=[0, 2]), 1)
     d = sampled.effect("delay_samples")
