@@ -171,31 +171,27 @@ def delayed(w: np.ndarray, l: int, L: int, d0: int, nd: int, ua: float) -> float
 
 
 @nb.njit(cache=True, inline="always")
-def draw_noise(w: np.ndarray, l: int, L: int, k: int, key: np.uint64, mask: int) -> None:
-    """The standard normals of lane ``l`` at sample ``k`` into its noise rows (SPEC §10), for
-    the channels in ``mask`` (1 θ, 2 ω, 4 both pressures; a compile-time constant). A channel's
-    draw is at its own counter, so skipping the others does not change it."""
-    pair = np.uint64(k) * np.uint64(N_CHANNELS // 2)  # draws k·4 + j, j = 0 … 3
+def sense(
+    w: np.ndarray, l: int, L: int, k: int, key: np.uint64, sens: np.ndarray, mask: int
+) -> None:
+    """Measurements of lane ``l`` at sample ``k`` into its rows θm, ωm, P1m, P2m (SPEC §10).
+
+    ``mask`` (a compile-time constant) names the noisy channels: 1 θ, 2 ω, 4 both pressures.
+    Draw k·4 + j of the scenario's stream is channel j's; a channel's draw does not depend on
+    which others are drawn, and the ones not drawn are 0. Branch-free, so it vectorises."""
+    pair = np.uint64(k) * np.uint64(N_CHANNELS // 2)
+    n0 = n1 = n2 = n3 = 0.0
     if mask & 3:
-        n0, n1 = normal_pair(key, pair)
-        w[K._NZ * L + l] = n0
-        w[(K._NZ + 1) * L + l] = n1
+        a, b = normal_pair(key, pair)
+        n0 = a if mask & 1 else 0.0  # an unused draw is dropped by LLVM
+        n1 = b if mask & 2 else 0.0
     if mask & 4:
         n2, n3 = normal_pair(key, pair + np.uint64(1))
-        w[(K._NZ + 2) * L + l] = n2
-        w[(K._NZ + 3) * L + l] = n3
-
-
-@nb.njit(cache=True, inline="always")
-def sense(w: np.ndarray, l: int, L: int, first: bool, sens: np.ndarray) -> None:
-    """Measurements of lane ``l`` into its rows θm, ωm, P1m, P2m (SPEC §10), from the state
-    and the noise rows (zero without noise); ``first`` at k = 0. Branch-free."""
-    prev = math.nan if first else w[K._THM * L + l]
+    prev = math.nan if k == 0 else w[K._THM * L + l]
     thm, omm, p1m, p2m = measure_with(
-        w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l],
-        w[K._NZ * L + l], w[(K._NZ + 1) * L + l], w[(K._NZ + 2) * L + l],
-        w[(K._NZ + 3) * L + l], sens[S_Q], sens[S_STH], sens[S_SOM], sens[S_SP],
-        sens[S_DIFF] > 0.0, sens[S_ALPHA], sens[S_TS], prev, w[(K._THM + 1) * L + l],
+        w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l], n0, n1, n2, n3,
+        sens[S_Q], sens[S_STH], sens[S_SOM], sens[S_SP], sens[S_DIFF] > 0.0, sens[S_ALPHA],
+        sens[S_TS], prev, w[(K._THM + 1) * L + l],
     )  # fmt: skip
     w[K._THM * L + l] = thm
     w[(K._THM + 1) * L + l] = omm

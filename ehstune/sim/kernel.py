@@ -183,7 +183,7 @@ LANE_ROWS: tuple[str, ...] = (
     "theta", "omega", "p1", "p2", "u", "u_cmd", "one_plus_df", "s1", "s2",
     "se2", "emax", "sdu2", "nsat", "peak", "dead", "hf_y", "hf_sum", "travel", "xv_prev",
     "xv", "vv", "omega_v", "zeta", "load", "load_acc", "load_time", "delay",
-    "theta_m", "omega_m", "p1_m", "p2_m", "n_theta", "n_omega", "n_p1", "n_p2",
+    "theta_m", "omega_m", "p1_m", "p2_m",
 )  # fmt: skip
 _TH, _OM, _P1, _P2, _U, _UC, _OPDF, _S1, _S2 = (LANE_ROWS.index(n) for n in LANE_ROWS[:9])
 _SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:15])
@@ -192,7 +192,6 @@ _HFY, _HFS, _TRAV, _XVP = (LANE_ROWS.index(n) for n in LANE_ROWS[15:19])
 # [rad/s], ζ; T_L/I of the current interval, T_L/I, t_L [s], delay d; the measurements.
 _XV, _VV, _WV, _ZETA, _LOAD, _LACC, _LTIME, _DELAY = (LANE_ROWS.index(n) for n in LANE_ROWS[19:27])
 _THM = LANE_ROWS.index("theta_m")  # θm, ωm, P1m, P2m follow in the order of the state rows
-_NZ = LANE_ROWS.index("n_theta")  # the sample's four standard normals, same order
 _TP = len(LANE_ROWS)  # TRUE_COLUMNS rows
 _SC = _TP + len(TRUE_COLUMNS)  # SCEN_COLUMNS rows
 _LIM = _SC + len(SCEN_COLUMNS)  # divergence limit on |θ|

@@ -100,12 +100,8 @@ def control_lanes(w, t, r, wk, p, hf_a):
 @nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
 def sense_lanes(w, k, keys, sens):
     """Measurements of every lane at sample ``k`` (SPEC §10)."""
-    if NOISE:
-        for l in range(L):
-            E.draw_noise(w, l, L, k, keys[l], NOISE)
-    first = k == 0
     for l in range(L):
-        E.sense(w, l, L, first, sens)
+        E.sense(w, l, L, k, keys[l], sens, NOISE)
 
 
 @nb.njit(cache={cache}, error_model="numpy", boundscheck=False)
@@ -190,9 +186,7 @@ def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, 
         ref = reference_sine(t, amp, w_ref)
         row = out[k]
         if SENSE:
-            if NOISE:
-                E.draw_noise(w, 0, 1, k, key, NOISE)
-            E.sense(w, 0, 1, k == 0, sens)
+            E.sense(w, 0, 1, k, key, sens, NOISE)
         row[0], row[1], row[2], row[3], row[4] = t, w[MX], w[MX + 1], w[MX + 2], w[MX + 3]
         row[5], row[6], row[7], row[8] = ref
         for j in range(NZ):
