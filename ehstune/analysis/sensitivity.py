@@ -164,12 +164,13 @@ def sobol_sensitivity(
     if unknown:
         raise SensitivityError(f"unknown objective {unknown[0]!r} (known: {METRIC_NAMES})")
     cols = [METRIC_NAMES.index(o) for o in names]
-    box = factor_box(study.uncertainty)
+    box = factor_box(study.uncertainty, study.sensors.delay_samples)
     t0 = time.perf_counter()
     x = saltelli_sample(box, n, seed)
     res = run_batch(
-        study.plant, [gains], box.scenarios(x, "saltelli"), study.simulation, study.reference
-    )
+        study.plant, [gains], box.scenarios(x, "saltelli"), study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+    )  # fmt: skip
     div = res.diverged[0]
     y = res.metrics[0][:, cols]
     if div.any():

@@ -198,7 +198,7 @@ def find_worst(
     name = opts.objective or study.objectives.names[0]
     seed, popsize, maxiter = opts.seed, opts.popsize, opts.maxiter
     col = METRIC_NAMES.index(name)
-    box = factor_box(study.uncertainty)
+    box = factor_box(study.uncertainty, study.sensors.delay_samples)
     if len(box) == 0:
         raise EhstuneError("the uncertainty box has no free factor (every range is a point)")
     scen = study.scenario_set() if scenarios is None else scenarios
@@ -208,7 +208,10 @@ def find_worst(
     def values(s: ScenarioSet) -> np.ndarray:
         nonlocal n_eval
         n_eval += len(s)
-        res = run_batch(study.plant, [gains], s, study.simulation, study.reference)
+        res = run_batch(
+            study.plant, [gains], s, study.simulation, study.reference,
+            sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        )  # fmt: skip
         return res.metrics[0][:, col]
 
     def negative(x: np.ndarray) -> np.ndarray:  # x: (D, S) → (S,), minimised by DE

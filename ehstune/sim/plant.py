@@ -6,10 +6,18 @@ State ``x = (theta, omega, P1, P2)`` in rad, rad/s, Pa, Pa. Everything is SI.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numba as nb
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
+    model_validator,
+)
 
 #: Admissible range [low, high] of each parameter: a factor 10³ either side of the nominal
 #: value of SPEC §1 (B, Pr and the leakage coefficients may also be 0, and c1..c3 have either
@@ -52,6 +60,7 @@ class PlantParams(BaseModel):
     c2: float = Field(2.7594e-12, allow_inf_nan=False)  # m³/s/Pa, leakage
     c3: float = Field(-0.2e-5, allow_inf_nan=False)  # m³/s, leakage
     u_max: float = Field(10.0, gt=0.0, allow_inf_nan=False)  # V, valve command limit
+    valve_order: Literal[0, 1, 2] = 0  # servo-valve dynamics (SPEC §10), 0 = ideal
 
     @model_validator(mode="after")
     def _check_pressures(self) -> PlantParams:
@@ -61,6 +70,14 @@ class PlantParams(BaseModel):
         if not self.Pr < self.Ps:
             raise ValueError("Pr must be below Ps")
         return self
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """The ideal valve is not written out, so files of ideal plants keep their bytes."""
+        d: dict[str, object] = handler(self)
+        if d.get("valve_order") == 0:
+            del d["valve_order"]
+        return d
 
     @property
     def theta_limit(self) -> float:
