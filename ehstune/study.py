@@ -385,8 +385,9 @@ def _refine_key(key: str, msg: str, section: Any) -> tuple[str, str]:
         if not isinstance(value, dict) or part not in value:
             return key, msg
         value = value[part]
-    shown = "" if isinstance(value, dict) else f" (got {repr(value)[:60]})"
-    return f"{key}.{m.group(1)}" if key else m.group(1), msg[m.end() :] + shown
+    rest = msg[m.end() :]
+    shown = "" if isinstance(value, dict) or "got " in rest else f" (got {repr(value)[:60]})"
+    return f"{key}.{m.group(1)}" if key else m.group(1), rest + shown
 
 
 def config_error(err: ValidationError, source: str | None = None) -> ConfigError:
@@ -400,8 +401,10 @@ def config_error(err: ValidationError, source: str | None = None) -> ConfigError
         msg = "required key is missing"
     msg = msg.removeprefix("Value error, ")
     key, msg = _refine_key(key, msg, first.get("input"))
-    if first["type"] not in ("extra_forbidden", "missing") and not isinstance(
-        first.get("input"), dict | list | type(None)
+    if (
+        first["type"] not in ("extra_forbidden", "missing")
+        and not isinstance(first.get("input"), dict | list | type(None))
+        and "got " not in msg  # the validator's own message already shows the value
     ):
         shown = repr(first["input"])
         msg += f" (got {shown[:60]})"

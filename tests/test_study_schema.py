@@ -177,3 +177,14 @@ def test_property_out_of_range_values_are_named(key: tuple[str, str], value: flo
     err = _error({"study": {"name": "p"}, section: {name: value}})
     assert err.key == f"{section}.{name}"
     assert str(err).startswith(f"s.toml: {section}.{name}: ") and "\n" not in str(err)
+
+
+def test_an_error_shows_the_offending_value_once() -> None:
+    with pytest.raises(ConfigError) as err:
+        parse_study({"study": {"name": "x"}, "objectives": {"aggregate": "p95"}})
+    msg = str(err.value)
+    assert msg.count("'p95'") == 1, msg
+    assert msg.startswith("objectives.aggregate: ")
+    with pytest.raises(ConfigError) as err:  # a plain type error still shows what it got
+        parse_study({"study": {"name": "x", "seed": "one"}})
+    assert "(got 'one')" in str(err.value)

@@ -375,3 +375,20 @@ def test_tune_package_import_graph_is_acyclic() -> None:
 
     for m in sorted(mods):
         visit(m, ())
+
+
+def test_progress_names_the_trial_of_each_best_value(tmp_path: Path) -> None:
+    import optuna
+
+    from ehstune.tune.progress import best_text, best_values
+
+    s = optuna.create_study(directions=["minimize", "minimize"])
+    for values in ([3.0, 1.0], [1.0, 5.0], [2.0, 0.5]):
+        t = s.ask()
+        t.set_user_attr("ehstune", {"feasible": True})
+        s.tell(t, values)
+    best, feasible = best_values(s, ["rms_error_deg", "chattering"])
+    assert feasible and best == [(1.0, 1), (0.5, 2)]
+    assert best_text(["rms_error_deg", "chattering"], best) == (
+        "best rms_error_deg=1 (#1) chattering=0.5 (#2)"
+    )

@@ -16,13 +16,26 @@ if TYPE_CHECKING:
     from ..study import Study
 
 
-def best_values(s: optuna.Study, names: list[str]) -> tuple[list[float], bool]:
-    """Best value of each objective over feasible COMPLETE trials (else over all, flagged)."""
+def best_values(s: optuna.Study, names: list[str]) -> tuple[list[tuple[float, int]], bool]:
+    """(best value, trial number) of each objective over the feasible COMPLETE trials (else
+    over all of them, flagged False); (NaN, -1) before the first."""
     done = s.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     feas = [t for t in done if (t.user_attrs.get("ehstune") or {}).get("feasible")]
     pool = feas or done
-    best = [min((t.values[j] for t in pool), default=math.nan) for j in range(len(names))]
+    best = []
+    for j in range(len(names)):
+        t_best = min(pool, key=lambda t: t.values[j], default=None)
+        best.append((math.nan, -1) if t_best is None else (t_best.values[j], t_best.number))
     return best, bool(feas)
+
+
+def best_text(names: list[str], best: list[tuple[float, int]]) -> str:
+    """``best rms_error_deg=0.0921 (#131) chattering=...``: each value with the trial it is of."""
+    parts = [
+        f"{n}={v:.3g}" + (f" (#{k})" if k >= 0 else "")
+        for n, (v, k) in zip(names, best, strict=True)
+    ]
+    return "best " + " ".join(parts)
 
 
 class TuneProgress:
@@ -72,7 +85,7 @@ class TuneProgress:
         if self.quiet:
             return
         best, feas = best_values(s, self.names)
-        text = "best " + " ".join(f"{n}={v:.3g}" for n, v in zip(self.names, best, strict=True))
+        text = best_text(self.names, best)
         if not feas and done:
             text += " (none feasible)"
         self._progress.update(
