@@ -19,6 +19,7 @@ from ehstune.gainsio import resolve_gains
 from ehstune.inputfiles import read_json, read_toml
 from ehstune.report.escape import user_html
 from ehstune.report.render import _md_text
+from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PLANT_RANGES, PlantParams
 from ehstune.sim.simulation import simulate_study
 from ehstune.study import load_study, parse_study
@@ -111,7 +112,7 @@ def test_plant_range_ends_keep_the_checks_finite() -> None:
                 )
                 assess(c, g, b, "both").to_dict()
                 r = simulate_study(st, c, g)
-                assert r.metrics.shape == (len(r.scenarios), 5)
+                assert r.metrics.shape == (len(r.scenarios), len(METRIC_NAMES))
 
 
 def test_study_name_must_match_whole() -> None:
