@@ -95,5 +95,10 @@ def test_committed_report_opens_with_a_decision(name: str, tmp_path: Path) -> No
     assert float(in_box.group(1)) >= float(on_set.group(1))
     if name == "paper":  # the paper study's recommended points sit at ±10 V: flagged
         text = _text(section)
-        assert "saturated on 97 % of samples" in text and "saturated on 100 % of samples" in text
-        assert text.count("not deployable") >= 2
+        fronts = pd.read_csv(ROOT / "results" / name / "fronts.csv")
+        rec = fronts[fronts["recommended"].astype(bool)]
+        sat = rec["saturation"].to_numpy(float)
+        assert (sat >= 0.5).all(), "the paper's recommended points saturate (the finding)"
+        for s in sat:  # each one flagged with the number that shows it
+            assert f"saturated on {s * 100:.0f} % of samples" in text, s
+        assert text.count("not deployable") >= len(rec)
