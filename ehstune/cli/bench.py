@@ -6,9 +6,7 @@ import argparse
 import json
 
 from ..controllers import names
-from ..errors import ConfigError
 from ..sim.bench import benchmark
-from ._args import flag_error
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -23,10 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        r = benchmark(args.scenarios, args.duration, args.controller, effects=args.effects)
-    except ConfigError as err:
-        raise flag_error(err, {"scenarios": "--scenarios", "duration": "--duration"}) from None
+    r = benchmark(args.scenarios, args.duration, args.controller, effects=args.effects)
     if args.json:
         print(json.dumps(r.to_dict()))
     else:

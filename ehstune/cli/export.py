@@ -11,12 +11,9 @@ from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..errors import ConfigError
 from ..gainsio import parse_options
 from ..study import load_study
-from ._args import flags_for
-
-FLAGS = {"key_file": "--key-file", "out": "--out", "results_dir": "RESULTS_DIR"}
 
 #: Library parameters whose flag has another name.
-FLAG_NAMES = {"source": "--gains"}
+FLAG_NAMES = {"source": "--gains", "results_dir": "RESULTS_DIR"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -54,30 +51,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with flags_for(FLAGS):
-        key = signing_key(args.key_file, os.environ)
+    key = signing_key(args.key_file, os.environ)
     if (args.results is None) == (args.gains is None):
         raise ConfigError("export", "give either RESULTS_DIR or --gains FILE")
     if args.results is not None:
         if args.study or args.option:
             raise ConfigError("--study", "--study and --option apply to --gains only")
-        with flags_for(FLAGS):
-            summary = export_from_results(
-                args.results, args.controller, args.out, args.pick or "recommended", args.force, key
-            )
+        summary = export_from_results(
+            args.results, args.controller, args.out, args.pick or "recommended", args.force, key
+        )
     else:
         if args.pick:
             raise ConfigError("--pick", "--pick applies to RESULTS_DIR only")
         study = load_study(args.study) if args.study else None
-        with flags_for(FLAGS):
-            summary = export_from_gains(
-                args.gains,
-                args.controller,
-                args.out,
-                study,
-                parse_options(args.option) or None,
-                args.force,
-                key,
-            )
+        summary = export_from_gains(
+            args.gains,
+            args.controller,
+            args.out,
+            study,
+            parse_options(args.option) or None,
+            args.force,
+            key,
+        )
     print(summary.to_text())
     return 0

@@ -11,7 +11,6 @@ from ..analysis.limit import LimitGrid, compute_limit, write_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
-from ._args import flags_for
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -59,8 +58,7 @@ def run(args: argparse.Namespace) -> int:
         e = err.errors()[0]
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
-    with flags_for({"t_end": "--t-end"}):
-        res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
     d = res.to_record(study.name)
     print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
     results = study_dir(study.name, args.results)

@@ -7,9 +7,6 @@ import os
 
 from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..deploy.verify import DEFAULT_SAMPLES, verify_export
-from ._args import flags_for
-
-FLAGS = {"key_file": "--key-file", "build_dir": "--build-dir"}
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"n_samples": "--samples"}
@@ -32,8 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with flags_for(FLAGS):
-        key = signing_key(args.key_file, os.environ)
-        report = verify_export(args.dir, args.samples, args.build_dir, key)
+    key = signing_key(args.key_file, os.environ)
+    report = verify_export(args.dir, args.samples, args.build_dir, key)
     print(report.to_text())
     return 0 if report.ok else 1

@@ -7,10 +7,9 @@ import json
 
 from ..analysis.worst import WorstOptions, append_fixed, find_worst, write_worst
 from ..controllers import names
-from ..errors import ConfigError
 from ..tune.recommended import trial_gains
 from ..tune.results import load_results
-from ._args import flag_error, seed_arg
+from ._args import seed_arg
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"path": "--append"}
@@ -32,21 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print JSON objects")
 
 
-FLAGS = {
-    "objective": "--objective",
-    "seed": "--seed",
-    "popsize": "--popsize",
-    "maxiter": "--maxiter",
-}
-
-
 def run(args: argparse.Namespace) -> int:
-    try:  # the search settings are refused before anything is loaded or simulated
-        opts = WorstOptions.of(
-            objective=args.objective, seed=args.seed, popsize=args.popsize, maxiter=args.maxiter
-        )
-    except ConfigError as err:
-        raise flag_error(err, FLAGS) from None
+    # the search settings are refused before anything is loaded or simulated
+    opts = WorstOptions.of(
+        objective=args.objective, seed=args.seed, popsize=args.popsize, maxiter=args.maxiter
+    )
     res = load_results(args.results_dir)
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
     found = []
