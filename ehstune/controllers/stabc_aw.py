@@ -10,28 +10,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numba as nb
 
 from ..sim.plant import sgn
-from .base import ControllerSpec
 from .outer import TS_, UMAX_, clip_casadi
-from .stabc import (
-    CHECKS,
-    CONSTRAINTS,
-    CROSS_TERM,
-    EPS,
-    EXAMPLE,
-    PAPER,
-    ROW_NAMES,
-    STABC_GAINS,
-    c_conditions_stabc,
-    stabc_numerator,
-    stabc_numerator_casadi,
-    stabc_row,
-    validate_stabc,
-)
+from .stabc import SPEC as STABC_SPEC
+from .stabc import stabc_numerator, stabc_numerator_casadi
 
 
 @nb.njit(cache=True, inline="always")
@@ -64,24 +51,15 @@ def stabc_aw_casadi(s: Mapping[str, Any], opts: Mapping[str, str]) -> tuple[Any,
     return u_cmd, s1, s2, (s["v"] - s["eta3"] * ca.sign(phi) * s["sample_time"],)
 
 
-SPEC = ControllerSpec(
+#: The STABC's spec with its own name, law and CasADi law: the gains, options, paper and
+#: example gains, validation and checks are the STABC's (the checks hold in the unsaturated
+#: region only).
+SPEC = replace(
+    STABC_SPEC,
     name="stabc_aw",
     label="STABC-AW",
     color="#2a9d8f",
     description="STABC with a conditioned (anti-windup) super-twisting integrator (SPEC §3.6)",
-    gains=STABC_GAINS,
-    derived=(EPS,),
-    options=(CROSS_TERM,),
-    row_names=ROW_NAMES,
-    row=stabc_row,
     law=stabc_aw_law,
     casadi_law=stabc_aw_casadi,
-    state=(("v", "rad/s^3"),),
-    paper=PAPER,
-    example=EXAMPLE,
-    validate=validate_stabc,
-    c_conditions=c_conditions_stabc,
-    checks=CHECKS,  # those of the STABC: they hold in the unsaturated region only
-    certificate=("outer", "lmi"),
-    constraints=CONSTRAINTS,
 )
