@@ -11,14 +11,21 @@ whose directory is one, is refused: ehstune never writes through a link to where
   the temporary path keeps the target's suffix, so writers that infer the format still work.
 - :func:`atomic_files`: several files that appear together (a report): every file is written
   into a private staging directory first and moved into place only when all are written.
+
+A process killed in the middle of a write (SIGKILL, power loss) leaves its temporary file or
+staging directory behind; the next write into the same directory removes such leftovers once
+they are older than :data:`STALE_AFTER_S` (:func:`sweep_leftovers`), so a concurrent writer's
+files in progress are never touched.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -99,6 +106,43 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+#: Age [s] after which a leftover temporary file or staging directory is removed.
+STALE_AFTER_S = 3600.0
+_TEMP_RE = re.compile(r"^\..+\.[0-9a-f]{8}\.tmp(\.[^.]+)?$")
+_STAGING_PREFIX = ".ehstune-staging-"
+
+
+def sweep_leftovers(directory: str | Path, older_than_s: float = STALE_AFTER_S) -> list[Path]:
+    """Remove this module's leftovers in ``directory``: temporary files
+    (``.<name>.<8 hex>.tmp<suffix>``) and staging directories (``.ehstune-staging-*``) not
+    modified for ``older_than_s`` seconds. Symbolic links are never followed or removed.
+    Best effort (errors are ignored); returns what was removed."""
+    removed: list[Path] = []
+    now = time.time()
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        try:
+            if entry.is_symlink():
+                continue
+            is_temp = entry.is_file() and _TEMP_RE.match(entry.name) is not None
+            is_stage = entry.is_dir() and entry.name.startswith(_STAGING_PREFIX)
+            if not (is_temp or is_stage):
+                continue
+            if now - entry.stat(follow_symlinks=False).st_mtime < older_than_s:
+                continue
+            if is_temp:
+                os.unlink(entry.path)
+            else:
+                shutil.rmtree(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
 def _new_temp(target: Path) -> Path:
     """Create an empty, new, regular temporary file beside ``target`` (mode per umask)."""
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
@@ -129,6 +173,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     an exception it is removed and ``path`` is untouched; an OSError becomes FileWriteError.
     """
     target = check_target(path)
+    sweep_leftovers(target.parent)
     try:
         tmp = _new_temp(target)
     except OSError as err:
@@ -209,8 +254,9 @@ def atomic_files(directory: str | Path) -> Iterator[Staging]:
     d = Path(directory)
     created = not d.exists() and not d.is_symlink()
     ensure_dir(d)
+    sweep_leftovers(d)
     try:
-        staging = Path(tempfile.mkdtemp(prefix=".ehstune-staging-", dir=d))
+        staging = Path(tempfile.mkdtemp(prefix=_STAGING_PREFIX, dir=d))
     except OSError as err:
         if created:
             _rmdir_quiet(d)

@@ -427,3 +427,42 @@ def test_tune_refuses_a_symlinked_sqlite_file(tmp_path: Path, name: str, capsys:
     assert main(["tune", str(toml), "--results", str(tmp_path / "results")]) == 2
     assert "symbolic link" in _one_line_error(capsys)
     assert not outside.exists() and sorted(p.name for p in d.iterdir()) == [name]
+
+
+def test_leftovers_of_a_killed_write_are_swept_once_stale(tmp_path: Path) -> None:
+    """A SIGKILLed writer's temporary file and staging directory are removed by the next write
+    into the directory once older than STALE_AFTER_S; fresh ones (a writer in progress), other
+    files and symlinks are left alone."""
+    import os
+    import time
+
+    from ehstune.fileio import STALE_AFTER_S, atomic_files, atomic_write_text
+
+    old = time.time() - STALE_AFTER_S - 10
+    stale_tmp = tmp_path / ".trials.parquet.0a1b2c3d.tmp.parquet"
+    fresh_tmp = tmp_path / ".summary.json.deadbeef.tmp.json"
+    stale_stage = tmp_path / ".ehstune-staging-abc123"
+    user_file = tmp_path / ".notes.0a1b2c3d.txt"  # not our pattern
+    for f in (stale_tmp, fresh_tmp, user_file):
+        f.write_text("x")
+    stale_stage.mkdir()
+    (stale_stage / "report.html").write_text("partial")
+    link = tmp_path / ".x.01234567.tmp"
+    link.symlink_to(user_file)
+    for p in (stale_tmp, stale_stage, user_file):
+        os.utime(p, (old, old))
+    os.utime(link, (old, old), follow_symlinks=False)
+
+    atomic_write_text(tmp_path / "a.txt", "new")
+    assert not stale_tmp.exists() and not stale_stage.exists()
+    assert fresh_tmp.exists() and user_file.exists() and link.is_symlink()
+
+    stale_tmp.write_text("x")
+    os.utime(stale_tmp, (old, old))
+    with atomic_files(tmp_path) as stage:
+        stage.write_text("b.txt", "b")
+    assert not stale_tmp.exists() and (tmp_path / "b.txt").read_text() == "b"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [".summary.json.deadbeef.tmp.json", ".notes.0a1b2c3d.txt", ".x.01234567.tmp", "a.txt",
+         "b.txt"]
+    )  # fmt: skip

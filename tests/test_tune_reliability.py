@@ -14,6 +14,7 @@ import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
@@ -392,3 +393,37 @@ def test_progress_names_the_trial_of_each_best_value(tmp_path: Path) -> None:
     assert best_text(["rms_error_deg", "chattering"], best) == (
         "best rms_error_deg=1 (#1) chattering=0.5 (#2)"
     )
+
+
+def _open_new_storage(url: str, barrier: Any, queue: Any) -> None:
+    barrier.wait()
+    try:
+        import optuna
+
+        from ehstune.tune.storage import open_storage
+
+        optuna.create_study(storage=open_storage(url), study_name="s", load_if_exists=True)
+        queue.put("ok")
+    except Exception as err:  # the failure is the test's finding
+        queue.put(f"{type(err).__name__}: {err}"[:200])
+
+
+def test_processes_opening_a_new_sqlite_storage_at_once_do_not_race(tmp_path: Path) -> None:
+    """Four processes open the same new SQLite file at the same instant (a barrier): optuna
+    creates the schema on open, and without the creation lock most such rounds fail with
+    "table ... already exists" (9 of 10 rounds when measured)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    for r in range(3):
+        url = f"sqlite:///{tmp_path}/race{r}/study.db"
+        (tmp_path / f"race{r}").mkdir()
+        barrier, queue = ctx.Barrier(4), ctx.Queue()
+        procs = [
+            ctx.Process(target=_open_new_storage, args=(url, barrier, queue)) for _ in range(4)
+        ]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join(120)
+        assert [queue.get(timeout=5) for _ in procs] == ["ok"] * 4

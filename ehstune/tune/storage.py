@@ -94,7 +94,7 @@ def open_storage(url: str) -> RDBStorage:
     if url.startswith("sqlite"):
         kwargs["connect_args"] = {"timeout": 120}
     try:
-        with warnings.catch_warnings():
+        with _creation_lock(url), warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
             storage = RDBStorage(
                 url,
@@ -111,6 +111,29 @@ def open_storage(url: str) -> RDBStorage:
         with storage_errors(url):
             _fast_sqlite(storage)
     return storage
+
+
+@contextmanager
+def _creation_lock(url: str) -> Iterator[None]:
+    """Serialise opening a SQLite storage between processes (the file lock of
+    :func:`claim_lock`): optuna creates the schema of a new database on open, and two
+    processes creating it at the same instant race (one fails with "table already exists").
+    Server databases create their schema in a transaction and need no lock."""
+    if not url.startswith("sqlite"):
+        yield
+        return
+    from sqlalchemy.engine import make_url
+
+    database = make_url(url).database
+    if not database:
+        yield
+        return
+    with open(f"{database}.lock", "a+b") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _fast_sqlite(storage: RDBStorage) -> None:
