@@ -20,6 +20,7 @@ from ..sim.metrics import METRICS
 from ..tune import pareto
 from .data import ReportData
 from .limits import limit_comparison, limit_value
+from .plotting import draw_channel
 from .resim import TraceCase
 from .style import colour, label
 
@@ -263,7 +264,8 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
         constrained_layout=True,
     )
     first = case.traces[ctrls[0]]
-    ax[0].plot(first["t"], np.degrees(first["theta_d"]), "k--", lw=1.0, label="θd")
+    deg = 180.0 / math.pi
+    draw_channel(ax[0], first, "theta_d", deg, "θd", color="k", ls="--", lw=1.0)
     for k, c in enumerate(ctrls):
         z = len(ctrls) - k  # the first controller on top, the rest beneath it
         tr, m = case.traces[c], case.metrics[c]
@@ -271,23 +273,25 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
             f"{label(c)}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
             f"chattering {m['chattering']:.3g} V²"
         )
-        ax[0].plot(tr["t"], np.degrees(tr["theta"]), color=colour(c), lw=0.8, label=lab, zorder=z)
-        ax[1].plot(tr["t"], np.degrees(tr["e"]), color=colour(c), lw=0.6, alpha=0.85, zorder=z)
-        ax[2].plot(tr["t"], tr["tau_L"], color=colour(c), lw=0.5, alpha=0.7, zorder=z)
+        draw_channel(ax[0], tr, "theta", deg, lab, color=colour(c), lw=0.8, zorder=z)
+        draw_channel(ax[1], tr, "e", deg, color=colour(c), lw=0.6, alpha=0.85, zorder=z)
+        draw_channel(ax[2], tr, "tau_L", color=colour(c), lw=0.5, alpha=0.7, zorder=z)
     ax[0].set_ylabel("θ, θd [deg]")
     ax[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
     ax[1].set_ylabel("error e [deg]")
     ax[2].set_ylabel("torque τL [N·m]")
     for k, c in enumerate(ctrls):
         tr, a = case.traces[c], ax[3 + k]
-        a.plot(tr["t"], tr["u"], color=colour(c), lw=0.4)
+        draw_channel(a, tr, "u", color=colour(c), lw=0.4)
         a.axhline(u_max, color="0.4", lw=0.6, ls=":")
         a.axhline(-u_max, color="0.4", lw=0.6, ls=":")
         a.set_ylabel(f"u {label(c)} [V]")
-        peak = float(np.nanmax(np.abs(tr["u_cmd"]))) if len(tr) else math.nan
+        peak = tr.peak_abs("u_cmd") if len(tr) else math.nan
         sat = case.metrics[c]["saturation"]
+        how = "" if tr.full_rate else f"; min/max band of {len(tr)} bins of {tr.n_samples} samples"
         a.set_title(
-            f"peak |u_cmd| {peak:.3g} V before clipping, saturated {100 * sat:.1f} % of samples",
+            f"peak |u_cmd| {peak:.3g} V before clipping, saturated {100 * sat:.1f} % of samples"
+            + how,
             fontsize=8,
             loc="right",
         )

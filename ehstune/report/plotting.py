@@ -1,8 +1,12 @@
-"""Figures drawn from computed data: the paper's Figs. 3–5 for one closed-loop trace."""
+"""Figures drawn from computed data: the paper's Figs. 3–5 for one closed-loop trace.
+
+Long traces are drawn as min/max envelopes (:mod:`ehstune.report.envelope`), never decimated.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -11,28 +15,49 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
+from .envelope import Envelope, response_view
 
-def response_figure(trace: pd.DataFrame, title: str = "") -> plt.Figure:
+
+def draw_channel(
+    ax: Any, view: Envelope, name: str, scale: float = 1.0, label: str | None = None, **style: Any
+) -> None:
+    """Channel ``name`` of ``view`` times ``scale`` into ``ax``: a line through every sample at
+    full rate, else the min–max band of each bin with its mean as a line (never a decimation)."""
+    lo, hi, mean = (a * scale for a in view.column(name))
+    if view.full_rate:
+        ax.plot(view.t, mean, label=label, **style)
+        return
+    band = {k: v for k, v in style.items() if k in ("color", "zorder")}
+    ax.fill_between(view.t, lo, hi, alpha=0.35 * style.get("alpha", 1.0), lw=0, **band)
+    ax.plot(view.t, mean, label=label, **{**style, "lw": 0.5 * style.get("lw", 1.0)})
+
+
+def response_figure(view: Envelope, title: str = "") -> plt.Figure:
     """θ with θd, tracking error, torque τL and control signal over time (Figs. 3–5).
 
-    ``trace`` has the columns of ``kernel.TRACE_CHANNELS`` in SI units; angles are shown in
-    degrees.
+    ``view`` is :func:`response_view` of a trace (SI units); angles are shown in degrees. A
+    long trace is drawn as min/max bands per bin with the bin means as lines.
     """
-    t = trace["t"].to_numpy()
+    deg = 180.0 / np.pi
     fig, ax = plt.subplots(4, 1, figsize=(8.0, 8.5), sharex=True, constrained_layout=True)
-    ax[0].plot(t, np.degrees(trace["theta_d"]), "k--", lw=1.0, label="θd")
-    ax[0].plot(t, np.degrees(trace["theta"]), "C0", lw=0.8, label="θ")
+    draw_channel(ax[0], view, "theta_d", deg, "θd", color="k", ls="--", lw=1.0)
+    draw_channel(ax[0], view, "theta", deg, "θ", color="C0", lw=0.8)
     ax[0].set_ylabel("angle [deg]")
     ax[0].legend(loc="upper right", fontsize=8)
-    ax[1].plot(t, np.degrees(trace["e"]), "C3", lw=0.7)
+    draw_channel(ax[1], view, "e", deg, color="C3", lw=0.7)
     ax[1].set_ylabel("error [deg]")
-    ax[2].plot(t, trace["tau_L"], "C2", lw=0.5)
+    draw_channel(ax[2], view, "tau_L", color="C2", lw=0.5)
     ax[2].set_ylabel("torque τL [N·m]")
-    ax[3].plot(t, trace["u"], "C1", lw=0.5, label="u (applied)")
+    draw_channel(ax[3], view, "u", 1.0, "u (applied)", color="C1", lw=0.5)
     ax[3].set_ylabel("command [V]")
     ax[3].set_xlabel("time [s]")
-    peak = float(np.nanmax(np.abs(trace["u_cmd"]))) if len(trace) else 0.0
-    ax[3].set_title(f"peak |u_cmd| = {peak:.3g} V before clipping", fontsize=8, loc="right")
+    peak = view.peak_abs("u_cmd") if len(view) else 0.0
+    how = "every sample" if view.full_rate else f"min/max of {len(view)} bins"
+    ax[3].set_title(
+        f"peak |u_cmd| = {peak:.3g} V before clipping; {view.n_samples} samples, {how}",
+        fontsize=8,
+        loc="right",
+    )
     for a in ax:
         a.grid(True, alpha=0.3)
     if title:
@@ -53,11 +78,18 @@ def check_figure_path(out: str | Path) -> Path:
     return path
 
 
-def plot_response(trace: pd.DataFrame, out: str | Path, title: str = "", dpi: int = 90) -> Path:
-    """Draw :func:`response_figure` into the PNG file ``out``; returns its path."""
+def plot_response(
+    trace: pd.DataFrame,
+    out: str | Path,
+    title: str = "",
+    dpi: int = 90,
+    area: float | None = None,
+) -> Path:
+    """Draw :func:`response_figure` of ``trace`` (see :func:`response_view`) into the image
+    file ``out``; returns its path."""
     from ..errors import EhstuneError
 
-    fig = response_figure(trace, title)
+    fig = response_figure(response_view(trace, area), title)
     path = check_figure_path(out)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)

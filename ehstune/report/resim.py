@@ -2,7 +2,9 @@
 
 The only simulations a report runs: each recommended gain set over the study's scenario set
 (common random numbers, for the paired comparison and a consistency check against the stored
-aggregates), then traces on the paper's case and on each controller's worst scenario.
+aggregates), then traces on the paper's case and on each controller's worst scenario: every
+sample is recorded and reduced to what the figure draws (full rate, or a min/max envelope per
+bin, :mod:`ehstune.report.envelope`), never decimated.
 """
 
 from __future__ import annotations
@@ -19,10 +21,9 @@ from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import run_batch, trace_frame
 from ..tune.results import Results
+from .envelope import Envelope, response_view
 from .style import label
 
-#: Largest number of trace samples kept per run (decimation is chosen to stay below it).
-MAX_TRACE_SAMPLES = 20_000
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class TraceCase:
     key: str  # file stem, e.g. "paper_case", "worst_<controller>"
     label: str  # human title
     scenario: dict[str, Any]  # ScenarioSet.record
-    traces: dict[str, pd.DataFrame]  # controller → trace (kernel.TRACE_CHANNELS, SI)
+    traces: dict[str, Envelope]  # controller → what its figure draws (full rate or min/max)
     metrics: dict[str, dict[str, float]]  # controller → metric → value on this scenario
 
 
@@ -124,17 +125,16 @@ def resimulate(
         if i != ip:
             key = "worst_" + "_".join(names)
             wanted.append((key, f"worst scenario of {_labels(names)} (scenario {i})", scen, i))
-    dec = max(1, st.simulation.n_steps // MAX_TRACE_SAMPLES)
-    cases = []
+    cases = []  # every sample is recorded, then reduced to a min/max envelope if long
     for key, title, sset, i in wanted:
         sub = sset.subset([i])
         traces, mets = {}, {}
         for c, g in recs.items():
             b = run_batch(
-                st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec,
+                st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], 1,
                 sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
             )  # fmt: skip
-            traces[c] = trace_frame(b.traces[0])
+            traces[c] = response_view(trace_frame(b.traces[0]))
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
         cases.append(TraceCase(key, title, sub.record(0), traces, mets))
     return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)

@@ -299,14 +299,16 @@ def simulate_study(
     gains: Gains,
     trace_first: bool = False,
     decimation: int = 10,
+    scenarios: ScenarioSet | None = None,
 ) -> SimulationResult:
-    """Simulate ``gains`` of ``controller`` over the study's scenario set.
+    """Simulate ``gains`` of ``controller`` over the study's scenario set (or ``scenarios``,
+    e.g. the set stored with the study's results).
 
     With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples.
     """
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
-    scen = study.scenario_set()
+    scen = study.scenario_set() if scenarios is None else scenarios
     res = run_batch(
         study.plant,
         [gains],
