@@ -184,9 +184,11 @@ def test_report_data_of_a_tiny_real_study(both: Path) -> None:
     # traces: the paper's case is scenario 0 (source "paper"), 0.3 s at Ts = 0.1 ms, θd = 17°
     case = rs.cases[0]
     assert case.key == "paper_case" and case.scenario["source"] == "paper"
-    tr = case.traces["stabc"]
-    assert len(tr) == 3000 and tr["t"].iloc[-1] == pytest.approx(0.2999, abs=1e-9)
-    assert np.degrees(tr["theta_d"].iloc[-1]) == pytest.approx(17.0 * math.sin(2.999), rel=1e-9)
+    tr = case.traces["stabc"]  # 3000 samples: drawn at full rate, every sample
+    assert tr.full_rate and len(tr) == tr.n_samples == 3000
+    assert tr.t[-1] == pytest.approx(0.2999, abs=1e-9)
+    theta_d = tr.column("theta_d")[2]
+    assert np.degrees(theta_d[-1]) == pytest.approx(17.0 * math.sin(2.999), rel=1e-9)
     assert case.metrics["stabc"]["rms_error_deg"] == pytest.approx(rs.metrics["stabc"][0, 0])
 
 

@@ -108,9 +108,9 @@ def run(args: argparse.Namespace) -> int:
         from ..sim.simulation import simulate_study
         from ..study import load_study
 
+        study = load_study(args.study)
         if args.trial is not None:
             raise ConfigError("trial", "applies to a results directory only")
-        study = load_study(args.study)
         if args.controller is None:
             raise ConfigError("controller", "required with a study file")
         controller = args.controller

@@ -25,7 +25,6 @@ from .envelope import Envelope, response_view
 from .style import label
 
 
-
 @dataclass(frozen=True)
 class TraceCase:
     """One scenario simulated for the time-domain figures, for every recommended controller."""

@@ -64,7 +64,9 @@ def _controller(res: Results, controller: str | None) -> str:
     return controller
 
 
-def stored_trial(res: Results, controller: str | None, trial: int | str = RECOMMENDED) -> StoredTrial:
+def stored_trial(
+    res: Results, controller: str | None, trial: int | str = RECOMMENDED
+) -> StoredTrial:
     """The gains of ``controller``'s trial ``trial`` (a number or ``"recommended"``).
 
     ``controller`` may be None when the study has one. Raises a one-line :class:`ConfigError`
@@ -85,7 +87,9 @@ def stored_trial(res: Results, controller: str | None, trial: int | str = RECOMM
         r = hit.iloc[0]
         why = f": {r['reason']}" if str(r["reason"]) else ""
         if r["state"] not in ("COMPLETE", BASELINE_STATE):
-            raise ConfigError("trial", f"{c} trial {trial} is {r['state']}{why}; nothing to re-simulate")
+            raise ConfigError(
+                "trial", f"{c} trial {trial} is {r['state']}{why}; nothing to re-simulate"
+            )
         if bool(r["diverged"]):
             raise ConfigError("trial", f"{c} trial {trial} diverged during tuning{why}")
     try:
