@@ -1,59 +1,63 @@
 """Build the exported C code with gcc and drive it from Python through ctypes.
 
 The deployment sources are compiled with :data:`ehstune.deploy.codegen.STRICT_FLAGS` (the
-CasADi file
-adds only ``-Wno-unused-parameter``) and linked, with a small test driver, into a shared
-library in a caller-owned directory. The driver calls the public API exactly as deployment code
-would: ``ehs_controller_init`` with ``EHS_GAINS_EXPORTED`` (the values in the header), then
-``ehs_controller_step`` once per recorded sample. Object files are inspected with ``nm``:
-deployment code may import nothing but libm and may hold no writable (global or static) data.
+CasADi file adds only ``-Wno-unused-parameter``) and linked, with a test harness
+(``templates/ehs_harness.c.in``, never exported), into a shared library in a caller-owned
+directory. The harness calls the public API exactly as deployment code would:
+``ehs_controller_init`` with ``EHS_GAINS_EXPORTED`` (the values in the header), then
+``ehs_controller_step`` once per sample, fed either given measurements (:meth:`run`) or, in
+:meth:`NativeController.run_rig`, the sensor models and delay line of SPEC §10 computed in C
+from the true plant signals (a port of the kernel's sensor, noise and delay arithmetic). Object
+files are inspected with ``nm``: deployment code may import nothing but libm and may hold no
+writable (global or static) data.
 """
 
 from __future__ import annotations
 
 import ctypes
+import math
 import shutil
 import subprocess
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
+from string import Template
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..controllers import get
 from ..errors import EhstuneError
 from ..fileio import atomic_write_text, ensure_dir
-from .codegen import GENERATED_EXTRA_FLAGS, LAW_FILES, STRICT_FLAGS, WRAPPER_FILES, gains_fields
+from ..sim.sensors import MAX_DELAY
+from .codegen import (
+    GENERATED_EXTRA_FLAGS,
+    LAW_FILES,
+    STRICT_FLAGS,
+    WRAPPER_FILES,
+    c_literal,
+    gains_fields,
+)
+
+if TYPE_CHECKING:
+    from .rig import RigModel
 
 #: libm functions the generated code may call (everything else is inlined or absent).
 LIBM_ALLOWED: frozenset[str] = frozenset({"sqrt", "fabs", "fmax", "fmin", "copysign"})
 
-_DRIVER = r"""
-#include <stddef.h>
-#include "ehs_controller.h"
 
-size_t ehs_driver_sizeof_gains(void) { return sizeof(ehs_gains); }
 
-void ehs_driver_exported(ehs_gains *out) { const ehs_gains g = EHS_GAINS_EXPORTED; *out = g; }
-
-/* x: n rows of (theta, omega, p1, p2, theta_d, theta_d1, theta_d2, theta_d3);
- * y: n rows of (u, u_cmd, s1, s2, then the controller state after the step). */
-int ehs_driver_run(const ehs_gains *g, long n, const double *x, double *y)
-{
-    ehs_controller ctl;
-    long k;
-    int rc = ehs_controller_init(&ctl, g);
-    if (rc != 0) return rc;
-    for (k = 0; k < n; ++k) {
-        const double *r = x + 8 * k;
-        double *o = y + (4 + EHS_N_STATE) * k;
-        o[0] = ehs_controller_step(&ctl, r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]);
-        o[1] = ctl.u_cmd;
-        o[2] = ctl.s1;
-        o[3] = ctl.s2;
-$state_out    }
-    return 0;
-}
-"""
+def harness_source(controller: str) -> str:
+    """The C test harness for ``controller`` (``templates/ehs_harness.c.in`` filled in)."""
+    state = get(controller).state_names
+    text = resources.files("ehstune.deploy").joinpath("templates", "ehs_harness.c.in")
+    return Template(text.read_text("utf-8")).substitute(
+        state_out="".join(f"    o[{4 + k}] = ctl->{z};\n" for k, z in enumerate(state)),
+        max_delay=str(MAX_DELAY),
+        sqrt2=c_literal(math.sqrt(2.0)),  # the constants of ehstune.sim.noise, as literals
+        ln2=c_literal(math.log(2.0)),
+        half_pi=c_literal(0.5 * math.pi),
+    )
 
 
 class BuildError(EhstuneError):
@@ -149,8 +153,7 @@ class NativeController:
             if not (src / name).is_file():
                 raise BuildError(f"{src}: {name} is missing")
         self.state = get(controller).state_names
-        state_out = "".join(f"        o[{4 + k}] = ctl.{z};\n" for k, z in enumerate(self.state))
-        driver = atomic_write_text(build / "ehs_driver.c", _DRIVER.replace("$state_out", state_out))
+        driver = atomic_write_text(build / "ehs_harness.c", harness_source(controller))
         law = compile_object(src / "ehs_law.c", build, GENERATED_EXTRA_FLAGS)
         wrapper = compile_object(src / "ehs_controller.c", build)
         self.objects = inspect_objects([law, wrapper])
@@ -179,6 +182,14 @@ class NativeController:
             ctypes.POINTER(ctypes.c_double),
             ctypes.POINTER(ctypes.c_double),
         ]
+        dp = ctypes.POINTER(ctypes.c_double)
+        self._lib.ehs_rig_run.restype = ctypes.c_int
+        self._lib.ehs_rig_run.argtypes = [
+            ctypes.POINTER(self._gains_t), dp, ctypes.POINTER(ctypes.c_long), ctypes.c_uint64,
+            ctypes.c_long, dp, dp,
+        ]  # fmt: skip
+        self._lib.ehs_rig_normals.restype = None
+        self._lib.ehs_rig_normals.argtypes = [ctypes.c_uint64, ctypes.c_long, ctypes.c_long, dp]
 
     def exported_gains(self) -> dict[str, float]:
         """The values of ``EHS_GAINS_EXPORTED`` in the header, by struct field."""
@@ -208,3 +219,40 @@ class NativeController:
         if rc != 0:
             raise BuildError(f"ehs_controller_init rejected the gains (code {rc})")
         return y
+
+    def run_rig(
+        self, truth: np.ndarray, rig: RigModel, gains: dict[str, float] | None = None
+    ) -> np.ndarray:
+        """Init with ``gains`` (default: the header's), then one step per row of the TRUE plant
+        signals, measured and delayed in C by the harness's port of the sensor models.
+
+        ``truth`` (n, 8): true θ, ω, P1, P2 at t_k, then θd, θ̇d, θ̈d, θd⁽³⁾. Returns
+        (n, 4 + n_state + 5): as :meth:`run`, then :data:`ehstune.deploy.rig.RIG_OUTPUTS` (the
+        acting command and the measurements the law read).
+        """
+        vals = self.exported_gains() if gains is None else gains
+        g = self._gains_t(**{f: float(vals[f]) for f in self.fields})
+        x = np.ascontiguousarray(truth, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 8:
+            raise ValueError(f"truth must have shape (n, 8), got {x.shape}")
+        sp, ip = rig.c_params()
+        sp = np.ascontiguousarray(sp, dtype=np.float64)
+        ipc = (ctypes.c_long * 4)(*(int(v) for v in ip))
+        y = np.zeros((x.shape[0], 4 + len(self.state) + 5))
+        dp = ctypes.POINTER(ctypes.c_double)
+        rc = self._lib.ehs_rig_run(
+            ctypes.byref(g), sp.ctypes.data_as(dp), ipc, ctypes.c_uint64(rig.key), x.shape[0],
+            x.ctypes.data_as(dp), y.ctypes.data_as(dp),
+        )  # fmt: skip
+        if rc != 0:
+            raise BuildError(f"ehs_rig_run rejected its input (code {rc})")
+        return y
+
+    def normals(self, key: int, start: int, n: int) -> np.ndarray:
+        """Normals ``start`` … ``start + n − 1`` of noise stream ``key`` by the harness's C port
+        of :mod:`ehstune.sim.noise` (for tests)."""
+        out = np.zeros(n)
+        self._lib.ehs_rig_normals(
+            ctypes.c_uint64(key), start, n, out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        )
+        return out

@@ -5,6 +5,9 @@ law (the controller spec's numba ``law``, the function the batch kernel inlines)
 gains and nominal plant of a verified gains file, then clips to u_max (SPEC §3.5) and keeps
 the state the law returns, exactly as the kernel does. A non-finite u_cmd (a NaN or infinite
 measurement) gives 0 V and leaves the state unchanged, as in the C wrapper.
+
+:meth:`Controller.run_rig` replays true plant signals through a rig model (sensors and delay,
+SPEC §10, :class:`ehstune.deploy.rig.RigModel`) before and after the law, as the C harness does.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 from ..controllers import get
 from ..controllers.base import LAW_PARAMS
 from .gainsfile import GainsFile, load_gains_file
+from .rig import RigModel
 
 
 class Controller:
@@ -82,3 +86,15 @@ class Controller:
             u = self.step(*r)
             out[k] = (u, self.u_cmd, self.s1, self.s2, *self.state)
         return out
+
+    def run_rig(self, truth: np.ndarray, rig: RigModel) -> np.ndarray:
+        """Reset, then one :meth:`step` per sample of the TRUE plant signals ``truth`` (n, 8:
+        θ, ω, P1, P2 at t_k, then θd, θ̇d, θ̈d, θd⁽³⁾) measured by ``rig``'s sensor models, the
+        commands passed through its delay line. Returns (n, 4 + n_state + 5): as :meth:`run`,
+        then :data:`ehstune.deploy.rig.RIG_OUTPUTS` (acting command, measurements read)."""
+        x = np.asarray(truth, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 8:
+            raise ValueError(f"truth must have shape (n, 8), got {x.shape}")
+        meas = rig.measure(x[:, :4])
+        out = self.run(np.hstack([meas, x[:, 4:]]))
+        return np.hstack([out, rig.delay_line(out[:, 0])[:, None], meas])

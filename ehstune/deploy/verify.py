@@ -16,11 +16,13 @@ deliberate edit (anyone can recompute it). With a signing key (``key``), the ``s
 (HMAC-SHA256) is checked too; without one the report says "integrity only, not signed".
 5. The objectives re-simulated on the scenario set equal the recorded ones.
 6. One closed-loop trace of the simulator (the scenario of the set with the most saturation)
-   is recorded by :mod:`ehstune.sim.closedloop`, whose metrics must equal ``run_batch``'s; its
-   measurements drive the compiled C code and the Python runtime
-   (:mod:`ehstune.deploy.runtime`), whose
-   commands and controller state must match the simulator's to |Δ| ≤ 1e-9·max(1, |·|) at
-   every sample.
+   is recorded by :mod:`ehstune.sim.closedloop`, whose metrics must equal ``run_batch``'s. Its
+   TRUE plant signals (θ, ω, P1, P2 at t_k) and reference drive the compiled C code, through
+   the C harness's own port of the rig's sensor models and delay line (SPEC §10), and the
+   Python runtime (:mod:`ehstune.deploy.runtime`, through the kernel's sensor and delay
+   steps, :mod:`ehstune.deploy.rig`). The measurements each computes, the commands (u, u_cmd,
+   the delayed acting u) and the controller state must match the simulator's to
+   |Δ| ≤ 1e-9·max(1, |·|) at every sample.
 """
 
 from __future__ import annotations
@@ -35,22 +37,16 @@ import numpy as np
 from ..controllers import get
 from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_write_text, ensure_dir
-from ..sim.closedloop import record_closed_loop, trace_metrics
-from ..sim.kernel import R_STATE, R_U, R_UCMD
+from ..sim.closedloop import record_closed_loop, record_columns, trace_metrics
+from ..sim.kernel import R_REF, R_STATE, R_U, R_UCMD, R_X
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import Simulation, run_batch
-from .codegen import (
-    LAW_PLANT,
-    MEASUREMENTS,
-    REFERENCE,
-    STRICT_FLAGS,
-    c_comment_text,
-    generate_sources,
-)
+from .codegen import LAW_PLANT, STRICT_FLAGS, c_comment_text, generate_sources
 from .exportdir import CONTENT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
 from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file, signature_ok
 from .native import BuildError, NativeController, ObjectsRejected
+from .rig import RigModel
 from .runtime import Controller
 
 #: |u_other − u_sim| ≤ COMMAND_RTOL·max(1, |u_sim|) at every sample (the issue's tolerance).
@@ -100,30 +96,64 @@ def _scaled(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0))
 
 
-def _command_errors(sim_trace: np.ndarray, out: np.ndarray) -> dict[str, float]:
-    """Max scaled differences of u, u_cmd and each state variable (after each step) between
-    the simulator's trace (:func:`ehstune.sim.closedloop.record_columns`) and ``out``."""
+def rig_inputs(trace: np.ndarray, controller: str) -> np.ndarray:
+    """The true θ, ω, P1, P2 at t_k and the reference of a recorded trace, (n, 8)."""
+    cols = record_columns(controller)
+    true = [cols.index(n) for n in ("theta_true", "omega_true", "p1_true", "p2_true")]
+    return trace[:, [*true, *range(R_REF, R_REF + 4)]]
+
+
+def _command_errors(sim_trace: np.ndarray, out: np.ndarray, controller: str) -> dict[str, float]:
+    """Max scaled differences between the simulator's trace
+    (:func:`ehstune.sim.closedloop.record_columns`) and a rig replay ``out``
+    (:meth:`ehstune.deploy.native.NativeController.run_rig` layout) of u, u_cmd, each state
+    variable (after each step), the acting command and the measurements."""
+    nz = len(get(controller).state_names)
     errs = {
         "u": _scaled(out[:, 0], sim_trace[:, R_U]),
         "u_cmd": _scaled(out[:, 1], sim_trace[:, R_UCMD]),
     }
-    for j in range(out.shape[1] - 4):  # state used at k+1 = state after step k
+    for j in range(nz):  # state used at k+1 = state after step k
         errs[f"state[{j}]"] = _scaled(out[:-1, 4 + j], sim_trace[1:, R_STATE + j])
+    u_act = record_columns(controller).index("u_act")
+    errs["u_act"] = _scaled(out[:, 4 + nz], sim_trace[:, u_act])
+    errs["measured"] = _scaled(out[:, 5 + nz : 9 + nz], sim_trace[:, R_X : R_X + 4])
     return errs
 
 
 def _compare(
-    name: str, sim_trace: np.ndarray, out: np.ndarray, what: str, state: tuple[str, ...]
+    name: str, sim_trace: np.ndarray, out: np.ndarray, what: str, controller: str
 ) -> Check:
-    errs = _command_errors(sim_trace, out)
+    errs = _command_errors(sim_trace, out, controller)
     ok = bool(np.isfinite(out).all()) and max(errs.values()) <= COMMAND_RTOL
+    state = get(controller).state_names
     shown = [f"u {errs['u']:.3g}", f"u_cmd {errs['u_cmd']:.3g}"]
     shown += [f"{z} {errs[f'state[{j}]']:.3g}" for j, z in enumerate(state)]
+    shown += [f"acting u {errs['u_act']:.3g}", f"measured {errs['measured']:.3g}"]
     return Check(
         name,
         "PASS" if ok else "FAIL",
         f"{what}: max |Δ|/max(1,|·|) {', '.join(shown)} (tol {COMMAND_RTOL:g})",
     )
+
+
+def rig_description(rig: RigModel) -> str:
+    """The sensor models and delay a replay applies, in a few words."""
+    s = rig.sensors
+    parts = []
+    if s.encoder_resolution > 0.0:
+        parts.append(f"encoder {s.encoder_resolution:.4g} rad")
+    if s.speed == "difference":
+        parts.append(f"speed by difference ({s.speed_filter_hz:g} Hz)")
+    noise = [
+        n for n, v in (("θ", s.theta_noise), ("ω", s.omega_noise), ("P", s.pressure_noise))
+        if v > 0.0 and not (n == "ω" and s.speed == "difference")
+    ]  # fmt: skip
+    if noise:
+        parts.append(f"noise on {'/'.join(noise)}")
+    if rig.delay:
+        parts.append(f"delay {rig.delay}")
+    return ", ".join(parts) if parts else "exact sensors, no delay"
 
 
 def _trace_scenario(metrics: np.ndarray) -> int:
@@ -330,11 +360,14 @@ def verify_export(
             f"{trace.shape[0]} samples of scenario {i} "
             f"({n_sat} saturated, {n_sign} sign changes of N)"
         )
-        meas = trace[:, 1 : 1 + len(MEASUREMENTS) + len(REFERENCE)]
-        state = get(gf.controller).state_names
+        rig = RigModel.of_scenario(gf, scen, i)
+        truth = rig_inputs(trace, gf.controller)
+        what += f", true plant signals through {rig_description(rig)}"
         if native is not None:
-            checks.append(_compare("C code", trace, native.run(meas), what, state))
+            out = native.run_rig(truth, rig)
+            checks.append(_compare("C code", trace, out, what, gf.controller))
         else:
             checks.append(Check("C code", "SKIP", "no library was built or loaded"))
-        checks.append(_compare("Python runtime", trace, Controller(gf).run(meas), what, state))
+        out = Controller(gf).run_rig(truth, rig)
+        checks.append(_compare("Python runtime", trace, out, what, gf.controller))
     return report

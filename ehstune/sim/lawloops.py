@@ -173,7 +173,7 @@ def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps,
 @nb.njit(cache={cache})
 def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, lim, out):
     """One run, every sample: t, what the law read, r, u_cmd, u, the state used at t, then
-    the true θ, the acting command and x_v (RECORD_COLUMNS)."""
+    the true θ, the acting command, x_v and the true ω, P1, P2 (RECORD_PLANT)."""
     w = np.zeros(NW)
     K.init_lane(w, 0, 1, tp, sc, lim, 0.5 * (nom[K._NPS] + nom[K._NPR]))
     E.init_effects(w, 0, 1, fx, tp[K._TI])
@@ -200,6 +200,7 @@ def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, 
             ua = E.delayed(w, 0, 1, D0, NDEL, ua)
         row[rp], row[rp + 1] = w[K._TH], ua
         row[rp + 2] = w[K._XV] if ORDER > 0 else ua
+        row[rp + 3], row[rp + 4], row[rp + 5] = w[K._OM], w[K._P1], w[K._P2]
         w[K._U] = ua
         K.set_interval(w, 0, 1, t)
         if LOAD:
