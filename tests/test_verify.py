@@ -279,7 +279,8 @@ def test_export_and_verify_with_deployment_effects(
 ) -> None:
     """With every SPEC §10 effect on, the export records the sensor and grid settings, the
     objectives re-simulate, the recorder equals run_batch, and the C code and the Python
-    runtime fed the recorded measurements reproduce the simulator's commands."""
+    runtime fed the true plant signals through the sensor models reproduce the simulator's
+    measurements and commands."""
     (tmp_path / "study.toml").write_text(EFFECTS_TOML)
     (tmp_path / "g.json").write_text(json.dumps(GAINS))
     out = tmp_path / "export"

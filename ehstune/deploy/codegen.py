@@ -12,7 +12,10 @@ init/reset/step API with scalar arguments, argument validation in ``init`` and t
 marshalling into the generated function, and one fault policy (a non-finite u_cmd gives
 0 V, rather than the full-scale command fmin/fmax would make of it, and the controller state
 is not advanced). No law arithmetic lives in
-the template.
+the template. For a study with ``speed = "difference"`` the wrapper also carries the
+simulator's speed estimator (``templates/ehs_speed.*.in``: ``ehs_speed_init``/``_step``, α as
+a literal), which the rig firmware needs to feed the law the ω it was tuned on; it is
+measurement processing, not law, and other studies' wrappers do not have it.
 
 CasADi's ``sign`` returns ±0 for ±0 where the simulator's ``sgn`` returns +0; a gain times
 either is a zero, which changes no sum that is not itself zero. Which gains and options a
@@ -36,6 +39,7 @@ from ..controllers import ControllerSpec, get
 from ..controllers.base import MEASUREMENTS, REFERENCE
 from ..controllers.outer import clip_casadi
 from ..fileio import atomic_write_text
+from ..sim.sensors import speed_filter_alpha
 
 if TYPE_CHECKING:
     from .gainsfile import GainsFile
@@ -238,6 +242,29 @@ def _template(name: str) -> Template:
     )
 
 
+def speed_alpha(gf: GainsFile) -> float | None:
+    """α of the speed-by-difference filter the simulator used for ``gf`` (SPEC §10), or None
+    when the study's speed is not by difference."""
+    sens = gf.evaluation.sensor_model()
+    if sens.speed != "difference":
+        return None
+    return float(speed_filter_alpha(sens.speed_filter_hz, gf.evaluation.simulation.sample_time))
+
+
+def _speed_sources(gf: GainsFile) -> dict[str, str]:
+    """The speed estimator of the wrapper (only for ``speed = "difference"``, else empty, which
+    leaves the wrapper of other studies as it was)."""
+    alpha = speed_alpha(gf)
+    if alpha is None:
+        return {"speed_decl": "", "speed_impl": ""}
+    sens = gf.evaluation.sensor_model()
+    vals = {"speed_filter_hz": c_literal(sens.speed_filter_hz), "speed_alpha": c_literal(alpha)}
+    return {
+        "speed_decl": _template("ehs_speed.h.in").substitute(vals),
+        "speed_impl": _template("ehs_speed.c.in").substitute(vals),
+    }
+
+
 def _wrapper_sources(gf: GainsFile, law: ca.Function) -> dict[str, str]:
     ctl = c_identifier(gf.controller)
     spec = get(ctl)
@@ -274,6 +301,7 @@ def _wrapper_sources(gf: GainsFile, law: ca.Function) -> dict[str, str]:
         for k, v in gf.options.items()
     )
     subs = {
+        **_speed_sources(gf),
         "comment": _c_comment(comment_block(gf)),
         "controller": ctl,
         "option_defines": defines,

@@ -188,6 +188,8 @@ class NativeController:
             ctypes.POINTER(self._gains_t), dp, ctypes.POINTER(ctypes.c_long), ctypes.c_uint64,
             ctypes.c_long, dp, dp,
         ]  # fmt: skip
+        self._lib.ehs_driver_speed_constants.restype = ctypes.c_int
+        self._lib.ehs_driver_speed_constants.argtypes = [dp]
         self._lib.ehs_rig_normals.restype = None
         self._lib.ehs_rig_normals.argtypes = [ctypes.c_uint64, ctypes.c_long, ctypes.c_long, dp]
 
@@ -196,6 +198,14 @@ class NativeController:
         g = self._gains_t()
         self._lib.ehs_driver_exported(ctypes.byref(g))
         return {f: float(getattr(g, f)) for f in self.fields}
+
+    def speed_constants(self) -> tuple[float, float] | None:
+        """``EHS_SPEED_ALPHA`` and ``EHS_SPEED_FILTER_HZ`` of the header, or None when the
+        export carries no speed estimator (its study's speed is not by difference)."""
+        out = np.zeros(2)
+        if not self._lib.ehs_driver_speed_constants(out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))):
+            return None
+        return float(out[0]), float(out[1])
 
     def run(self, measurements: np.ndarray, gains: dict[str, float] | None = None) -> np.ndarray:
         """Init with ``gains`` (default: the header's), then one step per row.
@@ -245,7 +255,9 @@ class NativeController:
             x.ctypes.data_as(dp), y.ctypes.data_as(dp),
         )  # fmt: skip
         if rc != 0:
-            raise BuildError(f"ehs_rig_run rejected its input (code {rc})")
+            why = {1: "delay out of range", 2: "ehs_speed_init rejected alpha or Ts",
+                   3: "speed by difference, but the export has no speed estimator"}  # fmt: skip
+            raise BuildError(f"ehs_rig_run: {why.get(rc, f'ehs_controller_init code {rc}')}")
         return y
 
     def normals(self, key: int, start: int, n: int) -> np.ndarray:

@@ -42,7 +42,7 @@ from ..sim.kernel import R_REF, R_STATE, R_U, R_UCMD, R_X
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import Simulation, run_batch
-from .codegen import LAW_PLANT, STRICT_FLAGS, c_comment_text, generate_sources
+from .codegen import LAW_PLANT, STRICT_FLAGS, c_comment_text, generate_sources, speed_alpha
 from .exportdir import CONTENT_FILES, SCENARIOS_FILE, ExportError, load_scenarios
 from .gainsfile import GAINS_FILE, GainsFile, GainsFileError, load_gains_file, signature_ok
 from .native import BuildError, NativeController, ObjectsRejected
@@ -121,7 +121,7 @@ def _command_errors(sim_trace: np.ndarray, out: np.ndarray, controller: str) -> 
     return errs
 
 
-def _compare(
+def compare_replay(
     name: str, sim_trace: np.ndarray, out: np.ndarray, what: str, controller: str
 ) -> Check:
     errs = _command_errors(sim_trace, out, controller)
@@ -282,6 +282,14 @@ def _native_checks(
     want.update({k: getattr(gf.plant, k) for k in LAW_PLANT})
     bad = [k for k, v in header.items() if v != want[k]]
     n_ok = f"EHS_GAINS_EXPORTED = gains.json ({len(header)} values, bit for bit)"
+    alpha, speed = speed_alpha(gf), native.speed_constants()
+    if alpha is not None:
+        want_speed = (alpha, gf.evaluation.sensor_model().speed_filter_hz)
+        if speed != want_speed:
+            bad.append("EHS_SPEED_ALPHA/EHS_SPEED_FILTER_HZ")
+        n_ok += "; EHS_SPEED_ALPHA = the simulator's speed filter"
+    elif speed is not None:
+        bad.append("a speed estimator the study does not use")
     bad_s = f"EHS_GAINS_EXPORTED differs from gains.json: {', '.join(bad)}"
     checks.append(Check("header gains", "FAIL" if bad else "PASS", bad_s if bad else n_ok))
     return native
@@ -365,9 +373,9 @@ def verify_export(
         what += f", true plant signals through {rig_description(rig)}"
         if native is not None:
             out = native.run_rig(truth, rig)
-            checks.append(_compare("C code", trace, out, what, gf.controller))
+            checks.append(compare_replay("C code", trace, out, what, gf.controller))
         else:
             checks.append(Check("C code", "SKIP", "no library was built or loaded"))
         out = Controller(gf).run_rig(truth, rig)
-        checks.append(_compare("Python runtime", trace, out, what, gf.controller))
+        checks.append(compare_replay("Python runtime", trace, out, what, gf.controller))
     return report
