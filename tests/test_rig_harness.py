@@ -204,13 +204,15 @@ def test_c_sensor_models_equal_the_kernels_on_synthetic_signals(
             rng.normal(0.0, 2.0, n),
             mid + rng.normal(0.0, 1e5, n),
             mid + rng.normal(0.0, 1e5, n),
-            0.2 * np.sin(40 * t), 8 * np.cos(40 * t), -320 * np.sin(40 * t), -12800 * np.cos(40 * t),
+            0.2 * np.sin(40 * t), 8 * np.cos(40 * t),
+            -320 * np.sin(40 * t), -12800 * np.cos(40 * t),
         ]
     )  # fmt: skip
     rig = RigModel(sensors, 2**40 + 17, 2, gf.sample_time)
     c_out, py_out = native.run_rig(truth, rig), Controller(gf).run_rig(truth, rig)
     assert np.array_equal(c_out[:, 5:], py_out[:, 5:])  # acting u and the measurements
-    assert np.max(np.abs(c_out[:, :5] - py_out[:, :5]) / np.maximum(1, np.abs(py_out[:, :5]))) <= 1e-9
+    law_c, law_py = c_out[:, :5], py_out[:, :5]  # u, u_cmd, s1, s2, v
+    assert np.max(np.abs(law_c - law_py) / np.maximum(1.0, np.abs(law_py))) <= 1e-9
 
 
 def test_hand_computed_encoder_difference_speed_and_delay(replay: Replay) -> None:

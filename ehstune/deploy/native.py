@@ -46,7 +46,6 @@ if TYPE_CHECKING:
 LIBM_ALLOWED: frozenset[str] = frozenset({"sqrt", "fabs", "fmax", "fmin", "copysign"})
 
 
-
 def harness_source(controller: str) -> str:
     """The C test harness for ``controller`` (``templates/ehs_harness.c.in`` filled in)."""
     state = get(controller).state_names
@@ -203,7 +202,8 @@ class NativeController:
         """``EHS_SPEED_ALPHA`` and ``EHS_SPEED_FILTER_HZ`` of the header, or None when the
         export carries no speed estimator (its study's speed is not by difference)."""
         out = np.zeros(2)
-        if not self._lib.ehs_driver_speed_constants(out.ctypes.data_as(ctypes.POINTER(ctypes.c_double))):
+        dp = ctypes.POINTER(ctypes.c_double)
+        if not self._lib.ehs_driver_speed_constants(out.ctypes.data_as(dp)):
             return None
         return float(out[0]), float(out[1])
 
