@@ -72,6 +72,7 @@ class Replay(NamedTuple):
     trace: np.ndarray  # the simulator's recorded closed loop of scenario 0
     rig: RigModel
     native: NativeController
+    native_src: Path  # the export directory the library was built from
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +91,7 @@ def replay(all_on: Path, tmp_path_factory: pytest.TempPathFactory) -> Replay:
     )  # fmt: skip
     assert not diverged and trace.shape[0] == N
     native = NativeController(all_on, "stabc", tmp_path_factory.mktemp("rig_build"))
-    return Replay(gf, trace, RigModel.of_scenario(gf, scen, 0), native)
+    return Replay(gf, trace, RigModel.of_scenario(gf, scen, 0), native, all_on)
 
 
 def _numbers(detail: str) -> list[float]:
@@ -137,7 +138,7 @@ def test_verify_passes_with_the_delay_alone(tmp_path: Path) -> None:
 
 
 def test_replays_match_the_recording(replay: Replay) -> None:
-    gf, tr, rig, native = replay
+    gf, tr, rig, native, _ = replay
     truth = rig_inputs(tr, "stabc")
     c_out = native.run_rig(truth, rig)
     py_out = Controller(gf).run_rig(truth, rig)
@@ -154,7 +155,7 @@ def test_replays_match_the_recording(replay: Replay) -> None:
     ["delay + 1", "delay - 1", "encoder / 2", "speed exact", "other noise key", "no sensors"],
 )
 def test_a_wrong_rig_model_is_detected(replay: Replay, wrong: str) -> None:
-    gf, tr, rig, native = replay
+    gf, tr, rig, native, _ = replay
     s = rig.sensors
     bad = {
         "delay + 1": rig._replace(delay=rig.delay + 1),
@@ -249,3 +250,32 @@ def test_the_speed_estimator_is_exported_with_the_simulators_filter(
     assert f"#define EHS_SPEED_ALPHA {alpha!r} " in h
     # nm still finds only libm imports and no writable data with the estimator compiled in
     assert replay.native.objects.ok
+
+
+@pytest.mark.parametrize(
+    ("bug", "old", "new"),
+    [
+        ("delay line off by one", "ua = d == 0 ? u : buf[d - 1];", "ua = d == 0 ? u : buf[d];"),
+        ("noise mixer", "z = (z ^ (z >> 30))", "z = (z ^ (z >> 29))"),
+        ("pressure draws swapped", "ehs_normal_pair(key, pair + 1u, &n2, &n3)",
+         "ehs_normal_pair(key, pair + 1u, &n3, &n2)"),
+    ],
+)  # fmt: skip
+def test_a_broken_c_harness_is_detected(
+    replay: Replay,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    bug: str,
+    old: str,
+    new: str,
+) -> None:
+    """The check can fail: the same C harness with one deliberate mistake FAILs the replay."""
+    import ehstune.deploy.native as native_mod
+
+    good = native_mod.harness_source
+    assert good("stabc").count(old) == 1, bug
+    monkeypatch.setattr(native_mod, "harness_source", lambda c: good(c).replace(old, new))
+    broken = NativeController(replay.native_src, "stabc", tmp_path)
+    truth = rig_inputs(replay.trace, "stabc")
+    out = broken.run_rig(truth, replay.rig)
+    assert compare_replay("C code", replay.trace, out, "x", "stabc").status == "FAIL"
