@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, NamedTuple
 
-import numba as nb
 import numpy as np
 
 from ..sim import effects as E
@@ -80,28 +79,26 @@ class RigModel(NamedTuple):
         x = np.ascontiguousarray(u, dtype=np.float64)
         if self.delay == 0:
             return x.copy()
-        return _delay_trace(x, float(self.delay), self.delay)
+        return _delay_trace(x, self.delay)
 
 
-@nb.njit(cache=False)  # not cached: numba's cache would not see edits of the inlined steps
 def _sense_trace(truth: np.ndarray, key: np.uint64, sens: np.ndarray, mask: int) -> np.ndarray:
+    """The kernel's sensor step (:func:`ehstune.sim.effects.sense`, run as Python around its
+    compiled noise and measurement functions: no compilation of its own, same bits)."""
+    sense = E.sense.py_func
     n = truth.shape[0]
     w = np.zeros(K.CTRL_ROW)
     out = np.empty((n, 4))
     for k in range(n):
-        for j in range(4):  # θ, ω, P1, P2 rows, in that order
-            w[K._TH + j] = truth[k, j]
-        E.sense(w, 0, 1, k, key, sens, mask)
-        for j in range(4):
-            out[k, j] = w[K._THM + j]
+        w[K._TH : K._TH + 4] = truth[k]  # θ, ω, P1, P2 rows, in that order
+        sense(w, 0, 1, k, key, sens, mask)
+        out[k] = w[K._THM : K._THM + 4]
     return out
 
 
-@nb.njit(cache=False)
-def _delay_trace(u: np.ndarray, d: float, nd: int) -> np.ndarray:
-    w = np.zeros(K.CTRL_ROW + nd)
-    w[K._DELAY] = d
-    out = np.empty(u.size)
-    for k in range(u.size):
-        out[k] = E.delayed(w, 0, 1, K.CTRL_ROW, nd, u[k])
-    return out
+def _delay_trace(u: np.ndarray, d: int) -> np.ndarray:
+    """The kernel's delay step (:func:`ehstune.sim.effects.delayed`) over the commands ``u``."""
+    delayed = E.delayed.py_func
+    w = np.zeros(K.CTRL_ROW + d)
+    w[K._DELAY] = float(d)
+    return np.array([delayed(w, 0, 1, K.CTRL_ROW, d, float(x)) for x in u.tolist()])
