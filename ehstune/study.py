@@ -27,7 +27,7 @@ from .inputfiles import read_toml
 from .sim.memory import batch_bytes, check_memory
 from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
-from .sim.reference import Reference
+from .sim.reference import KIND_CODES, Reference, SineReference
 from .sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
 from .sim.sensors import Sensors
 from .sim.simulation import Simulation
@@ -283,7 +283,7 @@ class Study(BaseModel):
 
     study: StudyMeta
     simulation: Simulation = Field(default_factory=Simulation)
-    reference: Reference = Field(default_factory=Reference)
+    reference: Reference = Field(default_factory=SineReference)
     plant: PlantParams = Field(default_factory=PlantParams)
     sensors: Sensors = Field(default_factory=Sensors)
     uncertainty: Uncertainty = Field(default_factory=Uncertainty)
@@ -309,6 +309,20 @@ class Study(BaseModel):
             c: {} for c in ctrls if isinstance(c, str) and c in REGISTRY and c not in search
         }
         return {**data, "search": {**search, **extra}} if extra else data
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_sweep(cls, data: Any) -> Any:
+        """A chirp without ``sweep_time`` sweeps over the simulation's duration."""
+        if not isinstance(data, dict):
+            return data
+        ref, sim = data.get("reference"), data.get("simulation", {})
+        if not (isinstance(ref, dict) and ref.get("kind") == "chirp" and "sweep_time" not in ref):
+            return data
+        dur = sim.get("duration", Simulation().duration) if isinstance(sim, dict) else None
+        if not isinstance(dur, float | int) or isinstance(dur, bool):
+            return data  # [simulation] reports its own error
+        return {**data, "reference": {**ref, "sweep_time": float(dur)}}
 
     @model_validator(mode="after")
     def _check(self) -> Study:
@@ -358,6 +372,8 @@ class Study(BaseModel):
 def _key_path(loc: tuple[int | str, ...]) -> str:
     parts: list[str] = []
     for p in loc:
+        if parts == ["reference"] and p in KIND_CODES:
+            continue  # the tag pydantic puts into the path of a reference kind's key
         if isinstance(p, int):
             parts.append(f"[{p}]")
         elif p in ("function-after", "function-before") or "[" in p:

@@ -9,7 +9,9 @@ friction reversal θ̇d = 0 — are not part of ḋ22 and so not of δ2; they ar
 Time grid: between jumps everything depends on t only through the reference phase w·t, so
 each constant-δ_f piece [t_a, t_b] of a run is evaluated at the phases of one period that occur
 in it (:data:`POINTS_PER_PERIOD` = 2048 per period) plus its two end points — the cost does
-not grow with the duration. The quantities are smooth in the phase with harmonics of w that
+not grow with the duration. A reference without a period (multisine, chirp) is evaluated on
+the whole run at :data:`POINTS_PER_SHORTEST` points per period of its fastest frequency (its
+largest φ'(t) for the chirp); a trapezoid's period is one rise, hold, fall and hold. The quantities are smooth in the phase with harmonics of w that
 decay fast (products of sin/cos of order ≤ 3 and 1/V(θ), whose expansion decays like
 (A·a/V0)^2k ≈ 0.1^k), so the grid underestimates the peak of a harmonic m·w by at most
 (π·m/2048)²/2 < 1e-4 for m ≤ 8, far below the safety factor. ``tests/test_bounds.py`` checks
@@ -25,16 +27,18 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from ..sim.plant import PlantParams
-from ..sim.reference import Reference
+from ..sim.reference import Reference, SineReference
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import Simulation, true_plant
-from .perturbations import along_reference, reference_derivatives
+from .perturbations import along_reference
 
 if TYPE_CHECKING:
     from ..study import StabilityConfig, Study
 
 #: Samples per reference period of the evaluation grid (see the module docstring).
 POINTS_PER_PERIOD = 2048
+#: Samples per period of the fastest frequency of a reference without a period.
+POINTS_PER_SHORTEST = 512
 
 #: Largest number of (scenario, phase) points evaluated at once (bounds the memory).
 _CHUNK_POINTS = 1 << 20
@@ -85,6 +89,8 @@ class PerturbationBounds:
     says "auto" or "user" per bound. ``worst`` gives (scenario index, time [s]) of each
     estimate's maximum. ``reference_command_peak_V`` is the largest valve command the
     reference needs on the true plant (unclipped; +inf if |PL| would reach Ps − Pr).
+    ``reference_bounds`` holds the reference's max |θ̇d|, |θ̈d|, |θd⁽³⁾| and how they were
+    found (:func:`ehstune.sim.preview.derivative_bounds`).
     """
 
     delta0: float
@@ -99,6 +105,7 @@ class PerturbationBounds:
     reference_command_peak_V: float = math.nan
     grid_step_s: float = math.nan
     n_scenarios: int = 0
+    reference_bounds: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (non-finite numbers as ``None``); inverse of :meth:`from_dict`."""
@@ -117,6 +124,7 @@ class PerturbationBounds:
             "reference_command_peak_V": num(self.reference_command_peak_V),
             "grid_step_s": num(self.grid_step_s),
             "n_scenarios": self.n_scenarios,
+            "reference_bounds": dict(self.reference_bounds),
         }
 
     def to_table(self, u_max: float | None = None) -> str:
@@ -138,6 +146,13 @@ class PerturbationBounds:
         lines.append(
             f"the reference needs a valve command up to {self.reference_command_peak_V:.4g} V{lim}"
         )
+        rb = self.reference_bounds
+        if rb:
+            lines.append(
+                f"the reference moves at most {rb['max_speed_rad_s']:.4g} rad/s, "
+                f"{rb['max_acceleration_rad_s2']:.4g} rad/s^2, {rb['max_jerk_rad_s3']:.4g} "
+                f"rad/s^3 ({rb['method']})"
+            )
         if not self.events:
             lines.append("events: none (no jump of d2 in the runs)")
         else:
@@ -181,17 +196,27 @@ class PerturbationBounds:
             reference_command_peak_V=math.inf if peak is None else float(peak),
             grid_step_s=math.nan if step is None else float(step),
             n_scenarios=int(d.get("n_scenarios", 0)),
+            reference_bounds=dict(d.get("reference_bounds", {})),
         )
 
 
-def evaluation_phases(reference: Reference) -> np.ndarray:
-    """Times [s] of one reference period at :data:`POINTS_PER_PERIOD` phases, shape (N,)."""
-    return np.arange(POINTS_PER_PERIOD) * phase_step(reference)
+def evaluation_phases(reference: Reference, duration: float) -> np.ndarray:
+    """Times [s] of one reference period at :data:`POINTS_PER_PERIOD` phases, shape (N,), or
+    of the whole run [0, ``duration``] for a reference without a period."""
+    step = phase_step(reference, duration)
+    if reference.period() is None:
+        return np.arange(math.floor(duration / step) + 1) * step
+    return np.arange(POINTS_PER_PERIOD) * step
 
 
-def phase_step(reference: Reference) -> float:
+def phase_step(reference: Reference, duration: float) -> float:
     """Step [s] of the phase grid of :func:`evaluation_phases`."""
-    return 2.0 * math.pi / (reference.frequency * POINTS_PER_PERIOD)
+    if isinstance(reference, SineReference):
+        return 2.0 * math.pi / (reference.frequency * POINTS_PER_PERIOD)
+    period = reference.period()
+    if period is None:
+        return 2.0 * math.pi / (reference.max_frequency(duration) * POINTS_PER_SHORTEST)
+    return period / POINTS_PER_PERIOD
 
 
 def _switch_sample_time(switch_time: np.ndarray, simulation: Simulation) -> np.ndarray:
@@ -233,12 +258,12 @@ def _events(
     )[:, 0]
     for i in np.flatnonzero(pc.valid.all(axis=1) & (pc.delta_f[:, 0] != pc.delta_f[:, 1])):
         out.append(BoundEvent("delta_f_switch", int(i), float(t_sw[i, 0]), float(jump[i])))
-    w = reference.frequency
-    n_rev = max(math.floor(simulation.duration * w / math.pi - 0.5) + 1, 0)
-    t_rev = (0.5 + np.arange(n_rev)) * math.pi / w  # θ̇d = a·w·cos(w·t) = 0
-    t_rev = t_rev[t_rev < simulation.duration]
+    # the starts of the reference's half-cycles after the first (zeros of θ̇d; a trapezoid's
+    # ramp starts, where the speed leaves a hold: counted as a whole reversal, an upper bound)
+    half = reference.events(simulation.duration)
+    t_rev = half[1:, 0]
     if t_rev.size and np.any((sc.friction > 0.0) & (sc.leakage_scale > 0.0)):
-        s_after = np.sign(reference_derivatives(reference, t_rev)[2])  # sgn θ̇d after t_rev
+        s_after = np.sign(half[1:, 3])  # sgn θ̇d after t_rev
         best = (-1.0, 0, 0.0)  # (|jump|, scenario, jump)
         # S × reversals grows with the duration: evaluate it in chunks of scenarios so that
         # the memory stays bounded (65 536 scenarios × 3600 s would otherwise take 5.6 GiB)
@@ -268,15 +293,21 @@ def _maxima(
     Each constant-δ_f piece [t_a, t_b] is evaluated on the phase grid restricted to the
     phases that occur in it, plus its two end points (the one-sided limits at jumps).
     """
-    w = reference.frequency
-    tau = evaluation_phases(reference)
+    tau = evaluation_phases(reference, simulation.duration)
+    period = reference.period()
+    if isinstance(reference, SineReference):
+        period = 2.0 * math.pi / reference.frequency
     pc = _pieces(sc, simulation)
     best = {k: (-1.0, 0, 0.0) for k in _MAX_KEYS}
     for j in range(2):
         ta, tb = pc.t_a[:, j, None], pc.t_b[:, j, None]
-        # first time ≥ t_a at which each phase occurs; the phase is covered if that is ≤ t_b
-        t_first = ta + np.mod(tau[None, :] - ta, 2.0 * math.pi / w)
-        ok = pc.valid[:, j, None] & (t_first <= tb)
+        if period is None:  # the grid covers the run: each piece takes its own times
+            t_first = np.broadcast_to(tau[None, :], (len(sc), tau.size))
+            ok = pc.valid[:, j, None] & (t_first >= ta) & (t_first <= tb)
+        else:
+            # first time ≥ t_a at which each phase occurs; covered if that is ≤ t_b
+            t_first = ta + np.mod(tau[None, :] - ta, period)
+            ok = pc.valid[:, j, None] & (t_first <= tb)
         ends = np.column_stack([ta[:, 0], tb[:, 0]])
         for t, mask, grid in ((tau, ok, t_first), (ends, pc.valid[:, j, None], ends)):
             al = along_reference(plant, reference, sc, t, pc.delta_f[:, j, None])
@@ -304,7 +335,8 @@ def estimate_bounds(
     """
     if len(scenarios) == 0:
         raise ValueError("the scenario set is empty")
-    per = max(1, _CHUNK_POINTS // POINTS_PER_PERIOD)
+    n_grid = evaluation_phases(reference, simulation.duration).size
+    per = max(1, _CHUNK_POINTS // n_grid)
     best = {k: (-1.0, 0, 0.0) for k in _MAX_KEYS}
     for start in range(0, len(scenarios), per):
         idx = np.arange(start, min(start + per, len(scenarios)))
@@ -339,7 +371,8 @@ def estimate_bounds(
         estimated=estimated,
         worst={k: (best[k][1], best[k][2]) for k in ("delta0", "delta2", "D2")},
         reference_command_peak_V=best["u"][0],
-        grid_step_s=phase_step(reference),
+        grid_step_s=phase_step(reference, simulation.duration),
+        reference_bounds=reference.derivative_bounds(simulation.duration),
         n_scenarios=len(scenarios),
     )
 

@@ -1,6 +1,6 @@
 """Flow budget of the valve at peak speed: why a tracking limit is positive.
 
-At the reference's peak speed ω_p = a·w (θ = 0, zero acceleration) the valve must pass the
+At the reference's peak speed ω_p (a·w for a sine; θ = 0, zero acceleration) the valve must pass the
 displacement flow (1 + δ_f)·A·ω_p plus the leakage, at the load pressure that viscous and
 Coulomb friction need. When that demand exceeds what u_max passes, no command tracks the peak
 speed and the physical limit of :mod:`ehstune.analysis.limit` is above zero (SPEC §9).
@@ -18,14 +18,18 @@ from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import true_plant
 
 
-def flow_demand(plant: PlantParams, ref: Reference, scen: ScenarioSet, i: int) -> dict[str, float]:
-    """Peak-speed flow balance of scenario ``i`` at θ = 0 (speed a·w, zero acceleration) [m³/s].
+def flow_demand(
+    plant: PlantParams, ref: Reference, scen: ScenarioSet, i: int, duration: float = 10.0
+) -> dict[str, float]:
+    """Peak-speed flow balance of scenario ``i`` at θ = 0 (zero acceleration) [m³/s].
+
+    The peak speed is the reference's largest |θ̇d| over [0, ``duration``] (a·w for a sine).
 
     Demand (1 + max δ_f)·A·ω_p plus leakage; capacity kt·u_max·√(Ps − P_high) at the load
     pressure that viscous and Coulomb friction need. Ratio > 1: no command tracks the peak speed.
     """
     tp, _ = true_plant(plant, scen.subset([i]))
-    w_p = ref.amplitude * ref.frequency
+    w_p = ref.derivative_bounds(duration)["max_speed_rad_s"]
     pl = (tp[0, 1] * w_p + tp[0, 0] * float(scen.friction[i])) / plant.A
     pm = 0.5 * (plant.Ps + plant.Pr)
     df = max(float(scen.delta_f_before[i]), float(scen.delta_f_after[i]))
@@ -42,7 +46,9 @@ def flow_demand(plant: PlantParams, ref: Reference, scen: ScenarioSet, i: int) -
     }
 
 
-def pick_scenario(plant: PlantParams, ref: Reference, scen: ScenarioSet) -> int:
+def pick_scenario(
+    plant: PlantParams, ref: Reference, scen: ScenarioSet, duration: float = 10.0
+) -> int:
     """Index of the scenario with the largest peak-speed flow-demand ratio (the worst δ_f)."""
-    ratios = [flow_demand(plant, ref, scen, i)["ratio"] for i in range(len(scen))]
+    ratios = [flow_demand(plant, ref, scen, i, duration)["ratio"] for i in range(len(scen))]
     return int(np.argmax(ratios))

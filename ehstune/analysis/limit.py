@@ -43,7 +43,14 @@ from ..errors import ConfigError
 from ..fileio import atomic_write_text, ensure_dir
 from ..sim.kernel import TRUE_COLUMNS, replay_command
 from ..sim.plant import PlantParams
-from ..sim.reference import Reference
+from ..sim.reference import (
+    ChirpReference,
+    MultisineReference,
+    Reference,
+    ReferenceModel,
+    SineReference,
+    TrapezoidReference,
+)
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import Simulation, scenario_array, true_plant
 from ..study import Study
@@ -184,13 +191,39 @@ def _constants(plant: PlantParams, scen: ScenarioSet) -> dict[str, float]:
     return c
 
 
+def theta_d_casadi(ref: ReferenceModel, t: Any) -> Any:
+    """θd(t) [rad] of any reference kind as a CasADi expression of the symbol ``t`` [s]."""
+    if isinstance(ref, SineReference):
+        return ref.amplitude * ca.sin(ref.frequency * t)
+    if isinstance(ref, MultisineReference):
+        return sum(
+            math.radians(c.amplitude_deg) * ca.sin(c.frequency * t + math.radians(c.phase_deg))
+            for c in ref.components
+        )
+    if isinstance(ref, ChirpReference):
+        return ref.amplitude * ca.sin(ref.f0 * t + 0.5 * ref.rate * t * t)
+    if isinstance(ref, TrapezoidReference):  # the branches of reference._trapezoid
+        a, tr, th, tc, v, per = ref.params()[1:7]
+        x = t + 0.5 * tr
+        s = x - per * ca.floor(x / per)
+        second = s >= tr + th
+        sign = ca.if_else(second, -1.0, 1.0)
+        s = ca.if_else(second, s - (tr + th), s)
+        m = s - 0.5 * tr
+        u = (0.5 * tr - ca.fabs(m)) / tc
+        corner = ca.sign(m) * (a - v * tc * u**4 * (2.5 - 3.0 * u + u * u))
+        ramp = ca.if_else(u >= 1.0, v * m, corner)
+        return sign * ca.if_else(s >= tr, a, ramp)
+    raise TypeError(f"no CasADi form for {type(ref).__name__}")
+
+
 def _interval(c: dict[str, float], ref: Reference, g: LimitGrid, scale: np.ndarray) -> ca.Function:
     """One control interval: (z, u/u_max, t0, 1+δf per substep, weight) → (z⁺, weight·∫e²)."""
     z, us, t0, wq = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("t0"), ca.SX.sym("w")
     od = ca.SX.sym("od", g.substeps)
     off = np.array([0.0, 0.0, 0.5 * (c["Ps"] + c["Pr"]), 0.5 * (c["Ps"] + c["Pr"])])
     x, u, h = scale * z + off, us * c["u_max"], g.control_interval / g.substeps
-    amp, w, deg = ref.amplitude, ref.frequency, 180.0 / math.pi
+    deg = 180.0 / math.pi
     q = 0.0
     for j in range(g.substeps):
         t = t0 + j * h
@@ -199,7 +232,7 @@ def _interval(c: dict[str, float], ref: Reference, g: LimitGrid, scale: np.ndarr
             return _rhs(xx, u, od[jj], c, g)
 
         def e2(xx: Any, tt: Any) -> Any:
-            e = (xx[0] - amp * ca.sin(w * tt)) * deg
+            e = (xx[0] - theta_d_casadi(ref, tt)) * deg
             return e * e
 
         k1 = f(x)
@@ -262,7 +295,8 @@ def solve_limit(
     t_build = time.perf_counter()
     c = {**_constants(plant, scen), "u_max": plant.u_max}
     half = 0.5 * (plant.Ps - plant.Pr)
-    scale = np.array([ref.amplitude, ref.amplitude * ref.frequency, half, half])
+    speed = ref.derivative_bounds(t_end)["max_speed_rad_s"]
+    scale = np.array([ref.amplitude, speed, half, half])
     tk, h = hc * np.arange(n), hc / g.substeps
     sub_t = tk[None, :] + h * np.arange(g.substeps)[:, None]  # (substeps, N) substep starts
     sw = float(scen.switch_time[0])  # a substep starting before the switch uses δf before
@@ -329,7 +363,7 @@ def replay_rms_deg(
     tp, _ = true_plant(plant, scen)
     ms = replay_command(
         plant.to_array(), tp[0], scenario_array(scen)[0], np.ascontiguousarray(res.u),
-        res.grid.control_interval, ref.amplitude, ref.frequency, sim.sample_time, n_steps, k_skip,
+        res.grid.control_interval, ref.params(), sim.sample_time, n_steps, k_skip,
     )  # fmt: skip
     return math.degrees(math.sqrt(ms))
 
@@ -346,7 +380,7 @@ def resolve_scenario(study: Study, which: str | None) -> tuple[ScenarioSet, int 
         hit &= ~full.relative.any(axis=1)
         return one, (int(np.argmax(hit)) if hit.any() else None)
     if which is None:
-        i = pick_scenario(study.plant, study.reference, full)
+        i = pick_scenario(study.plant, study.reference, full, study.simulation.duration)
     else:
         try:
             i = int(which)
@@ -376,7 +410,7 @@ def compute_limit(
     end = sim.duration if t_end is None else t_end
     res = solve_limit(plant, ref, one, sim.t_skip, end, g, idx)
     extra: dict[str, Any] = {
-        "flow_demand": flow_demand(plant, ref, one, 0),
+        "flow_demand": flow_demand(plant, ref, one, 0, end),
         "replay_rms_error_deg": _finite(replay_rms_deg(res, plant, ref, one, sim)),
         "metric": "sqrt(∫e² dt / window length) in degrees, e = theta - theta_d",
     }

@@ -33,10 +33,8 @@ from ..sim.scenarios import ScenarioSet
 
 
 def reference_derivatives(reference: Reference, t: np.ndarray) -> tuple[np.ndarray, ...]:
-    """θd, θ̇d, θ̈d, θd⁽³⁾, θd⁽⁴⁾ of a·sin(w·t) at ``t``, each shape of ``t``, SI."""
-    a, w = reference.amplitude, reference.frequency
-    s, c = np.sin(w * t), np.cos(w * t)
-    return a * s, a * w * c, -a * w**2 * s, -a * w**3 * c, a * w**4 * s
+    """θd, θ̇d, θ̈d, θd⁽³⁾, θd⁽⁴⁾ of the reference at ``t``, each shape of ``t``, SI."""
+    return reference.derivatives(t)
 
 
 class Perturbations(NamedTuple):

@@ -69,7 +69,7 @@ def _overview(rep: Report) -> list[Block]:
             f"<code>{d.aggregate}</code> over {len(d.scenarios)} scenarios "
             f"(digest {str(d.meta.get('scenario_digest', '?'))[:12]}). Simulation "
             f"{sim.duration:g} s at Ts = {sim.sample_time:g} s; reference "
-            f"{st.reference.amplitude_deg:g}°·sin({st.reference.frequency:g} t); "
+            f"{html.escape(st.reference.label())}; "
             f"stability constraint <code>{st.stability.constraint}</code>; decision rule "
             f"<code>{d.decision}</code>."
         )

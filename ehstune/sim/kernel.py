@@ -18,7 +18,7 @@ import numba as nb
 import numpy as np
 
 from .plant import PLANT_FIELDS, plant_rhs
-from .reference import reference_sine
+from .reference import reference_eval
 
 LANES = 16  # runs per block: 4 ymm registers of float64 per quantity
 
@@ -373,17 +373,18 @@ def finish_lane(w: np.ndarray, l: int, L: int, n_m: int, ts: float, out: np.ndar
 @nb.njit(cache=True)
 def replay_command(
     nom: np.ndarray, tp: np.ndarray, sc: np.ndarray, u_hold: np.ndarray, hc: float,
-    amp: float, w_ref: float, ts: float, n_steps: int, k_skip: int,
+    refp: np.ndarray, ts: float, n_steps: int, k_skip: int,
 ) -> float:  # fmt: skip
     """Mean squared error [rad²] of the held command ``u_hold`` (one value per ``hc`` s) on
-    the exact plant of one scenario, with the kernel's own lane steps (one lane)."""
+    the exact plant of one scenario, with the kernel's own lane steps (one lane); ``refp`` the
+    reference's parameters (``Reference.params()``)."""
     w = np.zeros(CTRL_ROW)
     init_lane(w, 0, 1, tp, sc, 0.0, 0.5 * (nom[_NPS] + nom[_NPR]))
     pc = plant_consts(nom)
     se2 = 0.0
     for k in range(n_steps):
         t = k * ts
-        e = w[_TH] - reference_sine(t, amp, w_ref)[0]
+        e = w[_TH] - reference_eval(t, refp)[0]
         se2 += e * e if k >= k_skip else 0.0
         w[_U] = u_hold[min(int(t / hc + 1e-9), u_hold.size - 1)]
         set_interval(w, 0, 1, t)

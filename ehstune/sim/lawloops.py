@@ -40,7 +40,7 @@ import numpy as np
 from ehstune.controllers.outer import UMAX_
 from ehstune.sim import effects as E
 from ehstune.sim import kernel as K
-from ehstune.sim.reference import reference_sine
+from ehstune.sim.reference import reference_eval
 {law_import}
 
 NZ = {nz}  # state rows
@@ -114,7 +114,7 @@ def plant_lanes_fx(w, h, substeps, nom):
 
 
 @nb.njit(cache={cache}, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
-def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps, substeps,
+def batch(nom, p, true_p, scen, fxs, keys, sens, gains, refp, ts, n_steps, substeps,
           k_skip, theta_lim, rec, decim, trace, out):
     """S scenarios x G gain rows (run r = gain r // S, scenario r % S), blocks of L lanes."""
     n_s = scen.shape[0]
@@ -143,7 +143,7 @@ def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps,
                 any_rec = True
         for k in range(n_steps):
             t = k * ts
-            ref = reference_sine(t, amp, w_ref)
+            ref = reference_eval(t, refp)
             if SENSE:
                 sense_lanes(w, k, keys_l, sens)
             control_lanes(w, t, ref, 1.0 if k >= k_skip else 0.0, p, hf_a if k > 0 else 0.0)
@@ -171,7 +171,7 @@ def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps,
 
 
 @nb.njit(cache={cache})
-def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, lim, out):
+def record(nom, p, tp, sc, fx, key, sens, g, refp, ts, n_steps, substeps, lim, out):
     """One run, every sample: t, what the law read, r, u_cmd, u, the state used at t, then
     the true θ, the acting command and x_v (RECORD_COLUMNS)."""
     w = np.zeros(NW)
@@ -184,7 +184,7 @@ def record(nom, p, tp, sc, fx, key, sens, g, amp, w_ref, ts, n_steps, substeps, 
     pc = K.plant_consts(nom)
     for k in range(n_steps):
         t = k * ts
-        ref = reference_sine(t, amp, w_ref)
+        ref = reference_eval(t, refp)
         row = out[k]
         if SENSE:
             E.sense(w, 0, 1, k, key, sens, NOISE)
