@@ -49,6 +49,10 @@ _LAZY: dict[str, tuple[str, str]] = {
     "aggregate": ("sim.metrics", "aggregate"),
     "PlantParams": ("sim.plant", "PlantParams"),
     "Reference": ("sim.reference", "Reference"),
+    "SineReference": ("sim.reference", "SineReference"),
+    "MultisineReference": ("sim.reference", "MultisineReference"),
+    "TrapezoidReference": ("sim.reference", "TrapezoidReference"),
+    "ChirpReference": ("sim.reference", "ChirpReference"),
     "FixedScenario": ("sim.scenarios", "FixedScenario"),
     "ScenarioSet": ("sim.scenarios", "ScenarioSet"),
     "Uncertainty": ("sim.scenarios", "Uncertainty"),
@@ -120,7 +124,13 @@ if TYPE_CHECKING:
     from .report.render import write_report
     from .sim.metrics import METRIC_NAMES, aggregate
     from .sim.plant import PlantParams
-    from .sim.reference import Reference
+    from .sim.reference import (
+        ChirpReference,
+        MultisineReference,
+        Reference,
+        SineReference,
+        TrapezoidReference,
+    )
     from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
     from .sim.simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
     from .study import Study, load_study, parse_study
@@ -179,6 +189,10 @@ __all__ = [
     "PlantParams",
     "Reference",
     "Results",
+    "SineReference",
+    "MultisineReference",
+    "TrapezoidReference",
+    "ChirpReference",
     "ScenarioSet",
     "SensitivityResult",
     "Simulation",

@@ -27,7 +27,7 @@ from .inputfiles import read_toml
 from .sim.memory import batch_bytes, check_memory
 from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
-from .sim.reference import KIND_CODES, Reference, SineReference
+from .sim.reference import KIND_CODES, ChirpReference, Reference, SineReference
 from .sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
 from .sim.sensors import Sensors
 from .sim.simulation import Simulation
@@ -330,6 +330,12 @@ class Study(BaseModel):
             raise ValueError(
                 "uncertainty.delay_samples: give delay_samples in [sensors] or in "
                 "[uncertainty], not both"
+            )
+        ref, dur = self.reference, self.simulation.duration
+        if isinstance(ref, ChirpReference) and ref.frequency_at(dur) <= 0.0:
+            raise ValueError(
+                f"reference.f1: the chirp's frequency reaches {ref.frequency_at(dur):.4g} rad/s "
+                f"at the end of the run ({dur:g} s); it must stay > 0"
             )
         w = self.report.weights
         if w is not None and len(w) != len(self.objectives.names):

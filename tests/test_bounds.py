@@ -20,7 +20,7 @@ from ehstune.analysis.perturbations import along_reference
 from ehstune.analysis.stability import estimate_study_bounds
 from ehstune.cli import main
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
 from ehstune.sim.simulation import Simulation
 from ehstune.study import StabilityConfig, load_study, parse_study
@@ -28,7 +28,7 @@ from ehstune.study import StabilityConfig, load_study, parse_study
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "studies" / "paper.toml"
 P = PlantParams()
-REF = Reference()
+REF = SineReference()
 SIM = Simulation()
 RAW = StabilityConfig(safety=1.0)
 

@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import re
+import types
+import typing
 from pathlib import Path
 
 from pydantic import BaseModel
 
 from ehstune.controllers import get, names
+from ehstune.sim.reference import Component
 from ehstune.sim.scenarios import FixedScenario
 from ehstune.study import Study
 
+UNIONS = (typing.Union, types.UnionType)
 DOC = Path(__file__).resolve().parents[1] / "docs" / "study-file.md"
 _HEADING = re.compile(r"^#{2,3} `\[{1,2}([a-z_.<>]+)\]{1,2}`")
 _ROW = re.compile(r"^\| `([A-Za-z_0-9]+)` \|")
@@ -40,9 +44,11 @@ def accepted() -> dict[str, set[str]]:
         if name == "search":
             continue
         ann = f.annotation
-        assert isinstance(ann, type) and issubclass(ann, BaseModel), name
-        out[name] = _keys(ann)
+        members = typing.get_args(ann) if typing.get_origin(ann) in UNIONS else (ann,)
+        assert all(isinstance(m, type) and issubclass(m, BaseModel) for m in members), name
+        out[name] = set().union(*(_keys(m) for m in members))  # a union: every kind's keys
     out["uncertainty.fixed"] = _keys(FixedScenario)
+    out["reference.components"] = _keys(Component)
     for c in names():
         spec = get(c)
         out[f"search.{c}"] = {g.name for g in spec.gains} | {o.name for o in spec.options}
@@ -60,11 +66,11 @@ def test_every_accepted_key_is_documented_and_nothing_else() -> None:
 
 def test_documented_numeric_defaults_match_the_code() -> None:
     """The default column of [simulation] and [reference] is the models' default."""
-    from ehstune.sim.reference import Reference
+    from ehstune.sim.reference import SineReference
     from ehstune.sim.simulation import Simulation
 
     lines = DOC.read_text(encoding="utf-8").splitlines()
-    for model in (Simulation(), Reference()):
+    for model in (Simulation(), SineReference()):
         for key, value in model.model_dump().items():
             if isinstance(value, str):
                 continue

@@ -18,7 +18,7 @@ from ehstune.sim import effects, kernel
 from ehstune.sim.closedloop import record_closed_loop, record_columns, trace_metrics
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.scenarios import Uncertainty, sample_scenarios
 from ehstune.sim.sensors import Sensors
 from ehstune.sim.simulation import (
@@ -29,7 +29,7 @@ from ehstune.sim.simulation import (
     true_plant,
 )
 
-REF = Reference()
+REF = SineReference()
 PLANT = PlantParams()
 STABC = {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0475}
 GOLDEN_OFF = json.loads((Path(__file__).parent / "data" / "golden_effects_off.json").read_text())

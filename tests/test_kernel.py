@@ -19,7 +19,7 @@ from ehstune.controllers import make_gains
 from ehstune.sim import kernel
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.scenarios import ScenarioSet, Uncertainty, sample_scenarios
 from ehstune.sim.simulation import Simulation, run_batch
 
@@ -36,7 +36,7 @@ PAPER_CASE = {
     "delta_f_after": -0.5,
     "switch_time": 5.0,
 }
-REF = Reference()
+REF = SineReference()
 
 
 def _rows(kind: str, *gains: dict[str, float]) -> np.ndarray:

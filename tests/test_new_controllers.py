@@ -10,11 +10,11 @@ import pytest
 from ehstune.controllers import make_gains
 from ehstune.sim.closedloop import record_closed_loop, record_columns
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.scenarios import PAPER_CASE, FixedScenario, Uncertainty, sample_scenarios
 from ehstune.sim.simulation import Simulation, run_batch
 
-PLANT, REF = PlantParams(), Reference()
+PLANT, REF = PlantParams(), SineReference()
 STABC = {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0475}
 #: Low-chattering super-twisting gains: η2 small, η3 large. They saturate on the paper's case.
 WINDUP = {**STABC, "eta2": 1e4, "eta3": 1e8}
@@ -30,7 +30,7 @@ def _col(controller: str, name: str) -> int:
 
 def test_stabc_aw_is_stabc_bit_for_bit_when_never_saturated() -> None:
     mild = _one(leakage_scale=1.0, friction=20.0, delta_f_before=0.2, delta_f_after=0.2)
-    sim, ref = Simulation(duration=2.0, t_skip=0.0), Reference(amplitude_deg=8.0)
+    sim, ref = Simulation(duration=2.0, t_skip=0.0), SineReference(amplitude_deg=8.0)
     res = {
         c: run_batch(PLANT, [make_gains(c, STABC)], mild, sim, ref) for c in ("stabc", "stabc_aw")
     }
@@ -89,7 +89,7 @@ def test_pidf_feed_forward_alone_tracks_a_slow_sine() -> None:
     below 0.05° (0.3 % of the 17° amplitude; measured 0.035°)."""
     nominal = _one(leakage_scale=0.0, friction=0.0, delta_f_before=0.0, delta_f_after=0.0)
     ff = make_gains("pidf", {"kp": 0.0, "ki": 0.0, "kd": 0.0, "kff": 1.0, "kpl": 0.0})
-    slow = Reference(amplitude_deg=17.0, frequency=0.5)
+    slow = SineReference(amplitude_deg=17.0, frequency=0.5)
     m = run_batch(PLANT, [ff], nominal, Simulation(duration=10.0), slow).metrics[0, 0]
     assert m[1] < 0.05 and m[3] == 0.0  # max |e| [deg], never saturated
     # and it is the feed-forward that tracks: without it the angle does not move

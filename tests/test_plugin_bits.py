@@ -18,12 +18,12 @@ import pytest
 from ehstune.controllers import make_gains
 from ehstune.sim.closedloop import record_closed_loop, record_columns
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.scenarios import Uncertainty, sample_scenarios
 from ehstune.sim.simulation import Simulation, run_batch
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "golden_main.json").read_text())
-PLANT, REF = PlantParams(), Reference()
+PLANT, REF = PlantParams(), SineReference()
 SCEN = sample_scenarios(
     Uncertainty(scenarios=5, paper_case=True, relative={"beta": 0.2, "kt": 0.1}), 3
 )

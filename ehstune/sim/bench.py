@@ -12,7 +12,7 @@ from ..controllers import get, names
 from ..errors import ConfigError
 from .memory import batch_bytes, check_memory
 from .plant import PlantParams
-from .reference import Reference
+from .reference import SineReference
 from .scenarios import MAX_RANDOM_SCENARIOS, Uncertainty, sample_scenarios
 from .sensors import Sensors
 from .simulation import Simulation, run_batch
@@ -64,7 +64,7 @@ def benchmark(
     spec = get(controller if controller is not None else names()[0])
     if spec.example is None:
         raise ConfigError("controller", f"{spec.name} has no example gains to benchmark")
-    plant, ref = PlantParams(), Reference()
+    plant, ref = PlantParams(), SineReference()
     try:  # the metric window is irrelevant here; t_skip = 0 admits any duration > Ts
         sim = Simulation(duration=duration, t_skip=0.0)
     except ValidationError as err:
