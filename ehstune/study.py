@@ -421,6 +421,10 @@ def config_error(err: ValidationError, source: str | None = None) -> ConfigError
         msg = "unknown key"
     elif first["type"] == "missing":
         msg = "required key is missing"
+    elif first["type"] == "union_tag_invalid":  # an unknown kind of a discriminated section
+        ctx = first.get("ctx", {})
+        key = f"{key}.{str(ctx.get('discriminator', 'kind')).strip(chr(39))}"
+        msg = f"must be one of {ctx.get('expected_tags', '?')} (got {ctx.get('tag')!r})"
     msg = msg.removeprefix("Value error, ")
     key, msg = _refine_key(key, msg, first.get("input"))
     if (

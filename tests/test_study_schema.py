@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 import string
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -128,7 +130,10 @@ _ident = st.text(string.ascii_lowercase + "_", min_size=1, max_size=12)
 @settings(max_examples=60, deadline=None)
 @given(section=st.sampled_from(SECTIONS), name=_ident, value=st.integers() | st.text(max_size=5))
 def test_property_unknown_keys_are_named(section: str, name: str, value: object) -> None:
-    known = set(Study.model_fields[section].annotation.model_fields)  # type: ignore[union-attr]
+    ann = Study.model_fields[section].annotation
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        ann = typing.get_args(ann)[0]  # [reference] without a kind: its first kind, the sine
+    known = set(ann.model_fields)  # type: ignore[union-attr]
     if name in known:
         return
     data: dict[str, Any] = {"study": {"name": "p"}}

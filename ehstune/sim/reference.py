@@ -142,7 +142,8 @@ class MultisineReference(_Base):
         total = sum(c.amplitude_deg for c in self.components)
         if total > MAX_AMPLITUDE_DEG:
             raise ValueError(
-                f"components: the amplitudes sum to {total:g}°, more than {MAX_AMPLITUDE_DEG:g}°"
+                f"components must have amplitudes that sum to at most {MAX_AMPLITUDE_DEG:g}° "
+                f"(got {total:g}°)"
             )
         return self
 
