@@ -248,3 +248,31 @@ def test_bad_reference_is_one_line_exit_2_nothing_written(
     assert not out_file.exists()
     assert main(["simulate", str(study), "--controller", "stabc"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == [study.name]
+
+
+@pytest.mark.parametrize("kind", ["multisine", "trapezoid", "chirp"])
+def test_perturbation_bounds_per_kind_against_every_sample(kind: str) -> None:
+    """estimate_bounds along each kind against the perturbations at every sample of the run;
+    the friction reversals are the starts of the half-cycles."""
+    ref, sim = KINDS[kind], Simulation(duration=1.0, sample_time=1e-5, t_skip=0.0)
+    plant = PlantParams()
+    u = Uncertainty(
+        scenarios=3, paper_case=True, relative={"beta": 0.2, "kt": 0.1, "I": 0.2, "B": 0.3}
+    )
+    sc = sample_scenarios(u, 3)
+    from ehstune.analysis.bounds import estimate_bounds
+    from ehstune.analysis.perturbations import along_reference
+    from ehstune.study import StabilityConfig
+
+    b = estimate_bounds(plant, ref, sim, sc, StabilityConfig(safety=1.0))
+    t = np.arange(sim.n_steps + 1) * sim.sample_time
+    t_sw = np.ceil(sc.switch_time / sim.sample_time - 1e-9) * sim.sample_time
+    df = np.where(t[None, :] < t_sw[:, None], sc.delta_f_before[:, None], sc.delta_f_after[:, None])
+    al = along_reference(plant, ref, sc, t, df)
+    dense = {"delta0": al.d1, "D2": al.d2, "delta2": al.d2_dot}
+    for k, arr in dense.items():
+        # grid maxima: at most the dense value (+ the kinks' one-sided limits), close below it
+        assert b.estimated[k] == pytest.approx(float(np.abs(arr).max()), rel=2e-3), k
+    rev = [e for e in b.events if e.kind == "friction_reversal"]
+    assert rev and rev[0].occurrences == ref.events(sim.duration).shape[0] - 1
+    assert b.reference_bounds == ref.derivative_bounds(sim.duration)

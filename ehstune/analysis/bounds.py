@@ -9,13 +9,16 @@ friction reversal θ̇d = 0 — are not part of ḋ22 and so not of δ2; they ar
 Time grid: between jumps everything depends on t only through the reference phase w·t, so
 each constant-δ_f piece [t_a, t_b] of a run is evaluated at the phases of one period that occur
 in it (:data:`POINTS_PER_PERIOD` = 2048 per period) plus its two end points — the cost does
-not grow with the duration. A reference without a period (multisine, chirp) is evaluated on
-the whole run at :data:`POINTS_PER_SHORTEST` points per period of its fastest frequency (its
-largest φ'(t) for the chirp); a trapezoid's period is one rise, hold, fall and hold. The quantities are smooth in the phase with harmonics of w that
-decay fast (products of sin/cos of order ≤ 3 and 1/V(θ), whose expansion decays like
-(A·a/V0)^2k ≈ 0.1^k), so the grid underestimates the peak of a harmonic m·w by at most
-(π·m/2048)²/2 < 1e-4 for m ≤ 8, far below the safety factor. ``tests/test_bounds.py`` checks
-the result against a dense evaluation at every controller sample.
+not grow with the duration. For the sine the quantities are smooth in the phase with
+harmonics of w that decay fast (products of sin/cos of order ≤ 3 and 1/V(θ), whose expansion
+decays like (A·a/V0)^2k ≈ 0.1^k), so the grid underestimates the peak of a harmonic m·w by at
+most (π·m/2048)²/2 < 1e-4 for m ≤ 8, far below the safety factor. ``tests/test_bounds.py``
+checks the result against a dense evaluation at every controller sample.
+
+The other kinds: a trapezoid is periodic too (one rise, hold, fall and hold); a reference
+without a period (multisine, chirp) is evaluated over the whole run at
+:data:`POINTS_PER_SHORTEST` points per period of its fastest frequency (the chirp's largest
+φ'(t) in the run), so its cost grows with the duration.
 """
 
 from __future__ import annotations

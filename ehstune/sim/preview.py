@@ -63,7 +63,7 @@ def events(ref: ReferenceModel, duration: float) -> np.ndarray:
 
 def _grid(ref: ReferenceModel, duration: float) -> np.ndarray:
     step = 2.0 * math.pi / (ref.max_frequency(duration) * GRID_PER_PERIOD)
-    n = max(int(math.ceil(duration / step)), 16)
+    n = max(math.ceil(duration / step), 16)
     return np.linspace(0.0, duration, n + 1)
 
 
