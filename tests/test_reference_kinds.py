@@ -276,3 +276,17 @@ def test_perturbation_bounds_per_kind_against_every_sample(kind: str) -> None:
     rev = [e for e in b.events if e.kind == "friction_reversal"]
     assert rev and rev[0].occurrences == ref.events(sim.duration).shape[0] - 1
     assert b.reference_bounds == ref.derivative_bounds(sim.duration)
+
+
+def test_limit_tracks_the_kernels_reference() -> None:
+    """The OCP's CasADi θd(t) is the kernel's θd for every kind (to rounding)."""
+    import casadi as ca
+
+    from ehstune.analysis.limit import theta_d_casadi
+
+    t = np.linspace(0.0, 3.0, 3001)
+    ts = ca.SX.sym("t")
+    for name, ref in KINDS.items():
+        f = ca.Function("thd", [ts], [theta_d_casadi(ref, ts)])
+        got = np.array(f(t)).ravel()
+        np.testing.assert_allclose(got, ref.evaluate(t)[0], rtol=0, atol=1e-12, err_msg=name)
