@@ -49,6 +49,10 @@ _LAZY: dict[str, tuple[str, str]] = {
     "aggregate": ("sim.metrics", "aggregate"),
     "PlantParams": ("sim.plant", "PlantParams"),
     "Reference": ("sim.reference", "Reference"),
+    "SineReference": ("sim.reference", "SineReference"),
+    "MultisineReference": ("sim.reference", "MultisineReference"),
+    "TrapezoidReference": ("sim.reference", "TrapezoidReference"),
+    "ChirpReference": ("sim.reference", "ChirpReference"),
     "FixedScenario": ("sim.scenarios", "FixedScenario"),
     "ScenarioSet": ("sim.scenarios", "ScenarioSet"),
     "Uncertainty": ("sim.scenarios", "Uncertainty"),
@@ -120,7 +124,13 @@ if TYPE_CHECKING:
     from .report.render import write_report
     from .sim.metrics import METRIC_NAMES, aggregate
     from .sim.plant import PlantParams
-    from .sim.reference import Reference
+    from .sim.reference import (
+        ChirpReference,
+        MultisineReference,
+        Reference,
+        SineReference,
+        TrapezoidReference,
+    )
     from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
     from .sim.simulation import BatchResult, Simulation, SimulationResult, run_batch, simulate_study
     from .study import Study, load_study, parse_study
@@ -161,6 +171,7 @@ __all__ = [
     "METRIC_NAMES",
     "BatchResult",
     "CheckResult",
+    "ChirpReference",
     "ConfigError",
     "Controller",
     "ControllerSpec",
@@ -175,6 +186,7 @@ __all__ = [
     "LimitGrid",
     "LimitResult",
     "LmiResult",
+    "MultisineReference",
     "PerturbationBounds",
     "PlantParams",
     "Reference",
@@ -183,7 +195,9 @@ __all__ = [
     "SensitivityResult",
     "Simulation",
     "SimulationResult",
+    "SineReference",
     "Study",
+    "TrapezoidReference",
     "TuneOptions",
     "TuneSummary",
     "Uncertainty",
