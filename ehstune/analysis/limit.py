@@ -5,21 +5,32 @@ parametric errors included). It finds the valve command |u| ≤ u_max that minim
 tracking error over the metric window [t_skip, t_end]. The optimiser knows the future, so no
 controller on the same plant and valve, causal or not, does better.
 
+- Plant effects (SPEC §10, :mod:`ehstune.analysis.ocpmodel`): with ``valve_order`` 1 or 2 the
+  spool x_v (and ẋ_v) are states of the problem with the kernel's valve dynamics, u is the
+  bounded command and x_v drives the flows; a load-torque step is part of the plant. Each
+  scenario uses its own valve bandwidth, damping and load. The measurement effects (encoder,
+  noise, speed by difference, delay) do not enter: whatever a controller measures and however
+  late it acts, what reaches the valve is some command sequence within ±u_max, and the bound
+  is the minimum over all of them (a delayed law's commands are such a sequence too, and the
+  non-causal optimiser needs no measurements). The error is on the true θ, as in the kernel.
 - Transcription: multiple shooting. u is held on intervals of ``control_interval`` (default 1 ms
   = 10 controller samples). ``substeps`` RK4 steps integrate each interval (default 4, i.e.
-  0.25 ms, about 0.25 rad of the 156 Hz hydraulic mode). ∫e² dt is an RK4 quadrature state. The
+  0.25 ms, about 0.25 rad of the 156 Hz hydraulic mode; with a dynamic valve more, until
+  ω_v·h ≤ 0.5). ∫e² dt is an RK4 quadrature state. The
   cost is ∫e² dt / (t_end − t_skip) in deg², the continuous form of the kernel's sample mean.
   IPOPT (casadi's build) uses the exact Hessian. A cost below 1e-3 deg² is re-solved scaled to
-  O(1). Variables are scaled (θ by the amplitude, ω by its peak, pressures by (Ps − Pr)/2, u by
-  u_max). Pr ≤ P1, P2 ≤ Ps holds at every node, like the simulator's clamp.
+  O(1). Variables are scaled (θ by the amplitude, ω by its peak, pressures by (Ps − Pr)/2, u and
+  x_v by u_max, ẋ_v by u_max·ω_v). Pr ≤ P1, P2 ≤ Ps holds at every node, like the simulator's
+  clamp.
 - Horizon: the study's whole run [0, duration] from the simulator's initial state, with the
   cost on [t_skip, duration]. That is the controllers' own metric, so study RMS numbers compare
   directly. 10 s means 10 000 intervals, about a minute on 2 cores. ``t_end`` shortens it.
 - Smoothing, because IPOPT needs derivatives. Friction −F_c·sgn(ω) becomes −F_c·tanh(ω/ε_ω),
   with ε_ω = 0.01 rad/s. That differs only while |ω| < 0.03 rad/s, about 2 ms per reversal.
   max(·, 0) under the orifice square roots becomes a 1 kPa softplus. The valve's branch on
-  sgn(u) is smoothed over 1 mV. :func:`replay_rms_deg` replays the optimal command on the exact
-  plant (kernel RK4, sgn, clamps, the study's sample time) to measure the effect.
+  sgn(x_v) is smoothed over 1 mV. :func:`replay_rms_deg` replays the optimal command on the
+  exact plant (kernel RK4, sgn, clamps, valve and load, the study's sample time) to measure
+  the effect.
 - Caveats: a 1 ms hold is a subset of the controller's 0.1 ms hold, so the number approaches
   the true limit from above as the grid is refined. ``grid_check`` halves the interval. The
   1 ms hold alone costs ~1e-5°, so a bound under ~1e-4° is zero at this resolution; judge its
@@ -37,58 +48,39 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
 from ..fileio import atomic_write_text, ensure_dir
-from ..sim.kernel import TRUE_COLUMNS, replay_command
+from ..sim.effects import replay_command_fx
+from ..sim.kernel import replay_command
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
-from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
-from ..sim.simulation import Simulation, scenario_array, true_plant
+from ..sim.scenarios import (
+    EFFECT_NAMES,
+    PAPER_CASE,
+    ScenarioSet,
+    Uncertainty,
+    sample_scenarios,
+)
+from ..sim.simulation import Simulation, effect_array, scenario_array, true_plant
 from ..study import Study
 from .flowbudget import flow_demand, pick_scenario
+from .ocpmodel import LimitGrid, guess, interval, ocp_plant
+
+__all__ = ["LIMIT_FILE", "LimitGrid", "LimitResult", "compute_limit", "solve_limit", "write_limit"]
 
 #: The file of a results directory that holds the limit (``docs/results-format.md``).
 LIMIT_FILE = "limit.json"
 SMALL_COST_DEG2 = 1e-3  # deg²: below it (RMS < 0.03°) the NLP is re-solved with the cost scaled
 MAX_SCALE = 1e6  # by at most this: 1e-6 deg² (RMS 1e-3°) becomes O(1); smaller is the floor
-
-
-class LimitGrid(BaseModel):
-    """Discretisation and smoothing of the optimal-control problem (SI units)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
-
-    control_interval: float = Field(1e-3, gt=0.0, le=0.1, allow_inf_nan=False)  # s
-    substeps: int = Field(4, ge=1, le=64)  # RK4 steps per control interval
-    friction_width: float = Field(1e-2, gt=0.0, allow_inf_nan=False)  # rad/s, tanh(ω/ε_ω)
-    pressure_width: float = Field(1e3, gt=0.0, allow_inf_nan=False)  # Pa, softplus under √
-    command_width: float = Field(1e-3, gt=0.0, allow_inf_nan=False)  # V, valve branch at u = 0
-    max_iter: int = Field(3000, ge=1)
-    tol: float = Field(1e-8, gt=0.0)
-    threads: int = Field(2, ge=1, le=64)  # casadi thread map over the intervals
-
-    def refined(self) -> LimitGrid:
-        """The same grid with half the control interval (and so half the RK4 step)."""
-        return self.model_copy(update={"control_interval": 0.5 * self.control_interval})
-
-    def describe(self) -> dict[str, Any]:
-        """JSON-ready description of the transcription."""
-        return {
-            "transcription": "multiple shooting, IPOPT (casadi), exact Hessian",
-            "control_interval_s": self.control_interval,
-            "rk4_substeps": self.substeps,
-            "rk4_step_s": self.control_interval / self.substeps,
-            "friction": f"tanh(omega/{self.friction_width:g} rad/s)",
-            "sqrt_softplus_Pa": self.pressure_width,
-            "valve_branch_width_V": self.command_width,
-        }
+MAX_SUBSTEPS = 64  # RK4 substeps per control interval that a fast valve may ask for
 
 
 @dataclass(frozen=True)
 class LimitResult:
-    """A solved limit problem. Arrays: ``t`` (N+1,) s, ``theta`` (N+1,) rad, ``u`` (N,) V."""
+    """A solved limit problem. Arrays: ``t`` (N+1,) s, ``theta`` (N+1,) rad, ``u`` (N,) V,
+    ``spool`` (N+1,) V (x_v at the nodes; None with the ideal valve). ``plant_model`` says
+    which plant effects of SPEC §10 the problem includes (``OcpPlant.describe``)."""
 
     rms_error_deg: float
     status: str
@@ -105,6 +97,8 @@ class LimitResult:
     theta: np.ndarray = field(repr=False)
     u: np.ndarray = field(repr=False)
     extra: dict[str, Any] = field(default_factory=dict)
+    spool: np.ndarray | None = field(default=None, repr=False)
+    plant_model: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The ``limit.json`` object (no arrays; non-finite numbers as ``None``)."""
@@ -121,6 +115,8 @@ class LimitResult:
             "scenario": self.scenario,
             "scenario_index": self.scenario_index,
         }
+        if self.plant_model:
+            d["plant_model"] = self.plant_model
         d.update(self.extra)
         return d
 
@@ -148,85 +144,6 @@ def write_limit(results_dir: str | Path, result: LimitResult, study: str) -> Pat
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
-
-
-def _pos(x: Any, width: float) -> Any:
-    """Smooth max(x, 0): 0.5·(x + √(x² + width²))."""
-    return 0.5 * (x + ca.sqrt(x * x + width * width))
-
-
-def _rhs(x: Any, u: Any, opdf: Any, c: dict[str, float], g: LimitGrid) -> Any:
-    """Smoothed true-plant derivative (SPEC §1) of the state x = (θ, ω, P1, P2), SI units."""
-    th, om, p1, p2 = x[0], x[1], x[2], x[3]
-    up = _pos(u, g.command_width)
-    un = u - up
-    pw = g.pressure_width
-    kt, ps, pr = c["kt"], c["Ps"], c["Pr"]
-    q1 = kt * (up * ca.sqrt(_pos(ps - p1, pw)) + un * ca.sqrt(_pos(p1 - pr, pw)))
-    q2 = kt * (up * ca.sqrt(_pos(p2 - pr, pw)) + un * ca.sqrt(_pos(ps - p2, pw)))
-    pl = p1 - p2
-    q_li = c["leak"] * (c["c1"] * pl * pl + c["c2"] * p2 + c["c3"])
-    v1 = c["V01"] + c["A"] * th
-    v2 = c["V02"] - c["A"] * th
-    disp = opdf * c["A"] * om
-    dom = (c["A"] * pl - c["B"] * om) / c["I"] - c["friction"] * ca.tanh(om / g.friction_width)
-    return ca.vertcat(
-        om, dom, c["beta"] / v1 * (q1 - disp - q_li), c["beta"] / v2 * (disp - q2 + q_li)
-    )
-
-
-def _constants(plant: PlantParams, scen: ScenarioSet) -> dict[str, float]:
-    """True-plant constants of the single scenario ``scen`` (relative errors applied)."""
-    tp, _ = true_plant(plant, scen)
-    c = {n: float(tp[0, j]) for j, n in enumerate(TRUE_COLUMNS)}
-    c.update({n: float(getattr(plant, n)) for n in ("A", "Ps", "Pr", "c1", "c2", "c3")})
-    c.update(leak=float(scen.leakage_scale[0]), friction=float(scen.friction[0]))
-    return c
-
-
-def _interval(c: dict[str, float], ref: Reference, g: LimitGrid, scale: np.ndarray) -> ca.Function:
-    """One control interval: (z, u/u_max, t0, 1+δf per substep, weight) → (z⁺, weight·∫e²)."""
-    z, us, t0, wq = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("t0"), ca.SX.sym("w")
-    od = ca.SX.sym("od", g.substeps)
-    off = np.array([0.0, 0.0, 0.5 * (c["Ps"] + c["Pr"]), 0.5 * (c["Ps"] + c["Pr"])])
-    x, u, h = scale * z + off, us * c["u_max"], g.control_interval / g.substeps
-    amp, w, deg = ref.amplitude, ref.frequency, 180.0 / math.pi
-    q = 0.0
-    for j in range(g.substeps):
-        t = t0 + j * h
-
-        def f(xx: Any, jj: int = j) -> Any:
-            return _rhs(xx, u, od[jj], c, g)
-
-        def e2(xx: Any, tt: Any) -> Any:
-            e = (xx[0] - amp * ca.sin(w * tt)) * deg
-            return e * e
-
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        q = q + h / 6.0 * (
-            e2(x, t)
-            + 2.0 * e2(x + 0.5 * h * k1, t + 0.5 * h)
-            + 2.0 * e2(x + 0.5 * h * k2, t + 0.5 * h)
-            + e2(x + h * k3, t + h)
-        )
-        x = x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return ca.Function("interval", [z, us, t0, od, wq], [(x - off) / scale, wq * q])
-
-
-def _guess(
-    c: dict[str, float], ref: Reference, t: np.ndarray, opdf: np.ndarray, scale: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Initial guess from the reference's inverse dynamics: scaled states (4, N+1), u (N,)."""
-    thd, om, acc, _ = ref.evaluate(t)
-    pl = (c["I"] * acc + c["B"] * om + c["I"] * c["friction"] * np.sign(om)) / c["A"]
-    half = 0.5 * (c["Ps"] - c["Pr"])
-    z = np.vstack([thd / scale[0], om / scale[1], pl / (2 * half), -pl / (2 * half)])
-    z[2:] = np.clip(z[2:], -0.9, 0.9)
-    u = opdf * c["A"] * om[:-1] / (c["kt"] * math.sqrt(half))
-    return z, np.clip(u / c["u_max"], -1.0, 1.0)
 
 
 def solve_limit(
@@ -259,26 +176,35 @@ def solve_limit(
     k0 = math.ceil(t_skip / hc - 1e-9)
     if not 0 <= k0 < n:
         raise ConfigError("simulation.t_skip", "must lie inside the horizon")
+    m = ocp_plant(plant, scen)
+    n_sub = m.substeps(g)
+    if n_sub > MAX_SUBSTEPS:
+        raise ConfigError(
+            "valve_bandwidth",
+            f"{m.omega_v / (2 * math.pi):g} Hz needs {n_sub} RK4 substeps per {hc:g} s interval "
+            f"(max {MAX_SUBSTEPS}); use a shorter --control-interval",
+        )
+    if n_sub != g.substeps:  # the valve's mode needs a finer RK4 step (ω_v·h ≤ MAX_VALVE_STEP)
+        g = g.model_copy(update={"substeps": n_sub})
     t_build = time.perf_counter()
-    c = {**_constants(plant, scen), "u_max": plant.u_max}
-    half = 0.5 * (plant.Ps - plant.Pr)
-    scale = np.array([ref.amplitude, ref.amplitude * ref.frequency, half, half])
+    nx, scale = m.nx, m.scale(ref)
     tk, h = hc * np.arange(n), hc / g.substeps
     sub_t = tk[None, :] + h * np.arange(g.substeps)[:, None]  # (substeps, N) substep starts
     sw = float(scen.switch_time[0])  # a substep starting before the switch uses δf before
     opdf = 1.0 + np.where(sub_t < sw, scen.delta_f_before[0], scen.delta_f_after[0])
+    load = np.where(sub_t >= m.load_time, m.load_acc, 0.0)  # T_L/I from the first substep ≥ t_L
     weight = np.where(np.arange(n) >= k0, 1.0 / ((n - k0) * hc), 0.0)  # cost in deg²
-    fmap = _interval(c, ref, g, scale).map(n, "thread", g.threads)
-    zs, us, ks = ca.MX.sym("Z", 4, n + 1), ca.MX.sym("U", 1, n), ca.MX.sym("k")
-    z_next, cost = fmap(zs[:, :-1], us, tk[None, :], opdf, weight[None, :])
+    fmap = interval(m, ref, g, scale).map(n, "thread", g.threads)
+    zs, us, ks = ca.MX.sym("Z", nx, n + 1), ca.MX.sym("U", 1, n), ca.MX.sym("k")
+    z_next, cost = fmap(zs[:, :-1], us, tk[None, :], opdf, load, weight[None, :])
     nlp: dict[str, Any] = {"x": ca.veccat(zs, us), "f": ks * ca.sum2(cost), "p": ks}
     nlp["g"] = ca.vec(zs[:, 1:] - z_next)  # multiple-shooting continuity
     ipopt: dict[str, Any] = {"print_level": 0, "sb": "yes", "max_iter": g.max_iter, "tol": g.tol}
     solver = ca.nlpsol("limit", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
-    lbz, ubz = np.full((4, n + 1), -np.inf), np.full((4, n + 1), np.inf)
-    lbz[2:], ubz[2:] = -1.0, 1.0  # Pr ≤ P ≤ Ps
-    lbz[:, 0] = ubz[:, 0] = [0.0, 0.0, 0.0, 0.0]  # θ = ω = 0, P1 = P2 = (Ps + Pr)/2
-    z0, u0 = _guess(c, ref, hc * np.arange(n + 1), opdf[0], scale)
+    lbz, ubz = np.full((nx, n + 1), -np.inf), np.full((nx, n + 1), np.inf)
+    lbz[2:4], ubz[2:4] = -1.0, 1.0  # Pr ≤ P ≤ Ps; the spool is free, as in the kernel
+    lbz[:, 0] = ubz[:, 0] = 0.0  # θ = ω = 0, P1 = P2 = (Ps + Pr)/2, the valve at rest
+    z0, u0 = guess(m, ref, hc * np.arange(n + 1), opdf[0], scale)
     bounds: dict[str, Any] = {"lbg": 0.0, "ubg": 0.0}
     bounds["lbx"] = np.concatenate([lbz.ravel(order="F"), -np.ones(n)])
     bounds["ubx"] = np.concatenate([ubz.ravel(order="F"), np.ones(n)])
@@ -297,7 +223,7 @@ def solve_limit(
         k_obj, x0 = min(1.0 / max(cost_deg2, 1e-12), MAX_SCALE), np.asarray(sol["x"]).ravel()
     solve_s = time.perf_counter() - t_solve
     xopt = np.asarray(sol["x"]).ravel()
-    z = xopt[: 4 * (n + 1)].reshape(n + 1, 4).T
+    z = xopt[: nx * (n + 1)].reshape(n + 1, nx).T
     return LimitResult(
         rms_error_deg=math.sqrt(cost_deg2),
         status=str(stats["return_status"]),
@@ -312,7 +238,9 @@ def solve_limit(
         scenario_index=scenario_index,
         t=hc * np.arange(n + 1),
         theta=z[0] * scale[0],
-        u=xopt[4 * (n + 1) :] * plant.u_max,
+        u=xopt[nx * (n + 1) :] * plant.u_max,
+        spool=z[4] * scale[4] if m.valve_order > 0 else None,
+        plant_model=m.describe(),
     )
 
 
@@ -323,26 +251,43 @@ def replay_rms_deg(
 
     Uses the kernel's own lane steps (true sgn friction, exact orifice law, pressure clamps) at
     ``sim.sample_time`` over ``res.horizon`` and the kernel's sample-mean metric from t_skip.
+    With a dynamic valve or a load step, the kernel's steps with those effects
+    (:func:`ehstune.sim.effects.replay_command_fx`, ``sim.substeps`` RK4 steps per sample).
     """
     n_steps = round(res.horizon[1] / sim.sample_time)
     k_skip = math.ceil(sim.t_skip / sim.sample_time - 1e-9)
     tp, _ = true_plant(plant, scen)
-    ms = replay_command(
-        plant.to_array(), tp[0], scenario_array(scen)[0], np.ascontiguousarray(res.u),
-        res.grid.control_interval, ref.amplitude, ref.frequency, sim.sample_time, n_steps, k_skip,
-    )  # fmt: skip
+    u, hc = np.ascontiguousarray(res.u), res.grid.control_interval
+    if plant.valve_order == 0 and not np.any(scen.effect("load_torque") != 0.0):
+        ms = replay_command(
+            plant.to_array(), tp[0], scenario_array(scen)[0], u, hc, ref.amplitude,
+            ref.frequency, sim.sample_time, n_steps, k_skip,
+        )  # fmt: skip
+    else:
+        ms = replay_command_fx(
+            plant.to_array(), tp[0], scenario_array(scen)[0], effect_array(scen)[0],
+            plant.valve_order, u, hc, ref.amplitude, ref.frequency, sim.sample_time,
+            sim.substeps, n_steps, k_skip,
+        )  # fmt: skip
     return math.degrees(math.sqrt(ms))
 
 
 def resolve_scenario(study: Study, which: str | None) -> tuple[ScenarioSet, int | None]:
     """One scenario of ``study``: an index of its set, ``"paper"`` or None (the worst δ_f).
 
-    Returns the one-scenario set and its index in the study's set (None if not in it).
+    Returns the one-scenario set and its index in the study's set (None if not in it). The
+    paper's case takes the study's deployment factors the way a ``[[uncertainty.fixed]]``
+    entry does (the low end of each ``[uncertainty]`` value).
     """
     full = study.scenario_set()
     if which == "paper":
-        one = sample_scenarios(Uncertainty(scenarios=0, fixed=[PAPER_CASE]), 0)
+        u = study.uncertainty
+        paper = Uncertainty(
+            scenarios=0, fixed=[PAPER_CASE], **{n: getattr(u, n) for n in EFFECT_NAMES}
+        )
+        one = sample_scenarios(paper, 0, study.sensors.delay_samples)
         hit = np.all(np.isclose(scenario_array(full), scenario_array(one)[0]), axis=1)
+        hit &= np.all(np.isclose(full.fx, one.fx[0]), axis=1)
         hit &= ~full.relative.any(axis=1)
         return one, (int(np.argmax(hit)) if hit.any() else None)
     if which is None:
@@ -357,28 +302,46 @@ def resolve_scenario(study: Study, which: str | None) -> tuple[ScenarioSet, int 
     return full.subset([i]), i
 
 
+def excluded_effects(study: Study, scen: ScenarioSet) -> list[str]:
+    """The study's measurement effects (SPEC §10) that are on and that the limit leaves out."""
+    s = study.sensors
+    out = [n for n in ("encoder_resolution", "theta_noise", "omega_noise", "pressure_noise")
+           if getattr(s, n) > 0.0]  # fmt: skip
+    if s.speed == "difference":
+        out.append("speed = difference")
+    if np.any(scen.effect("delay_samples") > 0.0):
+        out.append("delay_samples")
+    return out
+
+
 def compute_limit(
     study: Study,
     scenario: str | None = None,
     grid: LimitGrid | None = None,
     t_end: float | None = None,
     check_grid: bool = False,
+    ideal_valve: bool = False,
 ) -> LimitResult:
     """The limit of one scenario of ``study`` with its diagnostics (see :func:`solve_limit`).
 
     ``scenario``: an index of the study's set, ``"paper"`` or None (largest flow demand);
-    ``t_end`` defaults to the study's duration. ``extra`` holds the flow balance, the replay
-    on the exact plant and, with ``check_grid``, the bound on the refined grid.
+    ``t_end`` defaults to the study's duration; ``ideal_valve`` solves with x_v = u whatever
+    the study's ``valve_order`` (to see what the valve costs). ``extra`` holds the flow
+    balance, the replay on the exact plant, the measurement effects left out and, with
+    ``check_grid``, the bound on the refined grid.
     """
     g = grid or LimitGrid()
     one, idx = resolve_scenario(study, scenario)
     sim, ref, plant = study.simulation, study.reference, study.plant
+    if ideal_valve and plant.valve_order != 0:
+        plant = plant.model_copy(update={"valve_order": 0})
     end = sim.duration if t_end is None else t_end
     res = solve_limit(plant, ref, one, sim.t_skip, end, g, idx)
     extra: dict[str, Any] = {
         "flow_demand": flow_demand(plant, ref, one, 0),
         "replay_rms_error_deg": _finite(replay_rms_deg(res, plant, ref, one, sim)),
         "metric": "sqrt(∫e² dt / window length) in degrees, e = theta - theta_d",
+        "measurement_effects_excluded": excluded_effects(study, one),
     }
     sw, (a, b) = float(one.switch_time[0]), res.window
     if a < sw < b:  # the bound on each side of the δf switch (RMS over the 1 ms nodes)

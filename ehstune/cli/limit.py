@@ -27,6 +27,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-interval", type=float, default=1e-3, help="[s], default 1e-3")
     p.add_argument("--substeps", type=int, default=4, help="RK4 steps per interval (default 4)")
     p.add_argument("--check-grid", action="store_true", help="solve again with half the interval")
+    p.add_argument(
+        "--ideal-valve",
+        action="store_true",
+        help="x_v = u whatever the study's valve_order (to see what the valve costs)",
+    )
+
+
+def _model_text(d: dict[str, object]) -> str:
+    """Which plant effects the limit includes, and the measurement effects it leaves out."""
+    pm = d.get("plant_model")
+    assert isinstance(pm, dict)
+    if pm["valve_included"]:
+        zeta = f", ζ {pm['valve_damping']:g}" if "valve_damping" in pm else ""
+        s = f"valve order {pm['valve_order']} ({pm['valve_bandwidth_hz']:g} Hz{zeta}) included"
+    else:
+        s = "ideal valve (x_v = u)"
+    if pm["load_included"]:
+        s += f"; load {pm['load_torque_Nm']:g} N·m from {pm['load_time_s']:g} s included"
+    out = d.get("measurement_effects_excluded")
+    if isinstance(out, list) and out:
+        s += "; not in the limit (it bounds every command sequence): " + ", ".join(out)
+    return s
 
 
 def _text(d: dict[str, object]) -> str:
@@ -41,6 +63,7 @@ def _text(d: dict[str, object]) -> str:
         f"grid            {json.dumps(d['grid'])}",
         f"flow at peak    demand {fd['demand_m3_s']:.4g} m³/s, valve capacity "
         f"{fd['capacity_m3_s']:.4g} m³/s, ratio {fd['ratio']:.3f}",
+        f"plant model     {_model_text(d)}",
         f"replay (exact plant, open loop) rms_error_deg = {d['replay_rms_error_deg']}",
     ]
     if "rms_error_deg_by_phase" in d:
@@ -58,7 +81,9 @@ def run(args: argparse.Namespace) -> int:
         e = err.errors()[0]
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
-    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    res = compute_limit(
+        study, args.scenario, grid, args.t_end, args.check_grid, ideal_valve=args.ideal_valve
+    )
     d = res.to_record(study.name)
     print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
     results = study_dir(study.name, args.results)

@@ -8,7 +8,7 @@ import math
 from .blocks import Block, _flat, _h, _p, _table, _value
 from .data import ReportData, StabilityRow
 from .fmt import fmt
-from .limits import limit_comparison, limit_value
+from .limits import limit_comparison, limit_value, limit_valve
 from .style import label
 
 BOUND_KEYS = ("delta0", "delta1", "delta2", "D2")
@@ -85,6 +85,7 @@ def stability_blocks(d: ReportData) -> list[Block]:
 def extras_blocks(d: ReportData) -> list[Block]:
     out = [_h("Physical limit")]
     if d.limit:
+        out.append(_p(f"Plant model of the limit: {html.escape(limit_valve(d))}."))
         out.append(
             _table(("key", "value"), [(html.escape(k), _flat(v)) for k, v in d.limit.items()])
         )

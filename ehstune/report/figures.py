@@ -19,7 +19,7 @@ import pandas as pd
 from ..sim.metrics import METRICS
 from ..tune import pareto
 from .data import ReportData
-from .limits import limit_comparison, limit_value
+from .limits import limit_comparison, limit_value, valve_included
 from .resim import TraceCase
 from .style import colour, label
 
@@ -132,8 +132,8 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
             color="0.3",
             ls="--",
             lw=1.0,
-            label=f"physical limit {lim:.3g}° on {limit_comparison(data)[0] or 'its scenario'} "
-            "(shaded: out of reach)",
+            label=f"physical limit {lim:.3g}° on {limit_comparison(data)[0] or 'its scenario'}"
+            f"{', valve included' if valve_included(data.limit) else ''} (shaded: out of reach)",
         )
         lo, hi = ax.get_xlim() if vert else ax.get_ylim()
         (ax.axvspan if vert else ax.axhspan)(min(lo, lim), lim, color="0.5", alpha=0.12, lw=0)

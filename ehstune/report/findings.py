@@ -21,6 +21,7 @@ import pandas as pd
 
 from ..sim.metrics import METRICS
 from .fmt import fmt, pct, times
+from .limits import valve_text
 
 #: Metric name → unit ("1": none), for the column headers.
 _UNITS = {name: unit for name, (unit, _) in METRICS.items() if unit != "1"}
@@ -181,8 +182,10 @@ def _limit_lines(limit: dict[str, Any] | None) -> list[str]:
         f"On {where} the lowest RMS error any command within ±u_max achieves is "
         f"{_num(limit.get('rms_error_deg'), 'deg')} (IPOPT `{limit.get('status')}`, "
         f"{limit.get('iterations')} iterations, {_num(limit.get('solve_s'))} s); replaying "
-        f"that command on the exact plant gives {_num(limit.get('replay_rms_error_deg'), 'deg')}."
+        f"that command on the exact plant gives {_num(limit.get('replay_rms_error_deg'), 'deg')}"
     )
+    # the plant model of the limit (files written before it was recorded: the ideal valve)
+    text += f" ({valve_text(limit)})." if "plant_model" in limit else "."
     if flow:
         text += (
             f" At peak speed the displacement flow demand is {_num(flow.get('demand_m3_s'))} m³/s "

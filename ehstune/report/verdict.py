@@ -12,7 +12,7 @@ from ..sim.metrics import METRIC_NAMES, METRICS
 from ..tune.pareto import PairedTest
 from .data import ReportData
 from .fmt import fmt, fmt_p, pct, times
-from .limits import limit_comparison, limit_value
+from .limits import limit_comparison, limit_value, limit_valve
 from .statistics import Comparison, Pair
 from .style import label as _name
 
@@ -197,7 +197,8 @@ def _limit(d: ReportData) -> list[str]:
     x = limit_value(d)
     if math.isnan(x):
         return [f"Physical limit: no finite value (solver status {lim.get('status', '?')})."]
-    s = f"Physical limit ({lim.get('status', '?')}): best reachable RMS error {fmt(x, 'deg')}"
+    s = f"Physical limit ({lim.get('status', '?')}, {limit_valve(d)}): best reachable RMS error "
+    s += fmt(x, "deg")
     where, got = limit_comparison(d)
     if got and x > 0:
         parts = [f"{_name(c)} {v / x:.3g}× the limit" for c, v in got.items()]

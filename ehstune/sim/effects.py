@@ -19,6 +19,7 @@ import numpy as np
 from . import kernel as K
 from .noise import N_CHANNELS, normal_pair
 from .plant import plant_rhs
+from .reference import reference_sine
 from .sensors import MAX_DELAY, measure_with
 
 __all__ = ["EFFECT_COLUMNS", "MAX_DELAY", "SENSOR_COLUMNS"]
@@ -220,3 +221,32 @@ def integrate_held(
             set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc))
         out[i] = (w[K._TH], w[K._OM], w[K._P1], w[K._P2], w[K._XV], w[K._VV])
     return out
+
+
+@nb.njit(cache=True)
+def replay_command_fx(
+    nom: np.ndarray, tp: np.ndarray, sc: np.ndarray, fx: np.ndarray, order: int,
+    u_hold: np.ndarray, hc: float, amp: float, w_ref: float, ts: float, substeps: int,
+    n_steps: int, k_skip: int,
+) -> float:  # fmt: skip
+    """Mean squared error [rad²] of the held command ``u_hold`` (one value per ``hc`` s) on
+    one scenario's plant with its valve (``order``) and load step: the kernel's own lane
+    steps (δ_f and T_L/I set per sample interval, ``substeps`` RK4 steps of ts/substeps per
+    sample), one lane. :func:`ehstune.sim.kernel.replay_command` with the effects of SPEC §10
+    that act on the plant; the measurement effects do not enter an open-loop replay."""
+    w = np.zeros(K.CTRL_ROW)
+    K.init_lane(w, 0, 1, tp, sc, 0.0, 0.5 * (nom[K._NPS] + nom[K._NPR]))
+    init_effects(w, 0, 1, fx, tp[K._TI])
+    pc = K.plant_consts(nom)
+    h = ts / substeps
+    se2 = 0.0
+    for k in range(n_steps):
+        t = k * ts
+        e = w[K._TH] - reference_sine(t, amp, w_ref)[0]
+        se2 += e * e if k >= k_skip else 0.0
+        w[K._U] = u_hold[min(int(t / hc + 1e-9), u_hold.size - 1)]
+        K.set_interval(w, 0, 1, t)
+        set_load(w, 0, 1, t)
+        for _ in range(substeps):
+            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc))
+    return se2 / max(n_steps - k_skip, 1)
