@@ -209,23 +209,23 @@ def test_cli_says_whether_the_valve_is_in_the_limit(
     assert d["plant_model"]["valve_included"] and d["plant_model"]["valve_bandwidth_hz"] == 200.0
     assert d["measurement_effects_excluded"] == ["encoder_resolution", "delay_samples"]
     assert d["replay_rms_error_deg"] == pytest.approx(d["rms_error_deg"], rel=0.02)
-    assert valve_text(d, 2) == "servo valve included (order 2, 200 Hz, ζ 0.7)"
+    assert valve_text(d, 2) == "servo valve included: order 2, 200 Hz, ζ 0.7"
     args = ["limit", str(study_file), "--scenario", "paper", "--ideal-valve", "--json"]
     assert main(args) == 0
     ideal = json.loads(capsys.readouterr().out)
     assert not valve_included(ideal) and ideal["plant_model"]["valve_order"] == 0
     assert ideal["rms_error_deg"] < d["rms_error_deg"]
-    assert valve_text(ideal, 2) == "ideal valve (x_v = u); the study's order-2 valve is not in it"
+    assert valve_text(ideal, 2) == "ideal valve; the study's order-2 valve is not in it"
 
 
 def test_report_text_of_older_and_ideal_limits() -> None:
-    assert valve_text({"rms_error_deg": 0.1}) == "ideal valve (x_v = u)"
+    assert valve_text({"rms_error_deg": 0.1}) == "ideal valve"
     assert valve_text({"rms_error_deg": 0.1}, 1) == (
-        "ideal valve (x_v = u); the study's order-1 valve is not in it "
+        "ideal valve; the study's order-1 valve is not in it "
         "(limit.json predates the valve in the limit)"
     )
     pm = {"valve_order": 1, "valve_included": True, "valve_bandwidth_hz": 150.0}
     pm |= {"load_included": True, "load_torque_Nm": 20.0, "load_time_s": 1.0}
     assert valve_text({"plant_model": pm}) == (
-        "servo valve included (order 1, 150 Hz), load step 20 N·m included"
+        "servo valve included: order 1, 150 Hz; load step 20 N·m included"
     )

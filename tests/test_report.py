@@ -311,15 +311,20 @@ def test_limit_and_sensitivity_are_included_when_present(tmp_path: Path) -> None
     assert d.limit == limit and list(d.sensitivity) == ["stabc"]
     rms0 = float(d.resim.metrics["stabc"][0, 0])  # type: ignore[union-attr]
     assert any(f"on scenario 0: STABC {rms0 / 0.02:.3g}× the limit" in v for v in rep.verdict)
+    assert any("Physical limit (Solve_Succeeded; ideal valve)" in v for v in rep.verdict)
     assert w["sensitivity_stabc"].is_file()
     md = w["report.md"].read_text(encoding="utf-8")
     assert "| rms_error_deg | eta2 | 0.1 | 0.25 |" in md and "Not computed" not in md
     assert f"| STABC | {rms0:.3g}° | {rms0 / 0.02:.3g} |" in md
     assert "| grid | control_interval = 0.001 |" in md
     # a limit over a shorter window is not compared with the full-run RMS
-    short = {**limit, "window": [0.1, DURATION_S / 2], "scenario_index": 0}
+    # (and one with the valve in its plant says so)
+    pm = {"valve_order": 2, "valve_included": True, "valve_bandwidth_hz": 150.0}
+    pm |= {"valve_damping": 0.5, "load_included": False}
+    short = {**limit, "window": [0.1, DURATION_S / 2], "scenario_index": 0, "plant_model": pm}
     (res / "limit.json").write_text(json.dumps(short), encoding="utf-8")
     rep2 = build_report(res)
+    assert any("servo valve included: order 2, 150 Hz, ζ 0.5" in v for v in rep2.verdict)
     assert any(
         "no recommended point was simulated on the same scenario and window" in v
         for v in rep2.verdict

@@ -10,6 +10,7 @@ With the ideal valve and no load the expressions are those of the plant without 
 
 Smoothing (IPOPT needs derivatives): −F_c·sgn(ω) → −F_c·tanh(ω/ε_ω), max(·, 0) under the
 orifice roots → a softplus, and the valve's branch at x_v = 0 over ``command_width``.
+:class:`LimitGrid` holds those widths and the transcription's grid.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from ..sim.kernel import TRUE_COLUMNS
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
-from ..sim.scenarios import ScenarioSet
+from ..sim.scenarios import EFFECT_NAMES, ScenarioSet
 from ..sim.simulation import true_plant
 
 
@@ -38,7 +39,7 @@ class LimitGrid(BaseModel):
     substeps: int = Field(4, ge=1, le=64)  # RK4 steps per control interval
     friction_width: float = Field(1e-2, gt=0.0, allow_inf_nan=False)  # rad/s, tanh(ω/ε_ω)
     pressure_width: float = Field(1e3, gt=0.0, allow_inf_nan=False)  # Pa, softplus under √
-    command_width: float = Field(1e-3, gt=0.0, allow_inf_nan=False)  # V, valve branch at u = 0
+    command_width: float = Field(1e-3, gt=0.0, allow_inf_nan=False)  # V, branch at x_v = 0
     max_iter: int = Field(3000, ge=1)
     tol: float = Field(1e-8, gt=0.0)
     threads: int = Field(2, ge=1, le=64)  # casadi thread map over the intervals
@@ -127,14 +128,14 @@ def ocp_plant(plant: PlantParams, scen: ScenarioSet) -> OcpPlant:
     c.update({n: float(getattr(plant, n)) for n in ("A", "Ps", "Pr", "c1", "c2", "c3")})
     c.update(leak=float(scen.leakage_scale[0]), friction=float(scen.friction[0]))
     c["u_max"] = plant.u_max
-    fx = lambda name: float(scen.effect(name)[0])  # noqa: E731
+    fx = {n: float(scen.effect(n)[0]) for n in EFFECT_NAMES}
     return OcpPlant(
         c=c,
         valve_order=int(plant.valve_order),
-        omega_v=2.0 * math.pi * fx("valve_bandwidth"),
-        zeta=fx("valve_damping"),
-        load_acc=fx("load_torque") / c["I"],
-        load_time=fx("load_time"),
+        omega_v=2.0 * math.pi * fx["valve_bandwidth"],
+        zeta=fx["valve_damping"],
+        load_acc=fx["load_torque"] / c["I"],
+        load_time=fx["load_time"],
     )
 
 

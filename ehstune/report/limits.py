@@ -33,21 +33,21 @@ def valve_included(limit: dict[str, Any] | None) -> bool:
 
 
 def valve_text(limit: dict[str, Any] | None, study_valve_order: int | None = None) -> str:
-    """How the limit of ``limit.json`` models the valve, e.g. "servo valve included (order 2,
-    150 Hz, ζ 0.5)"; ``study_valve_order`` (the study's) flags a limit without the valve."""
+    """How the limit of ``limit.json`` models the valve, e.g. "servo valve included: order 2,
+    150 Hz, ζ 0.5"; ``study_valve_order`` (the study's) flags a limit without the valve."""
     pm = (limit or {}).get("plant_model")
     if isinstance(pm, dict) and valve_included(limit):
         zeta = f", ζ {pm['valve_damping']:g}" if "valve_damping" in pm else ""
-        s = f"servo valve included (order {pm.get('valve_order')}, "
-        s += f"{pm.get('valve_bandwidth_hz', math.nan):g} Hz{zeta})"
+        s = f"servo valve included: order {pm.get('valve_order')}, "
+        s += f"{pm.get('valve_bandwidth_hz', math.nan):g} Hz{zeta}"
     else:
-        s = "ideal valve (x_v = u)"
+        s = "ideal valve"
         if study_valve_order:
             s += f"; the study's order-{study_valve_order} valve is not in it"
             if not isinstance(pm, dict):
                 s += " (limit.json predates the valve in the limit)"
     if isinstance(pm, dict) and pm.get("load_included"):
-        s += f", load step {pm.get('load_torque_Nm', math.nan):g} N·m included"
+        s += f"; load step {pm.get('load_torque_Nm', math.nan):g} N·m included"
     return s
 
 

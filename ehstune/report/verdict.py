@@ -197,7 +197,7 @@ def _limit(d: ReportData) -> list[str]:
     x = limit_value(d)
     if math.isnan(x):
         return [f"Physical limit: no finite value (solver status {lim.get('status', '?')})."]
-    s = f"Physical limit ({lim.get('status', '?')}, {limit_valve(d)}): best reachable RMS error "
+    s = f"Physical limit ({lim.get('status', '?')}; {limit_valve(d)}): best reachable RMS error "
     s += fmt(x, "deg")
     where, got = limit_comparison(d)
     if got and x > 0:
