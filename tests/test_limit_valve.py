@@ -19,9 +19,8 @@ from scipy.integrate import solve_ivp
 from spec_oracle import nominal_true, spec_rhs
 from test_limit import PAPER_PHASE, T_END
 
-from ehstune.analysis.limit import LimitResult, compute_limit
+from ehstune.analysis.limit import LimitResult, compute_limit, valve_included, valve_text
 from ehstune.cli import main
-from ehstune.report.limits import valve_included, valve_text
 from ehstune.sim import effects, kernel
 from ehstune.sim.plant import PlantParams
 from ehstune.sim.reference import Reference
@@ -201,7 +200,7 @@ def test_cli_says_whether_the_valve_is_in_the_limit(
     out = tmp_path / "limit.json"
     assert main(["limit", str(study_file), "--scenario", "paper", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "valve order 2 (200 Hz, ζ 0.7) included" in text
+    assert "plant model     servo valve included: order 2, 200 Hz, ζ 0.7; not in" in text
     assert "not in the limit (it bounds every command sequence): encoder_resolution" in text
     d = json.loads(out.read_text(encoding="utf-8"))
     # the paper's case gets the study's valve (the low end, like a fixed entry) and is found

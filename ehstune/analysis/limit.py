@@ -67,7 +67,10 @@ from ..study import Study
 from .flowbudget import flow_demand, pick_scenario
 from .ocpmodel import LimitGrid, guess, interval, ocp_plant
 
-__all__ = ["LIMIT_FILE", "LimitGrid", "LimitResult", "compute_limit", "solve_limit", "write_limit"]
+__all__ = [
+    "LIMIT_FILE", "LimitGrid", "LimitResult", "compute_limit", "solve_limit", "valve_included",
+    "valve_text", "write_limit",
+]  # fmt: skip
 
 #: The file of a results directory that holds the limit (``docs/results-format.md``).
 LIMIT_FILE = "limit.json"
@@ -135,6 +138,31 @@ class LimitResult:
         """
         ensure_dir(Path(path).parent)
         return atomic_write_text(path, self.to_json(study))
+
+
+def valve_included(limit: dict[str, Any] | None) -> bool:
+    """Whether the limit of ``limit.json`` has the servo valve's dynamics in its plant."""
+    pm = (limit or {}).get("plant_model")
+    return isinstance(pm, dict) and bool(pm.get("valve_included"))
+
+
+def valve_text(limit: dict[str, Any] | None, study_valve_order: int | None = None) -> str:
+    """How the limit of ``limit.json`` models the valve, e.g. "servo valve included: order 2,
+    150 Hz, ζ 0.5"; ``study_valve_order`` (the study's) flags a limit without the valve."""
+    pm = (limit or {}).get("plant_model")
+    if isinstance(pm, dict) and valve_included(limit):
+        zeta = f", ζ {pm['valve_damping']:g}" if "valve_damping" in pm else ""
+        s = f"servo valve included: order {pm.get('valve_order')}, "
+        s += f"{pm.get('valve_bandwidth_hz', math.nan):g} Hz{zeta}"
+    else:
+        s = "ideal valve"
+        if study_valve_order:
+            s += f"; the study's order-{study_valve_order} valve is not in it"
+            if not isinstance(pm, dict):
+                s += " (limit.json predates the valve in the limit)"
+    if isinstance(pm, dict) and pm.get("load_included"):
+        s += f"; load step {pm.get('load_torque_Nm', math.nan):g} N·m included"
+    return s
 
 
 def write_limit(results_dir: str | Path, result: LimitResult, study: str) -> Path:

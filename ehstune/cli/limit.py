@@ -7,7 +7,7 @@ import json
 
 from pydantic import ValidationError
 
-from ..analysis.limit import LimitGrid, compute_limit, write_limit
+from ..analysis.limit import LimitGrid, compute_limit, valve_text, write_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
@@ -34,24 +34,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _model_text(d: dict[str, object]) -> str:
+def _model_text(d: dict[str, object], valve_order: int) -> str:
     """Which plant effects the limit includes, and the measurement effects it leaves out."""
-    pm = d.get("plant_model")
-    assert isinstance(pm, dict)
-    if pm["valve_included"]:
-        zeta = f", ζ {pm['valve_damping']:g}" if "valve_damping" in pm else ""
-        s = f"valve order {pm['valve_order']} ({pm['valve_bandwidth_hz']:g} Hz{zeta}) included"
-    else:
-        s = "ideal valve (x_v = u)"
-    if pm["load_included"]:
-        s += f"; load {pm['load_torque_Nm']:g} N·m from {pm['load_time_s']:g} s included"
+    s = valve_text(d, valve_order)
     out = d.get("measurement_effects_excluded")
     if isinstance(out, list) and out:
         s += "; not in the limit (it bounds every command sequence): " + ", ".join(out)
     return s
 
 
-def _text(d: dict[str, object]) -> str:
+def _text(d: dict[str, object], valve_order: int) -> str:
     sc = d["scenario"]
     fd = d["flow_demand"]
     assert isinstance(sc, dict) and isinstance(fd, dict)
@@ -63,7 +55,7 @@ def _text(d: dict[str, object]) -> str:
         f"grid            {json.dumps(d['grid'])}",
         f"flow at peak    demand {fd['demand_m3_s']:.4g} m³/s, valve capacity "
         f"{fd['capacity_m3_s']:.4g} m³/s, ratio {fd['ratio']:.3f}",
-        f"plant model     {_model_text(d)}",
+        f"plant model     {_model_text(d, valve_order)}",
         f"replay (exact plant, open loop) rms_error_deg = {d['replay_rms_error_deg']}",
     ]
     if "rms_error_deg_by_phase" in d:
@@ -85,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
         study, args.scenario, grid, args.t_end, args.check_grid, ideal_valve=args.ideal_valve
     )
     d = res.to_record(study.name)
-    print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
+    print(
+        json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d, study.plant.valve_order)
+    )
     results = study_dir(study.name, args.results)
     if args.out:
         written = res.save(args.out, study.name)

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
-from typing import Any
 
+from ..analysis.limit import valve_included, valve_text
 from ..sim.metrics import METRIC_NAMES
 from .data import ReportData
+
+__all__ = ["limit_comparison", "limit_value", "limit_valve", "valve_included", "valve_text"]
 
 #: Deployment factors of a scenario record (present when the set has any, SPEC §10).
 _EFFECT_KEYS = ("valve_bandwidth", "valve_damping", "load_torque", "load_time", "delay_samples")
@@ -24,31 +26,6 @@ def _same_scenario(a: dict[str, object], b: dict[str, object]) -> bool:
         (sa is None and sb is None)
         or (isinstance(sa, int | float) and isinstance(sb, int | float) and math.isclose(sa, sb))
     )
-
-
-def valve_included(limit: dict[str, Any] | None) -> bool:
-    """Whether the limit of ``limit.json`` has the servo valve's dynamics in its plant."""
-    pm = (limit or {}).get("plant_model")
-    return isinstance(pm, dict) and bool(pm.get("valve_included"))
-
-
-def valve_text(limit: dict[str, Any] | None, study_valve_order: int | None = None) -> str:
-    """How the limit of ``limit.json`` models the valve, e.g. "servo valve included: order 2,
-    150 Hz, ζ 0.5"; ``study_valve_order`` (the study's) flags a limit without the valve."""
-    pm = (limit or {}).get("plant_model")
-    if isinstance(pm, dict) and valve_included(limit):
-        zeta = f", ζ {pm['valve_damping']:g}" if "valve_damping" in pm else ""
-        s = f"servo valve included: order {pm.get('valve_order')}, "
-        s += f"{pm.get('valve_bandwidth_hz', math.nan):g} Hz{zeta}"
-    else:
-        s = "ideal valve"
-        if study_valve_order:
-            s += f"; the study's order-{study_valve_order} valve is not in it"
-            if not isinstance(pm, dict):
-                s += " (limit.json predates the valve in the limit)"
-    if isinstance(pm, dict) and pm.get("load_included"):
-        s += f"; load step {pm.get('load_torque_Nm', math.nan):g} N·m included"
-    return s
 
 
 def limit_valve(d: ReportData) -> str:
