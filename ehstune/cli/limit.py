@@ -7,7 +7,7 @@ import json
 
 from pydantic import ValidationError
 
-from ..analysis.limit import LimitGrid, compute_limit, write_limit
+from ..analysis.limit import LimitGrid, compute_limit, valve_text, write_limit
 from ..errors import ConfigError
 from ..study import load_study
 from ..tune.results import study_dir
@@ -27,9 +27,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-interval", type=float, default=1e-3, help="[s], default 1e-3")
     p.add_argument("--substeps", type=int, default=4, help="RK4 steps per interval (default 4)")
     p.add_argument("--check-grid", action="store_true", help="solve again with half the interval")
+    p.add_argument(
+        "--ideal-valve",
+        action="store_true",
+        help="x_v = u whatever the study's valve_order (to see what the valve costs)",
+    )
 
 
-def _text(d: dict[str, object]) -> str:
+def _model_text(d: dict[str, object], valve_order: int) -> str:
+    """Which plant effects the limit includes, and the measurement effects it leaves out."""
+    s = valve_text(d, valve_order)
+    out = d.get("measurement_effects_excluded")
+    if isinstance(out, list) and out:
+        s += "; not in the limit (it bounds every command sequence): " + ", ".join(out)
+    return s
+
+
+def _text(d: dict[str, object], valve_order: int) -> str:
     sc = d["scenario"]
     fd = d["flow_demand"]
     assert isinstance(sc, dict) and isinstance(fd, dict)
@@ -41,6 +55,7 @@ def _text(d: dict[str, object]) -> str:
         f"grid            {json.dumps(d['grid'])}",
         f"flow at peak    demand {fd['demand_m3_s']:.4g} m³/s, valve capacity "
         f"{fd['capacity_m3_s']:.4g} m³/s, ratio {fd['ratio']:.3f}",
+        f"plant model     {_model_text(d, valve_order)}",
         f"replay (exact plant, open loop) rms_error_deg = {d['replay_rms_error_deg']}",
     ]
     if "rms_error_deg_by_phase" in d:
@@ -58,9 +73,13 @@ def run(args: argparse.Namespace) -> int:
         e = err.errors()[0]
         opt = "--substeps" if e["loc"][0] == "substeps" else "--control-interval"
         raise ConfigError(opt, e["msg"]) from None
-    res = compute_limit(study, args.scenario, grid, args.t_end, args.check_grid)
+    res = compute_limit(
+        study, args.scenario, grid, args.t_end, args.check_grid, ideal_valve=args.ideal_valve
+    )
     d = res.to_record(study.name)
-    print(json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d))
+    print(
+        json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d, study.plant.valve_order)
+    )
     results = study_dir(study.name, args.results)
     if args.out:
         written = res.save(args.out, study.name)

@@ -4,12 +4,19 @@ from __future__ import annotations
 
 import math
 
+from ..analysis.limit import valve_included, valve_text
 from ..sim.metrics import METRIC_NAMES
 from .data import ReportData
 
+__all__ = ["limit_comparison", "limit_value", "limit_valve", "valve_included", "valve_text"]
+
+#: Deployment factors of a scenario record (present when the set has any, SPEC §10).
+_EFFECT_KEYS = ("valve_bandwidth", "valve_damping", "load_torque", "load_time", "delay_samples")
+
 
 def _same_scenario(a: dict[str, object], b: dict[str, object]) -> bool:
-    keys = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
+    keys: tuple[str, ...] = ("leakage_scale", "friction", "delta_f_before", "delta_f_after")
+    keys += tuple(k for k in _EFFECT_KEYS if k in a and k in b)
     if not all(
         isinstance(a.get(k), int | float) and isinstance(b.get(k), int | float) for k in keys
     ):
@@ -19,6 +26,11 @@ def _same_scenario(a: dict[str, object], b: dict[str, object]) -> bool:
         (sa is None and sb is None)
         or (isinstance(sa, int | float) and isinstance(sb, int | float) and math.isclose(sa, sb))
     )
+
+
+def limit_valve(d: ReportData) -> str:
+    """:func:`valve_text` of the report's ``limit.json`` against its study's valve."""
+    return valve_text(d.limit, d.study.plant.valve_order)
 
 
 def limit_value(d: ReportData) -> float:
