@@ -16,6 +16,7 @@ import numpy as np
 
 from ..controllers import Gains, get, law_plant
 from . import kernel, lawloops
+from .metrics import METRIC_NAMES
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import ScenarioSet
@@ -75,31 +76,44 @@ def record_closed_loop(
 
 
 def trace_metrics(
-    trace: np.ndarray, sim: Simulation, u_max: float, hf_cutoff_hz: float = 50.0
+    trace: np.ndarray,
+    sim: Simulation,
+    u_max: float,
+    hf_cutoff_hz: float = 50.0,
+    mask: np.ndarray | None = None,
 ) -> dict[str, float]:
     """The SPEC §4 and §11 metrics of a full-length recorded trace, as the kernel
-    accumulates them (error on the true θ, increments of the acting command)."""
+    accumulates them (error on the true θ, increments of the acting command).
+
+    ``mask`` (n_steps,) bool restricts them to the samples it selects inside the metric
+    window (a phase, :mod:`ehstune.sim.phases`); the means are over those samples, NaN when
+    there are none. The filters and increments still run over every sample."""
     if trace.shape[0] != sim.n_steps:
         raise ValueError("metrics need the whole time grid (n_samples = sim.n_steps)")
-    k0 = sim.k_skip
+    sel = np.zeros(sim.n_steps, dtype=bool)
+    sel[sim.k_skip :] = True
+    if mask is not None:
+        sel &= np.asarray(mask, dtype=bool)
     n_p = len(kernel.RECORD_PLANT)
     col = {n: trace.shape[1] - n_p + j for j, n in enumerate(kernel.RECORD_PLANT)}
     e = trace[:, col["theta_true"]] - trace[:, kernel.RECORD_BASE.index("theta_d")]
     u = trace[:, col["u_act"]]
     uc = trace[:, kernel.R_UCMD]
     du = np.diff(u, prepend=0.0)
-    n_m = max(sim.n_steps - k0, 1)
     a = 1.0 / (1.0 + 2.0 * math.pi * hf_cutoff_hz * sim.sample_time)
     y = np.zeros_like(u)
     for k in range(1, u.size):  # y_0 = 0 (SPEC §11)
         y[k] = a * (y[k - 1] + du[k])
     dx = np.abs(np.diff(trace[:, col["x_v"]], prepend=0.0))
+    n_m = int(np.count_nonzero(sel)) if mask is not None else max(sim.n_steps - sim.k_skip, 1)
+    if n_m == 0:
+        return dict.fromkeys(METRIC_NAMES, math.nan)
     return {
-        "rms_error_deg": math.degrees(math.sqrt(float(np.sum(e[k0:] ** 2)) / n_m)),
-        "max_error_deg": math.degrees(float(np.max(np.abs(e[k0:]), initial=0.0))),
-        "chattering": float(np.sum(du[k0:] ** 2)) / n_m,
-        "saturation": float(np.count_nonzero(np.abs(uc[k0:]) > u_max)) / n_m,
-        "peak_command_V": float(np.max(np.abs(uc[k0:]), initial=0.0)),
-        "hf_power": float(np.sum(y[k0:] ** 2)) / n_m,
-        "travel": float(np.sum(dx[k0:])) / (n_m * sim.sample_time),
+        "rms_error_deg": math.degrees(math.sqrt(float(np.sum(e[sel] ** 2)) / n_m)),
+        "max_error_deg": math.degrees(float(np.max(np.abs(e[sel]), initial=0.0))),
+        "chattering": float(np.sum(du[sel] ** 2)) / n_m,
+        "saturation": float(np.count_nonzero(np.abs(uc[sel]) > u_max)) / n_m,
+        "peak_command_V": float(np.max(np.abs(uc[sel]), initial=0.0)),
+        "hf_power": float(np.sum(y[sel] ** 2)) / n_m,
+        "travel": float(np.sum(dx[sel])) / (n_m * sim.sample_time),
     }

@@ -38,6 +38,8 @@ _M_RMS, _M_MAX, _M_CHAT, _M_SAT, _M_PEAK, _M_HF, _M_TRAV, _M_DIV = (
     METRIC_COLUMNS.index(n) for n in METRIC_COLUMNS
 )
 assert METRIC_COLUMNS[-1] == "diverged"  # the metrics proper come first
+#: Width of a run's row of metrics; the per-phase columns of ehstune.sim.phases follow it.
+N_METRIC_COLUMNS = len(METRIC_COLUMNS)
 
 #: Channels of a trace row: t, θ, θd, e [rad], u_cmd, u [V], τL = A·PL [N·m], s1, s2.
 TRACE_CHANNELS: tuple[str, ...] = ("t", "theta", "theta_d", "e", "u_cmd", "u", "tau_L", "s1", "s2")

@@ -40,6 +40,7 @@ import numpy as np
 from ehstune.controllers.outer import UMAX_
 from ehstune.sim import effects as E
 from ehstune.sim import kernel as K
+from ehstune.sim import phases as PH
 from ehstune.sim.reference import reference_sine
 {law_import}
 
@@ -50,12 +51,14 @@ SENSE = {sense}  # sensor models between plant and law
 NOISE = {noise}  # noisy channels: 1 θ, 2 ω, 4 pressures (the other noise rows stay 0)
 NDEL = {ndel}  # rows of the delay buffer (the batch's largest delay_samples)
 LOAD = {load}  # load torque step
+PHASES = {phases}  # per-phase accumulators (ehstune.sim.phases), for simulate and the report
 PLANT_FX = ORDER > 0 or LOAD
 MX = K._THM if SENSE else K._TH  # first of the four rows the law reads
 Z0 = K.CTRL_ROW
 G0 = Z0 + NZ
 D0 = G0 + NG
-NW = D0 + NDEL
+P0 = D0 + NDEL
+NW = P0 + (PH.ROWS if PHASES else 0)
 L = K.LANES
 
 
@@ -85,6 +88,8 @@ def control_lanes(w, t, r, wk, p, hf_a):
         if NDEL > 0:
             ua = E.delayed(w, l, L, D0, NDEL, ua)
         xv = w[K._XV * L + l] if ORDER > 0 else ua
+        if PHASES:
+            PH.accumulate(w, l, L, P0, t, w[K._TH * L + l] - r[0], uc, ua, xv, wk, umax, hf_a)
         K.accumulate(w, l, L, w[K._TH * L + l] - r[0], uc, ua, xv, wk, umax, hf_a)
         w[K._U * L + l] = ua
         w[K._UC * L + l] = uc
@@ -168,6 +173,8 @@ def batch(nom, p, true_p, scen, fxs, keys, sens, gains, amp, w_ref, ts, n_steps,
             r = blk * L + l
             if r < n_runs:
                 K.finish_lane(w, l, L, n_m, ts, out[r])
+                if PHASES:
+                    PH.finish(w, l, L, P0, ts, out[r, K.N_METRIC_COLUMNS:])
 
 
 @nb.njit(cache={cache})
@@ -235,6 +242,7 @@ class LoopFlags(NamedTuple):
     noise: int = 0  # channels with σ > 0 that the law reads: 1 θ, 2 ω, 4 pressures
     delay_rows: int = 0  # largest delay_samples of the batch (0: no delay buffer)
     load: bool = False  # a load-torque step in some scenario
+    phases: bool = False  # per-phase metrics as well (ehstune.sim.phases; not for tuning)
 
 
 IDEAL = LoopFlags()  # every effect off: the loop of SPEC §1-§4
@@ -263,6 +271,7 @@ def source(spec: ControllerSpec, cache: bool = True, flags: LoopFlags = IDEAL) -
         noise=int(flags.noise),
         ndel=int(flags.delay_rows),
         load=bool(flags.load),
+        phases=bool(flags.phases),
     )
 
 
@@ -291,6 +300,7 @@ def _write_once(path: Path, text: str) -> None:
 _INLINED = (
     "ehstune.sim.kernel", "ehstune.sim.effects", "ehstune.sim.sensors", "ehstune.sim.noise",
     "ehstune.sim.plant", "ehstune.sim.reference", "ehstune.controllers.outer",
+    "ehstune.sim.phases",
 )  # fmt: skip
 
 

@@ -19,6 +19,7 @@ from ..controllers import ControllerSpec, Gains, get, law_plant
 from . import kernel, lawloops
 from .memory import batch_bytes, check_memory
 from .metrics import METRIC_NAMES, aggregate
+from .phases import N_OUT, PhaseMetrics, phase_metrics, phase_table
 from .plant import RELATIVE_FIELDS, PlantParams
 from .reference import Reference
 from .scenarios import ScenarioSet
@@ -64,12 +65,14 @@ class BatchResult(NamedTuple):
 
     ``metrics``: shape (G, S, M) in the order of ``METRIC_NAMES`` (+inf when diverged);
     ``diverged``: (G, S) bool; ``traces``: (n_rec, n_samples, 9) channels of
-    ``kernel.TRACE_CHANNELS`` for the requested runs, in the order given.
+    ``kernel.TRACE_CHANNELS`` for the requested runs, in the order given; ``phases``: one
+    :class:`~ehstune.sim.phases.PhaseMetrics` per gain set (``run_batch(phases=True)``).
     """
 
     metrics: np.ndarray
     diverged: np.ndarray
     traces: np.ndarray
+    phases: tuple[PhaseMetrics, ...] | None = None
 
 
 def true_plant(plant: PlantParams, scenarios: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
@@ -146,6 +149,7 @@ def run_batch(
     controller: str | None = None,
     sensors: Sensors | None = None,
     hf_cutoff_hz: float = 50.0,
+    phases: bool = False,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
@@ -154,6 +158,8 @@ def run_batch(
     scenario index) pairs whose traces are kept every ``decimation`` samples. ``sensors``
     (default: exact) and the valve order of ``plant`` and the scenarios' deployment factors
     switch the effects of SPEC §10 on; ``hf_cutoff_hz`` is f_c of ``hf_power`` (SPEC §11).
+    ``phases`` also splits the metrics by δ_f and load phase (a loop compiled with the extra
+    accumulators; the whole-window metrics are the same bits).
     """
     sensors = Sensors() if sensors is None else sensors
     spec = _spec_of(gains, controller)
@@ -181,8 +187,9 @@ def run_batch(
             raise ValueError(f"record index {(i_g, i_s)} is outside the batch")
         rec[i_g * n_s + i_s] = slot
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
-    out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
-    lawloops.loops(spec, loop_flags(plant, sensors, scenarios)).batch(
+    out = np.empty((rows.shape[0] * n_s, kernel.N_METRIC_COLUMNS + (N_OUT if phases else 0)))
+    flags = loop_flags(plant, sensors, scenarios)._replace(phases=phases)
+    lawloops.loops(spec, flags).batch(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
         true_p,
@@ -205,7 +212,12 @@ def run_batch(
     )
     out = out.reshape(rows.shape[0], n_s, -1)
     n_metrics = kernel.METRIC_COLUMNS.index("diverged")
-    return BatchResult(out[:, :, :n_metrics], out[:, :, n_metrics] > 0.5, trace)
+    ph = None
+    if phases:
+        cols = (scenarios.switch_time, scenarios.effect("load_torque"), scenarios.effect("load_time"))
+        grid = (sim.n_steps, sim.k_skip, sim.sample_time)
+        ph = tuple(phase_metrics(o[:, kernel.N_METRIC_COLUMNS :], *cols, *grid) for o in out)
+    return BatchResult(out[:, :, :n_metrics], out[:, :, n_metrics] > 0.5, trace, ph)
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -222,6 +234,7 @@ class SimulationResult(NamedTuple):
     diverged: np.ndarray  # (S,) bool
     aggregate_spec: str
     trace: np.ndarray | None = None  # (n_samples, 9) of the first scenario, if requested
+    phases: PhaseMetrics | None = None  # the metrics by δ_f and load phase, if computed
 
     def trace_frame(self) -> pd.DataFrame:
         """The recorded trace of the first scenario, one column per ``kernel.TRACE_CHANNELS``."""
@@ -247,6 +260,7 @@ class SimulationResult(NamedTuple):
             "gains": self.gains.to_dict(),
             "scenarios": scen,
             "aggregate": {k: _finite_or_none(v) for k, v in self.aggregate().items()},
+            **({"phases": self.phases.to_dict(self.aggregate_spec)} if self.phases else {}),
         }
 
     def to_json(self) -> str:
@@ -276,6 +290,8 @@ class SimulationResult(NamedTuple):
             )
         a = self.aggregate()
         lines.append(f"{self.aggregate_spec:>42}  {_row(a)}")
+        if self.phases is not None:
+            lines += ["", phase_table(self.phases, self.aggregate_spec)]
         return "\n".join(lines)
 
 
@@ -299,10 +315,12 @@ def simulate_study(
     gains: Gains,
     trace_first: bool = False,
     decimation: int = 10,
+    phases: bool = True,
 ) -> SimulationResult:
     """Simulate ``gains`` of ``controller`` over the study's scenario set.
 
-    With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples.
+    With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples;
+    ``phases`` adds the metrics by δ_f and load phase (:mod:`ehstune.sim.phases`).
     """
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
@@ -317,6 +335,7 @@ def simulate_study(
         decimation=decimation,
         sensors=study.sensors,
         hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        phases=phases,
     )
     return SimulationResult(
         controller,
@@ -326,4 +345,5 @@ def simulate_study(
         res.diverged[0],
         study.objectives.aggregate,
         res.traces[0] if trace_first else None,
+        res.phases[0] if res.phases else None,
     )
