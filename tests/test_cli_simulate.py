@@ -42,7 +42,8 @@ def test_simulate_json_is_the_spec_object() -> None:
     r = ehstune("simulate", PAPER, "--controller", "stabc", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)  # stdout is exactly one JSON object
-    assert list(out) == ["controller", "gains", "scenarios", "aggregate"]
+    # the SPEC §8 keys, then the metrics by phase (docs/results-format.md)
+    assert list(out) == ["controller", "gains", "scenarios", "aggregate", "phases"]
     assert out["controller"] == "stabc"
     assert list(out["gains"]) == list(get("stabc").all_gain_names)
     assert out["gains"]["eps"] == pytest.approx(0.025)
@@ -57,6 +58,18 @@ def test_simulate_json_is_the_spec_object() -> None:
     )
     assert sc["diverged"] is False
     assert list(out["aggregate"]) == list(METRIC_NAMES)
+    # the paper's case by phase: +50 % Δf on [0.1, 5) s, −50 % on [5, 10) s
+    ph = out["phases"]
+    assert ph["names"] == ["df_before", "df_after"]
+    before, after = ph["scenarios"][0]["df_before"], ph["scenarios"][0]["df_after"]
+    assert (before["samples"], after["samples"]) == (49_000, 50_000)
+    assert (before["t_start"], before["t_end"], after["t_end"]) == pytest.approx((0.1, 5.0, 10.0))
+    n = 99_000
+    rms2 = (before["samples"] * before["rms_error_deg"] ** 2
+            + after["samples"] * after["rms_error_deg"] ** 2) / n  # fmt: skip
+    assert math.sqrt(rms2) == pytest.approx(sc["rms_error_deg"], rel=1e-12)
+    assert max(before["max_error_deg"], after["max_error_deg"]) == sc["max_error_deg"]
+    assert ph["aggregate"]["df_after"] == {"scenarios": 1, **{m: after[m] for m in METRIC_NAMES}}
     # The numbers are those of the library call (SPEC §9: the paper's gains saturate).
     study = load_study(PAPER)
     given = {k: v for k, v in out["gains"].items() if k != "eps"}

@@ -26,6 +26,7 @@ from .data import ReportData
 from .decision_blocks import decision_blocks
 from .escape import user_markdown
 from .figures import draw_all
+from .phase_blocks import phase_blocks
 from .resim_blocks import paired_blocks, time_domain_blocks
 
 
@@ -39,6 +40,7 @@ def report_blocks(rep: Report, figs: dict[str, Path]) -> list[Block]:
         *rb._recommended(d),
         *paired_blocks(rep),
         *time_domain_blocks(d),
+        *phase_blocks(d),
         *stability_blocks(d),
         *extras_blocks(d),
     ]

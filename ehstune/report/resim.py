@@ -8,7 +8,7 @@ aggregates), then traces on the paper's case and on each controller's worst scen
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -16,6 +16,7 @@ import pandas as pd
 
 from ..controllers import Gains
 from ..sim.metrics import METRIC_NAMES, aggregate
+from ..sim.phases import PhaseMetrics
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import run_batch, trace_frame
 from ..tune.results import Results
@@ -34,6 +35,7 @@ class TraceCase:
     scenario: dict[str, Any]  # ScenarioSet.record
     traces: dict[str, pd.DataFrame]  # controller → trace (kernel.TRACE_CHANNELS, SI)
     metrics: dict[str, dict[str, float]]  # controller → metric → value on this scenario
+    phases: dict[str, PhaseMetrics] = field(default_factory=dict)  # controller → its phases
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,8 @@ class Resimulation:
     worst: dict[str, int]  # controller → scenario index of its worst ``worst_metric``
     worst_metric: str
     cases: list[TraceCase]
+    #: controller → metrics by δ_f and load phase over the set (ehstune.sim.phases)
+    phases: dict[str, PhaseMetrics] = field(default_factory=dict)
 
 
 def _labels(names: list[str]) -> str:
@@ -91,13 +95,15 @@ def resimulate(
     """
     st, scen = res.study, res.scenarios
     j = METRIC_NAMES.index(worst_metric)
-    metrics, diverged, worst, stored, recomputed = {}, {}, {}, {}, {}
+    metrics, diverged, worst, stored, recomputed, phases = {}, {}, {}, {}, {}, {}
     for c, g in recs.items():
         b = run_batch(
             st.plant, [g], scen, st.simulation, st.reference,
-            sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
+            sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, phases=True,
         )  # fmt: skip
         metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
+        if b.phases:
+            phases[c] = b.phases[0]
         worst[c] = int(
             np.argmax(np.where(np.isnan(b.metrics[0][:, j]), np.inf, b.metrics[0][:, j]))
         )
@@ -128,13 +134,15 @@ def resimulate(
     cases = []
     for key, title, sset, i in wanted:
         sub = sset.subset([i])
-        traces, mets = {}, {}
+        traces, mets, ph = {}, {}, {}
         for c, g in recs.items():
             b = run_batch(
                 st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], dec,
-                sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
+                sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, phases=True,
             )  # fmt: skip
             traces[c] = trace_frame(b.traces[0])
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
-        cases.append(TraceCase(key, title, sub.record(0), traces, mets))
-    return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases)
+            if b.phases:
+                ph[c] = b.phases[0]
+        cases.append(TraceCase(key, title, sub.record(0), traces, mets, ph))
+    return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases, phases)

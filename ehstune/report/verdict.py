@@ -13,13 +13,14 @@ from ..tune.pareto import PairedTest
 from .data import ReportData
 from .fmt import fmt, fmt_p, pct, times
 from .limits import limit_comparison, limit_value
+from .phases import TRACKING_TOL_DEG, claim_sentence, phase_report
 from .statistics import Comparison, Pair
 from .style import label as _name
 
-__all__ = ["fmt", "fmt_p", "paired_sentence", "pct", "times", "write_verdict"]
+__all__ = [
+    "TRACKING_TOL_DEG", "fmt", "fmt_p", "paired_sentence", "pct", "times", "write_verdict",
+]  # fmt: skip
 
-#: Tracking tolerance the paper's figures suggest [deg] (SPEC §9).
-TRACKING_TOL_DEG = 0.05
 #: Smallest number of paired scenarios for which a two-sided signed-rank p can fall below 0.05.
 MIN_WILCOXON_N = 6
 
@@ -174,19 +175,11 @@ def _tracking(d: ReportData) -> list[str]:
             f" on scenario {i} ({_scenario_text(d.scenarios.record(i))})."
         )
     case = next((k for k in rs.cases if k.key == "paper_case"), None)
-    if case is not None:
-        above = [c for c, m in case.metrics.items() if not m["max_error_deg"] <= TRACKING_TOL_DEG]
-        vals = ", ".join(
-            f"{_name(c)} {fmt(m['max_error_deg'], 'deg')}" for c, m in case.metrics.items()
-        )
-        if len(above) == len(case.metrics):
-            verdict = f"no recommended point stays within {TRACKING_TOL_DEG}°"
-        elif above:
-            verdict = f"only {', '.join(_name(c) for c in case.metrics if c not in above)} stays "
-            verdict += f"within {TRACKING_TOL_DEG}°"
-        else:
-            verdict = f"every recommended point stays within {TRACKING_TOL_DEG}°"
-        out.append(f"On the paper's case the max |error| is {vals}: {verdict}.")
+    pr = phase_report(d)
+    if case is not None and pr is not None:
+        whole = {c: m["max_error_deg"] for c, m in case.metrics.items()}
+        s = claim_sentence(pr, whole)
+        out += [s] if s else []
     return out
 
 

@@ -214,7 +214,8 @@ def run_batch(
     n_metrics = kernel.METRIC_COLUMNS.index("diverged")
     ph = None
     if phases:
-        cols = (scenarios.switch_time, scenarios.effect("load_torque"), scenarios.effect("load_time"))
+        fx = scenarios.effect
+        cols = (scenarios.switch_time, fx("load_torque"), fx("load_time"))
         grid = (sim.n_steps, sim.k_skip, sim.sample_time)
         ph = tuple(phase_metrics(o[:, kernel.N_METRIC_COLUMNS :], *cols, *grid) for o in out)
     return BatchResult(out[:, :, :n_metrics], out[:, :, n_metrics] > 0.5, trace, ph)
