@@ -53,6 +53,7 @@ _LAZY: dict[str, tuple[str, str]] = {
     "ScenarioSet": ("sim.scenarios", "ScenarioSet"),
     "Uncertainty": ("sim.scenarios", "Uncertainty"),
     "sample_scenarios": ("sim.scenarios", "sample_scenarios"),
+    "PhaseMetrics": ("sim.phases", "PhaseMetrics"),
     "BatchResult": ("sim.simulation", "BatchResult"),
     "Simulation": ("sim.simulation", "Simulation"),
     "SimulationResult": ("sim.simulation", "SimulationResult"),
@@ -119,6 +120,7 @@ if TYPE_CHECKING:
     from .report.build import build_report
     from .report.render import write_report
     from .sim.metrics import METRIC_NAMES, aggregate
+    from .sim.phases import PhaseMetrics
     from .sim.plant import PlantParams
     from .sim.reference import Reference
     from .sim.scenarios import FixedScenario, ScenarioSet, Uncertainty, sample_scenarios
@@ -176,6 +178,7 @@ __all__ = [
     "LimitResult",
     "LmiResult",
     "PerturbationBounds",
+    "PhaseMetrics",
     "PlantParams",
     "Reference",
     "Results",
