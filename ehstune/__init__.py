@@ -57,6 +57,7 @@ _LAZY: dict[str, tuple[str, str]] = {
     "ScenarioSet": ("sim.scenarios", "ScenarioSet"),
     "Uncertainty": ("sim.scenarios", "Uncertainty"),
     "sample_scenarios": ("sim.scenarios", "sample_scenarios"),
+    "PhaseMetrics": ("sim.phases", "PhaseMetrics"),
     "BatchResult": ("sim.simulation", "BatchResult"),
     "Simulation": ("sim.simulation", "Simulation"),
     "SimulationResult": ("sim.simulation", "SimulationResult"),
@@ -123,6 +124,7 @@ if TYPE_CHECKING:
     from .report.build import build_report
     from .report.render import write_report
     from .sim.metrics import METRIC_NAMES, aggregate
+    from .sim.phases import PhaseMetrics
     from .sim.plant import PlantParams
     from .sim.reference import (
         ChirpReference,
@@ -188,6 +190,7 @@ __all__ = [
     "LmiResult",
     "MultisineReference",
     "PerturbationBounds",
+    "PhaseMetrics",
     "PlantParams",
     "Reference",
     "Results",
