@@ -16,6 +16,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     model_serializer,
     model_validator,
@@ -36,6 +37,8 @@ _FROZEN = ConfigDict(frozen=True, extra="forbid", strict=True)
 #: Study names become directory names, optuna study names and C comments: a safe identifier
 #: set, matched as a whole (``fullmatch``: ``$`` would accept a trailing newline).
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: Suffix of the name of a study's ideal twin (:meth:`Study.without_effects`).
+IDEAL_SUFFIX = "-ideal"
 
 Sampler = Literal["nsga2", "tpe", "random", "gp"]
 
@@ -266,6 +269,16 @@ class ReportConfig(BaseModel):
     max_saturation: float = Field(0.5, gt=0.0, le=1.0, allow_inf_nan=False)
     max_rail_reversal_hz: float = Field(100.0, gt=0.0, allow_inf_nan=False)
     tie_tolerance: float = Field(0.05, ge=0.0, lt=1.0, allow_inf_nan=False)
+    # tune the ideal twin for the transfer gap; None: when the study has deployment effects
+    transfer: bool | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """An unset ``transfer`` is not written out, so earlier results keep their bytes."""
+        d: dict[str, object] = handler(self)
+        if d.get("transfer") is None:
+            d.pop("transfer", None)
+        return d
 
     @model_validator(mode="after")
     def _check(self) -> ReportConfig:
@@ -310,12 +323,39 @@ class Study(BaseModel):
         }
         return {**data, "search": {**search, **extra}} if extra else data
 
+    @model_validator(mode="before")
+    @classmethod
+    def _ideal_loop(cls, data: Any) -> Any:
+        """``[simulation] effects = false``: the ideal valve and exact, immediate sensors."""
+        if not isinstance(data, dict):
+            return data
+        sim = data.get("simulation")
+        if not (isinstance(sim, dict) and sim.get("effects") is False):
+            return data
+        plant = data.get("plant", {})
+        if isinstance(plant, dict):
+            plant = {k: v for k, v in plant.items() if k != "valve_order"}
+        return {**data, "plant": plant, "sensors": {}}
+
     @model_validator(mode="after")
     def _check(self) -> Study:
         if self.uncertainty.delay_samples is not None and self.sensors.delay_samples != 0:
             raise ValueError(
                 "uncertainty.delay_samples: give delay_samples in [sensors] or in "
                 "[uncertainty], not both"
+            )
+        if not self.simulation.effects and (
+            self.plant.valve_order or self.sensors.active or self.sensors.delay_samples
+        ):
+            raise ValueError(
+                "simulation.effects = false turns the valve and the sensors off; "
+                "build the study from a file or with Study.without_effects()"
+            )
+        if self.tunes_twin and len(self.study.name) + len(IDEAL_SUFFIX) > 64:
+            raise ValueError(
+                f"study.name must be at most {64 - len(IDEAL_SUFFIX)} characters when the "
+                f"ideal twin is tuned (its name ends in {IDEAL_SUFFIX!r}; or set "
+                "[report] transfer = false)"
             )
         w = self.report.weights
         if w is not None and len(w) != len(self.objectives.names):
@@ -338,8 +378,45 @@ class Study(BaseModel):
         return self.study.name
 
     def scenario_set(self) -> ScenarioSet:
-        """The study's scenario set, seeded by ``[study].seed`` (common random numbers)."""
-        return sample_scenarios(self.uncertainty, self.study.seed, self.sensors.delay_samples)
+        """The study's scenario set, seeded by ``[study].seed`` (common random numbers).
+
+        With ``[simulation] effects = false`` the deployment factors are sampled as the file
+        gives them and then set to their defaults, so the leakage, friction and Δf of every
+        scenario are those of the same study with its effects."""
+        scen = sample_scenarios(self.uncertainty, self.study.seed, self.sensors.delay_samples)
+        return scen if self.simulation.effects else scen.without_effects()
+
+    @property
+    def has_effects(self) -> bool:
+        """Whether any SPEC §10 effect is on: a dynamic valve, sensor models, a delay or a
+        load torque in some scenario."""
+        if not self.simulation.effects:
+            return False
+        if self.plant.valve_order or self.sensors.active or self.sensors.delay_samples:
+            return True
+        u = self.uncertainty
+        delays = [u.effect_range("delay_samples", 0)[1]] + [
+            float(f.delay_samples) for f in u.fixed if f.delay_samples is not None
+        ]
+        torques = [*u.effect_range("load_torque"), *(f.load_torque or 0.0 for f in u.fixed)]
+        return max(delays) > 0 or any(t != 0.0 for t in torques)
+
+    @property
+    def tunes_twin(self) -> bool:
+        """Whether ``ehstune tune`` also tunes the ideal twin (``[report] transfer``, by
+        default on when the study has deployment effects)."""
+        on = self.report.transfer
+        return self.has_effects and (on is None or on)
+
+    def without_effects(self) -> Study:
+        """The study's ideal twin: the same study named ``<name>-ideal`` with
+        ``[simulation] effects = false`` (same seed, controllers, objectives, budget and
+        scenarios, every deployment effect off) and no twin of its own."""
+        d = self.model_dump(mode="json", by_alias=True)
+        d["study"]["name"] = self.name + IDEAL_SUFFIX
+        d["simulation"]["effects"] = False
+        d["report"]["transfer"] = False
+        return parse_study(d)
 
     def ranges(self, controller: str) -> dict[str, GainRange]:
         """Gain name (SPEC §3.4) → search range of ``controller``."""

@@ -283,6 +283,22 @@ class ScenarioSet:
             self.keys[ix],
         )
 
+    def without_effects(self) -> ScenarioSet:
+        """The same scenarios (leakage, friction, Δf, parameter errors, noise keys) with every
+        deployment factor at its SPEC §10 default: the scenario set of the study's ideal loop."""
+        return ScenarioSet(
+            self.leakage_scale,
+            self.friction,
+            self.delta_f_before,
+            self.delta_f_after,
+            self.switch_time,
+            self.relative,
+            self.source,
+            self.seed,
+            None,
+            self.keys,
+        )
+
     @classmethod
     def from_frame(cls, df: pd.DataFrame, seed: int = 0, source: str | None = None) -> ScenarioSet:
         """Inverse of :meth:`to_frame` (frames without deployment columns get the defaults);

@@ -13,7 +13,14 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import pandas as pd
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    model_serializer,
+    model_validator,
+)
 
 from ..controllers import ControllerSpec, Gains, get, law_plant
 from . import kernel, lawloops
@@ -37,6 +44,17 @@ class Simulation(BaseModel):
     sample_time: float = Field(1e-4, gt=0.0, allow_inf_nan=False)  # s, controller period (ZOH)
     substeps: int = Field(1, ge=1, le=64)  # RK4 steps per sample
     t_skip: float = Field(0.1, ge=0.0, allow_inf_nan=False)  # s, start of the metric window
+    # False: the study's ideal loop, every SPEC §10 effect off on the same scenarios (the
+    # study turns its [plant] valve and [sensors] off and strips the scenario set's factors)
+    effects: bool = True
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """``effects = true`` is not written out, so files of earlier studies keep their bytes."""
+        d: dict[str, object] = handler(self)
+        if d.get("effects") is True:
+            del d["effects"]
+        return d
 
     @model_validator(mode="after")
     def _check(self) -> Simulation:

@@ -37,9 +37,12 @@ def metric_ceilings(study: Study) -> dict[str, float]:
     Optuna stores no inf, and a huge stand-in (it was 1e12) squashes every plot of the study,
     so a diverged trial is told a bound of each metric over runs that did not diverge: such a
     run keeps |θ| < θ_lim, so |e| = |θd − θ| < A + θ_lim; the applied command lies in ±u_max,
-    so its sample-to-sample increment is at most 2·u_max; saturation is a fraction. The
-    unclipped peak command has no bound and is told as ``DIVERGED_PEAK_FACTOR``·u_max. The
-    ``divergence`` constraint (+1) keeps the trial infeasible whatever its values.
+    so its sample-to-sample increment is at most 2·u_max, and so is the high-pass of SPEC §11
+    (y = u − z with z a unit-gain low-pass of u that starts at u_0, so |z| ≤ u_max);
+    saturation is a fraction. The unclipped peak command and the spool travel of a dynamic
+    valve have no such bound and are told as ``DIVERGED_PEAK_FACTOR`` times u_max and
+    2·u_max/Ts (the ideal valve's bound). The ``divergence`` constraint (+1) keeps the trial
+    infeasible whatever its values.
     """
     err = math.degrees(study.reference.amplitude + study.plant.theta_limit)
     u_max = study.plant.u_max
@@ -47,6 +50,8 @@ def metric_ceilings(study: Study) -> dict[str, float]:
         "rms_error_deg": err,
         "max_error_deg": err,
         "chattering": (2.0 * u_max) ** 2,
+        "hf_power": (2.0 * u_max) ** 2,
+        "travel": DIVERGED_PEAK_FACTOR * 2.0 * u_max / study.simulation.sample_time,
         "saturation": 1.0,
         "peak_command_V": DIVERGED_PEAK_FACTOR * u_max,
     }

@@ -39,9 +39,10 @@ def best_text(names: list[str], best: list[tuple[float, int]]) -> str:
 
 
 class TuneProgress:
-    """One bar per controller. ``quiet`` turns it off (``update`` then does nothing)."""
+    """One bar per controller, named ``tag`` + controller. ``quiet`` turns it off (``update``
+    then does nothing)."""
 
-    def __init__(self, study: Study, target: int, quiet: bool) -> None:
+    def __init__(self, study: Study, target: int, quiet: bool, tag: str = "") -> None:
         self.names = list(study.objectives.names)
         self.target = target
         self.quiet = quiet
@@ -56,7 +57,7 @@ class TuneProgress:
         )
         self._last_note = ""
         self._tasks = {
-            c: self._progress.add_task(c, total=target, feasible=0, best="")
+            c: self._progress.add_task(tag + c, total=target, feasible=0, best="")
             for c in study.study.controllers
         }
 

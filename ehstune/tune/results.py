@@ -50,6 +50,8 @@ STUDY_FILE = "study.json"
 SCENARIOS_FILE = "scenarios.parquet"
 TRIALS_FILE = "trials.parquet"
 TRIALS_CSV = "trials.csv"
+#: Subdirectory holding the results of the study's ideal twin (a results directory itself).
+IDEAL_DIR = "ideal"
 #: ``trial`` and ``state`` of the paper baseline row (not an optuna trial).
 BASELINE_TRIAL = -1
 BASELINE_STATE = "BASELINE"

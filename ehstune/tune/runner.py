@@ -1,8 +1,9 @@
 """Tuning studies on optuna: the entry point ``tune`` (run or resume, locally or distributed).
 
 One multi-objective optuna study per controller, named ``<study>/<controller>``, all in the
-same storage (SQLite at ``results/<name>/study.db`` by default, any optuna RDB URL
-otherwise). ``trials`` is the total target of COMPLETE trials: re-running after a crash
+same storage: SQLite at ``results/<name>/study.db`` by default, any optuna RDB URL
+otherwise. A study with deployment effects has an ideal twin, ``<study>-ideal/<controller>``
+in the same storage, tuned after it by the same code (results in ``results/<name>/ideal/``). ``trials`` is the total target of COMPLETE trials: re-running after a crash
 completes the missing ones. Trials left RUNNING by a dead worker are failed once silent for
 the grace period (with or without a heartbeat) and retried with the same parameters. The
 paper's gains are a baseline evaluation stored beside each study (:mod:`.baseline`), not a
@@ -36,7 +37,7 @@ from .frame import trials_frame
 from .loop import make_sampler, run_worker, sampler_seed
 from .progress import TuneProgress
 from .records import counts, study_name
-from .results import build_meta, write_results
+from .results import IDEAL_DIR, build_meta, write_results
 from .signals import StopSignals
 from .storage import open_storage, storage_errors, storage_url
 from .workers import run_processes
@@ -89,22 +90,27 @@ def create_studies(study: Study, storage: RDBStorage) -> dict[str, optuna.Study]
 
 
 class TuneSummary(NamedTuple):
-    """What a ``tune`` run produced."""
+    """What a ``tune`` run produced; ``twin`` is the ideal twin's (``[report] transfer``)."""
 
     results_dir: Path
     storage: str
     counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
     wall_s: float
     files: list[Path]
+    twin: TuneSummary | None = None
 
     def to_text(self) -> str:
         lines = [f"storage: {self.storage}"]
         for c, (done, feas) in self.counts.items():
             note = "" if feas else "  — no trial is feasible under the enforced constraints"
             lines.append(f"{c}: {done} complete trials, {feas} feasible{note}")
+        if self.twin is not None:
+            lines.append("ideal twin (every deployment effect off, for the transfer gap):")
+            for c, (done, feas) in self.twin.counts.items():
+                lines.append(f"  {c}: {done} complete trials, {feas} feasible")
         lines.append(f"wall time: {self.wall_s:.1f} s")
         lines.append(f"results in {self.results_dir}/:")
-        lines += [f"  {p.name}" for p in self.files]
+        lines += [f"  {p.relative_to(self.results_dir)}" for p in self.files]
         return "\n".join(lines)
 
 
@@ -165,9 +171,11 @@ def tune(
 
     ``workers`` > 1 starts that many local worker processes sharing the storage. Results are
     written to ``<results_root>/<name>/`` at the end, also after an interruption, but never
-    when the storage could not be read. Raises ``Interrupted`` after SIGINT/SIGTERM (from the
-    main thread), ``StorageError`` for a damaged or full storage, ``ResultsError`` when the
-    results cannot be written.
+    when the storage could not be read. When the study has deployment effects (and
+    ``[report] transfer`` is not false) its ideal twin (:meth:`Study.without_effects`) is
+    tuned next, the same way, in the same storage, into ``<name>/ideal/``. Raises
+    ``Interrupted`` after SIGINT/SIGTERM (from the main thread), ``StorageError`` for a damaged
+    or full storage, ``ResultsError`` when the results cannot be written.
     """
     if workers < 1:
         raise ConfigError("workers", "must be >= 1")
@@ -176,8 +184,34 @@ def tune(
     t0 = time.perf_counter()
     url = storage_url(study, opts.storage, opts.results_root)
     out_dir = Path(opts.results_root) / study.name
+    twin = study.without_effects() if study.tunes_twin else None
+    with StopSignals() as stop:
+        counts_, files = _tune_one(study, url, out_dir, workers, quiet, stop)
+        twin_summary = None
+        if twin is not None:
+            t1 = time.perf_counter()
+            twin_dir = out_dir / IDEAL_DIR
+            twin_counts, twin_files = _tune_one(twin, url, twin_dir, workers, quiet, stop, "ideal ")
+            twin_summary = TuneSummary(
+                twin_dir, url, twin_counts, time.perf_counter() - t1, twin_files
+            )
+            files += twin_files
+    return TuneSummary(out_dir, url, counts_, time.perf_counter() - t0, files, twin_summary)
+
+
+def _tune_one(
+    study: Study,
+    url: str,
+    out_dir: Path,
+    workers: int,
+    quiet: bool,
+    stop: StopSignals,
+    tag: str = "",
+) -> tuple[dict[str, tuple[int, int]], list[Path]]:
+    """Run or resume one study's optuna studies to their target and write ``out_dir``;
+    (controller → (complete, feasible), files written)."""
     target, seed = study.study.trials, study.study.seed
-    with StopSignals() as stop, storage_errors(url):
+    with storage_errors(url):
         storage = open_storage(url)
         scenarios = study.scenario_set()
         bounds = estimate_study_bounds(study)
@@ -186,7 +220,7 @@ def tune(
         for c, s in studies.items():  # after the check: names must match the stored trials
             describe_study(s, study.objectives.names, constraint_keys(study, c))
         try:
-            with TuneProgress(study, target, quiet) as bar:
+            with TuneProgress(study, target, quiet, tag) as bar:
                 ensure_baselines(study, studies, scenarios, bounds)
                 stop.check()
                 if workers == 1:
@@ -201,5 +235,4 @@ def tune(
                 _write(out_dir, study, studies, url, scenarios, bounds)
             raise
         files = _write(out_dir, study, studies, url, scenarios, bounds)
-        summary = {c: counts(s)[::2] for c, s in studies.items()}
-    return TuneSummary(out_dir, url, summary, time.perf_counter() - t0, files)
+        return {c: counts(s)[::2] for c, s in studies.items()}, files
