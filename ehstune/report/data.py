@@ -26,6 +26,7 @@ from ..tune import pareto
 from ..tune.results import BASELINE_STATE, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
+from .transfer import TransferGap, transfer_gap
 from .style import label, report_order
 
 #: How many least-infeasible trials are shown when a controller has no feasible one.
@@ -88,6 +89,7 @@ class ReportData:
     limit: dict[str, Any] | None
     sensitivity: dict[str, pd.DataFrame]
     notes: list[str]
+    transfer: TransferGap | None = None  # the study has deployment effects (SPEC §10)
 
 
 def gain_columns(row: pd.Series) -> list[str]:
@@ -262,6 +264,11 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         if recs
         else None
     )
+    gap = (
+        transfer_gap(res, recs, {c: int(rows[c]["trial"]) for c in recs}, resim)
+        if recs and st.has_effects
+        else None
+    )
     limit, sens = _read_extras(res.path)
     return ReportData(
         name=st.name,
@@ -281,6 +288,7 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         limit=limit,
         sensitivity=sens,
         notes=notes,
+        transfer=gap,
     )
 
 

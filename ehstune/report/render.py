@@ -27,6 +27,7 @@ from .decision_blocks import decision_blocks
 from .escape import user_markdown
 from .figures import draw_all
 from .resim_blocks import paired_blocks, time_domain_blocks
+from .transfer_blocks import transfer_blocks
 
 
 def report_blocks(rep: Report, figs: dict[str, Path]) -> list[Block]:
@@ -37,6 +38,7 @@ def report_blocks(rep: Report, figs: dict[str, Path]) -> list[Block]:
         *rb._overview(rep),
         *rb._fronts(rep, figs),
         *rb._recommended(d),
+        *transfer_blocks(d),
         *paired_blocks(rep),
         *time_domain_blocks(d),
         *stability_blocks(d),

@@ -1,8 +1,10 @@
 """Re-simulations of a report's recommended points (per-scenario metrics and traces).
 
-The only simulations a report runs: each recommended gain set over the study's scenario set
-(common random numbers, for the paired comparison and a consistency check against the stored
-aggregates), then traces on the paper's case and on each controller's worst scenario.
+The simulations a report runs go through :func:`simulate_set` (and the traces through
+``run_batch`` directly): each recommended gain set over the study's scenario set (common
+random numbers, for the paired comparison and a consistency check against the stored
+aggregates), then traces on the paper's case and on each controller's worst scenario. The
+transfer gap (:mod:`ehstune.report.transfer`) runs the same on the study's ideal loop.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from ..controllers import Gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import run_batch, trace_frame
+from ..study import Study
 from ..tune.results import Results
 from .style import label
 
@@ -82,6 +85,16 @@ def paper_case_index(scenarios: ScenarioSet) -> int | None:
     return None
 
 
+def simulate_set(study: Study, g: Gains, scen: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
+    """One gain set over ``scen`` with the study's plant, sensors and grid: per-scenario
+    metrics (S, M) in METRIC_NAMES order and diverged (S,)."""
+    b = run_batch(
+        study.plant, [g], scen, study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+    )  # fmt: skip
+    return b.metrics[0], b.diverged[0]
+
+
 def resimulate(
     res: Results, recs: dict[str, Gains], rows: dict[str, pd.Series], worst_metric: str
 ) -> Resimulation:
@@ -93,16 +106,10 @@ def resimulate(
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed = {}, {}, {}, {}, {}
     for c, g in recs.items():
-        b = run_batch(
-            st.plant, [g], scen, st.simulation, st.reference,
-            sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
-        )  # fmt: skip
-        metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
-        worst[c] = int(
-            np.argmax(np.where(np.isnan(b.metrics[0][:, j]), np.inf, b.metrics[0][:, j]))
-        )
+        metrics[c], diverged[c] = simulate_set(st, g, scen)
+        worst[c] = int(np.argmax(np.where(np.isnan(metrics[c][:, j]), np.inf, metrics[c][:, j])))
         stored[c] = {m: float(rows[c][m]) for m in METRIC_NAMES if m in rows[c]}
-        agg = aggregate(b.metrics[0].T, st.objectives.aggregate)
+        agg = aggregate(metrics[c].T, st.objectives.aggregate)
         recomputed[c] = {m: float(agg[k]) for k, m in enumerate(METRIC_NAMES)}
     # Scenarios to trace: the paper's case, then each controller's worst one (deduplicated).
     wanted: list[tuple[str, str, ScenarioSet, int]] = []
