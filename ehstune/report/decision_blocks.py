@@ -188,6 +188,13 @@ def decision_blocks(d: ReportData, dec: Decision) -> list[Block]:
     a = ch.chosen
     if a is not None:
         out += [_gains_table(a), _p("Export it with " + _export(d, a) + ".")]
+        if d.transfer is not None and a.controller in d.transfer.rows:
+            out.append(
+                _p(
+                    "Transfer gap (section below): "
+                    + html.escape(d.transfer.statement(a.controller))
+                )
+            )
     why = [html.escape(r) for r in ch.reasons if a is not None]
     why += [html.escape(r) for r in _rejected(dec)]
     why += [f"Trade-off: {html.escape(t)}." for t in ch.tradeoffs]

@@ -33,16 +33,16 @@ def _point_rows(
 
 
 def transfer_blocks(d: ReportData) -> list[Block]:
-    """The "Transfer gap" section; a sentence only when the study has no effects."""
-    out = [_h("Transfer gap")]
+    """The "Transfer gap" section; only a sentence when there is no gap to show."""
     gap = d.transfer
     if gap is None:
         why = (
             "no recommended point to simulate"
             if d.study.has_effects
-            else "the study has no deployment effects (SPEC §10), so its loop is the ideal one"
+            else "the study has no deployment effects (SPEC §10), its loop is the ideal one"
         )
-        return [*out, _p(f"Not shown: {why}.")]
+        return [_p(f"No transfer gap: {why}.")]
+    out = [_h("Transfer gap")]
     out.append(_p(_intro(gap)))
     out.append(Block("ul", items=tuple(html.escape(gap.statement(c)) for c in gap.rows)))
     metrics = list(dict.fromkeys([*d.objectives, *EXTRA_METRICS]))
