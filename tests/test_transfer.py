@@ -238,14 +238,18 @@ def test_report_transfer_table_matches_direct_simulations(tuned: tuple[Path, str
                 assert loop.metrics[m] == pytest.approx(want[m], rel=1e-12), (p.trial, ideal, m)
         assert p.ideal.metrics["rms_error_deg"] != p.hardware.metrics["rms_error_deg"]
     # the stored aggregates of each study are those of its own loop
-    for res, p, n in ((main, row.tuned_hardware.hardware, n_hw), (twin, row.tuned_ideal.ideal, n_id)):
+    for res, p, n in (
+        (main, row.tuned_hardware.hardware, n_hw),
+        (twin, row.tuned_ideal.ideal, n_id),
+    ):
         stored = res.trials[(res.trials["trial"] == n) & (res.trials["state"] == "COMPLETE")]
         assert float(stored["rms_error_deg"].iloc[0]) == pytest.approx(
             p.metrics["rms_error_deg"], rel=1e-9
         )
-    x = row.tuned_ideal.hardware.metrics["rms_error_deg"] / row.tuned_ideal.ideal.metrics[
-        "rms_error_deg"
-    ]
+    x = (
+        row.tuned_ideal.hardware.metrics["rms_error_deg"]
+        / row.tuned_ideal.ideal.metrics["rms_error_deg"]
+    )
     assert row.loss == pytest.approx(x, rel=1e-12)
     text = " ".join(b.text + " ".join(b.items) for b in transfer_blocks(d))
     assert "Transfer gap" in text and gap.statement("stabc").split(" (")[0] in text

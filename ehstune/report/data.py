@@ -26,8 +26,8 @@ from ..tune import pareto
 from ..tune.results import BASELINE_STATE, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
-from .transfer import TransferGap, transfer_gap
 from .style import label, report_order
+from .transfer import TransferGap, transfer_gap
 
 #: How many least-infeasible trials are shown when a controller has no feasible one.
 N_LEAST_INFEASIBLE = 5

@@ -195,4 +195,3 @@ def transfer_gap(
         rows[c] = TransferRow(c, tuned_hw, tuned_ideal, note if tuned_ideal is None else "")
     notes = (why,) if why else ()
     return TransferGap(spec, len(res.scenarios), rows, twin.path if twin else None, notes)
-

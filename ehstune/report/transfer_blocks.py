@@ -48,8 +48,12 @@ def transfer_blocks(d: ReportData) -> list[Block]:
     metrics = list(dict.fromkeys([*d.objectives, *EXTRA_METRICS]))
     head = ("gains", "simulated on", *metrics, "diverged")
     for c, r in gap.rows.items():
-        rows = _point_rows("recommended (tuned on the hardware model)", r.tuned_hardware, metrics, "")
-        rows += _point_rows("ideal twin's recommended (tuned ideal)", r.tuned_ideal, metrics, r.note)
+        rows = _point_rows(
+            "recommended (tuned on the hardware model)", r.tuned_hardware, metrics, ""
+        )
+        rows += _point_rows(
+            "ideal twin's recommended (tuned ideal)", r.tuned_ideal, metrics, r.note
+        )
         out += [_p(f"{label(c)}:"), _table(head, rows)]
     return out
 

@@ -3,8 +3,9 @@
 One multi-objective optuna study per controller, named ``<study>/<controller>``, all in the
 same storage: SQLite at ``results/<name>/study.db`` by default, any optuna RDB URL
 otherwise. A study with deployment effects has an ideal twin, ``<study>-ideal/<controller>``
-in the same storage, tuned after it by the same code (results in ``results/<name>/ideal/``). ``trials`` is the total target of COMPLETE trials: re-running after a crash
-completes the missing ones. Trials left RUNNING by a dead worker are failed once silent for
+in the same storage, tuned after it by the same code (results in ``results/<name>/ideal/``).
+``trials`` is the total target of COMPLETE trials: re-running after a crash completes the
+missing ones. Trials left RUNNING by a dead worker are failed once silent for
 the grace period (with or without a heartbeat) and retried with the same parameters. The
 paper's gains are a baseline evaluation stored beside each study (:mod:`.baseline`), not a
 trial. SIGINT/SIGTERM stop the run at a safe point: results are written and
