@@ -1,10 +1,12 @@
 """Re-simulations of a report's recommended points (per-scenario metrics and traces).
 
-The only simulations a report runs: each recommended gain set over the study's scenario set
-(common random numbers, for the paired comparison and a consistency check against the stored
+The simulations a report runs go through :func:`simulate_batch` (and the traces through
+``run_batch`` directly): each recommended gain set over the study's scenario set (common
+random numbers, for the paired comparison and a consistency check against the stored
 aggregates), then traces on the paper's case and on each controller's worst scenario: every
 sample is recorded and reduced to what the figure draws (full rate, or a min/max envelope per
-bin, :mod:`ehstune.report.envelope`), never decimated.
+bin, :mod:`ehstune.report.envelope`), never decimated. The transfer gap
+(:mod:`ehstune.report.transfer`) runs the same on the study's ideal loop.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ from ..controllers import Gains
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.phases import PhaseMetrics
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
-from ..sim.simulation import run_batch, trace_frame
+from ..sim.simulation import BatchResult, run_batch, trace_frame
+from ..study import Study
 from ..tune.results import Results
 from .envelope import Envelope, response_view
 from .style import label
@@ -86,6 +89,22 @@ def paper_case_index(scenarios: ScenarioSet) -> int | None:
     return None
 
 
+def simulate_batch(study: Study, g: Gains, scen: ScenarioSet, phases: bool = False) -> BatchResult:
+    """One gain set over ``scen`` with the study's plant, sensors and grid (``phases``: with
+    the metrics by phase)."""
+    return run_batch(
+        study.plant, [g], scen, study.simulation, study.reference,
+        sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz, phases=phases,
+    )  # fmt: skip
+
+
+def simulate_set(study: Study, g: Gains, scen: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
+    """One gain set over ``scen`` with the study's plant, sensors and grid: per-scenario
+    metrics (S, M) in METRIC_NAMES order and diverged (S,)."""
+    b = simulate_batch(study, g, scen)
+    return b.metrics[0], b.diverged[0]
+
+
 def resimulate(
     res: Results, recs: dict[str, Gains], rows: dict[str, pd.Series], worst_metric: str
 ) -> Resimulation:
@@ -97,18 +116,13 @@ def resimulate(
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed, phases = {}, {}, {}, {}, {}, {}
     for c, g in recs.items():
-        b = run_batch(
-            st.plant, [g], scen, st.simulation, st.reference,
-            sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, phases=True,
-        )  # fmt: skip
+        b = simulate_batch(st, g, scen, phases=True)
         metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
         if b.phases:
             phases[c] = b.phases[0]
-        worst[c] = int(
-            np.argmax(np.where(np.isnan(b.metrics[0][:, j]), np.inf, b.metrics[0][:, j]))
-        )
+        worst[c] = int(np.argmax(np.where(np.isnan(metrics[c][:, j]), np.inf, metrics[c][:, j])))
         stored[c] = {m: float(rows[c][m]) for m in METRIC_NAMES if m in rows[c]}
-        agg = aggregate(b.metrics[0].T, st.objectives.aggregate)
+        agg = aggregate(metrics[c].T, st.objectives.aggregate)
         recomputed[c] = {m: float(agg[k]) for k, m in enumerate(METRIC_NAMES)}
     # Scenarios to trace: the paper's case, then each controller's worst one (deduplicated).
     wanted: list[tuple[str, str, ScenarioSet, int]] = []
