@@ -16,11 +16,11 @@ from ehstune.sim import kernel, phases
 from ehstune.sim.closedloop import record_closed_loop, trace_metrics
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PlantParams
-from ehstune.sim.reference import Reference
+from ehstune.sim.reference import SineReference
 from ehstune.sim.simulation import Simulation, run_batch, simulate_study
 from ehstune.study import parse_study
 
-REF = Reference()
+REF = SineReference()
 PLANT = PlantParams()
 STABC = {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e5, "eta3": 1e7, "lambda": 1.0475}
 SIM = Simulation(duration=0.4, t_skip=0.05)

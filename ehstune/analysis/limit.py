@@ -68,8 +68,8 @@ from .flowbudget import flow_demand, pick_scenario
 from .ocpmodel import LimitGrid, guess, interval, ocp_plant, theta_d_casadi
 
 __all__ = [
-    "LIMIT_FILE", "LimitGrid", "LimitResult", "compute_limit", "solve_limit", "valve_included",
-    "theta_d_casadi", "valve_text", "write_limit",
+    "LIMIT_FILE", "LimitGrid", "LimitResult", "compute_limit", "solve_limit", "theta_d_casadi",
+    "valve_included", "valve_text", "write_limit",
 ]  # fmt: skip
 
 #: The file of a results directory that holds the limit (``docs/results-format.md``).
@@ -288,7 +288,8 @@ def replay_rms_deg(
     u, hc = np.ascontiguousarray(res.u), res.grid.control_interval
     if plant.valve_order == 0 and not np.any(scen.effect("load_torque") != 0.0):
         ms = replay_command(
-            plant.to_array(), tp[0], scenario_array(scen)[0], u, hc, ref.params(), sim.sample_time, n_steps, k_skip,
+            plant.to_array(), tp[0], scenario_array(scen)[0], u, hc, ref.params(),
+            sim.sample_time, n_steps, k_skip,
         )  # fmt: skip
     else:
         ms = replay_command_fx(
