@@ -19,7 +19,9 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import types
 from numba.cpython.unsafe.numbers import leading_zeros
+from numba.extending import intrinsic
 
 #: Noise channels drawn per sample, in this order: θ, ω, P1, P2.
 NOISE_CHANNELS: tuple[str, ...] = ("theta", "omega", "p1", "p2")
@@ -68,12 +70,45 @@ _LN2 = math.log(2.0)
 _SQRT2 = math.sqrt(2.0)
 
 
+@intrinsic
+def _fma_intrinsic(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # numba's signature
+    if not all(isinstance(x, types.Float) for x in (a, b, c)):
+        return None
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.fma(*(context.cast(builder, v, t, types.float64)
+                             for v, t in zip(args, signature.args)))  # fmt: skip
+
+    return sig, codegen
+
+
+@nb.njit(cache=True, inline="always")
+def fma(a: float, b: float, c: float) -> float:
+    """a·b + c rounded once (LLVM's ``llvm.fma``: one ``vfmadd`` on x86-64 with FMA, packed in a
+    vectorised loop). Exact rounding, so the scalar and the vector code give the same bits and
+    no ``fastmath`` is needed."""
+    return _fma_intrinsic(a, b, c)  # type: ignore[no-any-return]
+
+
+# ln(x) = 2·atanh(s) = 2·Σ s^(2j+1)/(2j + 1), s = (x − 1)/(x + 1): the coefficients 1/(2j + 1)
+# of the series in s², highest first (j ≤ 10).
+_LOG_C = tuple(1.0 / (2 * j + 1) for j in range(10, -1, -1))
+# cos y = Σ_j (−z)^j/(2j)!, sin y = y·Σ_j (−z)^j/(2j + 1)!, z = y², highest first (j ≤ 8).
+_COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(8, -1, -1))
+_SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(8, -1, -1))
+(_L10, _L9, _L8, _L7, _L6, _L5, _L4, _L3, _L2, _L1, _L0) = _LOG_C
+(_C8, _C7, _C6, _C5, _C4, _C3, _C2, _C1, _C0) = _COS_C
+(_S8, _S7, _S6, _S5, _S4, _S3, _S2, _S1, _S0) = _SIN_C
+
+
 @nb.njit(cache=True, inline="always")
 def log_uniform(key: np.uint64, counter: np.uint64) -> float:
     """ln of :func:`uniform` ``(key, counter)``, branch-free and vectorisable (libm's log is a
     call that stops LLVM from vectorising a lane loop). The draw is m·2^-53 with m in
     [1, 2^53]: m shifted to the top bit (count of leading zeros) is x·2^52, x in [1, 2], scaled
-    to [√½, √2); then 2·atanh((x − 1)/(x + 1)) by its series to s²¹ (|error| below 2e-15)."""
+    to [√½, √2); then 2·atanh((x − 1)/(x + 1)) by its series to s²¹ in fused multiply-adds
+    (|error| below 2e-15)."""
     z = mix64(key + (counter + np.uint64(1)) * _GAMMA)
     m = (z >> _S11) + np.uint64(1)
     lz: np.uint64 = leading_zeros(m)  # type: ignore[call-arg]  # 10 (m = 2^53) … 63
@@ -84,45 +119,44 @@ def log_uniform(key: np.uint64, counter: np.uint64) -> float:
     e = float(sh) + (0.0 if big else 1.0)  # ln u = ln x − e·ln 2
     s = (x - 1.0) / (x + 1.0)
     z2 = s * s
-    p = 1.0 / 21.0
-    p = p * z2 + 1.0 / 19.0
-    p = p * z2 + 1.0 / 17.0
-    p = p * z2 + 1.0 / 15.0
-    p = p * z2 + 1.0 / 13.0
-    p = p * z2 + 1.0 / 11.0
-    p = p * z2 + 1.0 / 9.0
-    p = p * z2 + 1.0 / 7.0
-    p = p * z2 + 1.0 / 5.0
-    p = p * z2 + 1.0 / 3.0
-    p = p * z2 + 1.0
-    return 2.0 * s * p - e * _LN2
+    p = fma(_L10, z2, _L9)
+    p = fma(p, z2, _L8)
+    p = fma(p, z2, _L7)
+    p = fma(p, z2, _L6)
+    p = fma(p, z2, _L5)
+    p = fma(p, z2, _L4)
+    p = fma(p, z2, _L3)
+    p = fma(p, z2, _L2)
+    p = fma(p, z2, _L1)
+    p = fma(p, z2, _L0)
+    return fma(s + s, p, -e * _LN2)
 
 
 @nb.njit(cache=True, inline="always")
 def sincos_turn(u: float) -> tuple[float, float]:
     """(cos 2πu, sin 2πu) for u in [0, 1], branch-free and vectorisable: the Taylor series of
-    cos and sin of x/4 = π(u − ½)/2 in [−π/4, π/4], two double-angle steps, and a sign flip
-    (|error| below 4e-15)."""
+    cos and sin of x/4 = π(u − ½)/2 in [−π/4, π/4] in fused multiply-adds, two double-angle
+    steps, and a sign flip (|error| below 4e-15). Only cos costs when sin is unused."""
     y = 0.5 * math.pi * (u - 0.5)
     z = y * y
-    c = 1.0 - z * (1.0 / (16.0 * 15.0))  # Horner of Σ_j (−z)^j/(2j)!, j ≤ 8
-    c = 1.0 - z * c * (1.0 / (14.0 * 13.0))
-    c = 1.0 - z * c * (1.0 / (12.0 * 11.0))
-    c = 1.0 - z * c * (1.0 / (10.0 * 9.0))
-    c = 1.0 - z * c * (1.0 / (8.0 * 7.0))
-    c = 1.0 - z * c * (1.0 / (6.0 * 5.0))
-    c = 1.0 - z * c * (1.0 / (4.0 * 3.0))
-    c = 1.0 - z * c * 0.5
-    s = 1.0 - z * (1.0 / (17.0 * 16.0))  # Horner of Σ_j (−z)^j/(2j + 1)!, j ≤ 8
-    s = 1.0 - z * s * (1.0 / (15.0 * 14.0))
-    s = 1.0 - z * s * (1.0 / (13.0 * 12.0))
-    s = 1.0 - z * s * (1.0 / (11.0 * 10.0))
-    s = 1.0 - z * s * (1.0 / (9.0 * 8.0))
-    s = 1.0 - z * s * (1.0 / (7.0 * 6.0))
-    s = 1.0 - z * s * (1.0 / (5.0 * 4.0))
-    s = y * (1.0 - z * s * (1.0 / (3.0 * 2.0)))
-    s, c = 2.0 * s * c, 2.0 * c * c - 1.0
-    s, c = 2.0 * s * c, 2.0 * c * c - 1.0
+    c = fma(_C8, z, _C7)
+    c = fma(c, z, _C6)
+    c = fma(c, z, _C5)
+    c = fma(c, z, _C4)
+    c = fma(c, z, _C3)
+    c = fma(c, z, _C2)
+    c = fma(c, z, _C1)
+    c = fma(c, z, _C0)
+    s = fma(_S8, z, _S7)
+    s = fma(s, z, _S6)
+    s = fma(s, z, _S5)
+    s = fma(s, z, _S4)
+    s = fma(s, z, _S3)
+    s = fma(s, z, _S2)
+    s = fma(s, z, _S1)
+    s = fma(s, z, _S0) * y
+    s, c = (s + s) * c, fma(c + c, c, -1.0)  # sin 2a = 2 sin a cos a, cos 2a = 2cos²a − 1
+    s, c = (s + s) * c, fma(c + c, c, -1.0)
     return -c, -s  # cos(x + π), sin(x + π) with x = 2π(u − ½)
 
 
