@@ -267,15 +267,17 @@ _ASM_PROBE = """
 import re, sys
 from ehstune.controllers import get
 from ehstune.sim import kernel, lawloops
-from ehstune.sim.bench import benchmark
-benchmark(16, 0.01, "stabc", repeats=1)
+from ehstune.sim.bench import EFFECT_SENSORS as E, benchmark
+benchmark(16, 0.01, "stabc", repeats=1, effects=True)
 loops = lawloops.loops(get("stabc"))
-mods = {"control_lanes": loops, "_plant_lanes": kernel, "_check_lanes": kernel}
+fx = lawloops.loops(get("stabc"), lawloops.LoopFlags(2, True, E.noise_mask, E.delay_samples, True))
+mods = {"control_lanes": loops, "_plant_lanes": kernel, "_check_lanes": kernel,
+        "sense_lanes": fx, "plant_lanes_fx": fx}
 for name, mod in mods.items():
     f = getattr(mod, name)
     asm = f.inspect_asm(f.signatures[0])
     print(name, len(re.findall(r"\\bv?sqrtpd\\b", asm)), len(re.findall(r"\\bv?divpd\\b", asm)),
-          len(re.findall(r"\\bv?(add|mul)pd\\b", asm)))
+          len(re.findall(r"\\bv?(add|mul)pd\\b", asm)), len(re.findall(r"\\bvfn?madd\\d+pd\\b", asm)))
 """
 
 
@@ -292,8 +294,15 @@ def test_lane_loops_are_vectorised(tmp_path: Path) -> None:
     counts = {
         n: tuple(map(int, rest)) for n, *rest in (ln.split() for ln in r.stdout.split("\n") if ln)
     }
-    sqrt_c, div_c, arith_c = counts["control_lanes"]
+    sqrt_c, div_c, arith_c, fma_c = counts["control_lanes"]
     assert sqrt_c >= 3 and div_c >= 2 and arith_c > 20  # √|s2|, two √ΔP of ĝ; n/ĝ
-    sqrt_p, div_p, arith_p = counts["_plant_lanes"]
-    assert sqrt_p >= 8 and div_p >= 4 and arith_p > 50  # four RK4 stages
+    assert fma_c == 0  # no contraction outside the noise: the ideal loop's bits are today's
+    sqrt_p, div_p, arith_p, fma_p = counts["_plant_lanes"]
+    assert sqrt_p >= 8 and div_p >= 4 and arith_p > 50 and fma_p == 0  # four RK4 stages
     assert counts["_check_lanes"][2] >= 3
+    # with every effect on: the sensor loop's Box–Muller pairs (√, the log's division, packed
+    # fused multiply-adds of the polynomials) and the valve's RK4 stay packed too
+    sqrt_s, div_s, _, fma_s = counts["sense_lanes"]
+    assert sqrt_s >= 2 and div_s >= 2 and fma_s >= 40
+    sqrt_v, div_v, arith_v, _ = counts["plant_lanes_fx"]
+    assert sqrt_v >= 8 and div_v >= 4 and arith_v > 50

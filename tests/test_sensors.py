@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ehstune.sim.noise import noise_key, normal, normal_block, uniform
+from ehstune.sim.noise import (
+    fma,
+    log_uniform,
+    noise_key,
+    normal,
+    normal_block,
+    normal_pair,
+    sincos_turn,
+    uniform,
+)
 from ehstune.sim.sensors import measure, quantise, round_half_away, speed_filter_alpha
 
 N = 100_000
@@ -22,6 +31,33 @@ def test_normal_moments_within_three_standard_errors() -> None:
     assert abs(x.std(ddof=1) - 1.0) < 3 * se_std
     # and the shape: Kolmogorov–Smirnov against N(0, 1) does not reject at 1 %
     assert stats.kstest(x, "norm").pvalue > 0.01
+
+
+def test_fma_rounds_once() -> None:
+    # (1 + 2^-30)(1 − 2^-30) − 1 = −2^-60 exactly; the product rounded first gives 0
+    a, b = 1.0 + 2.0**-30, 1.0 - 2.0**-30
+    assert a * b - 1.0 == 0.0
+    assert fma(a, b, -1.0) == -(2.0**-60)
+    assert fma(3.0, 0.5, 0.25) == 1.75
+
+
+def test_box_muller_polynomials_match_libm() -> None:
+    """The branch-free log, cos and sin (fused multiply-adds, no libm) against libm: a few ulp
+    of the log of every uniform, of sin/cos over the whole turn, and of the normals."""
+    key = noise_key(3, 1)
+    cnt = [np.uint64(i) for i in range(20_000)]
+    err_log = max(abs(log_uniform(key, c) - math.log(uniform(key, c))) for c in cnt)
+    assert err_log < 4e-15
+    u = np.linspace(0.0, 1.0, 20_001)
+    got = np.array([sincos_turn(x) for x in u])
+    assert np.abs(got[:, 0] - np.cos(2 * np.pi * u)).max() < 4e-15
+    assert np.abs(got[:, 1] - np.sin(2 * np.pi * u)).max() < 4e-15
+    for i in range(2_000):
+        p = np.uint64(i)
+        r = math.sqrt(-2.0 * math.log(uniform(key, p + p)))
+        t = 2.0 * math.pi * uniform(key, p + p + np.uint64(1))
+        a, b = normal_pair(key, p)
+        assert abs(a - r * math.cos(t)) < 1e-13 and abs(b - r * math.sin(t)) < 1e-13
 
 
 def test_uniform_is_in_the_half_open_unit_interval() -> None:
