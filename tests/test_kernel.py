@@ -276,8 +276,9 @@ mods = {"control_lanes": loops, "_plant_lanes": kernel, "_check_lanes": kernel,
 for name, mod in mods.items():
     f = getattr(mod, name)
     asm = f.inspect_asm(f.signatures[0])
-    print(name, len(re.findall(r"\\bv?sqrtpd\\b", asm)), len(re.findall(r"\\bv?divpd\\b", asm)),
-          len(re.findall(r"\\bv?(add|mul)pd\\b", asm)), len(re.findall(r"\\bvfn?madd\\d+pd\\b", asm)))
+    n = [len(re.findall(p, asm)) for p in (r"\\bv?sqrtpd\\b", r"\\bv?divpd\\b",
+         r"\\bv?(add|mul)pd\\b", r"\\bvfn?madd\\d+pd\\b")]  # fused multiply-adds last
+    print(name, *n)
 """
 
 

@@ -10,7 +10,9 @@ Uniforms come from SplitMix64 (Steele, Lea and Flood, 2014; the finaliser of Sta
 "Mix13"), which is a counter-based generator by construction: its n-th output is
 ``mix(seed + n·γ)``. The key is itself mixed, so the streams of nearby seeds do not overlap by
 a shift. Standard normals come in Box–Muller pairs (cosine and sine branch) of two consecutive
-uniforms; log, cos and sin are branch-free polynomial forms so that lane loops vectorise.
+uniforms; log, cos and sin are branch-free polynomial forms so that lane loops vectorise, their
+Horner steps fused multiply-adds (:func:`fma`, correctly rounded, so scalar and packed code agree
+bit for bit without ``fastmath``): the noise is most of the cost of the deployment effects.
 """
 
 from __future__ import annotations
@@ -77,8 +79,7 @@ def _fma_intrinsic(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # numba
     sig = types.float64(types.float64, types.float64, types.float64)
 
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
-        return builder.fma(*(context.cast(builder, v, t, types.float64)
-                             for v, t in zip(args, signature.args)))  # fmt: skip
+        return builder.fma(*args)  # numba casts the arguments to the signature's float64
 
     return sig, codegen
 
@@ -88,7 +89,7 @@ def fma(a: float, b: float, c: float) -> float:
     """a·b + c rounded once (LLVM's ``llvm.fma``: one ``vfmadd`` on x86-64 with FMA, packed in a
     vectorised loop). Exact rounding, so the scalar and the vector code give the same bits and
     no ``fastmath`` is needed."""
-    return _fma_intrinsic(a, b, c)  # type: ignore[no-any-return]
+    return _fma_intrinsic(a, b, c)  # type: ignore[call-arg]  # typingctx is numba's
 
 
 # ln(x) = 2·atanh(s) = 2·Σ s^(2j+1)/(2j + 1), s = (x − 1)/(x + 1): the coefficients 1/(2j + 1)
