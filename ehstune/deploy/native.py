@@ -29,6 +29,7 @@ import numpy as np
 from ..controllers import get
 from ..errors import EhstuneError
 from ..fileio import atomic_write_text, ensure_dir
+from ..sim import noise
 from ..sim.sensors import MAX_DELAY
 from .codegen import (
     GENERATED_EXTRA_FLAGS,
@@ -50,13 +51,27 @@ def harness_source(controller: str) -> str:
     """The C test harness for ``controller`` (``templates/ehs_harness.c.in`` filled in)."""
     state = get(controller).state_names
     text = resources.files("ehstune.deploy").joinpath("templates", "ehs_harness.c.in")
-    return Template(text.read_text("utf-8")).substitute(
+    return Template(
+        text.read_text("utf-8")
+    ).substitute(
         state_out="".join(f"    o[{4 + k}] = ctl->{z};\n" for k, z in enumerate(state)),
         max_delay=str(MAX_DELAY),
         sqrt2=c_literal(math.sqrt(2.0)),  # the constants of ehstune.sim.noise, as literals
         ln2=c_literal(math.log(2.0)),
         half_pi=c_literal(0.5 * math.pi),
+        log_poly=_horner("p", "z2", noise.LOG_COEFFS),
+        sincos_poly=_horner("c", "z", noise.COS_COEFFS)
+        + _horner("s", "z", noise.SIN_COEFFS)[:-2]
+        + " * y;\n",
     )
+
+
+def _horner(var: str, x: str, coeffs: tuple[float, ...]) -> str:
+    """C lines of ehstune.sim.noise's Horner scheme in fused multiply-adds: ``var`` =
+    fma(c0, x, c1), then fma(var, x, c_k) for the remaining coefficients (highest first)."""
+    lines = [f"    {var} = fma({c_literal(coeffs[0])}, {x}, {c_literal(coeffs[1])});\n"]
+    lines += [f"    {var} = fma({var}, {x}, {c_literal(c)});\n" for c in coeffs[2:]]
+    return "".join(lines)
 
 
 class BuildError(EhstuneError):

@@ -99,6 +99,8 @@ _LOG_C = tuple(1.0 / (2 * j + 1) for j in range(10, -1, -1))
 _COS_C = tuple((-1.0) ** j / math.factorial(2 * j) for j in range(8, -1, -1))
 _SIN_C = tuple((-1.0) ** j / math.factorial(2 * j + 1) for j in range(8, -1, -1))
 (_L10, _L9, _L8, _L7, _L6, _L5, _L4, _L3, _L2, _L1, _L0) = _LOG_C
+#: The Horner coefficients (highest power first), public for the C port of the generator.
+LOG_COEFFS, COS_COEFFS, SIN_COEFFS = _LOG_C, _COS_C, _SIN_C
 (_C8, _C7, _C6, _C5, _C4, _C3, _C2, _C1, _C0) = _COS_C
 (_S8, _S7, _S6, _S5, _S4, _S3, _S2, _S1, _S0) = _SIN_C
 
