@@ -210,7 +210,7 @@ def test_trial_is_re_simulated_over_the_stored_scenarios(
     )
     assert code == 0, err
     out = json.loads(text)
-    assert list(out) == ["controller", "gains", "scenarios", "aggregate"]
+    assert list(out) == ["controller", "gains", "scenarios", "aggregate", "phases"]
     assert out["controller"] == "bsmc"
     assert {k: out["gains"][k] for k in MODERATE["bsmc"][1]} == MODERATE["bsmc"][1]
     res = load_results(results)
