@@ -24,6 +24,7 @@ from pydantic import (
 from .controllers import REGISTRY, ControllerSpec, get, names
 from .errors import ConfigError
 from .inputfiles import read_toml
+from .sim.governor import Governor
 from .sim.memory import batch_bytes, check_memory
 from .sim.metrics import METRIC_NAMES, parse_aggregate
 from .sim.plant import PlantParams
@@ -289,6 +290,7 @@ class Study(BaseModel):
     uncertainty: Uncertainty = Field(default_factory=Uncertainty)
     objectives: Objectives = Field(default_factory=Objectives)
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
+    governor: Governor = Field(default_factory=Governor)
     search: Search = Field(default_factory=dict)
     report: ReportConfig = Field(default_factory=ReportConfig)
 

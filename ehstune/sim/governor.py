@@ -1,0 +1,180 @@
+"""Reference governor (issue 13): the law tracks a shaped reference θr instead of θd.
+
+When the valve cannot deliver the reference's peak speed, a causal feedback law tracks until
+it hits the speed limit and then only lags: the error is one-signed, about one peak per
+half-cycle. The ``rate`` governor replaces θd around each peak-speed instant t_c by a ramp of
+the speed r̂ the actuator can actually reach, through θd(t_c)::
+
+    θr(t) = θd(t_c) + σ·r̂·(t − t_c),   σ = sign θ̇d(t_c),
+
+from the instant the ramp meets θd before t_c (θr leads θd) to the instant it meets θd again
+after t_c (θr lags): the error splits around zero. Outside the ramp θr = θd. On the ramp
+θ̇r = σ·r̂ and θ̈r = θr⁽³⁾ = 0; at its two ends θ̇r steps (θr itself is continuous). No blend:
+the laws take bounded derivative steps without harm and a blend would move the crossing.
+
+The ramp's ends are found online, sample by sample, from the sign of
+d(t) = σ·(θc + σ·r̂·(t − t_c) − θd(t)): the ramp starts at the first sample before t_c where d
+turns positive after having been negative in the half-cycle, and ends at the first sample
+after t_c where d is positive again. This needs θd at t only, so it works for any reference
+with a preview of its half-cycles (no root finding on θd).
+
+Learning, per direction σ (a speed estimate r̂₊, r̂₋): at the end of each half-cycle, if the
+peak error |θ − θr| of the half-cycle exceeded ``tolerance_deg`` while the observed peak speed
+σ·ω stayed below r̂ (the actuator could not follow), r̂ moves toward ``usage`` × that observed
+speed by the fraction ``down``; otherwise r̂ grows by the factor 1 + ``up``. A half-cycle
+shapes only while r̂ < |θ̇d(t_c)| (released otherwise), and r̂ is kept ≥ ``floor`` × |θ̇d(t_c)|
+so that the ramp meets θd inside the half-cycle (a sine needs r̂ > 2/π·a·w). To lose no
+half-cycle while learning, r̂ starts at ``init_factor`` × the valve's no-load speed
+kt·u_max·√((Ps − Pr)/2)/A (the largest speed it can reach; ``init_factor`` = 0: unlimited).
+
+Preview: ``events`` (n, 4), one row per half-cycle of θ̇d: (t_start, t_c, θd(t_c), θ̇d(t_c)),
+with t_start the zero of θ̇d that starts it (0 for the first) and t_c its peak-|θ̇d| instant.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numba as nb
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .plant import PlantParams
+
+#: The governor's parameters in the kernel row (after :meth:`Governor.row`), in order.
+GOV_PARAMS: tuple[str, ...] = ("r0", "down", "up", "tolerance", "usage", "floor")
+#: The governor's state rows: half-cycle index, r̂₊, r̂₋ [rad/s], phase, peak σ·ω [rad/s]
+#: and peak |θ − θr| [rad] of the current half-cycle.
+GOV_STATE: tuple[str, ...] = ("gov_index", "gov_rp", "gov_rn", "gov_phase", "gov_wpk", "gov_emax")
+NGP, NGS = len(GOV_PARAMS), len(GOV_STATE)
+#: Searchable parameters of the ``rate`` governor (``[search.governor]``).
+SEARCHABLE: tuple[str, ...] = ("init_factor", "down", "up", "tolerance_deg", "usage", "floor")
+
+UNLIMITED = 1e9  # rad/s: r̂ of a governor that has not learnt a limit yet
+# Phases of a half-cycle: waiting for d < 0, armed (d < 0 seen), on the ramp, ramp done.
+_WAIT, _ARMED, _RAMP, _DONE = 0.0, 1.0, 2.0, 3.0
+
+
+class Governor(BaseModel):
+    """The ``[governor]`` section: ``kind = "off"`` (default) or ``"rate"`` with its parameters."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
+
+    kind: Literal["off", "rate"] = "off"
+    init_factor: float = Field(0.0, ge=0.0, le=10.0, allow_inf_nan=False)  # × no-load speed
+    down: float = Field(0.7, gt=0.0, le=1.0, allow_inf_nan=False)
+    up: float = Field(0.05, ge=0.0, le=10.0, allow_inf_nan=False)
+    tolerance_deg: float = Field(0.2, gt=0.0, le=45.0, allow_inf_nan=False)  # deg
+    usage: float = Field(1.0, gt=0.0, le=2.0, allow_inf_nan=False)
+    floor: float = Field(0.7, gt=0.0, lt=1.0, allow_inf_nan=False)
+
+    @property
+    def on(self) -> bool:
+        return self.kind != "off"
+
+    def params(self) -> dict[str, float]:
+        """The searchable parameters by name (what trials and gains files store)."""
+        return {k: float(getattr(self, k)) for k in SEARCHABLE}
+
+    def with_params(self, values: dict[str, float]) -> Governor:
+        """A copy with some parameters replaced (validated)."""
+        return Governor.model_validate({**self.model_dump(), **values})
+
+    def row(self, plant: PlantParams) -> tuple[float, ...]:
+        """The kernel row (:data:`GOV_PARAMS`) for the nominal ``plant``: SI units."""
+        r0 = self.init_factor * no_load_speed(plant) if self.init_factor > 0.0 else UNLIMITED
+        return (
+            r0, self.down, self.up, math.radians(self.tolerance_deg), self.usage, self.floor,
+        )  # fmt: skip
+
+
+def no_load_speed(plant: PlantParams) -> float:
+    """Largest speed the valve can drive [rad/s]: kt·u_max·√((Ps − Pr)/2)/A (P1 = P2)."""
+    return plant.kt * plant.u_max * math.sqrt(0.5 * (plant.Ps - plant.Pr)) / plant.A
+
+
+def sine_events(amp: float, w: float, duration: float) -> np.ndarray:
+    """Preview of θd = amp·sin(w·t) on [0, duration]: one row per half-cycle of θ̇d,
+    (t_start, t_c, θd(t_c), θ̇d(t_c)); shape (n, 4). The first half-cycle starts at 0 with
+    its peak speed there; half-cycle k ≥ 1 starts at (2k − 1)·π/(2w) and peaks at k·π/w."""
+    n = math.floor(duration * w / math.pi + 0.5) + 2
+    out = np.empty((n, 4))
+    for k in range(n):
+        t_c = k * math.pi / w
+        out[k, 0] = 0.0 if k == 0 else (2 * k - 1) * math.pi / (2.0 * w)
+        out[k, 1] = t_c
+        out[k, 2] = amp * math.sin(w * t_c)
+        out[k, 3] = amp * w * math.cos(w * t_c)
+    return out
+
+
+NO_EVENTS = np.zeros((0, 4))  # the preview of a loop without governor
+
+
+@nb.njit(cache=True, inline="always")
+def _learn(r: float, wc: float, wpk: float, emax: float, gp: tuple) -> float:
+    """r̂ of one direction after a half-cycle with peak reference speed |wc|, observed peak
+    speed ``wpk`` and peak error ``emax`` (see the module docstring)."""
+    r_eff = min(r, abs(wc))
+    if emax > gp[3] and wpk < r_eff:
+        r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff)
+    else:
+        r_new = r_eff * (1.0 + gp[2]) if r < abs(wc) else r
+    return min(max(r_new, 0.0), UNLIMITED)
+
+
+@nb.njit(cache=True, inline="always")
+def gov_init(gp: tuple) -> tuple:
+    """Initial governor state (:data:`GOV_STATE`) for the kernel row ``gp``."""
+    return (0.0, gp[0], gp[0], _WAIT, -UNLIMITED, 0.0)
+
+
+@nb.njit(cache=True, inline="always")
+def gov_step(
+    t: float,
+    rd: tuple[float, float, float, float],
+    th: float,
+    om: float,
+    events: np.ndarray,
+    gs: tuple,
+    gp: tuple,
+) -> tuple:
+    """One sample of the governor: θd and its derivatives ``rd`` at ``t`` [s], the measured
+    θ [rad] and ω [rad/s], the preview ``events``, the state ``gs`` (:data:`GOV_STATE`) and the
+    kernel row ``gp`` (:data:`GOV_PARAMS`). Returns ((θr, θ̇r, θ̈r, θr⁽³⁾), state after)."""
+    idx, rp, rn, phase, wpk, emax = gs
+    n_ev = events.shape[0]
+    i = int(idx)
+    # advance to the half-cycle that contains t, learning at the end of each one
+    while i + 1 < n_ev and t >= events[i + 1, 0]:
+        wc = events[i, 3]
+        if wc > 0.0:
+            rp = _learn(rp, wc, wpk, emax, gp)
+        elif wc < 0.0:
+            rn = _learn(rn, wc, wpk, emax, gp)
+        i += 1
+        phase, wpk, emax = _WAIT, -UNLIMITED, 0.0
+    if n_ev == 0:
+        return rd, gs
+    t_c, th_c, wc = events[i, 1], events[i, 2], events[i, 3]
+    sg = 1.0 if wc >= 0.0 else -1.0
+    r = max(rp if wc >= 0.0 else rn, gp[5] * abs(wc))
+    ramp = th_c + sg * r * (t - t_c)
+    d = sg * (ramp - rd[0])
+    if r < abs(wc):
+        if phase == _WAIT and (d < 0.0 or t_c <= events[i, 0]):
+            phase = _ARMED
+        if phase == _ARMED and ((t < t_c and d > 0.0) or (t >= t_c and t_c <= events[i, 0])):
+            phase = _RAMP
+        elif phase == _RAMP and t > t_c and d > 0.0:
+            phase = _DONE
+        elif phase == _ARMED and t >= t_c:
+            phase = _DONE  # the ramp never met θd before t_c: no shaping this half-cycle
+    if phase == _RAMP:
+        out = (ramp, sg * r, 0.0, 0.0)
+    else:
+        out = rd
+    wpk = max(wpk, sg * om)
+    emax = max(emax, abs(th - out[0]))
+    return out, (float(i), rp, rn, phase, wpk, emax)
