@@ -24,6 +24,7 @@ from pydantic import (
 from .controllers import REGISTRY, ControllerSpec, get, names
 from .errors import ConfigError
 from .inputfiles import read_toml
+from .sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from .sim.governor import Governor
 from .sim.memory import batch_bytes, check_memory
 from .sim.metrics import METRIC_NAMES, parse_aggregate
@@ -229,6 +230,33 @@ def _search_section(controller: str, raw: Any) -> ControllerSearch:
     return ControllerSearch(controller=controller, ranges=ranges, options=options)
 
 
+def _governor_search(raw: Any) -> ControllerSearch:
+    """``[search.governor]``: a range or a fixed value per searchable governor parameter; the
+    parameters not given keep their ``[governor]`` value (checked against the section by the
+    study)."""
+    if isinstance(raw, ControllerSearch):
+        return raw
+    if not isinstance(raw, dict):
+        raise ValueError("search.governor must be a table")
+    ranges = {}
+    for k, v in raw.items():
+        if k not in GOV_SEARCHABLE:
+            raise ValueError(
+                f"search.governor.{k}: unknown key (parameters: {', '.join(GOV_SEARCHABLE)})"
+            )
+        try:
+            r = GainRange.model_validate(_as_range(v))
+            for end in (r.low, r.high):
+                Governor.model_validate({"kind": "rate", k: end})
+        except ValidationError as err:
+            msg = err.errors()[0]["msg"]
+            raise ValueError(f"search.governor.{k}: {msg.removeprefix('Value error, ')}") from None
+        except ValueError as err:
+            raise ValueError(f"search.governor.{k}: {err}") from None
+        ranges[k] = r
+    return ControllerSearch(controller=GOVERNOR_KEY, ranges=ranges, options={})
+
+
 def _search(v: Any) -> Any:
     if v is None:
         return {}
@@ -236,6 +264,9 @@ def _search(v: Any) -> Any:
         raise ValueError("[search] must be a table of [search.<controller>] sections")
     out = {}
     for name, raw in v.items():
+        if name == GOVERNOR_KEY:
+            out[name] = _governor_search(raw)
+            continue
         if name not in REGISTRY:
             raise ValueError(
                 f"search.{name}: unknown controller (registered: {', '.join(names())})"
@@ -245,6 +276,8 @@ def _search(v: Any) -> Any:
 
 
 Search = Annotated[dict[str, ControllerSearch], BeforeValidator(_search)]
+#: The ``[search]`` section of the governor's parameters (no controller may take the name).
+GOVERNOR_KEY = "governor"
 
 
 class ReportConfig(BaseModel):
@@ -319,6 +352,8 @@ class Study(BaseModel):
                 "uncertainty.delay_samples: give delay_samples in [sensors] or in "
                 "[uncertainty], not both"
             )
+        if self.governor_ranges() and not self.governor.on:
+            raise ValueError('search.governor: searching needs [governor] kind = "rate"')
         w = self.report.weights
         if w is not None and len(w) != len(self.objectives.names):
             raise ValueError(
@@ -342,6 +377,11 @@ class Study(BaseModel):
     def scenario_set(self) -> ScenarioSet:
         """The study's scenario set, seeded by ``[study].seed`` (common random numbers)."""
         return sample_scenarios(self.uncertainty, self.study.seed, self.sensors.delay_samples)
+
+    def governor_ranges(self) -> dict[str, GainRange]:
+        """Governor parameter → search range (``[search.governor]``; empty: none searched)."""
+        sec = self.search.get(GOVERNOR_KEY)
+        return dict(sec.ranges) if sec is not None else {}
 
     def ranges(self, controller: str) -> dict[str, GainRange]:
         """Gain name (SPEC §3.4) → search range of ``controller``."""

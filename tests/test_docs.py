@@ -8,6 +8,7 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from ehstune.controllers import get, names
+from ehstune.sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ehstune.sim.scenarios import FixedScenario
 from ehstune.study import Study
 
@@ -43,6 +44,7 @@ def accepted() -> dict[str, set[str]]:
         assert isinstance(ann, type) and issubclass(ann, BaseModel), name
         out[name] = _keys(ann)
     out["uncertainty.fixed"] = _keys(FixedScenario)
+    out["search.governor"] = set(GOV_SEARCHABLE)
     for c in names():
         spec = get(c)
         out[f"search.{c}"] = {g.name for g in spec.gains} | {o.name for o in spec.options}

@@ -167,3 +167,249 @@ def test_no_events_passes_the_reference_through() -> None:
     rd = (0.1, 0.2, 0.3, 0.4)
     r, gs = gov_step(0.3, rd, 0.0, 0.0, np.zeros((0, 4)), gov_init(gp), gp)
     assert r == rd and gs == gov_init(gp)
+
+
+# --- the governor in the compiled loops --------------------------------------------------
+
+from ehstune.controllers import get as _get  # noqa: E402
+from ehstune.controllers import names as _names  # noqa: E402
+from ehstune.sim import lawloops  # noqa: E402
+from ehstune.sim.closedloop import record_closed_loop, record_columns, trace_metrics  # noqa: E402
+from ehstune.sim.reference import Reference  # noqa: E402
+from ehstune.sim.scenarios import Uncertainty, sample_scenarios  # noqa: E402
+from ehstune.sim.simulation import Simulation, run_batch  # noqa: E402
+
+PAPER_CASE = sample_scenarios(Uncertainty(scenarios=0, paper_case=True), 0)
+MILD = sample_scenarios(Uncertainty(scenarios=3, delta_f=[-0.2, 0.2]), 1)
+SIM = Simulation(duration=1.0, t_skip=0.1)
+REF = Reference()
+PLANT = PlantParams()
+
+
+def _example(controller: str):  # type: ignore[no-untyped-def]
+    spec = _get(controller)
+    return spec.make_gains(dict(spec.example or spec.paper or {}))
+
+
+def test_generated_loops_without_governor_have_it_compiled_out() -> None:
+    spec = _get("stabc")
+    src = lawloops.source(spec)
+    assert "\nGOV = False " in src and "NW = V0 + (GV.NGS + GV.NGP if GOV else 0)" in src
+    assert "\nGOV = True " in lawloops.source(spec, flags=lawloops.LoopFlags(governor=True))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("controller", sorted(_names()))
+def test_governor_off_and_inactive_governor_are_bit_identical(controller: str) -> None:
+    """kind = "off" is the loop without a governor; a governor compiled in that never shapes
+    (unlimited start, tolerance never exceeded) passes θd through to the same bits."""
+    g = _example(controller)
+    base = run_batch(PLANT, [g], MILD, SIM, REF)
+    off = run_batch(PLANT, [g], MILD, SIM, REF, governor=Governor())
+    idle = run_batch(PLANT, [g], MILD, SIM, REF, governor=Governor(kind="rate", tolerance_deg=45))
+    assert np.array_equal(base.metrics, off.metrics)
+    assert np.array_equal(base.metrics, idle.metrics, equal_nan=True)
+    assert base.metrics.tobytes() == idle.metrics.tobytes()
+
+
+def test_governor_acts_on_the_paper_case_and_the_recorder_agrees() -> None:
+    """On the paper case (flow ratio 1.22) the governor lowers the RMS error of the example
+    gains; the recorder, run with the same governor, reproduces the batch metrics and
+    records θr (ramps: θ̇r constant and θ̈r = 0 where θr differs from θd)."""
+    g = _example("stabc")
+    sim = Simulation(duration=2.0, t_skip=0.1)
+    gv = Governor(kind="rate", init_factor=0.7)
+    off = run_batch(PLANT, [g], PAPER_CASE, sim, REF)
+    on = run_batch(PLANT, [g], PAPER_CASE, sim, REF, governor=gv)
+    assert on.metrics[0, 0, 0] < 0.95 * off.metrics[0, 0, 0]
+    tr, div = record_closed_loop(PLANT, g, PAPER_CASE, 0, sim, REF, governor=gv)
+    assert not div
+    m = trace_metrics(tr, sim, PLANT.u_max)
+    assert m["rms_error_deg"] == pytest.approx(on.metrics[0, 0, 0], rel=1e-12)
+    assert m["chattering"] == pytest.approx(on.metrics[0, 0, 2], rel=1e-12)
+    cols = {n: j for j, n in enumerate(record_columns("stabc"))}
+    dec = run_batch(PLANT, [g], PAPER_CASE, sim, REF, record=[(0, 0)], decimation=5, governor=gv)
+    th = dec.traces[0][:, 1]  # kernel.TRACE_CHANNELS "theta": the batch's own loop, bit for bit
+    assert np.array_equal(th, tr[::5, cols["theta_true"]])
+    shaped = tr[:, cols["theta_r"]] != tr[:, cols["theta_d"]]
+    assert 0.05 < shaped.mean() < 0.9
+    assert np.all(tr[shaped, cols["theta_r2"]] == 0.0)
+    assert np.allclose(np.abs(tr[shaped, cols["theta_r1"]]), 0.7 * no_load_speed(PLANT), rtol=0.3)
+    plain, _ = record_closed_loop(PLANT, g, PAPER_CASE, 0, sim, REF)
+    for a, b in (("theta_r", "theta_d"), ("theta_r3", "theta_d3")):
+        assert np.array_equal(plain[:, cols[a]], plain[:, cols[b]])
+
+
+def test_governor_rows_per_gain_row() -> None:
+    """One governor setting per gain row: the rows run their own governors."""
+    g = _example("bsmc")
+    a, b = Governor(kind="rate", init_factor=0.7), Governor(kind="rate", init_factor=0.8)
+    both = run_batch(PLANT, [g, g], PAPER_CASE, SIM, REF, governor=[a, b])
+    one = run_batch(PLANT, [g], PAPER_CASE, SIM, REF, governor=b)
+    assert np.array_equal(both.metrics[1], one.metrics[0])
+    assert not np.array_equal(both.metrics[0], both.metrics[1])
+    with pytest.raises(ValueError, match="one governor kind"):
+        run_batch(PLANT, [g, g], PAPER_CASE, SIM, REF, governor=[a, Governor()])
+
+
+# --- export, runtime, C, verify ------------------------------------------------------------
+
+import json  # noqa: E402
+import shutil  # noqa: E402
+
+GOV_STUDY = """
+[study]
+name = "govx"
+seed = 1
+[simulation]
+duration = 1.2
+t_skip = 0.1
+[uncertainty]
+scenarios = 2
+paper_case = true
+[governor]
+kind = "rate"
+init_factor = 0.7
+tolerance_deg = 0.1
+"""
+GOV_GAINS = {"c": 200.0, "k1": 200.0, "eta1": 80.0, "eta2": 2e5, "eta3": 2e7, "lambda": 1.5}
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
+def test_export_runtime_c_and_verify_carry_the_governor(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The gains file carries the governor; the Python runtime and the generated C, fed the
+    recorded measurements and θd, shape the reference themselves and give the recorder's
+    commands bit for bit; ``verify`` passes."""
+    from ehstune.cli import main
+    from ehstune.deploy.codegen import generate_sources
+    from ehstune.deploy.gainsfile import load_gains_file
+    from ehstune.deploy.native import NativeController
+    from ehstune.deploy.runtime import Controller
+    from ehstune.sim.kernel import R_STATE, R_U, R_UCMD
+
+    (tmp_path / "study.toml").write_text(GOV_STUDY)
+    (tmp_path / "g.json").write_text(json.dumps(GOV_GAINS))
+    out = tmp_path / "export"
+    args = ["export", "--gains", str(tmp_path / "g.json"), "--controller", "stabc"]
+    assert main([*args, "--study", str(tmp_path / "study.toml"), "--out", str(out)]) == 0
+    gf = load_gains_file(out)
+    assert gf.governor is not None and gf.governor.kind == "rate"
+    assert gf.governor.init_factor == 0.7 and gf.governor.tolerance_deg == 0.1
+    sim = gf.simulation()
+    tr, div = record_closed_loop(
+        gf.plant, gf.law_gains(), sample_sc(), 0, sim, gf.evaluation.reference,
+        governor=gf.governor,
+    )  # fmt: skip
+    assert not div
+    cols = {n: j for j, n in enumerate(record_columns("stabc"))}
+    assert np.any(tr[:, cols["theta_r"]] != tr[:, cols["theta_d"]])  # it shapes
+    meas = tr[:, 1:9]
+    py = Controller(gf).run(meas)
+    assert np.array_equal(py[:, 0], tr[:, R_U]) and np.array_equal(py[:, 1], tr[:, R_UCMD])
+    assert np.array_equal(py[:-1, 4], tr[1:, R_STATE])
+    src = tmp_path / "src"
+    src.mkdir()
+    for name, text in generate_sources(gf).items():
+        (src / name).write_text(text)
+    c = NativeController(src, "stabc", tmp_path / "build").run(meas)
+    assert np.array_equal(c, py)
+    capsys.readouterr()
+    assert main(["verify", str(out), "--samples", "8000"]) == 0
+    text = capsys.readouterr().out
+    assert "FAIL" not in text and "C code" in text and "Python runtime" in text
+
+
+def sample_sc():  # type: ignore[no-untyped-def]
+    """The export's scenario set (the study's: seed 1, 2 random scenarios + the paper case)."""
+    return sample_scenarios(Uncertainty(scenarios=2, paper_case=True), 1)
+
+
+# --- [search.governor]: tuned per trial, stored, exported ---------------------------------
+
+TUNE_GOV = """
+[study]
+name = "tgov"
+seed = 2
+trials = 6
+population = 3
+controllers = ["stabc"]
+[simulation]
+duration = 0.7
+t_skip = 0.05
+[uncertainty]
+scenarios = 0
+paper_case = true
+[stability]
+constraint = "off"
+[governor]
+kind = "rate"
+floor = 0.75
+[search.governor]
+init_factor = [0.5, 0.9]
+tolerance_deg = [0.05, 0.5, "log"]
+up = 0.02
+"""
+
+
+def test_search_governor_tunes_stores_and_exports(tmp_path: Path) -> None:
+    """The trials suggest the governor's ranges (fixed ones keep their value), store them
+    with the trial, and re-simulate to the stored metrics; an export of a trial carries its
+    governor, whose metrics equal the trial's."""
+    from ehstune.deploy.exportdir import export_from_results
+    from ehstune.study import load_study
+    from ehstune.tune.results import load_results
+    from ehstune.tune.runner import TuneOptions, tune
+
+    path = tmp_path / "tgov.toml"
+    path.write_text(TUNE_GOV)
+    st = load_study(path)
+    assert set(st.governor_ranges()) == {"init_factor", "tolerance_deg", "up"}
+    tune(st, TuneOptions(results_root=str(tmp_path / "res")), quiet=True)
+    res = load_results(tmp_path / "res" / "tgov")
+    tr = res.controller_trials("stabc")
+    done = tr[tr["state"] == "COMPLETE"]
+    assert len(done) == 6
+    assert done["governor_init_factor"].between(0.5, 0.9).all()
+    assert done["governor_init_factor"].nunique() >= 3  # suggested per trial
+    assert done["governor_tolerance_deg"].between(0.05, 0.5).all()
+    assert (done["governor_up"] == 0.02).all() and (done["governor_floor"] == 0.75).all()
+    assert res.study.governor.kind == "rate"  # study.json round-trips the section
+    row = done.sort_values("trial").iloc[-1]
+    gv = Governor(kind="rate", floor=0.75).with_params(
+        {k: float(row[f"governor_{k}"]) for k in ("init_factor", "tolerance_deg", "up")}
+    )
+    spec = _get("stabc")
+    g = spec.make_gains({n: float(row[n]) for n in spec.gain_names}, res.study.options("stabc"))
+    again = run_batch(st.plant, [g], res.scenarios, st.simulation, st.reference, governor=gv)
+    assert again.metrics[0, 0, 0] == row["rms_error_deg"]
+    summ = export_from_results(tmp_path / "res" / "tgov", "stabc", tmp_path / "exp",
+                               pick=f"trial:{int(row['trial'])}")  # fmt: skip
+    assert summ.gains_file.governor == gv
+    assert summ.gains_file.objectives.values["rms_error_deg"] == row["rms_error_deg"]
+
+
+SEARCH_BAD = {
+    "unknown parameter": ('[governor]\nkind = "rate"\n[search.governor]\nspeed = [1, 2]\n',
+                          "search.governor.speed"),
+    "out of range": ('[governor]\nkind = "rate"\n[search.governor]\ndown = [0.5, 1.5]\n',
+                     "search.governor.down"),
+    "bad range": ('[governor]\nkind = "rate"\n[search.governor]\nup = [0.3, 0.1]\n',
+                  "search.governor.up"),
+    "governor off": ("[search.governor]\nup = [0.0, 0.1]\n", "search.governor"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", sorted(SEARCH_BAD))
+def test_bad_search_governor(case: str) -> None:
+    from ehstune.errors import ConfigError
+    from ehstune.study import parse_study
+
+    body, key = SEARCH_BAD[case]
+    import tomllib
+
+    data = tomllib.loads(f'[study]\nname = "bad"\ncontrollers = ["stabc"]\n{body}')
+    with pytest.raises(ConfigError) as err:
+        parse_study(data)
+    assert key in str(err.value) and "\n" not in str(err.value)

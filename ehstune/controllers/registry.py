@@ -17,6 +17,8 @@ from contextlib import AbstractContextManager, contextmanager
 from .base import ControllerSpec
 
 _NAME = re.compile(r"^[a-z][a-z0-9_]{0,31}$")
+#: Names no controller may take: ``[search.governor]`` holds the reference governor's ranges.
+RESERVED = frozenset({"governor"})
 
 
 class UnknownController(KeyError):
@@ -38,6 +40,8 @@ class Registry:
             raise ValueError(f"controller name {spec.name!r} must match {_NAME.pattern}")
         if spec.name in self._specs:
             raise ValueError(f"controller {spec.name!r} is already registered")
+        if spec.name in RESERVED:
+            raise ValueError(f"controller name {spec.name!r} is reserved ([search.{spec.name}])")
         self._specs[spec.name] = spec
         return spec
 

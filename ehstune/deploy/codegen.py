@@ -36,6 +36,7 @@ from ..controllers import ControllerSpec, get
 from ..controllers.base import MEASUREMENTS, REFERENCE
 from ..controllers.outer import clip_casadi
 from ..fileio import atomic_write_text
+from ..sim.governor import UNLIMITED, preview
 
 if TYPE_CHECKING:
     from .gainsfile import GainsFile
@@ -292,10 +293,125 @@ def _wrapper_sources(gf: GainsFile, law: ca.Function) -> dict[str, str]:
         "res": "\n".join(res),
         "v_next_decl": "".join(f"    double {z}_next = 0.0;\n" for z in state),
         "v_store": "".join(f"    ctl->{z} = {z}_next;\n" for z in state),
+        **_governor_subs(gf),
     }
     return {
         "ehs_controller.h": _template("ehs_controller.h.in").substitute(subs),
         "ehs_controller.c": _template("ehs_controller.c.in").substitute(subs),
+    }
+
+
+_GOV_C = """
+/*
+ * Reference governor (ehstune.sim.governor, kind "rate"; see docs/model.md): the law gets the
+ * shaped reference theta_r instead of theta_d. The same operations in the same order as
+ * gov_step, on the state ctl->gov (half-cycle index, r+, r-, phase, peak speed, peak error)
+ * at t_k = k * sample_time. The preview is the exported reference's over the evaluation
+ * horizon (after its last half-cycle the reference passes through).
+ */
+#define EHS_GOV_N_EVENTS ${n_events}
+static const double ehs_gov_p[6] = {${params}};
+static const double ehs_gov_events[EHS_GOV_N_EVENTS][4] = {
+${events}
+};
+
+static double ehs_gov_learn(double r, double wc, double wpk, double emax)
+{
+    const double *gp = ehs_gov_p;
+    double r_eff = fmin(r, fabs(wc));
+    double r_new;
+    if (emax > gp[3] && wpk < r_eff) r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff);
+    else r_new = r < fabs(wc) ? r_eff * (1.0 + gp[2]) : r;
+    return fmin(fmax(r_new, 0.0), ${unlimited});
+}
+
+static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, double *r)
+{
+    const double *gp = ehs_gov_p;
+    int i = (int)ctl->gov[0];
+    double rp = ctl->gov[1], rn = ctl->gov[2], phase = ctl->gov[3];
+    double wpk = ctl->gov[4], emax = ctl->gov[5];
+    double t_c, th_c, wc, sg, rr, ramp, d;
+    while (i + 1 < EHS_GOV_N_EVENTS && t >= ehs_gov_events[i + 1][0]) {
+        wc = ehs_gov_events[i][3];
+        if (wc > 0.0) rp = ehs_gov_learn(rp, wc, wpk, emax);
+        else if (wc < 0.0) rn = ehs_gov_learn(rn, wc, wpk, emax);
+        i += 1;
+        phase = 0.0;
+        wpk = -${unlimited};
+        emax = 0.0;
+    }
+    t_c = ehs_gov_events[i][1];
+    th_c = ehs_gov_events[i][2];
+    wc = ehs_gov_events[i][3];
+    sg = wc >= 0.0 ? 1.0 : -1.0;
+    rr = fmax(wc >= 0.0 ? rp : rn, gp[5] * fabs(wc));
+    ramp = th_c + sg * rr * (t - t_c);
+    d = sg * (ramp - r[0]);
+    if (rr < fabs(wc)) {
+        if (phase == 0.0 && (d < 0.0 || t_c <= ehs_gov_events[i][0])) phase = 1.0;
+        if (phase == 1.0 && ((t < t_c && d > 0.0) || (t >= t_c && t_c <= ehs_gov_events[i][0])))
+            phase = 2.0;
+        else if (phase == 2.0 && t > t_c && d > 0.0) phase = 3.0;
+        else if (phase == 1.0 && t >= t_c) phase = 3.0;
+    }
+    if (phase == 2.0) {
+        r[0] = ramp;
+        r[1] = sg * rr;
+        r[2] = 0.0;
+        r[3] = 0.0;
+    }
+    wpk = fmax(wpk, sg * om);
+    emax = fmax(emax, fabs(th - r[0]));
+    ctl->gov[0] = (double)i;
+    ctl->gov[1] = rp;
+    ctl->gov[2] = rn;
+    ctl->gov[3] = phase;
+    ctl->gov[4] = wpk;
+    ctl->gov[5] = emax;
+}
+"""
+
+_GOV_CALL = """    {
+        double ref[4];
+        ref[0] = theta_d;
+        ref[1] = theta_d1;
+        ref[2] = theta_d2;
+        ref[3] = theta_d3;
+        ehs_gov_step(ctl, (double)ctl->gov_k * g->sample_time, theta, omega, ref);
+        ctl->gov_k += 1;
+        theta_d = ref[0];
+        theta_d1 = ref[1];
+        theta_d2 = ref[2];
+        theta_d3 = ref[3];
+    }
+"""
+
+
+def _governor_subs(gf: GainsFile) -> dict[str, str]:
+    """The template pieces of the reference governor (all empty when it is off)."""
+    gov = gf.governor_on()
+    if gov is None:
+        return dict.fromkeys(
+            ("governor_code", "governor_reset", "governor_call", "governor_fields"), ""
+        )
+    gp = gov.row(gf.plant)
+    ev = preview(gf.evaluation.reference, gf.evaluation.simulation.duration)
+    events = ",\n".join("    {" + ", ".join(c_literal(float(x)) for x in row) + "}" for row in ev)
+    code = Template(_GOV_C).substitute(
+        n_events=str(ev.shape[0]),
+        params=", ".join(c_literal(x) for x in gp),
+        events=events,
+        unlimited=c_literal(UNLIMITED),
+    )
+    init = (0.0, gp[0], gp[0], 0.0, -UNLIMITED, 0.0)
+    reset = "".join(f"    ctl->gov[{j}] = {c_literal(v)};\n" for j, v in enumerate(init))
+    return {
+        "governor_code": code,
+        "governor_reset": reset + "    ctl->gov_k = 0;\n",
+        "governor_call": _GOV_CALL,
+        "governor_fields": "\n    double gov[6];      /* reference governor state (sim.governor) */"
+        "\n    unsigned long gov_k; /* samples since the reset */",
     }
 
 

@@ -39,6 +39,8 @@ from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_path, atomic_write_text, ensure_dir
 from ..gainsio import check_options, resolve_gains
 from ..inputfiles import read_json
+from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -138,12 +140,14 @@ def pick_trial(results: Results, controller: str, pick: str) -> int:
 
 
 def evaluate_gains(
-    study: Study, gains: Gains, scenarios: ScenarioSet
+    study: Study, gains: Gains, scenarios: ScenarioSet, governor: Governor | None = None
 ) -> tuple[dict[str, float | None], bool]:
-    """Aggregated metrics of ``gains`` over ``scenarios`` (``None`` when diverged)."""
+    """Aggregated metrics of ``gains`` (behind ``governor``, default the study's) over
+    ``scenarios`` (``None`` when diverged)."""
     res = run_batch(
         study.plant, [gains], scenarios, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        governor=study.governor if governor is None else governor,
     )  # fmt: skip
     agg = aggregate(res.metrics[0].T, study.objectives.aggregate)
     vals = {
@@ -180,9 +184,12 @@ def _seal(
     provenance: dict[str, Any],
     values: dict[str, float | None],
     diverged: bool,
+    governor: Governor | None = None,
 ) -> GainsFile:
     plant = study.plant
+    gov = study.governor if governor is None else governor
     return make_gains_file(
+        **({"governor": gov} if gov.on else {}),
         schema_version=SCHEMA_VERSION,
         controller=controller,
         options=gains.options(),
@@ -336,7 +343,8 @@ def export_from_results(
     )
     if res.meta.get("scenario_digest") not in (None, res.scenarios.digest()):
         raise ExportError(f"{res.path}: scenarios.parquet does not match study.json's digest")
-    values, diverged = evaluate_gains(res.study, gains, res.scenarios)
+    gov = trial_governor(res.study, row)
+    values, diverged = evaluate_gains(res.study, gains, res.scenarios, gov)
     for name, v in values.items():
         stored = float(row[name])
         same = (v is None and math.isinf(stored)) or (
@@ -356,9 +364,20 @@ def export_from_results(
         else {"bounds": None, "margins": None, "note": "study.json holds no stability bounds"}
     )
     gf = _sign(
-        _seal(res.study, controller, gains, res.scenarios, stab, prov, values, diverged), key
+        _seal(res.study, controller, gains, res.scenarios, stab, prov, values, diverged, gov),
+        key,
     )
     return ExportSummary(Path(out), gf, write_export(gf, res.scenarios, out, force, inputs))
+
+
+def trial_governor(study: Study, row: Any) -> Governor:
+    """The governor a stored trial ran with: the study's, with the trial's parameters from
+    its ``governor_<name>`` columns (see :mod:`ehstune.tune.frame`)."""
+    if not study.governor.on:
+        return study.governor
+    vals = {k: float(row[f"governor_{k}"]) for k in GOV_SEARCHABLE if f"governor_{k}" in row}
+    vals = {k: v for k, v in vals.items() if math.isfinite(v)}
+    return study.governor.with_params(vals) if vals else study.governor
 
 
 def default_study() -> Study:

@@ -33,6 +33,7 @@ from ..controllers import REGISTRY, Gains, g_floor, get, names
 from ..errors import ConfigError
 from ..fileio import atomic_write_text
 from ..inputfiles import parse_json, read_text
+from ..sim.governor import Governor
 from ..sim.metrics import BASE_METRICS, METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
@@ -191,6 +192,20 @@ class GainsFile(BaseModel):
     sha256: _Hex64
     #: Optional keyed seal ``hmac-sha256:<hex>`` over the same canonical bytes as ``sha256``.
     signature: _Signature | None = None
+    #: The reference governor in front of the law (its ``[governor]`` table with the exported
+    #: trial's parameters); absent when off, which keeps the files of plain exports as they were.
+    governor: Governor | None = None
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        d: dict[str, Any] = handler(self)
+        if d.get("governor", 0) is None:
+            del d["governor"]
+        return d
+
+    def governor_on(self) -> Governor | None:
+        """The governor, when one is on."""
+        return self.governor if self.governor is not None and self.governor.on else None
 
     def content(self) -> dict[str, Any]:
         """Everything but ``sha256`` and ``signature``, as JSON-ready data in file order."""

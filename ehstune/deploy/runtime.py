@@ -5,6 +5,11 @@ law (the controller spec's numba ``law``, the function the batch kernel inlines)
 gains and nominal plant of a verified gains file, then clips to u_max (SPEC §3.5) and keeps
 the state the law returns, exactly as the kernel does. A non-finite u_cmd (a NaN or infinite
 measurement) gives 0 V and leaves the state unchanged, as in the C wrapper.
+
+With a reference governor in the gains file, each step first shapes the reference with the
+simulator's own governor step (:func:`ehstune.sim.governor.gov_step`) at t_k = k·Ts, k the
+steps since the last reset, from the preview of the file's evaluation reference; the law sees
+θr. The governor state is kept even when u_cmd is not finite (it saw the samples).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import numpy as np
 
 from ..controllers import get
 from ..controllers.base import LAW_PARAMS
+from ..sim.governor import gov_init, gov_step, preview
 from .gainsfile import GainsFile, load_gains_file
 
 
@@ -34,6 +40,10 @@ class Controller:
         )
         self.u_max = p.u_max  # V
         self.sample_time = gains_file.sample_time  # s
+        gov = gains_file.governor_on()
+        self._gov_row = tuple(gov.row(p)) if gov is not None else None
+        ev = gains_file.evaluation
+        self.events = preview(ev.reference, ev.simulation.duration) if gov else None
         self.reset()
 
     @classmethod
@@ -47,6 +57,9 @@ class Controller:
         self.u_cmd = 0.0  # V
         self.s1 = 0.0  # the law's first diagnostic (sliding-mode laws: s1 [rad/s])
         self.s2 = 0.0  # the second (sliding-mode laws: s2 [rad/s²])
+        self.k = 0  # steps since the reset (t_k = k·Ts of the governor)
+        self.gov_state = gov_init(self._gov_row) if self._gov_row is not None else None
+        self.theta_r: tuple[float, ...] = (0.0,) * 4  # the reference the law got last
 
     def step(
         self,
@@ -63,6 +76,13 @@ class Controller:
         rad/s³) at t_k in, the valve command clip(u_cmd, ±u_max) [V] out."""
         x = (float(theta), float(omega), float(p1), float(p2))
         r = (float(theta_d), float(theta_d1), float(theta_d2), float(theta_d3))
+        if self.gov_state is not None and self._gov_row is not None and self.events is not None:
+            r, self.gov_state = gov_step(
+                self.k * self.sample_time, r, x[0], x[1], self.events, self.gov_state,
+                self._gov_row,
+            )  # fmt: skip
+        self.k += 1
+        self.theta_r = tuple(r)
         uc, s1, s2, z = self.spec.law(x, r, self._row, self.state, self._plant)
         self.u_cmd, self.s1, self.s2 = uc, s1, s2
         if not math.isfinite(uc):  # fault policy of ehs_controller.c: 0 V, state kept

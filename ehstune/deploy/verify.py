@@ -140,7 +140,7 @@ def _check_objectives(gf: GainsFile, scen: ScenarioSet) -> tuple[Check, np.ndarr
     ev = gf.evaluation
     res = run_batch(
         gf.plant, [gf.law_gains()], scen, ev.simulation, ev.reference,
-        sensors=ev.sensor_model(), hf_cutoff_hz=ev.cutoff_hz(),
+        sensors=ev.sensor_model(), hf_cutoff_hz=ev.cutoff_hz(), governor=gf.governor,
     )  # fmt: skip
     agg = aggregate(res.metrics[0].T, ev.aggregate)
     vals = gf.objectives.values
@@ -163,9 +163,14 @@ def _check_recorder(gf: GainsFile, scen: ScenarioSet, i: int, n: int) -> tuple[C
     )
     gains, ref = gf.law_gains(), gf.evaluation.reference
     sens, f_c = gf.evaluation.sensor_model(), gf.evaluation.cutoff_hz()
-    trace, diverged = record_closed_loop(gf.plant, gains, scen, i, grid, ref, None, sens, f_c)
+    gov = gf.governor
+    trace, diverged = record_closed_loop(
+        gf.plant, gains, scen, i, grid, ref, None, sens, f_c, gov
+    )  # fmt: skip
     one = scen.subset([i])
-    batch = run_batch(gf.plant, [gains], one, grid, ref, sensors=sens, hf_cutoff_hz=f_c)
+    batch = run_batch(
+        gf.plant, [gains], one, grid, ref, sensors=sens, hf_cutoff_hz=f_c, governor=gov
+    )  # fmt: skip
     if diverged or batch.diverged[0, 0]:
         same = diverged == bool(batch.diverged[0, 0])
         return Check(

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..controllers import Gains, get, law_plant
 from . import kernel, lawloops
+from .governor import NO_EVENTS, Governor, governor_rows, preview
 from .plant import PlantParams
 from .reference import Reference
 from .scenarios import ScenarioSet
@@ -40,9 +41,11 @@ def record_closed_loop(
     n_samples: int | None = None,
     sensors: Sensors | None = None,
     hf_cutoff_hz: float = 50.0,
+    governor: Governor | None = None,
 ) -> tuple[np.ndarray, bool]:
     """Run scenario ``index`` with ``gains`` for ``n_samples`` samples (default: the whole grid),
-    with the deployment effects of ``plant``, ``sensors`` and the scenario (SPEC §10).
+    with the deployment effects of ``plant``, ``sensors`` and the scenario (SPEC §10) and
+    the reference ``governor`` in front of the law (none: the law tracks θd).
 
     Returns the trace, shape (n, len(record_columns)), and whether the run diverged (then n
     is the number of samples before the divergence was detected, the last included).
@@ -54,7 +57,8 @@ def record_closed_loop(
     tp, lim = true_plant(plant, one)
     out = np.full((n, len(record_columns(gains.kind))), np.nan)
     sensors = Sensors() if sensors is None else sensors
-    done = lawloops.loops(gains.spec, loop_flags(plant, sensors, one)).record(
+    gov_on, gov_rows = governor_rows(governor, 1, plant)
+    done = lawloops.loops(gains.spec, loop_flags(plant, sensors, one, gov_on)).record(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
         np.ascontiguousarray(tp[0]),
@@ -63,6 +67,8 @@ def record_closed_loop(
         one.keys[0],
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         np.ascontiguousarray(gains.row(), dtype=np.float64),
+        gov_rows[0],
+        preview(ref, sim.duration) if gov_on else NO_EVENTS,
         ref.amplitude,
         ref.frequency,
         sim.sample_time,

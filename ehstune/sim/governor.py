@@ -34,6 +34,7 @@ with t_start the zero of θ̇d that starts it (0 for the first) and t_c its peak
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Literal
 
 import numba as nb
@@ -41,6 +42,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from .plant import PlantParams
+from .reference import Reference
 
 #: The governor's parameters in the kernel row (after :meth:`Governor.row`), in order.
 GOV_PARAMS: tuple[str, ...] = ("r0", "down", "up", "tolerance", "usage", "floor")
@@ -178,3 +180,40 @@ def gov_step(
     wpk = max(wpk, sg * om)
     emax = max(emax, abs(th - out[0]))
     return out, (float(i), rp, rn, phase, wpk, emax)
+
+
+@nb.njit(cache=True, inline="always")
+def gov_init_rows(w: np.ndarray, l: int, L: int, v0: int, gp: np.ndarray) -> None:
+    """Lane ``l``'s governor rows of a workspace (see :mod:`ehstune.sim.kernel`): the state
+    (:data:`GOV_STATE`, from :func:`gov_init`) at rows ``v0`` …, then the kernel row ``gp``
+    (:data:`GOV_PARAMS`)."""
+    for j in range(NGP):
+        w[(v0 + NGS + j) * L + l] = gp[j]
+    w[v0 * L + l] = 0.0
+    w[(v0 + 1) * L + l] = gp[0]
+    w[(v0 + 2) * L + l] = gp[0]
+    w[(v0 + 3) * L + l] = _WAIT
+    w[(v0 + 4) * L + l] = -UNLIMITED
+    w[(v0 + 5) * L + l] = 0.0
+
+
+def preview(ref: Reference, duration: float) -> np.ndarray:
+    """The governor's preview (``events``) of the reference ``ref`` over [0, duration] [s]."""
+    return sine_events(ref.amplitude, ref.frequency, duration)
+
+
+def governor_rows(
+    governors: Governor | Sequence[Governor] | None, n_rows: int, plant: PlantParams
+) -> tuple[bool, np.ndarray]:
+    """Whether a batch of ``n_rows`` gain rows runs a governor, and the kernel rows
+    (n_rows, :data:`NGP`): one governor for all rows or one per row (of one kind)."""
+    if governors is None:
+        return False, np.zeros((n_rows, NGP))
+    gs = [governors] * n_rows if isinstance(governors, Governor) else list(governors)
+    if len(gs) != n_rows:
+        raise ValueError(f"{len(gs)} governor settings for {n_rows} gain rows")
+    if len({g.kind for g in gs}) > 1:
+        raise ValueError("one governor kind per batch")
+    on = bool(gs) and gs[0].on
+    rows = np.array([g.row(plant) for g in gs], dtype=np.float64) if on else np.zeros((n_rows, NGP))
+    return on, np.ascontiguousarray(rows.reshape(n_rows, NGP))

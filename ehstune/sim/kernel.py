@@ -57,8 +57,11 @@ R_T, R_X, R_REF = RECORD_BASE.index("t"), RECORD_BASE.index("theta"), RECORD_BAS
 R_UCMD, R_U = RECORD_BASE.index("u_cmd"), RECORD_BASE.index("u")
 R_STATE = len(RECORD_BASE)
 #: Columns after the controller state: the true θ [rad], the command acting during
-#: [t_k, t_{k+1}) [V] (u delayed, SPEC §10) and the spool position x_v at t_k [V].
-RECORD_PLANT: tuple[str, ...] = ("theta_true", "u_act", "x_v")
+#: [t_k, t_{k+1}) [V] (u delayed, SPEC §10), the spool position x_v at t_k [V] and the
+#: reference the law received, θr and its three derivatives (θd's without a governor).
+RECORD_PLANT: tuple[str, ...] = (
+    "theta_true", "u_act", "x_v", "theta_r", "theta_r1", "theta_r2", "theta_r3",
+)  # fmt: skip
 
 #: Columns of the per-scenario true-plant array: nominal values with relative errors applied.
 TRUE_COLUMNS: tuple[str, ...] = ("I", "B", "V01", "V02", "kt", "beta")

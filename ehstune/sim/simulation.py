@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..controllers import ControllerSpec, Gains, get, law_plant
 from . import kernel, lawloops
+from .governor import NO_EVENTS, Governor, governor_rows, preview
 from .memory import batch_bytes, check_memory
 from .metrics import METRIC_NAMES, aggregate
 from .plant import RELATIVE_FIELDS, PlantParams
@@ -112,14 +113,18 @@ def effect_array(scenarios: ScenarioSet) -> np.ndarray:
     return out
 
 
-def loop_flags(plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet) -> lawloops.LoopFlags:
-    """The compile-time switches for a batch: only the effects that are on get compiled in."""
+def loop_flags(
+    plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet, governor: bool = False
+) -> lawloops.LoopFlags:
+    """The compile-time switches for a batch: only the effects that are on get compiled in
+    (``governor``: a reference governor runs in front of the law)."""
     return lawloops.LoopFlags(
         valve_order=plant.valve_order,
         sensors=sensors.active,
         noise=sensors.noise_mask,
         delay_rows=int(np.max(scenarios.effect("delay_samples"), initial=0.0)),
         load=bool(np.any(scenarios.effect("load_torque") != 0.0)),
+        governor=governor,
     )
 
 
@@ -146,6 +151,7 @@ def run_batch(
     controller: str | None = None,
     sensors: Sensors | None = None,
     hf_cutoff_hz: float = 50.0,
+    governor: Governor | Sequence[Governor] | None = None,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
@@ -154,6 +160,8 @@ def run_batch(
     scenario index) pairs whose traces are kept every ``decimation`` samples. ``sensors``
     (default: exact) and the valve order of ``plant`` and the scenarios' deployment factors
     switch the effects of SPEC §10 on; ``hf_cutoff_hz`` is f_c of ``hf_power`` (SPEC §11).
+    ``governor``: the reference governor of every gain row (one setting, or one per row);
+    none or ``kind = "off"``: the law tracks θd.
     """
     sensors = Sensors() if sensors is None else sensors
     spec = _spec_of(gains, controller)
@@ -182,7 +190,8 @@ def run_batch(
         rec[i_g * n_s + i_s] = slot
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, len(kernel.METRIC_COLUMNS)))
-    lawloops.loops(spec, loop_flags(plant, sensors, scenarios)).batch(
+    gov_on, gov_rows = governor_rows(governor, rows.shape[0], plant)
+    lawloops.loops(spec, loop_flags(plant, sensors, scenarios, gov_on)).batch(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
         true_p,
@@ -191,6 +200,8 @@ def run_batch(
         np.ascontiguousarray(scenarios.keys),
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         rows,
+        gov_rows,
+        preview(ref, sim.duration) if gov_on else NO_EVENTS,
         ref.amplitude,
         ref.frequency,
         sim.sample_time,
@@ -299,10 +310,12 @@ def simulate_study(
     gains: Gains,
     trace_first: bool = False,
     decimation: int = 10,
+    governor: Governor | None = None,
 ) -> SimulationResult:
     """Simulate ``gains`` of ``controller`` over the study's scenario set.
 
-    With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples.
+    With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples;
+    ``governor`` replaces the study's ``[governor]`` (e.g. a trial's tuned parameters).
     """
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
@@ -317,6 +330,7 @@ def simulate_study(
         decimation=decimation,
         sensors=study.sensors,
         hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        governor=study.governor if governor is None else governor,
     )
     return SimulationResult(
         controller,

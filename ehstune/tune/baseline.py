@@ -60,7 +60,7 @@ def ensure_baselines(
         (ev,) = evaluate_batch(study, c, [gains], scenarios, bounds)
         record = {
             "kind": "paper",
-            **info_record(ev, gains),
+            **info_record(ev, gains, study.governor),
             "values": list(ev.values),
             "constraints": finite(ev.constraints),
         }

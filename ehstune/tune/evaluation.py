@@ -22,6 +22,7 @@ from ..analysis.stability import (
     constraints_from_checks,
 )
 from ..controllers import Gains
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -93,8 +94,10 @@ def evaluate_batch(
     gains: Sequence[Gains],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
+    governors: Sequence[Governor] | None = None,
 ) -> list[Evaluation]:
-    """Simulate every gain set against every scenario in one kernel call and score them."""
+    """Simulate every gain set against every scenario in one kernel call and score them;
+    ``governors``: the reference governor of each gain set (none: the study's)."""
     if not gains:
         return []
     mode = study.stability.constraint
@@ -102,6 +105,7 @@ def evaluate_batch(
     res = run_batch(
         study.plant, gains, scenarios, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        governor=study.governor if governors is None else governors,
     )  # fmt: skip
     share = (time.perf_counter() - t0) / len(gains)
     agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)

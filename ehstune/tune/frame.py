@@ -3,7 +3,8 @@
 Optuna trials keep their number and state. The paper baseline of a controller
 (:mod:`.baseline`) is one more row with ``trial = -1`` (:data:`BASELINE_TRIAL`),
 ``state = "BASELINE"`` and ``is_paper = True``; optuna trials have ``is_paper = False``.
-A FAIL row's ``reason`` says why ehstune failed it (stale, interrupted) when it did.
+A FAIL row's ``reason`` says why ehstune failed it (stale, interrupted) when it did. With a
+reference governor on, the last columns are its parameters (``governor_<name>``, the trial's).
 """
 
 from __future__ import annotations
@@ -15,11 +16,15 @@ import optuna
 import pandas as pd
 from optuna.trial import FrozenTrial, TrialState
 
+from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ..sim.metrics import METRIC_NAMES
 from .baseline import baseline_record
 from .records import trial_info, unjson
 from .results import BASELINE_STATE, BASELINE_TRIAL, TRIAL_BASE_COLUMNS, gain_columns
 from .stale import FAIL_REASON
+
+#: Prefix of the governor parameter columns.
+GOV_PREFIX = "governor_"
 
 
 def _row(c: str, info: dict[str, Any], complete: bool) -> dict[str, Any]:
@@ -36,6 +41,9 @@ def _row(c: str, info: dict[str, Any], complete: bool) -> dict[str, Any]:
         row[m] = unjson(metrics.get(m)) if complete else math.nan
     for k, v in (info.get("margins") or {}).items():
         row[f"margin_{k}"] = unjson(v)
+    gov = info.get("governor") or {}
+    for k in GOV_SEARCHABLE if gov else ():
+        row[f"{GOV_PREFIX}{k}"] = float(gov[k])
     return row
 
 
@@ -78,4 +86,5 @@ def trials_frame(studies: dict[str, optuna.Study]) -> pd.DataFrame:
     if df.empty:
         return pd.DataFrame(columns=cols)
     margin_cols = sorted(c for c in df.columns if c.startswith("margin_"))
-    return df[[*cols, *margin_cols, "constraint_max"]]
+    gov_cols = [f"{GOV_PREFIX}{k}" for k in GOV_SEARCHABLE if f"{GOV_PREFIX}{k}" in df.columns]
+    return df[[*cols, *margin_cols, "constraint_max", *gov_cols]]

@@ -24,6 +24,7 @@ from optuna.trial import Trial, TrialState
 from ..analysis.stability import PerturbationBounds
 from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError, EhstuneError, Interrupted
+from ..sim.governor import Governor
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .dashboard import record_constraints
@@ -72,6 +73,17 @@ def suggest_gains(trial: Trial, study: Study, controller: str) -> Gains:
         fixed = r.fixed
         values[name] = r.low if fixed else trial.suggest_float(name, r.low, r.high, log=r.log)
     return get(controller).make_gains(values, study.options(controller))
+
+
+def suggest_governor(trial: Trial, study: Study) -> Governor:
+    """The study's ``[governor]`` with the ``[search.governor]`` parameters suggested (optuna
+    parameters ``governor.<name>``; a fixed range gives its value)."""
+    values = {}
+    for name, r in study.governor_ranges().items():
+        values[name] = (
+            r.low if r.fixed else trial.suggest_float(f"governor.{name}", r.low, r.high, log=r.log)
+        )
+    return study.governor.with_params(values) if values else study.governor
 
 
 @contextmanager
@@ -181,10 +193,12 @@ def fail_unfinished(s: optuna.Study, trials: list[Trial], reason: str) -> int:
     return n
 
 
-def _tell(s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains) -> None:
+def _tell(
+    s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains, gov: Governor | None = None
+) -> None:
     """Store constraints (by name and as the dashboard's list), one info record, the values."""
     record_constraints(trial, ev.constraints)
-    trial.set_user_attr(INFO, info_record(ev, gains))
+    trial.set_user_attr(INFO, info_record(ev, gains, gov))
     frozen = s.tell(trial, ev.values)
     if frozen.state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
         raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
@@ -208,17 +222,19 @@ def _round(
     """
     told: set[int] = set()
     try:
-        gains, ok, bad = [], [], []
+        gains, govs, ok, bad = [], [], [], []
         for t in asked:
             try:
-                gains.append(suggest_gains(t, study, c))
+                g = suggest_gains(t, study, c)
+                govs.append(suggest_governor(t, study))
+                gains.append(g)
                 ok.append(t)
             except ValueError as err:  # e.g. a non-positive cross-term denominator
                 bad.append((t, str(err).splitlines()[-1]))
         with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-            evals = evaluate_batch(study, c, gains, scenarios, bounds)
-        for t, ev, g in zip(ok, evals, gains, strict=True):
-            _tell(s, t, ev, g)
+            evals = evaluate_batch(study, c, gains, scenarios, bounds, govs)
+        for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
+            _tell(s, t, ev, g, gv)
             told.add(t.number)
         for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
             record_constraints(t, {"invalid_gains": 1.0})

@@ -2,7 +2,8 @@
 
 The info record (user attribute ``"ehstune"`` of a trial, or the baseline record of a study)
 holds ``metrics``, ``margins`` (JSON-safe: ±inf as strings, NaN as null), ``gains``,
-``feasible``, ``diverged``, ``reason`` and ``duration_s``.
+``feasible``, ``diverged``, ``reason``, ``duration_s`` and, when a reference governor was on,
+``governor`` (its ``[governor]`` table with the trial's parameters).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from ..controllers import Gains
+from ..sim.governor import Governor
 from ..study import Study
 from .evaluation import Evaluation
 
@@ -41,9 +43,12 @@ def unjson(v: float | str | None) -> float:
     return math.nan if v is None else float(v)
 
 
-def info_record(ev: Evaluation, gains: Gains) -> dict[str, Any]:
-    """The info record of one evaluated gain set."""
+def info_record(ev: Evaluation, gains: Gains, governor: Governor | None = None) -> dict[str, Any]:
+    """The info record of one evaluated gain set (with the reference governor it ran with,
+    when one was on: ``governor``, its ``[governor]`` table)."""
+    gov = {"governor": governor.model_dump()} if governor is not None and governor.on else {}
     return {
+        **gov,
         "metrics": finite(ev.metrics),
         "margins": finite(ev.margins),
         "gains": gains.to_dict(),
