@@ -40,7 +40,7 @@ def _follow(amp, w, vmax, gain, ts, n, events, gp, use):  # type: ignore[no-unty
         rd = reference_sine(t, amp, w)
         r = rd
         if use:
-            r, gs = gov_step(t, rd, th, om, events, gs, gp)
+            r, gs = gov_step(t, rd, th, om, 0.0, events, gs, gp)
         v = min(max(gain * (r[0] - th) + r[1], -vmax), vmax)
         if t >= 2.0 * math.pi / w:
             se += (th - rd[0]) ** 2
@@ -52,6 +52,7 @@ def _follow(amp, w, vmax, gain, ts, n, events, gp, use):  # type: ignore[no-unty
 
 
 AMP, W, TS = 1.0, 1.0, 1e-3
+NO_VALVE = -1.0  # u_release of the kinematic checks: no valve, never "spare flow"
 N = int(20 * math.pi / W / TS)
 VMAX = AMP * W / 1.22  # the paper case's flow ratio
 
@@ -76,11 +77,11 @@ def test_sine_events_rows() -> None:
 def test_shaped_reference_beats_the_lagging_follower_by_the_kinematic_ratio() -> None:
     """With r̂ at the true limit the RMS error ratio is the kinematic 1.71 of issue 13; learnt
     from an unlimited start it is still ≥ 30 % below the lagging follower's."""
-    lag = _run((UNLIMITED, 0.7, 0.0, 0.01, 1.0, 0.7), False)[0]
-    known = _run((VMAX, 0.7, 0.0, 0.01, 1.0, 0.7), True)
+    lag = _run((UNLIMITED, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0), False)[0]
+    known = _run((VMAX, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0), True)
     assert lag / known[0] == pytest.approx(1.71, abs=0.02)
     assert known[2][1] == VMAX and known[2][2] == VMAX  # nothing to learn: r̂ stays
-    learnt = _run((UNLIMITED, 0.7, 0.02, 0.01, 1.0, 0.7), True)
+    learnt = _run((UNLIMITED, 0.7, 0.02, 0.01, 1.0, 0.7, NO_VALVE, 1.0), True)
     assert learnt[0] <= 0.7 * lag
     # r̂ of both directions ends within 3 % above the true limit
     assert VMAX <= learnt[2][1] <= 1.03 * VMAX and VMAX <= learnt[2][2] <= 1.03 * VMAX
@@ -89,7 +90,7 @@ def test_shaped_reference_beats_the_lagging_follower_by_the_kinematic_ratio() ->
 def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
     """θr is the ramp exactly on |t − t_c| < t₁ with r̂·t₁ = a·sin(w·t₁), θd elsewhere."""
     r_hat = 0.8
-    gp = (r_hat, 0.7, 0.0, 10.0, 1.0, 0.7)  # huge tolerance: r̂ never lowered, up = 0
+    gp = (r_hat, 0.7, 0.0, 10.0, 1.0, 0.7, NO_VALVE, 1.0)  # huge tolerance: r̂ never lowered, up = 0
     ev = sine_events(AMP, W, 10.0)
     t1 = 1.0
     for _ in range(50):  # Newton on r̂·t − sin(t) = 0
@@ -101,7 +102,7 @@ def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
     for k in range(int(8.0 / ts)):
         t = k * ts
         rd = reference_sine(t, AMP, W)
-        r, gs = gov_step(t, rd, rd[0], rd[1], ev, gs, gp)
+        r, gs = gov_step(t, rd, rd[0], rd[1], 0.0, ev, gs, gp)
         if ev[2, 0] <= t < ev[3, 0] and r[0] != rd[0]:
             on.append(t)
             sg = math.copysign(1.0, ev[2, 3])
@@ -112,10 +113,44 @@ def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
 
 def test_released_when_the_follower_keeps_up() -> None:
     """A follower fast enough for the reference: the governor never shapes."""
-    gp = (UNLIMITED, 0.7, 0.05, 0.01, 1.0, 0.7)
+    gp = (UNLIMITED, 0.7, 0.05, 0.01, 1.0, 0.7, NO_VALVE, 1.0)
     out = _follow(AMP, W, 2.0 * AMP * W, 50.0, TS, N, sine_events(AMP, W, N * TS), gp, True)
     assert out[1] == 0.0
     assert out[2][1] >= AMP * W and out[2][2] >= AMP * W
+
+
+@nb.njit(cache=False)
+def _follow_valve(amp, w, umax, t_sw, gain, ts, n, events, gp):  # type: ignore[no-untyped-def]
+    """A follower whose speed is k·clip(u, ±umax), u = (K·(θr − θ) + θ̇r)/k, with the flow
+    gain k stepping from 1 to 3 at ``t_sw``; returns the times at which θr ≠ θd."""
+    th = 0.0
+    om = 0.0
+    uc = 0.0
+    gs = gov_init(gp)
+    shaped = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        t = k * ts
+        rd = reference_sine(t, amp, w)
+        r, gs = gov_step(t, rd, th, om, uc, events, gs, gp)
+        shaped[k] = r[0] != rd[0]
+        kf = 1.0 if t < t_sw else 3.0
+        uc = (gain * (r[0] - th) + r[1]) / kf
+        om = kf * min(max(uc, -umax), umax)
+        th += ts * om
+    return shaped
+
+
+def test_spare_valve_flow_releases_both_directions_within_a_half_cycle() -> None:
+    """When the valve stops saturating on the ramp (the plant got faster), the governor
+    releases both directions at the end of that half-cycle: nothing is shaped after it."""
+    umax = VMAX
+    gp = (VMAX, 0.7, 0.0, 0.01, 1.0, 0.7, 0.9 * umax, umax)
+    ev = sine_events(AMP, W, N * TS)
+    t_sw = ev[8, 1]  # at a peak-speed instant
+    shaped = _follow_valve(AMP, W, umax, t_sw, 50.0, TS, N, ev, gp)
+    t = np.arange(N) * TS
+    assert shaped[t < t_sw].mean() > 0.3  # shapes while the valve limits
+    assert not shaped[t >= ev[10, 0]].any()  # released after the switch's half-cycle
 
 
 def test_config_row_and_no_load_speed() -> None:
@@ -127,10 +162,12 @@ def test_config_row_and_no_load_speed() -> None:
     row = g.row(p)
     assert row[0] == pytest.approx(0.7 * w_nl, rel=1e-14)
     assert row[3] == pytest.approx(math.radians(0.5), rel=1e-15)
+    assert row[6] == 0.9 * p.u_max and row[7] == p.u_max
     assert Governor(kind="rate").row(p)[0] == UNLIMITED
     assert g.with_params({"up": 0.1}).up == 0.1
     for bad in ({"kind": "fast"}, {"down": 0.0}, {"floor": 1.0}, {"up": -0.1},
-                {"tolerance_deg": 0.0}, {"init_factor": math.inf}, {"usage": 3.0}):  # fmt: skip
+                {"tolerance_deg": 0.0}, {"init_factor": math.inf}, {"usage": 3.0},
+                {"valve_usage": 0.0}):  # fmt: skip
         with pytest.raises(ValidationError):
             Governor.model_validate(bad)
 
@@ -163,9 +200,9 @@ def test_bad_governor_settings(case: str, tmp_path: Path) -> None:
 
 
 def test_no_events_passes_the_reference_through() -> None:
-    gp = (0.5, 0.7, 0.0, 0.01, 1.0, 0.7)
+    gp = (0.5, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0)
     rd = (0.1, 0.2, 0.3, 0.4)
-    r, gs = gov_step(0.3, rd, 0.0, 0.0, np.zeros((0, 4)), gov_init(gp), gp)
+    r, gs = gov_step(0.3, rd, 0.0, 0.0, 0.0, np.zeros((0, 4)), gov_init(gp), gp)
     assert r == rd and gs == gov_init(gp)
 
 

@@ -305,41 +305,59 @@ _GOV_C = """
 /*
  * Reference governor (ehstune.sim.governor, kind "rate"; see docs/model.md): the law gets the
  * shaped reference theta_r instead of theta_d. The same operations in the same order as
- * gov_step, on the state ctl->gov (half-cycle index, r+, r-, phase, peak speed, peak error)
- * at t_k = k * sample_time. The preview is the exported reference's over the evaluation
- * horizon (after its last half-cycle the reference passes through).
+ * gov_step, on the state ctl->gov (half-cycle index, r+, r-, phase, peak speed, peak error,
+ * sum and count of sigma * clip(u_cmd) on the ramp) at t_k = k * sample_time. The preview
+ * is the exported reference's over the evaluation horizon (after its last half-cycle the
+ * reference passes through).
  */
 #define EHS_GOV_N_EVENTS ${n_events}
-static const double ehs_gov_p[6] = {${params}};
+static const double ehs_gov_p[8] = {${params}};
 static const double ehs_gov_events[EHS_GOV_N_EVENTS][4] = {
 ${events}
 };
 
-static double ehs_gov_learn(double r, double wc, double wpk, double emax)
+static double ehs_gov_learn(double r, double wc, double wpk, double emax, double usum,
+                            double un, int *spare)
 {
     const double *gp = ehs_gov_p;
     double r_eff = fmin(r, fabs(wc));
     double r_new;
-    if (emax > gp[3] && wpk < r_eff) r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff);
-    else r_new = r < fabs(wc) ? r_eff * (1.0 + gp[2]) : r;
+    *spare = 0;
+    if (emax > gp[3] && wpk < r_eff) {
+        r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff);
+    } else if (un > 0.0 && usum < gp[6] * un) {
+        *spare = 1;
+        return ${unlimited};
+    } else {
+        r_new = r < fabs(wc) ? r_eff * (1.0 + gp[2]) : r;
+    }
     return fmin(fmax(r_new, 0.0), ${unlimited});
 }
 
-static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, double *r)
+static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, double uc,
+                         double *r)
 {
     const double *gp = ehs_gov_p;
     int i = (int)ctl->gov[0];
+    int spare;
     double rp = ctl->gov[1], rn = ctl->gov[2], phase = ctl->gov[3];
-    double wpk = ctl->gov[4], emax = ctl->gov[5];
+    double wpk = ctl->gov[4], emax = ctl->gov[5], usum = ctl->gov[6], un = ctl->gov[7];
     double t_c, th_c, wc, sg, rr, ramp, d;
     while (i + 1 < EHS_GOV_N_EVENTS && t >= ehs_gov_events[i + 1][0]) {
         wc = ehs_gov_events[i][3];
-        if (wc > 0.0) rp = ehs_gov_learn(rp, wc, wpk, emax);
-        else if (wc < 0.0) rn = ehs_gov_learn(rn, wc, wpk, emax);
+        spare = 0;
+        if (wc > 0.0) rp = ehs_gov_learn(rp, wc, wpk, emax, usum, un, &spare);
+        else if (wc < 0.0) rn = ehs_gov_learn(rn, wc, wpk, emax, usum, un, &spare);
+        if (spare) {
+            rp = ${unlimited};
+            rn = ${unlimited};
+        }
         i += 1;
         phase = 0.0;
         wpk = -${unlimited};
         emax = 0.0;
+        usum = 0.0;
+        un = 0.0;
     }
     t_c = ehs_gov_events[i][1];
     th_c = ehs_gov_events[i][2];
@@ -360,6 +378,8 @@ static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, do
         r[1] = sg * rr;
         r[2] = 0.0;
         r[3] = 0.0;
+        usum += sg * fmin(fmax(uc, -gp[7]), gp[7]);
+        un += 1.0;
     }
     wpk = fmax(wpk, sg * om);
     emax = fmax(emax, fabs(th - r[0]));
@@ -369,6 +389,8 @@ static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, do
     ctl->gov[3] = phase;
     ctl->gov[4] = wpk;
     ctl->gov[5] = emax;
+    ctl->gov[6] = usum;
+    ctl->gov[7] = un;
 }
 """
 
@@ -378,7 +400,7 @@ _GOV_CALL = """    {
         ref[1] = theta_d1;
         ref[2] = theta_d2;
         ref[3] = theta_d3;
-        ehs_gov_step(ctl, (double)ctl->gov_k * g->sample_time, theta, omega, ref);
+        ehs_gov_step(ctl, (double)ctl->gov_k * g->sample_time, theta, omega, ctl->u_cmd, ref);
         ctl->gov_k += 1;
         theta_d = ref[0];
         theta_d1 = ref[1];
@@ -404,13 +426,13 @@ def _governor_subs(gf: GainsFile) -> dict[str, str]:
         events=events,
         unlimited=c_literal(UNLIMITED),
     )
-    init = (0.0, gp[0], gp[0], 0.0, -UNLIMITED, 0.0)
+    init = (0.0, gp[0], gp[0], 0.0, -UNLIMITED, 0.0, 0.0, 0.0)
     reset = "".join(f"    ctl->gov[{j}] = {c_literal(v)};\n" for j, v in enumerate(init))
     return {
         "governor_code": code,
         "governor_reset": reset + "    ctl->gov_k = 0;\n",
         "governor_call": _GOV_CALL,
-        "governor_fields": "\n    double gov[6];      /* reference governor state (sim.governor) */"
+        "governor_fields": "\n    double gov[8];      /* reference governor state (sim.governor) */"
         "\n    unsigned long gov_k; /* samples since the reset */",
     }
 

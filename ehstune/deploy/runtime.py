@@ -78,7 +78,7 @@ class Controller:
         r = (float(theta_d), float(theta_d1), float(theta_d2), float(theta_d3))
         if self.gov_state is not None and self._gov_row is not None and self.events is not None:
             r, self.gov_state = gov_step(
-                self.k * self.sample_time, r, x[0], x[1], self.events, self.gov_state,
+                self.k * self.sample_time, r, x[0], x[1], self.u_cmd, self.events, self.gov_state,
                 self._gov_row,
             )  # fmt: skip
         self.k += 1

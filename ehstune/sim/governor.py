@@ -21,7 +21,9 @@ with a preview of its half-cycles (no root finding on θd).
 Learning, per direction σ (a speed estimate r̂₊, r̂₋): at the end of each half-cycle, if the
 peak error |θ − θr| of the half-cycle exceeded ``tolerance_deg`` while the observed peak speed
 σ·ω stayed below r̂ (the actuator could not follow), r̂ moves toward ``usage`` × that observed
-speed by the fraction ``down``; otherwise r̂ grows by the factor 1 + ``up``. A half-cycle
+speed by the fraction ``down``; else, if the mean of σ·clip(u_cmd) on the ramp stayed below
+``valve_usage`` × u_max (the valve had flow to spare: the plant got faster), both directions
+release at once; otherwise r̂ grows by the factor 1 + ``up``. A half-cycle
 shapes only while r̂ < |θ̇d(t_c)| (released otherwise), and r̂ is kept ≥ ``floor`` × |θ̇d(t_c)|
 so that the ramp meets θd inside the half-cycle (a sine needs r̂ > 2/π·a·w). To lose no
 half-cycle while learning, r̂ starts at ``init_factor`` × the valve's no-load speed
@@ -45,13 +47,20 @@ from .plant import PlantParams
 from .reference import Reference
 
 #: The governor's parameters in the kernel row (after :meth:`Governor.row`), in order.
-GOV_PARAMS: tuple[str, ...] = ("r0", "down", "up", "tolerance", "usage", "floor")
-#: The governor's state rows: half-cycle index, r̂₊, r̂₋ [rad/s], phase, peak σ·ω [rad/s]
-#: and peak |θ − θr| [rad] of the current half-cycle.
-GOV_STATE: tuple[str, ...] = ("gov_index", "gov_rp", "gov_rn", "gov_phase", "gov_wpk", "gov_emax")
+GOV_PARAMS: tuple[str, ...] = (
+    "r0", "down", "up", "tolerance", "usage", "floor", "u_release", "u_max",
+)  # fmt: skip
+#: The governor's state rows: half-cycle index, r̂₊, r̂₋ [rad/s], phase, peak σ·ω [rad/s],
+#: peak |θ − θr| [rad] of the current half-cycle, and the sum of σ·clip(u_cmd) [V] and the
+#: number of samples on its ramp.
+GOV_STATE: tuple[str, ...] = (
+    "gov_index", "gov_rp", "gov_rn", "gov_phase", "gov_wpk", "gov_emax", "gov_usum", "gov_un",
+)  # fmt: skip
 NGP, NGS = len(GOV_PARAMS), len(GOV_STATE)
 #: Searchable parameters of the ``rate`` governor (``[search.governor]``).
-SEARCHABLE: tuple[str, ...] = ("init_factor", "down", "up", "tolerance_deg", "usage", "floor")
+SEARCHABLE: tuple[str, ...] = (
+    "init_factor", "down", "up", "tolerance_deg", "usage", "floor", "valve_usage",
+)  # fmt: skip
 
 UNLIMITED = 1e9  # rad/s: r̂ of a governor that has not learnt a limit yet
 # Phases of a half-cycle: waiting for d < 0, armed (d < 0 seen), on the ramp, ramp done.
@@ -70,6 +79,7 @@ class Governor(BaseModel):
     tolerance_deg: float = Field(0.2, gt=0.0, le=45.0, allow_inf_nan=False)  # deg
     usage: float = Field(1.0, gt=0.0, le=2.0, allow_inf_nan=False)
     floor: float = Field(0.7, gt=0.0, lt=1.0, allow_inf_nan=False)
+    valve_usage: float = Field(0.9, gt=0.0, le=1.0, allow_inf_nan=False)
 
     @property
     def on(self) -> bool:
@@ -88,6 +98,7 @@ class Governor(BaseModel):
         r0 = self.init_factor * no_load_speed(plant) if self.init_factor > 0.0 else UNLIMITED
         return (
             r0, self.down, self.up, math.radians(self.tolerance_deg), self.usage, self.floor,
+            self.valve_usage * plant.u_max, plant.u_max,
         )  # fmt: skip
 
 
@@ -115,21 +126,26 @@ NO_EVENTS = np.zeros((0, 4))  # the preview of a loop without governor
 
 
 @nb.njit(cache=True, inline="always")
-def _learn(r: float, wc: float, wpk: float, emax: float, gp: tuple) -> float:
+def _learn(
+    r: float, wc: float, wpk: float, emax: float, usum: float, un: float, gp: tuple
+) -> tuple[float, bool]:
     """r̂ of one direction after a half-cycle with peak reference speed |wc|, observed peak
-    speed ``wpk`` and peak error ``emax`` (see the module docstring)."""
+    speed ``wpk``, peak error ``emax`` and, on its ramp, ``un`` samples of σ·clip(u_cmd)
+    summing to ``usum`` (see the module docstring); and whether the valve had spare flow."""
     r_eff = min(r, abs(wc))
     if emax > gp[3] and wpk < r_eff:
         r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff)
+    elif un > 0.0 and usum < gp[6] * un:
+        return UNLIMITED, True  # the valve had spare flow on the ramp: release
     else:
         r_new = r_eff * (1.0 + gp[2]) if r < abs(wc) else r
-    return min(max(r_new, 0.0), UNLIMITED)
+    return min(max(r_new, 0.0), UNLIMITED), False
 
 
 @nb.njit(cache=True, inline="always")
 def gov_init(gp: tuple) -> tuple:
     """Initial governor state (:data:`GOV_STATE`) for the kernel row ``gp``."""
-    return (0.0, gp[0], gp[0], _WAIT, -UNLIMITED, 0.0)
+    return (0.0, gp[0], gp[0], _WAIT, -UNLIMITED, 0.0, 0.0, 0.0)
 
 
 @nb.njit(cache=True, inline="always")
@@ -138,25 +154,30 @@ def gov_step(
     rd: tuple[float, float, float, float],
     th: float,
     om: float,
+    uc: float,
     events: np.ndarray,
     gs: tuple,
     gp: tuple,
 ) -> tuple:
     """One sample of the governor: θd and its derivatives ``rd`` at ``t`` [s], the measured
-    θ [rad] and ω [rad/s], the preview ``events``, the state ``gs`` (:data:`GOV_STATE`) and the
-    kernel row ``gp`` (:data:`GOV_PARAMS`). Returns ((θr, θ̇r, θ̈r, θr⁽³⁾), state after)."""
-    idx, rp, rn, phase, wpk, emax = gs
+    θ [rad] and ω [rad/s], the law's last command ``uc`` [V], the preview ``events``, the
+    state ``gs`` (:data:`GOV_STATE`) and the kernel row ``gp`` (:data:`GOV_PARAMS`).
+    Returns ((θr, θ̇r, θ̈r, θr⁽³⁾), state after)."""
+    idx, rp, rn, phase, wpk, emax, usum, un = gs
     n_ev = events.shape[0]
     i = int(idx)
     # advance to the half-cycle that contains t, learning at the end of each one
     while i + 1 < n_ev and t >= events[i + 1, 0]:
         wc = events[i, 3]
+        spare = False
         if wc > 0.0:
-            rp = _learn(rp, wc, wpk, emax, gp)
+            rp, spare = _learn(rp, wc, wpk, emax, usum, un, gp)
         elif wc < 0.0:
-            rn = _learn(rn, wc, wpk, emax, gp)
+            rn, spare = _learn(rn, wc, wpk, emax, usum, un, gp)
+        if spare:  # the plant changed (e.g. a lower load): release both directions
+            rp, rn = UNLIMITED, UNLIMITED
         i += 1
-        phase, wpk, emax = _WAIT, -UNLIMITED, 0.0
+        phase, wpk, emax, usum, un = _WAIT, -UNLIMITED, 0.0, 0.0, 0.0
     if n_ev == 0:
         return rd, gs
     t_c, th_c, wc = events[i, 1], events[i, 2], events[i, 3]
@@ -175,11 +196,13 @@ def gov_step(
             phase = _DONE  # the ramp never met θd before t_c: no shaping this half-cycle
     if phase == _RAMP:
         out = (ramp, sg * r, 0.0, 0.0)
+        usum += sg * min(max(uc, -gp[7]), gp[7])
+        un += 1.0
     else:
         out = rd
     wpk = max(wpk, sg * om)
     emax = max(emax, abs(th - out[0]))
-    return out, (float(i), rp, rn, phase, wpk, emax)
+    return out, (float(i), rp, rn, phase, wpk, emax, usum, un)
 
 
 @nb.njit(cache=True, inline="always")
@@ -195,6 +218,8 @@ def gov_init_rows(w: np.ndarray, l: int, L: int, v0: int, gp: np.ndarray) -> Non
     w[(v0 + 3) * L + l] = _WAIT
     w[(v0 + 4) * L + l] = -UNLIMITED
     w[(v0 + 5) * L + l] = 0.0
+    w[(v0 + 6) * L + l] = 0.0
+    w[(v0 + 7) * L + l] = 0.0
 
 
 def preview(ref: Reference, duration: float) -> np.ndarray:

@@ -83,7 +83,8 @@ def govern(w, l, L, t, r, ev):
     """The shaped reference θr of lane ``l`` at ``t`` from θd's ``r``; its state stored."""
     gs = ({gov_state})
     gp = ({gov_params})
-    rl, gn = GV.gov_step(t, r, w[MX * L + l], w[(MX + 1) * L + l], ev, gs, gp)
+    x0, x1, uc = w[MX * L + l], w[(MX + 1) * L + l], w[K._UC * L + l]  # uc: the last u_cmd
+    rl, gn = GV.gov_step(t, r, x0, x1, uc, ev, gs, gp)
 {gov_store}
     return rl
 
@@ -226,6 +227,8 @@ def record(nom, p, tp, sc, fx, key, sens, g, gv, events, amp, w_ref, ts, n_steps
         for j in range(4):
             row[rp + 3 + j] = rl[j]
         uc, ua, _s1, _s2, zn = control(w, 0, 1, rl, p)
+        if GOV:
+            w[K._UC] = uc  # the governor reads the last u_cmd
         row[K.R_UCMD], row[K.R_U] = uc, ua
         if NDEL > 0:
             ua = E.delayed(w, 0, 1, D0, NDEL, ua)
