@@ -27,10 +27,12 @@ from ehstune.sim.reference import reference_sine
 
 @nb.njit(cache=False)
 def _follow(amp, w, vmax, gain, ts, n, events, gp, use):  # type: ignore[no-untyped-def]
-    """A sine tracked by a rate-limited follower θ̇ = clip(K·(θr − θ) + θ̇r, ±vmax); RMS
-    errors against θd of θ and of θr after the first period, and the final governor state."""
+    """A sine tracked by a rate-limited follower θ̇ = clip(K·(θr − θ) + θ̇r, ±vmax) (its
+    "valve command" the unclipped speed demand); RMS errors against θd of θ and of θr after
+    the first period, and the final governor state."""
     th = 0.0
     om = 0.0
+    u = 0.0
     gs = gov_init(gp)
     se = 0.0
     se_r = 0.0
@@ -40,8 +42,9 @@ def _follow(amp, w, vmax, gain, ts, n, events, gp, use):  # type: ignore[no-unty
         rd = reference_sine(t, amp, w)
         r = rd
         if use:
-            r, gs = gov_step(t, rd, th, om, 0.0, events, gs, gp)
-        v = min(max(gain * (r[0] - th) + r[1], -vmax), vmax)
+            r, gs = gov_step(t, rd, th, om, u, events, gs, gp)
+        u = gain * (r[0] - th) + r[1]
+        v = min(max(u, -vmax), vmax)
         if t >= 2.0 * math.pi / w:
             se += (th - rd[0]) ** 2
             se_r += (r[0] - rd[0]) ** 2
@@ -52,7 +55,7 @@ def _follow(amp, w, vmax, gain, ts, n, events, gp, use):  # type: ignore[no-unty
 
 
 AMP, W, TS = 1.0, 1.0, 1e-3
-NO_VALVE = -1.0  # u_release of the kinematic checks: no valve, never "spare flow"
+VALVE = (0.9 * AMP * W / 1.22, AMP * W / 1.22)  # valve_usage·u_max, u_max: speed units
 N = int(20 * math.pi / W / TS)
 VMAX = AMP * W / 1.22  # the paper case's flow ratio
 
@@ -77,11 +80,11 @@ def test_sine_events_rows() -> None:
 def test_shaped_reference_beats_the_lagging_follower_by_the_kinematic_ratio() -> None:
     """With r̂ at the true limit the RMS error ratio is the kinematic 1.71 of issue 13; learnt
     from an unlimited start it is still ≥ 30 % below the lagging follower's."""
-    lag = _run((UNLIMITED, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0), False)[0]
-    known = _run((VMAX, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0), True)
+    lag = _run((UNLIMITED, 0.7, 0.0, 0.01, 1.0, 0.7, *VALVE), False)[0]
+    known = _run((VMAX, 0.7, 0.0, 0.01, 1.0, 0.7, *VALVE), True)
     assert lag / known[0] == pytest.approx(1.71, abs=0.02)
     assert known[2][1] == VMAX and known[2][2] == VMAX  # nothing to learn: r̂ stays
-    learnt = _run((UNLIMITED, 0.7, 0.02, 0.01, 1.0, 0.7, NO_VALVE, 1.0), True)
+    learnt = _run((UNLIMITED, 0.7, 0.02, 0.01, 1.0, 0.7, *VALVE), True)
     assert learnt[0] <= 0.7 * lag
     # r̂ of both directions ends within 3 % above the true limit
     assert VMAX <= learnt[2][1] <= 1.03 * VMAX and VMAX <= learnt[2][2] <= 1.03 * VMAX
@@ -90,7 +93,7 @@ def test_shaped_reference_beats_the_lagging_follower_by_the_kinematic_ratio() ->
 def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
     """θr is the ramp exactly on |t − t_c| < t₁ with r̂·t₁ = a·sin(w·t₁), θd elsewhere."""
     r_hat = 0.8
-    gp = (r_hat, 0.7, 0.0, 10.0, 1.0, 0.7, NO_VALVE, 1.0)  # huge tolerance: r̂ never lowered, up = 0
+    gp = (r_hat, 0.7, 0.0, 10.0, 1.0, 0.7, *VALVE)  # huge tolerance: r̂ never lowered, up = 0
     ev = sine_events(AMP, W, 10.0)
     t1 = 1.0
     for _ in range(50):  # Newton on r̂·t − sin(t) = 0
@@ -99,10 +102,12 @@ def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
     ts = 1e-3
     t_c = ev[2, 1]
     on = []
+    u = 0.0
     for k in range(int(8.0 / ts)):
         t = k * ts
         rd = reference_sine(t, AMP, W)
-        r, gs = gov_step(t, rd, rd[0], rd[1], 0.0, ev, gs, gp)
+        r, gs = gov_step(t, rd, rd[0], rd[1], u, ev, gs, gp)
+        u = r[1]  # a perfect follower: the valve command is the speed demand
         if ev[2, 0] <= t < ev[3, 0] and r[0] != rd[0]:
             on.append(t)
             sg = math.copysign(1.0, ev[2, 3])
@@ -113,7 +118,7 @@ def test_the_ramp_meets_the_sine_at_the_analytic_points() -> None:
 
 def test_released_when_the_follower_keeps_up() -> None:
     """A follower fast enough for the reference: the governor never shapes."""
-    gp = (UNLIMITED, 0.7, 0.05, 0.01, 1.0, 0.7, NO_VALVE, 1.0)
+    gp = (UNLIMITED, 0.7, 0.05, 0.01, 1.0, 0.7, *VALVE)
     out = _follow(AMP, W, 2.0 * AMP * W, 50.0, TS, N, sine_events(AMP, W, N * TS), gp, True)
     assert out[1] == 0.0
     assert out[2][1] >= AMP * W and out[2][2] >= AMP * W
@@ -200,7 +205,7 @@ def test_bad_governor_settings(case: str, tmp_path: Path) -> None:
 
 
 def test_no_events_passes_the_reference_through() -> None:
-    gp = (0.5, 0.7, 0.0, 0.01, 1.0, 0.7, NO_VALVE, 1.0)
+    gp = (0.5, 0.7, 0.0, 0.01, 1.0, 0.7, *VALVE)
     rd = (0.1, 0.2, 0.3, 0.4)
     r, gs = gov_step(0.3, rd, 0.0, 0.0, 0.0, np.zeros((0, 4)), gov_init(gp), gp)
     assert r == rd and gs == gov_init(gp)

@@ -321,17 +321,16 @@ static double ehs_gov_learn(double r, double wc, double wpk, double emax, double
 {
     const double *gp = ehs_gov_p;
     double r_eff = fmin(r, fabs(wc));
-    double r_new;
+    double f, r_new;
     *spare = 0;
-    if (emax > gp[3] && wpk < r_eff) {
-        r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff);
-    } else if (un > 0.0 && usum < gp[6] * un) {
-        *spare = 1;
-        return ${unlimited};
-    } else {
-        r_new = r < fabs(wc) ? r_eff * (1.0 + gp[2]) : r;
-    }
-    return fmin(fmax(r_new, 0.0), ${unlimited});
+    if (emax > gp[3] && wpk < r_eff)
+        return fmin(fmax(r_eff + gp[1] * (gp[4] * wpk - r_eff), 0.0), ${unlimited});
+    if (r >= fabs(wc)) return r;
+    f = 1.0 + gp[2];
+    if (un > 0.0) f = usum > 0.0 ? fmax(f, gp[6] * un / usum) : ${unlimited};
+    r_new = fmin(r_eff * f, ${unlimited});
+    *spare = r_new >= fabs(wc) && f > 1.0 + gp[2];
+    return r_new;
 }
 
 static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, double uc,

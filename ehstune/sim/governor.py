@@ -21,9 +21,11 @@ with a preview of its half-cycles (no root finding on θd).
 Learning, per direction σ (a speed estimate r̂₊, r̂₋): at the end of each half-cycle, if the
 peak error |θ − θr| of the half-cycle exceeded ``tolerance_deg`` while the observed peak speed
 σ·ω stayed below r̂ (the actuator could not follow), r̂ moves toward ``usage`` × that observed
-speed by the fraction ``down``; else, if the mean of σ·clip(u_cmd) on the ramp stayed below
-``valve_usage`` × u_max (the valve had flow to spare: the plant got faster), both directions
-release at once; otherwise r̂ grows by the factor 1 + ``up``. A half-cycle
+speed by the fraction ``down``; otherwise r̂ grows by the factor 1 + ``up``, or by
+``valve_usage`` × u_max / ū when that is larger, ū the mean of σ·clip(u_cmd) on the ramp (the
+flow, so the speed, scales with the command: the speed the valve could give at that usage). A
+half-cycle whose spare flow alone releases its direction (r̂ ≥ |θ̇d(t_c)|) releases both: the
+plant got faster (a lower load, a δ_f switch). A half-cycle
 shapes only while r̂ < |θ̇d(t_c)| (released otherwise), and r̂ is kept ≥ ``floor`` × |θ̇d(t_c)|
 so that the ramp meets θd inside the half-cycle (a sine needs r̂ > 2/π·a·w). To lose no
 half-cycle while learning, r̂ starts at ``init_factor`` × the valve's no-load speed
@@ -134,12 +136,14 @@ def _learn(
     summing to ``usum`` (see the module docstring); and whether the valve had spare flow."""
     r_eff = min(r, abs(wc))
     if emax > gp[3] and wpk < r_eff:
-        r_new = r_eff + gp[1] * (gp[4] * wpk - r_eff)
-    elif un > 0.0 and usum < gp[6] * un:
-        return UNLIMITED, True  # the valve had spare flow on the ramp: release
-    else:
-        r_new = r_eff * (1.0 + gp[2]) if r < abs(wc) else r
-    return min(max(r_new, 0.0), UNLIMITED), False
+        return min(max(r_eff + gp[1] * (gp[4] * wpk - r_eff), 0.0), UNLIMITED), False
+    if r >= abs(wc):
+        return r, False  # released: stays released
+    f = 1.0 + gp[2]
+    if un > 0.0:  # the speed the valve could give at valve_usage·u_max, flow ∝ mean command
+        f = max(f, gp[6] * un / usum) if usum > 0.0 else UNLIMITED
+    r_new = min(r_eff * f, UNLIMITED)
+    return r_new, r_new >= abs(wc) and f > 1.0 + gp[2]
 
 
 @nb.njit(cache=True, inline="always")
