@@ -10,6 +10,7 @@ from pathlib import Path
 from pydantic import BaseModel
 
 from ehstune.controllers import get, names
+from ehstune.sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ehstune.sim.reference import Component
 from ehstune.sim.scenarios import FixedScenario
 from ehstune.study import Study
@@ -49,6 +50,7 @@ def accepted() -> dict[str, set[str]]:
         out[name] = set().union(*(_keys(m) for m in members))  # a union: every kind's keys
     out["uncertainty.fixed"] = _keys(FixedScenario)
     out["reference.components"] = _keys(Component)
+    out["search.governor"] = set(GOV_SEARCHABLE)
     for c in names():
         spec = get(c)
         out[f"search.{c}"] = {g.name for g in spec.gains} | {o.name for o in spec.options}

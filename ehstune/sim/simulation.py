@@ -24,6 +24,7 @@ from pydantic import (
 
 from ..controllers import ControllerSpec, Gains, get, law_plant
 from . import kernel, lawloops
+from .governor import NO_EVENTS, Governor, governor_rows, preview
 from .memory import batch_bytes, check_memory
 from .metrics import METRIC_NAMES, aggregate
 from .phases import N_OUT, PhaseMetrics, phase_metrics, phase_table
@@ -133,14 +134,18 @@ def effect_array(scenarios: ScenarioSet) -> np.ndarray:
     return out
 
 
-def loop_flags(plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet) -> lawloops.LoopFlags:
-    """The compile-time switches for a batch: only the effects that are on get compiled in."""
+def loop_flags(
+    plant: PlantParams, sensors: Sensors, scenarios: ScenarioSet, governor: bool = False
+) -> lawloops.LoopFlags:
+    """The compile-time switches for a batch: only the effects that are on get compiled in
+    (``governor``: a reference governor runs in front of the law)."""
     return lawloops.LoopFlags(
         valve_order=plant.valve_order,
         sensors=sensors.active,
         noise=sensors.noise_mask,
         delay_rows=int(np.max(scenarios.effect("delay_samples"), initial=0.0)),
         load=bool(np.any(scenarios.effect("load_torque") != 0.0)),
+        governor=governor,
     )
 
 
@@ -168,6 +173,7 @@ def run_batch(
     sensors: Sensors | None = None,
     hf_cutoff_hz: float = 50.0,
     phases: bool = False,
+    governor: Governor | Sequence[Governor] | None = None,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
@@ -178,6 +184,8 @@ def run_batch(
     switch the effects of SPEC §10 on; ``hf_cutoff_hz`` is f_c of ``hf_power`` (SPEC §11).
     ``phases`` also splits the metrics by δ_f and load phase (a loop compiled with the extra
     accumulators; the whole-window metrics are the same bits).
+    ``governor``: the reference governor of every gain row (one setting, or one per row);
+    none or ``kind = "off"``: the law tracks θd.
     """
     sensors = Sensors() if sensors is None else sensors
     spec = _spec_of(gains, controller)
@@ -206,7 +214,8 @@ def run_batch(
         rec[i_g * n_s + i_s] = slot
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, kernel.N_METRIC_COLUMNS + (N_OUT if phases else 0)))
-    flags = loop_flags(plant, sensors, scenarios)._replace(phases=phases)
+    gov_on, gov_rows = governor_rows(governor, rows.shape[0], plant)
+    flags = loop_flags(plant, sensors, scenarios, gov_on)._replace(phases=phases)
     lawloops.loops(spec, flags).batch(
         plant.to_array(),
         law_plant(plant, sim.sample_time),
@@ -216,6 +225,8 @@ def run_batch(
         np.ascontiguousarray(scenarios.keys),
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         rows,
+        gov_rows,
+        preview(ref, sim.duration) if gov_on else NO_EVENTS,
         ref.params(),
         sim.sample_time,
         sim.n_steps,
@@ -335,12 +346,14 @@ def simulate_study(
     decimation: int = 10,
     scenarios: ScenarioSet | None = None,
     phases: bool = True,
+    governor: Governor | None = None,
 ) -> SimulationResult:
     """Simulate ``gains`` of ``controller`` over the study's scenario set (or ``scenarios``,
     e.g. the set stored with the study's results).
 
     With ``trace_first`` the first scenario's trace is kept every ``decimation`` samples;
     ``phases`` adds the metrics by δ_f and load phase (:mod:`ehstune.sim.phases`).
+    ``governor`` replaces the study's ``[governor]`` (e.g. a trial's tuned parameters).
     """
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
@@ -356,6 +369,7 @@ def simulate_study(
         sensors=study.sensors,
         hf_cutoff_hz=study.objectives.hf_cutoff_hz,
         phases=phases,
+        governor=study.governor if governor is None else governor,
     )
     return SimulationResult(
         controller,
