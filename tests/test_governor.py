@@ -236,7 +236,7 @@ def _example(controller: str):  # type: ignore[no-untyped-def]
 def test_generated_loops_without_governor_have_it_compiled_out() -> None:
     spec = _get("stabc")
     src = lawloops.source(spec)
-    assert "\nGOV = False " in src and "NW = V0 + (GV.NGS + GV.NGP if GOV else 0)" in src
+    assert "\nGOV = False " in src and "P0 = V0 + (GV.NGS + GV.NGP if GOV else 0)" in src
     assert "\nGOV = True " in lawloops.source(spec, flags=lawloops.LoopFlags(governor=True))
 
 

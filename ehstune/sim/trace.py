@@ -2,8 +2,9 @@
 
 The columns come from the recorder (:func:`ehstune.sim.closedloop.record_columns`): each
 :data:`TRACE_COLUMNS` entry names the recorder column it copies, and a column whose source the
-recorder does not have (``theta_r`` until a reference governor records it) is left out. So a
-new recorder column appears in the trace by adding one entry here. ``theta``, ``omega``,
+recorder does not have is left out, and ``theta_r`` (recorded always: θd without a
+governor) is written only when a reference governor runs. So a new recorder column appears
+in the trace by adding one entry here. ``theta``, ``omega``,
 ``p1``, ``p2`` are the TRUE plant state; with sensor effects on (SPEC §10) the measurements
 the law read follow as ``theta_m``, ``omega_m``, ``p1_m``, ``p2_m``; with a command delay, the
 clipped law output ``u_law`` (which acts ``delay_samples`` later) follows ``u``.
@@ -24,6 +25,7 @@ from ..controllers import Gains
 from ..errors import ConfigError
 from ..fileio import atomic_path, ensure_dir
 from .closedloop import record_closed_loop, record_columns
+from .governor import Governor
 from .memory import check_memory
 from .plant import PlantParams
 from .reference import Reference
@@ -49,7 +51,7 @@ TRACE_COLUMNS: tuple[TraceColumn, ...] = (
     TraceColumn("t", "t", "s", "sample time t_k = k·Ts"),
     TraceColumn("theta", "theta_true", "rad", "true angle θ at t_k"),
     TraceColumn("theta_d", "theta_d", "rad", "reference θd(t_k)"),
-    TraceColumn("theta_r", "theta_r", "rad", "governed reference the law tracks (if recorded)"),
+    TraceColumn("theta_r", "theta_r", "rad", "governed reference the law tracks (governor on)"),
     TraceColumn("omega", "omega_true", "rad/s", "true angular speed ω at t_k"),
     TraceColumn("p1", "p1_true", "Pa", "true chamber pressure P1 at t_k"),
     TraceColumn("p2", "p2_true", "Pa", "true chamber pressure P2 at t_k"),
@@ -84,10 +86,12 @@ class Trace(NamedTuple):
     n_steps: int  # samples of the whole time grid
 
 
-def trace_columns(controller: str, sensors: bool = False, delay: bool = False) -> list[str]:
+def trace_columns(
+    controller: str, sensors: bool = False, delay: bool = False, governed: bool = False
+) -> list[str]:
     """Names of the trace columns of ``controller`` (recorder columns it has, see above)."""
     have = set(record_columns(controller))
-    cols = [c for c in _spec(sensors, delay) if c.source in have]
+    cols = [c for c in _spec(sensors, delay, governed) if c.source in have]
     return [c.name for c in cols]
 
 
@@ -96,9 +100,11 @@ def column_units() -> dict[str, str]:
     return {c.name: c.unit for c in (*TRACE_COLUMNS, *MEASURED_COLUMNS, *DELAY_COLUMNS)}
 
 
-def _spec(sensors: bool, delay: bool) -> tuple[TraceColumn, ...]:
+def _spec(sensors: bool, delay: bool, governed: bool) -> tuple[TraceColumn, ...]:
     out: list[TraceColumn] = []
     for c in TRACE_COLUMNS:
+        if c.name == "theta_r" and not governed:
+            continue
         out.append(c)
         if delay and c.name == "u":
             out.extend(DELAY_COLUMNS)
@@ -132,12 +138,15 @@ def record_trace(
     ref: Reference,
     sensors: Sensors,
     hf_cutoff_hz: float = 50.0,
+    governor: Governor | None = None,
 ) -> Trace:
     """Every sample of scenario ``index`` with ``gains`` (the recorder's run, SPEC §10 effects
     of ``plant``, ``sensors`` and the scenario included) as a :class:`Trace`.
 
     ``plant``, ``sim``, ``ref``, ``sensors`` are a study's ``plant``, ``simulation``,
-    ``reference`` and ``sensors``. A diverged run keeps the samples before the divergence.
+    ``reference`` and ``sensors``; ``governor`` the reference governor in front of the law
+    (none or off: the law tracks θd, and the trace has no ``theta_r``). A diverged run keeps
+    the samples before the divergence.
     """
     check_scenario_index(index, scenarios)
     rec_cols = record_columns(gains.kind)
@@ -147,22 +156,31 @@ def record_trace(
         "trace",
     )
     raw, diverged = record_closed_loop(
-        plant, gains, scenarios, index, sim, ref, sensors=sensors, hf_cutoff_hz=hf_cutoff_hz
-    )
+        plant, gains, scenarios, index, sim, ref, sensors=sensors, hf_cutoff_hz=hf_cutoff_hz,
+        governor=governor,
+    )  # fmt: skip
     delay = bool(scenarios.effect("delay_samples")[index] > 0)
     pos = {n: j for j, n in enumerate(rec_cols)}
-    cols = [c for c in _spec(sensors.active, delay) if c.source in pos]
+    governed = governor is not None and governor.on
+    cols = [c for c in _spec(sensors.active, delay, governed) if c.source in pos]
     frame = pd.DataFrame({c.name: np.ascontiguousarray(raw[:, pos[c.source]]) for c in cols})
     return Trace(frame, index, diverged, sim.n_steps)
 
 
-def study_trace(study: Study, gains: Gains, scenarios: ScenarioSet, index: int) -> Trace:
+def study_trace(
+    study: Study,
+    gains: Gains,
+    scenarios: ScenarioSet,
+    index: int,
+    governor: Governor | None = None,
+) -> Trace:
     """:func:`record_trace` with the settings of ``study``, on ``scenarios`` (its set, or the
-    set stored with its results)."""
+    set stored with its results); ``governor`` replaces the study's ``[governor]`` (a trial's
+    tuned parameters)."""
     st = study
     return record_trace(
         st.plant, gains, scenarios, index, st.simulation, st.reference, st.sensors,
-        st.objectives.hf_cutoff_hz,
+        st.objectives.hf_cutoff_hz, st.governor if governor is None else governor,
     )  # fmt: skip
 
 
