@@ -15,7 +15,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.plant", "sim.reference", "sim.noise", "sim.sensors", "sim.memory", "sim.metrics"),
     ("controllers",),
     ("sim",),
-    ("study", "gainsio"),
+    ("searchspace", "study", "gainsio"),
     ("analysis",),
     ("tune",),
     ("report",),
