@@ -28,6 +28,7 @@ from ..controllers import Gains
 from ..errors import EhstuneError
 from ..fileio import atomic_path, name_part
 from ..sim.factors import FactorBox, factor_box
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch
 from ..study import Study
@@ -150,8 +151,11 @@ def sobol_sensitivity(
     n: int = 1024,
     seed: int = 0,
     objectives: Sequence[str] | None = None,
+    governor: Governor | None = None,
 ) -> SensitivityResult:
-    """Sobol indices of ``objectives`` (default: the study's) of ``gains`` over the box.
+    """Sobol indices of ``objectives`` (default: the study's) of ``gains`` over the box,
+    behind ``governor`` (default the study's ``[governor]``; a stored trial's:
+    :func:`ehstune.tune.recommended.trial_governor`).
 
     All N·(D + 2) scenarios of the Saltelli sample run in one :func:`run_batch` call over the
     study's horizon. If some diverge, the metrics' indices are undefined (NaN). The table then
@@ -170,6 +174,7 @@ def sobol_sensitivity(
     res = run_batch(
         study.plant, [gains], box.scenarios(x, "saltelli"), study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+        governor=study.governor if governor is None else governor,
     )  # fmt: skip
     div = res.diverged[0]
     y = res.metrics[0][:, cols]

@@ -32,6 +32,7 @@ from ..controllers import Gains
 from ..errors import ConfigError, EhstuneError
 from ..fileio import atomic_write_text, name_part
 from ..sim.factors import factor_box
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
@@ -179,12 +180,14 @@ def find_worst(
     maxiter: int = 30,
     include_study: bool = True,
     scenarios: ScenarioSet | None = None,
+    governor: Governor | None = None,
 ) -> WorstResult:
     """Search the uncertainty box for the scenario maximising ``objective`` for ``gains``.
 
     The search settings are those of :class:`WorstOptions` (validated: ConfigError naming
     ``popsize``, ``maxiter``, ``seed`` or ``objective``); ``scenarios`` defaults to the
-    study's set.
+    study's set; ``governor`` (default the study's ``[governor]``) is the reference governor
+    in front of the law (a stored trial's: :func:`ehstune.tune.recommended.trial_governor`).
     """
     opts = WorstOptions.of(
         objective=objective,
@@ -202,6 +205,7 @@ def find_worst(
     if len(box) == 0:
         raise EhstuneError("the uncertainty box has no free factor (every range is a point)")
     scen = study.scenario_set() if scenarios is None else scenarios
+    gov = study.governor if governor is None else governor
     t0 = time.perf_counter()
     n_eval = 0
 
@@ -210,7 +214,7 @@ def find_worst(
         n_eval += len(s)
         res = run_batch(
             study.plant, [gains], s, study.simulation, study.reference,
-            sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
+            sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz, governor=gov,
         )  # fmt: skip
         return res.metrics[0][:, col]
 

@@ -6,7 +6,7 @@ import argparse
 
 from ..analysis.sensitivity import sobol_sensitivity, write_sensitivity
 from ..controllers import names
-from ..tune.recommended import trial_gains
+from ..tune.recommended import trial_gains, trial_row_governor
 from ..tune.results import load_results
 from ._args import seed_arg
 
@@ -28,7 +28,8 @@ def run(args: argparse.Namespace) -> int:
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
     for c in controllers:
         trial, gains = trial_gains(res, c, args.trial)
-        out = sobol_sensitivity(res.study, c, gains, n=args.n, seed=args.seed)
+        gov = trial_row_governor(res, c, trial)
+        out = sobol_sensitivity(res.study, c, gains, n=args.n, seed=args.seed, governor=gov)
         path = write_sensitivity(res.path, out)
         print(f"trial {trial} ({'given' if args.trial is not None else 'recommended'})")
         print(out.to_text())

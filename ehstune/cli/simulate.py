@@ -100,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
             res, args.controller, RECOMMENDED if args.trial is None else args.trial
         )
         study, scen, controller, gains = res.study, res.scenarios, picked.controller, picked.gains
+        governor = picked.governor  # the trial's, also for --trace and --plot
         check_scenario_index(index, scen)
         result = resimulate(picked)
         header = None if args.json else picked.describe()
@@ -121,11 +122,12 @@ def run(args: argparse.Namespace) -> int:
         check_scenario_index(index, scen)
         result = simulate_study(study, controller, gains, scenarios=scen)
         header = None
+        governor = study.governor
     if header:
         print(header)
     print(result.to_json() if args.json else result.to_table())
     if args.trace or args.plot:
-        trace = study_trace(study, gains, scen, index)
+        trace = study_trace(study, gains, scen, index, governor)
         note = "" if not trace.diverged else f", diverged after {len(trace.frame)} samples"
         if args.trace:
             write_trace(trace.frame, args.trace)

@@ -7,7 +7,7 @@ import json
 
 from ..analysis.worst import WorstOptions, append_fixed, find_worst, write_worst
 from ..controllers import names
-from ..tune.recommended import trial_gains
+from ..tune.recommended import trial_gains, trial_row_governor
 from ..tune.results import load_results
 from ._args import seed_arg
 
@@ -50,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
             popsize=opts.popsize,
             maxiter=opts.maxiter,
             scenarios=res.scenarios,
+            governor=trial_row_governor(res, c, trial),
         )
         write_worst(res.path, w, trial)
         record = json.dumps(w.to_record(trial), indent=2, allow_nan=False)

@@ -39,12 +39,12 @@ from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_path, atomic_write_text, ensure_dir
 from ..gainsio import check_options, resolve_gains
 from ..inputfiles import read_json
-from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study, parse_study
+from ..tune.recommended import trial_governor
 from ..tune.results import Results, _git_commit, load_results
 from .codegen import C_FILES, write_sources
 from .gainsfile import (
@@ -368,16 +368,6 @@ def export_from_results(
         key,
     )
     return ExportSummary(Path(out), gf, write_export(gf, res.scenarios, out, force, inputs))
-
-
-def trial_governor(study: Study, row: Any) -> Governor:
-    """The governor a stored trial ran with: the study's, with the trial's parameters from
-    its ``governor_<name>`` columns (see :mod:`ehstune.tune.frame`)."""
-    if not study.governor.on:
-        return study.governor
-    vals = {k: float(row[f"governor_{k}"]) for k in GOV_SEARCHABLE if f"governor_{k}" in row}
-    vals = {k: v for k, v in vals.items() if math.isfinite(v)}
-    return study.governor.with_params(vals) if vals else study.governor
 
 
 def default_study() -> Study:

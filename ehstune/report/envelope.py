@@ -101,6 +101,8 @@ def trace_view(
 
 #: Channels of a response figure (Figs. 3–5), SI units.
 RESPONSE_CHANNELS: tuple[str, ...] = ("theta", "theta_d", "e", "tau_L", "u", "u_cmd")
+#: Added to a response figure's channels when the trace has it (a reference governor ran).
+GOVERNED_CHANNEL = "theta_r"
 
 
 def response_view(
@@ -116,6 +118,7 @@ def response_view(
     ``trace`` is a kernel trace (``kernel.TRACE_CHANNELS``) or a full-rate trace table
     (:mod:`ehstune.sim.trace`); for the latter e = θ − θd and τL = A·(P1 − P2) are formed per
     sample first (``area`` A [m³/rad]), so their envelopes are those of the true signals.
+    A trace with a ``theta_r`` column (a reference governor ran) keeps it as a last channel.
     """
     tr = trace
     if "e" not in tr.columns:
@@ -124,4 +127,5 @@ def response_view(
         if area is None:
             raise ValueError("a trace without tau_L needs the piston area")
         tr = tr.assign(tau_L=area * (tr["p1"] - tr["p2"]))
-    return trace_view(tr, RESPONSE_CHANNELS, max_samples, bins)
+    gov = (GOVERNED_CHANNEL,) if GOVERNED_CHANNEL in tr.columns else ()
+    return trace_view(tr, (*RESPONSE_CHANNELS, *gov), max_samples, bins)

@@ -20,9 +20,11 @@ import numpy as np
 import pandas as pd
 
 from ..controllers import Gains
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch, trace_frame
 from ..tune.pareto import PairedTest, paired_test
+from ..tune.recommended import trial_governor
 from .data import ReportData, _gains_of, gain_columns
 from .decision import Candidate, Choice, Thresholds, decide, rail_rates
 from .robustness import (
@@ -80,12 +82,15 @@ def _candidate(
     )
 
 
-def _measured(d: ReportData, cand: Candidate, gains: Gains, metrics: np.ndarray) -> Candidate:
-    """``cand`` with its rail rates on the most saturated scenario; ``metrics`` (S, 5)."""
+def _measured(
+    d: ReportData, cand: Candidate, gains: Gains, metrics: np.ndarray, gov: Governor
+) -> Candidate:
+    """``cand`` (behind its trial's governor ``gov``) with its rail rates on the most
+    saturated scenario; ``metrics`` (S, 5)."""
     st = d.study
     i = int(np.argmax(np.nan_to_num(metrics[:, METRIC_NAMES.index("saturation")], nan=1.0)))
     b = run_batch(st.plant, [gains], d.scenarios.subset([i]), st.simulation, st.reference,
-                  [(0, 0)], 1)  # fmt: skip
+                  [(0, 0)], 1, governor=gov)  # fmt: skip
     tr = trace_frame(b.traces[0])
     u = tr["u"].to_numpy()[tr["t"].to_numpy() >= st.simulation.t_skip - 1e-12]
     rail, sign = rail_rates(u, st.simulation.sample_time, st.plant.u_max)
@@ -96,7 +101,7 @@ def _measured(d: ReportData, cand: Candidate, gains: Gains, metrics: np.ndarray)
 
 def _alternative(
     d: ReportData, c: str, thr: Thresholds, skip: int
-) -> tuple[Candidate, Gains] | None:
+) -> tuple[Candidate, Gains, Governor] | None:
     """The deployable alternative of controller ``c`` (see the module docstring)."""
     fr = d.controllers[c].front
     fr = fr[(fr["trial"] != skip) & (fr["saturation"].astype(float) < thr.max_saturation)]
@@ -109,11 +114,14 @@ def _alternative(
     if not rows:
         return None
     st = d.study
-    b = run_batch(st.plant, [g for _, g in rows], d.scenarios, st.simulation, st.reference)
+    govs = [trial_governor(st, r) for r, _ in rows]
+    b = run_batch(
+        st.plant, [g for _, g in rows], d.scenarios, st.simulation, st.reference, governor=govs
+    )
     for k, (r, g) in enumerate(rows):
-        cand = _measured(d, _candidate(d, c, r, "alternative", None), g, b.metrics[k])
+        cand = _measured(d, _candidate(d, c, r, "alternative", None), g, b.metrics[k], govs[k])
         if cand.deployable(thr):
-            return cand, g
+            return cand, g, govs[k]
     return None
 
 
@@ -132,23 +140,25 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
     thr = Thresholds.of(d.study.report)
     sim = d.resim.metrics if d.resim is not None else {}
     recs, finals, gains, alts = [], [], {}, {}
+    govs: dict[str, Governor] = {}  # controller → the governor of its final candidate's trial
     for c, r in d.controllers.items():
         if r.recommended is None:
             continue
         cand = _candidate(d, c, r.recommended, "recommended", None)
         g = _gains_of(r.recommended, c, d.study.options(c))
+        gov = trial_governor(d.study, r.recommended)
         if g is not None and c in sim:
-            cand = _measured(d, cand, g, sim[c])
+            cand = _measured(d, cand, g, sim[c], gov)
         recs.append(cand)
         final, final_g = cand, g
         if g is not None and c in sim and not cand.deployable(thr):
             alt = _alternative(d, c, thr, cand.trial)
             alts[c] = alt[0] if alt else None
             if alt is not None:
-                final, final_g = alt
+                final, final_g, gov = alt
         finals.append(final)
         if final_g is not None:
-            gains[c] = final_g
+            gains[c], govs[c] = final_g, gov
     ctrl = list(d.controllers)
     front_better = {
         (i, j): s.better_on_both(i, j)
@@ -164,13 +174,16 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
         if c in gains:
             chosen = choice.chosen is not None and choice.chosen.controller == c
             worst[c] = (
-                worst_case(d, c, cand.trial, gains[c], compute_worst and d.resim is not None)
+                worst_case(
+                    d, c, cand.trial, gains[c], compute_worst and d.resim is not None, govs[c]
+                )
                 if chosen
                 else read_worst(d, c, cand.trial, gains[c])
             )
     target = None
     if choice.chosen is not None and choice.chosen.controller in gains and d.resim is not None:
-        target = target_share(d, gains[choice.chosen.controller])
+        c = choice.chosen.controller
+        target = target_share(d, gains[c], govs[c])
     return Decision(
         thresholds=thr,
         candidates=tuple(recs),

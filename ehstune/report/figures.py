@@ -254,7 +254,8 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
 
 
 def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
-    """The paper's Figs. 3–5 for one scenario: θ with θd, error, torque, each command."""
+    """The paper's Figs. 3–5 for one scenario: θ with θd (and each controller's θr when a
+    governor ran), error, torque, each command."""
     ctrls = list(case.traces)
     fig, ax = plt.subplots(
         3 + len(ctrls),
@@ -273,6 +274,10 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
             f"{label(c)}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
             f"chattering {m['chattering']:.3g} V²"
         )
+        if "theta_r" in tr.channels:  # the governed reference this controller's law tracked
+            draw_channel(
+                ax[0], tr, "theta_r", deg, f"θr {label(c)}", color=colour(c), ls=":", lw=0.9
+            )
         draw_channel(ax[0], tr, "theta", deg, lab, color=colour(c), lw=0.8, zorder=z)
         draw_channel(ax[1], tr, "e", deg, color=colour(c), lw=0.6, alpha=0.85, zorder=z)
         draw_channel(ax[2], tr, "tau_L", color=colour(c), lw=0.5, alpha=0.7, zorder=z)

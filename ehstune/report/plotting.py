@@ -33,7 +33,8 @@ def draw_channel(
 
 
 def response_figure(view: Envelope, title: str = "") -> plt.Figure:
-    """θ with θd, tracking error, torque τL and control signal over time (Figs. 3–5).
+    """θ with θd (and θr when a governor ran), tracking error, torque τL and control signal
+    over time (Figs. 3–5).
 
     ``view`` is :func:`response_view` of a trace (SI units); angles are shown in degrees. A
     long trace is drawn as min/max bands per bin with the bin means as lines.
@@ -41,6 +42,8 @@ def response_figure(view: Envelope, title: str = "") -> plt.Figure:
     deg = 180.0 / np.pi
     fig, ax = plt.subplots(4, 1, figsize=(8.0, 8.5), sharex=True, constrained_layout=True)
     draw_channel(ax[0], view, "theta_d", deg, "θd", color="k", ls="--", lw=1.0)
+    if "theta_r" in view.channels:  # the governed reference the law tracked
+        draw_channel(ax[0], view, "theta_r", deg, "θr (governor)", color="C4", ls=":", lw=1.0)
     draw_channel(ax[0], view, "theta", deg, "θ", color="C0", lw=0.8)
     ax[0].set_ylabel("angle [deg]")
     ax[0].legend(loc="upper right", fontsize=8)

@@ -19,11 +19,14 @@ import numpy as np
 import pandas as pd
 
 from ..controllers import Gains
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.phases import PhaseMetrics
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
 from ..sim.simulation import BatchResult, run_batch, trace_frame
+from ..sim.trace import study_trace
 from ..study import Study
+from ..tune.recommended import trial_governor
 from ..tune.results import Results
 from .envelope import Envelope, response_view
 from .style import label
@@ -89,19 +92,31 @@ def paper_case_index(scenarios: ScenarioSet) -> int | None:
     return None
 
 
-def simulate_batch(study: Study, g: Gains, scen: ScenarioSet, phases: bool = False) -> BatchResult:
+def simulate_batch(
+    study: Study,
+    g: Gains,
+    scen: ScenarioSet,
+    phases: bool = False,
+    governor: Governor | None = None,
+) -> BatchResult:
     """One gain set over ``scen`` with the study's plant, sensors and grid (``phases``: with
-    the metrics by phase)."""
+    the metrics by phase) behind ``governor`` (a stored trial's, :func:`trial_governor`;
+    default the study's ``[governor]``)."""
+    gov = study.governor if governor is None else governor
     return run_batch(
         study.plant, [g], scen, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz, phases=phases,
+        governor=gov,
     )  # fmt: skip
 
 
-def simulate_set(study: Study, g: Gains, scen: ScenarioSet) -> tuple[np.ndarray, np.ndarray]:
-    """One gain set over ``scen`` with the study's plant, sensors and grid: per-scenario
-    metrics (S, M) in METRIC_NAMES order and diverged (S,)."""
-    b = simulate_batch(study, g, scen)
+def simulate_set(
+    study: Study, g: Gains, scen: ScenarioSet, governor: Governor | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One gain set over ``scen`` with the study's plant, sensors and grid (behind
+    ``governor``, default the study's): per-scenario metrics (S, M) in METRIC_NAMES order and
+    diverged (S,)."""
+    b = simulate_batch(study, g, scen, governor=governor)
     return b.metrics[0], b.diverged[0]
 
 
@@ -110,13 +125,15 @@ def resimulate(
 ) -> Resimulation:
     """Re-simulate each recommended gain set over the scenario set, then trace the cases.
 
-    ``rows`` are the stored trial rows of the recommended points (for the consistency check).
+    ``rows`` are the stored trial rows of the recommended points (for the consistency check,
+    and their governor: :func:`ehstune.tune.recommended.trial_governor`).
     """
     st, scen = res.study, res.scenarios
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed, phases = {}, {}, {}, {}, {}, {}
+    govs = {c: trial_governor(st, rows[c]) for c in recs}
     for c, g in recs.items():
-        b = simulate_batch(st, g, scen, phases=True)
+        b = simulate_batch(st, g, scen, phases=True, governor=govs[c])
         metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
         if b.phases:
             phases[c] = b.phases[0]
@@ -152,10 +169,23 @@ def resimulate(
             b = run_batch(
                 st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], 1,
                 sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, phases=True,
+                governor=govs[c],
             )  # fmt: skip
-            traces[c] = response_view(trace_frame(b.traces[0]))
+            frame = trace_frame(b.traces[0])
+            if govs[c].on:  # θr: the recorder's (the batch kernel does not trace it)
+                frame = _with_theta_r(frame, study_trace(st, g, sub, 0, govs[c]).frame)
+            traces[c] = response_view(frame)
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
             if b.phases:
                 ph[c] = b.phases[0]
         cases.append(TraceCase(key, title, sub.record(0), traces, mets, ph))
     return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases, phases)
+
+
+def _with_theta_r(frame: pd.DataFrame, rec: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` (a kernel trace) with the recorder's ``theta_r`` column of the same run (both
+    have every sample from t = 0; a diverged run keeps the samples both have)."""
+    n = min(len(frame), len(rec))
+    out = frame.iloc[:n].copy()
+    out["theta_r"] = rec["theta_r"].to_numpy()[:n]
+    return out

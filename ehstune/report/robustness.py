@@ -28,6 +28,7 @@ from ..analysis.worst import worst_file
 from ..controllers import REGISTRY, Gains
 from ..errors import EhstuneError
 from ..sim.factors import factor_box
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch
 from .data import ReportData, _enforced
@@ -95,9 +96,15 @@ def read_worst(d: ReportData, controller: str, trial: int, gains: Gains) -> Wors
 
 
 def worst_case(
-    d: ReportData, controller: str, trial: int, gains: Gains, compute: bool
+    d: ReportData,
+    controller: str,
+    trial: int,
+    gains: Gains,
+    compute: bool,
+    governor: Governor | None = None,
 ) -> WorstCase:
-    """The cached worst case of a point, searched anew when missing or stale and ``compute``.
+    """The cached worst case of a point, searched anew when missing or stale and ``compute``
+    (behind ``governor``, the trial's; default the study's).
 
     A new search is not written here: its result rides on the :class:`WorstCase`
     (``result``) and the report writes ``worst_<controller>.json`` together with its other
@@ -109,7 +116,7 @@ def worst_case(
     from ..analysis.worst import find_worst
 
     try:
-        w = find_worst(d.study, gains.kind, gains, None, scenarios=d.scenarios)
+        w = find_worst(d.study, gains.kind, gains, None, scenarios=d.scenarios, governor=governor)
     except (EhstuneError, ValueError) as err:
         return WorstCase(controller, trial, "failed", got.objective, note=f"{got.note}; {err}")
     note = f"{got.note}: searched by this report and written to {worst_file(controller)}"
@@ -167,9 +174,11 @@ def box_sample(d: ReportData, n: int) -> tuple[np.ndarray, tuple[str, ...]]:
     return qmc.scale(u, lo, hi), box.names
 
 
-def target_share(d: ReportData, gains: Gains) -> TargetShare | None:
-    """:class:`TargetShare` of ``gains`` for ``[report] target_rms_deg`` (None when unset or
-    the box has no free factor)."""
+def target_share(
+    d: ReportData, gains: Gains, governor: Governor | None = None
+) -> TargetShare | None:
+    """:class:`TargetShare` of ``gains`` (behind ``governor``, default the study's) for
+    ``[report] target_rms_deg`` (None when unset or the box has no free factor)."""
     cfg = d.study.report
     if cfg.target_rms_deg is None:
         return None
@@ -178,7 +187,7 @@ def target_share(d: ReportData, gains: Gains) -> TargetShare | None:
         return None
     st = d.study
     scen = factor_box(st.uncertainty).scenarios(pts, "target")
-    b = run_batch(st.plant, [gains], scen, st.simulation, st.reference)
+    b = run_batch(st.plant, [gains], scen, st.simulation, st.reference, governor=governor)
     rms = b.metrics[0][:, METRIC_NAMES.index("rms_error_deg")]
     ok = np.isfinite(rms) & (rms <= cfg.target_rms_deg) & ~b.diverged[0]
     hits = int(ok.sum())

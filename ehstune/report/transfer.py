@@ -24,10 +24,11 @@ import numpy as np
 
 from ..controllers import Gains
 from ..errors import EhstuneError
+from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
-from ..tune.recommended import trial_gains
+from ..tune.recommended import trial_gains, trial_row_governor
 from ..tune.results import IDEAL_DIR, Results, load_results
 from .fmt import fmt, times
 from .resim import Resimulation, simulate_set
@@ -136,8 +137,10 @@ def _rms(m: LoopMetrics) -> str:
     return fmt(m.metrics[LOSS_METRIC], "deg")
 
 
-def _loop(study: Study, g: Gains, scen: ScenarioSet) -> LoopMetrics:
-    metrics, diverged = simulate_set(study, g, scen)
+def _loop(
+    study: Study, g: Gains, scen: ScenarioSet, governor: Governor | None = None
+) -> LoopMetrics:
+    metrics, diverged = simulate_set(study, g, scen, governor)
     return _summary(metrics, diverged, study.objectives.aggregate)
 
 
@@ -176,12 +179,13 @@ def transfer_gap(
     spec = st.objectives.aggregate
     rows = {}
     for c, g in recs.items():
+        gov = trial_row_governor(res, c, trials[c])  # each point behind its trial's governor
         hw_on_hw = (
             _summary(resim.metrics[c], resim.diverged[c], spec)
             if resim is not None and c in resim.metrics
-            else _loop(st, g, res.scenarios)
+            else _loop(st, g, res.scenarios, gov)
         )
-        tuned_hw = TransferPoint(trials[c], g.to_dict(), _loop(ideal, g, ideal_scen), hw_on_hw)
+        tuned_hw = TransferPoint(trials[c], g.to_dict(), _loop(ideal, g, ideal_scen, gov), hw_on_hw)
         tuned_ideal, note = None, why
         if twin is not None:
             try:
@@ -189,8 +193,12 @@ def transfer_gap(
             except EhstuneError as err:
                 note = f"the ideal twin has no recommended point: {err}"
             else:
+                gi_gov = trial_row_governor(twin, c, n)
                 tuned_ideal = TransferPoint(
-                    n, gi.to_dict(), _loop(ideal, gi, ideal_scen), _loop(st, gi, res.scenarios)
+                    n,
+                    gi.to_dict(),
+                    _loop(ideal, gi, ideal_scen, gi_gov),
+                    _loop(st, gi, res.scenarios, gi_gov),
                 )
         rows[c] = TransferRow(c, tuned_hw, tuned_ideal, note if tuned_ideal is None else "")
     notes = (why,) if why else ()

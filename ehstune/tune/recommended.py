@@ -7,12 +7,16 @@ with the study's objectives and ``[report]`` decision rule. The report does the 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pandas as pd
 from pydantic import ValidationError
 
 from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError
+from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
+from ..sim.governor import Governor
+from ..study import Study
 from .pareto import recommend
 from .results import Results
 
@@ -41,6 +45,26 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
         return int(trial), spec.make_gains(vals, res.study.options(c))
     except ValidationError:
         raise ConfigError("trial", f"{controller} trial {trial} has no valid gains") from None
+
+
+def trial_governor(study: Study, row: Any) -> Governor:
+    """The governor a stored trial ran with: the study's ``[governor]``, with the trial's
+    parameters from its ``governor_<name>`` columns (see :mod:`ehstune.tune.frame`); the
+    study's own when it is off or nothing was searched. ``row``: a trials row (Series/dict)."""
+    if not study.governor.on:
+        return study.governor
+    vals = {k: float(row[f"governor_{k}"]) for k in GOV_SEARCHABLE if f"governor_{k}" in row}
+    vals = {k: v for k, v in vals.items() if math.isfinite(v)}
+    return study.governor.with_params(vals) if vals else study.governor
+
+
+def trial_row_governor(res: Results, controller: str, trial: int) -> Governor:
+    """The governor of ``controller``'s stored trial ``trial`` (the study's when none)."""
+    if not res.study.governor.on:
+        return res.study.governor
+    rows = res.controller_trials(controller)
+    hit = rows[rows["trial"] == trial]
+    return trial_governor(res.study, hit.iloc[0]) if not hit.empty else res.study.governor
 
 
 def _present(v: object) -> bool:

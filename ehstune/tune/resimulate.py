@@ -5,7 +5,9 @@
 the results (:func:`resimulate`), with the study's plant, grid, sensors and objectives as
 stored in ``study.json``. Trial numbers are optuna's, counted per controller, so a study of
 several controllers needs the controller named; ``recommended`` is the trial the report
-recommends (:func:`ehstune.tune.recommended.trial_gains`).
+recommends (:func:`ehstune.tune.recommended.trial_gains`). A trial of a study with a reference
+governor runs behind the governor it was tuned with
+(:func:`ehstune.tune.recommended.trial_governor`).
 """
 
 from __future__ import annotations
@@ -16,9 +18,10 @@ import pandas as pd
 
 from ..controllers import Gains
 from ..errors import ConfigError
+from ..sim.governor import Governor
 from ..sim.simulation import SimulationResult, simulate_study
 from .pareto import NoFeasibleTrial
-from .recommended import trial_gains
+from .recommended import trial_gains, trial_governor
 from .results import BASELINE_STATE, Results
 
 #: The ``--trial`` value that names the recommended trial.
@@ -35,6 +38,11 @@ class StoredTrial:
     recommended: bool  # picked as the recommended trial
     gains: Gains
     row: pd.Series  # the trial's row of trials.parquet
+
+    @property
+    def governor(self) -> Governor:
+        """The reference governor the trial ran with (the study's, with its tuned values)."""
+        return trial_governor(self.results.study, self.row)
 
     def describe(self) -> str:
         """One line: where the gains come from."""
@@ -101,6 +109,9 @@ def stored_trial(
 
 
 def resimulate(trial: StoredTrial) -> SimulationResult:
-    """``trial``'s gains over the scenario set stored with its results (the study's settings)."""
+    """``trial``'s gains over the scenario set stored with its results (the study's settings,
+    the trial's governor)."""
     res = trial.results
-    return simulate_study(res.study, trial.controller, trial.gains, scenarios=res.scenarios)
+    return simulate_study(
+        res.study, trial.controller, trial.gains, scenarios=res.scenarios, governor=trial.governor
+    )
