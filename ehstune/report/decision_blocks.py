@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from ..controllers import REGISTRY, get
+from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ..sim.metrics import METRICS
 from .blocks import Block, _h, _p, _table
 from .data import ReportData
@@ -85,6 +86,22 @@ def _gains_table(a: Candidate) -> Block:
     units = get(a.controller).units if a.controller in REGISTRY else {}
     rows = [(n, f"{v:.6g}", html.escape(str(units.get(n, "?")))) for n, v in a.gains.items()]
     return _table(("gain", "value", "unit"), rows)
+
+
+def _governor_table(dec: Decision, c: str) -> list[Block]:
+    """The governor's parameters of ``c``'s chosen trial, when a governor runs (else nothing)."""
+    gov = dec.governors.get(c)
+    if gov is None or not gov.on:
+        return []
+    rows = [(n, f"{float(getattr(gov, n)):.6g}") for n in GOV_SEARCHABLE]
+    return [
+        _p(
+            f'Reference governor (<code>[governor] kind = "{gov.kind}"</code>) in front of '
+            "the law, with this trial's parameters (tuned ones from <code>[search.governor]</code>"
+            "); the exported gains file carries them:"
+        ),
+        _table(("governor parameter", "value"), rows),
+    ]
 
 
 def _worst_cell(w: WorstCase | None) -> str:
@@ -187,7 +204,8 @@ def decision_blocks(d: ReportData, dec: Decision) -> list[Block]:
     out = [_h("Decision"), _p(_headline(d, dec))]
     a = ch.chosen
     if a is not None:
-        out += [_gains_table(a), _p("Export it with " + _export(d, a) + ".")]
+        out += [_gains_table(a), *_governor_table(dec, a.controller)]
+        out.append(_p("Export it with " + _export(d, a) + "."))
         if d.transfer is not None and a.controller in d.transfer.rows:
             out.append(
                 _p(

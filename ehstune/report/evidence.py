@@ -14,7 +14,7 @@ case, the target share and the certificate counts of the choice.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pandas as pd
@@ -60,6 +60,8 @@ class Decision:
     target: TargetShare | None
     certificates: dict[str, CertificateCount]
     gains: dict[str, Gains]  # controller → gains of its final candidate
+    #: controller → the reference governor of its final candidate's trial (off: none runs)
+    governors: dict[str, Governor] = field(default_factory=dict)
 
 
 def _worst_of(v: np.ndarray) -> float:
@@ -194,4 +196,5 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
         target=target,
         certificates=certificate_counts(d),
         gains=gains,
+        governors=govs,
     )

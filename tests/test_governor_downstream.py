@@ -1,0 +1,147 @@
+"""Stored trials of a governor study re-simulate behind their own governor (issue 13, item 4):
+the report's re-simulation, ``simulate RESULTS --trial``, ``worst`` and ``sensitivity``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehstune.report.envelope import response_view
+from ehstune.sim.metrics import METRIC_NAMES
+from ehstune.tune.recommended import trial_gains, trial_governor, trial_row_governor
+
+pytestmark = pytest.mark.slow
+
+GOV_STUDY = """
+[study]
+name = "govds"
+seed = 3
+trials = 4
+population = 2
+controllers = ["stabc"]
+[simulation]
+duration = 0.7
+t_skip = 0.05
+[uncertainty]
+scenarios = 1
+paper_case = true
+[stability]
+constraint = "off"
+[governor]
+kind = "rate"
+floor = 0.75
+[search.governor]
+init_factor = [0.5, 0.9]
+tolerance_deg = [0.05, 0.5, "log"]
+"""
+
+
+@pytest.fixture(scope="module")
+def gov_results(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    import tomllib
+
+    from ehstune.study import parse_study
+    from ehstune.tune.results import load_results
+    from ehstune.tune.runner import TuneOptions, tune
+
+    root = tmp_path_factory.mktemp("govds")
+    st = parse_study(tomllib.loads(GOV_STUDY))
+    tune(st, TuneOptions(results_root=str(root)), quiet=True)
+    return load_results(root / "govds")
+
+
+def _no_governor(res):  # type: ignore[no-untyped-def]
+    return res.study.governor.model_copy(update={"kind": "off"})
+
+
+def test_trial_governor_is_the_trials(gov_results) -> None:  # type: ignore[no-untyped-def]
+    res = gov_results
+    n, _ = trial_gains(res, "stabc")
+    row = res.controller_trials("stabc").set_index("trial").loc[n]
+    gov = trial_row_governor(res, "stabc", n)
+    assert gov.on and gov.floor == 0.75
+    assert gov.init_factor == row["governor_init_factor"]
+    assert gov.tolerance_deg == row["governor_tolerance_deg"]
+    assert trial_governor(res.study, row) == gov
+
+
+def test_report_resimulation_equals_stored_and_draws_theta_r(gov_results) -> None:  # type: ignore[no-untyped-def]
+    from ehstune.report.resim import resimulate, simulate_set
+
+    res = gov_results
+    n, g = trial_gains(res, "stabc")
+    rows = res.controller_trials("stabc")
+    row = rows[rows["trial"] == n].iloc[0]
+    rs = resimulate(res, {"stabc": g}, {"stabc": row}, "rms_error_deg")
+    for m in METRIC_NAMES:
+        s, r = rs.stored["stabc"][m], rs.recomputed["stabc"][m]
+        assert math.isclose(s, r, rel_tol=1e-12, abs_tol=1e-300), (m, s, r)
+    # dropping the governor would change the numbers (so the check above can fail)
+    plain, _ = simulate_set(res.study, g, res.scenarios, _no_governor(res))
+    assert not np.allclose(plain[:, 0], rs.metrics["stabc"][:, 0], rtol=1e-6)
+    for case in rs.cases:
+        view = case.traces["stabc"]
+        assert "theta_r" in view.channels
+        _, _, thr = view.column("theta_r")
+        _, _, thd = view.column("theta_d")
+        assert np.max(np.abs(thr - thd)) > 1e-4  # the governor shaped the reference
+        assert np.all(np.isfinite(thr))
+
+
+def test_response_view_without_governor_has_no_theta_r(gov_results) -> None:  # type: ignore[no-untyped-def]
+    from ehstune.sim.trace import study_trace
+
+    res = gov_results
+    _, g = trial_gains(res, "stabc")
+    off = study_trace(res.study, g, res.scenarios, 0, _no_governor(res)).frame
+    on = study_trace(res.study, g, res.scenarios, 0, trial_row_governor(res, "stabc", 0)).frame
+    assert "theta_r" not in response_view(off, area=res.study.plant.A).channels
+    assert "theta_r" in response_view(on, area=res.study.plant.A).channels
+
+
+def test_simulate_trial_equals_stored_metrics(gov_results, capsys) -> None:  # type: ignore[no-untyped-def]
+    import json
+
+    from ehstune.cli import main
+
+    res = gov_results
+    rows = res.controller_trials("stabc")
+    done = rows[(rows["state"] == "COMPLETE") & ~rows["diverged"].astype(bool)]
+    row = done.sort_values("trial").iloc[-1]
+    code = main(["simulate", str(res.path), "--trial", str(int(row["trial"])), "--json"])
+    assert code == 0
+    agg = json.loads(capsys.readouterr().out)["aggregate"]
+    for m in METRIC_NAMES:
+        assert math.isclose(agg[m], float(row[m]), rel_tol=1e-12), (m, agg[m], row[m])
+
+
+def test_worst_and_sensitivity_run_behind_the_governor(gov_results) -> None:  # type: ignore[no-untyped-def]
+    from ehstune.analysis.sensitivity import sobol_sensitivity
+    from ehstune.analysis.worst import find_worst
+
+    res = gov_results
+    n, g = trial_gains(res, "stabc")
+    gov = trial_row_governor(res, "stabc", n)
+    kw = dict(popsize=2, maxiter=1, scenarios=res.scenarios)
+    on = find_worst(res.study, "stabc", g, governor=gov, **kw)  # type: ignore[arg-type]
+    off = find_worst(res.study, "stabc", g, governor=_no_governor(res), **kw)  # type: ignore[arg-type]
+    assert math.isfinite(on.study_max) and on.study_max != off.study_max
+    s_on = sobol_sensitivity(res.study, "stabc", g, n=8, governor=gov)
+    s_off = sobol_sensitivity(res.study, "stabc", g, n=8, governor=_no_governor(res))
+    assert not s_on.table.equals(s_off.table)
+
+
+def test_report_on_the_governor_study(gov_results, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from ehstune.cli import main
+
+    out = tmp_path / "rep"
+    assert (
+        main(["report", str(gov_results.path), "--out", str(out), "--format", "md", "--no-worst"])
+        == 0
+    )
+    text = (out / "report.md").read_text()
+    assert "governor" in text.lower()
+    assert "init_factor" in text
