@@ -92,7 +92,8 @@ def _measured(
     st = d.study
     i = int(np.argmax(np.nan_to_num(metrics[:, METRIC_NAMES.index("saturation")], nan=1.0)))
     b = run_batch(st.plant, [gains], d.scenarios.subset([i]), st.simulation, st.reference,
-                  [(0, 0)], 1, governor=gov)  # fmt: skip
+                  [(0, 0)], 1, sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz,
+                  governor=gov)  # fmt: skip
     tr = trace_frame(b.traces[0])
     u = tr["u"].to_numpy()[tr["t"].to_numpy() >= st.simulation.t_skip - 1e-12]
     rail, sign = rail_rates(u, st.simulation.sample_time, st.plant.u_max)
@@ -118,8 +119,9 @@ def _alternative(
     st = d.study
     govs = [trial_governor(st, r) for r, _ in rows]
     b = run_batch(
-        st.plant, [g for _, g in rows], d.scenarios, st.simulation, st.reference, governor=govs
-    )
+        st.plant, [g for _, g in rows], d.scenarios, st.simulation, st.reference,
+        sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, governor=govs,
+    )  # fmt: skip
     for k, (r, g) in enumerate(rows):
         cand = _measured(d, _candidate(d, c, r, "alternative", None), g, b.metrics[k], govs[k])
         if cand.deployable(thr):

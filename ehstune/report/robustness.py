@@ -187,7 +187,10 @@ def target_share(
         return None
     st = d.study
     scen = factor_box(st.uncertainty).scenarios(pts, "target")
-    b = run_batch(st.plant, [gains], scen, st.simulation, st.reference, governor=governor)
+    b = run_batch(
+        st.plant, [gains], scen, st.simulation, st.reference,
+        sensors=st.sensors, hf_cutoff_hz=st.objectives.hf_cutoff_hz, governor=governor,
+    )  # fmt: skip
     rms = b.metrics[0][:, METRIC_NAMES.index("rms_error_deg")]
     ok = np.isfinite(rms) & (rms <= cfg.target_rms_deg) & ~b.diverged[0]
     hits = int(ok.sum())
