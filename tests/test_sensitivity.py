@@ -138,3 +138,16 @@ def test_cli_writes_the_csv_of_the_recommended_gains(tmp_path: Path) -> None:
     assert len(df) == 3 * 3  # three default objectives × three factors
     assert df[["S1", "ST"]].notna().all().all()
     assert main(["sensitivity", str(path), "--controller", "bsmc"]) == 2  # not in the study
+
+
+def test_confidence_intervals_are_reproducible_with_seed_zero() -> None:
+    """SALib seeds its bootstrap only for a truthy seed; seed 0 (the CLI default) must still
+    give the same confidence half-widths on every run."""
+    box = FactorBox(("x1", "x2"), ((0.0, 1.0),) * 2, ())
+
+    def run() -> pd.DataFrame:
+        return sobol_indices(box, lambda x: 4 * x[:, 0] + x[:, 1] ** 2, ["y"], 256, seed=0)
+
+    a, b = run(), run()
+    pd.testing.assert_frame_equal(a, b)
+    assert np.isfinite(a["ST_conf"]).all() and (a["ST_conf"] > 0).all()

@@ -113,6 +113,9 @@ def sobol_table(box: FactorBox, y: np.ndarray, outputs: Sequence[str], seed: int
     :data:`COLUMNS`.
     """
     y = np.asarray(y, dtype=np.float64).reshape(-1, len(outputs))
+    # SALib seeds its bootstrap only for a truthy seed (``if seed:``): seed 0, our default,
+    # would give confidence intervals that change from run to run. Derive a non-zero one.
+    boot_seed = int(np.random.SeedSequence(seed).generate_state(1)[0]) | 1
     rows = []
     for k, name in enumerate(outputs):
         yk = y[:, k]
@@ -122,7 +125,7 @@ def sobol_table(box: FactorBox, y: np.ndarray, outputs: Sequence[str], seed: int
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 idx = sobol_analyze.analyze(
-                    box.problem(), yk, calc_second_order=False, num_resamples=200, seed=seed
+                    box.problem(), yk, calc_second_order=False, num_resamples=200, seed=boot_seed
                 )
         for j, f in enumerate(box.names):
             rows.append((name, f, *(float(idx[c][j]) for c in ("S1", "S1_conf", "ST", "ST_conf"))))

@@ -336,7 +336,8 @@ def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
         )
         ax.set_yticks(y, list(sub["factor"]), fontsize=8)
         ax.set_title(o, fontsize=9)
-        ax.set_xlim(left=min(0.0, float(np.nanmin(sub[["S1", "ST"]].to_numpy(float)))))
+        vals = sub[["S1", "ST"]].to_numpy(float)  # all NaN for a constant objective
+        ax.set_xlim(left=min(0.0, float(np.nanmin(vals))) if np.isfinite(vals).any() else 0.0)
         ax.grid(True, axis="x", alpha=0.3)
     axes[0][0].legend(fontsize=8)
     fig.suptitle(f"{label(controller)}: Sobol sensitivity of the objectives", fontsize=10)
