@@ -118,7 +118,10 @@ def test_simulate_trial_equals_stored_metrics(gov_results, capsys) -> None:  # t
         assert math.isclose(agg[m], float(row[m]), rel_tol=1e-12), (m, agg[m], row[m])
 
 
-def test_worst_and_sensitivity_run_behind_the_governor(gov_results) -> None:  # type: ignore[no-untyped-def]
+def test_worst_and_sensitivity_run_behind_the_governor(  # type: ignore[no-untyped-def]
+    gov_results, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import ehstune.analysis.sensitivity as sens_mod
     from ehstune.analysis.sensitivity import sobol_sensitivity
     from ehstune.analysis.worst import find_worst
 
@@ -129,9 +132,20 @@ def test_worst_and_sensitivity_run_behind_the_governor(gov_results) -> None:  # 
     on = find_worst(res.study, "stabc", g, governor=gov, **kw)  # type: ignore[arg-type]
     off = find_worst(res.study, "stabc", g, governor=_no_governor(res), **kw)  # type: ignore[arg-type]
     assert math.isfinite(on.study_max) and on.study_max != off.study_max
-    s_on = sobol_sensitivity(res.study, "stabc", g, n=8, governor=gov)
-    s_off = sobol_sensitivity(res.study, "stabc", g, n=8, governor=_no_governor(res))
-    assert not s_on.table.equals(s_off.table)
+    # The indices of this tiny study can coincide (diverged samples dominate them), so compare
+    # the per-sample metrics the analysis simulated: behind the governor they differ.
+    seen: list[np.ndarray] = []
+    real = sens_mod.run_batch
+
+    def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
+        out = real(*args, **kwargs)
+        seen.append(out.metrics.copy())
+        return out
+
+    monkeypatch.setattr(sens_mod, "run_batch", spy)
+    sobol_sensitivity(res.study, "stabc", g, n=8, governor=gov)
+    sobol_sensitivity(res.study, "stabc", g, n=8, governor=_no_governor(res))
+    assert len(seen) == 2 and not np.array_equal(seen[0], seen[1], equal_nan=True)
 
 
 def test_report_on_the_governor_study(gov_results, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
