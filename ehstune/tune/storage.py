@@ -125,9 +125,16 @@ def _creation_lock(url: str) -> Iterator[None]:
     from sqlalchemy.engine import make_url
 
     database = make_url(url).database
-    if not database:
+    if database in (None, "", ":memory:"):
         yield
         return
+    with _sqlite_lock(database):
+        yield
+
+
+@contextmanager
+def _sqlite_lock(database: str) -> Iterator[None]:
+    """An exclusive ``flock`` on the lock file beside the SQLite file ``database``."""
     with open(f"{database}.lock", "a+b") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         try:
@@ -210,11 +217,7 @@ def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
             finally:
                 conn.execute(text("SELECT RELEASE_LOCK(:n)"), {"n": f"ehstune{key}"[:64]})
     elif dialect == "sqlite" and engine.url.database not in (None, "", ":memory:"):
-        with open(f"{engine.url.database}.lock", "a+b") as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        with _sqlite_lock(engine.url.database):
+            yield
     else:  # a single in-memory database has a single worker
         yield
