@@ -7,6 +7,7 @@ plus the key of its sensor-noise stream. A constant δ_f has ``switch_time = inf
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import itertools
 import math
@@ -286,18 +287,7 @@ class ScenarioSet:
     def without_effects(self) -> ScenarioSet:
         """The same scenarios (leakage, friction, Δf, parameter errors, noise keys) with every
         deployment factor at its SPEC §10 default: the scenario set of the study's ideal loop."""
-        return ScenarioSet(
-            self.leakage_scale,
-            self.friction,
-            self.delta_f_before,
-            self.delta_f_after,
-            self.switch_time,
-            self.relative,
-            self.source,
-            self.seed,
-            None,
-            self.keys,
-        )
+        return dataclasses.replace(self, effects=None)  # __post_init__ fills the defaults
 
     @classmethod
     def from_frame(cls, df: pd.DataFrame, seed: int = 0, source: str | None = None) -> ScenarioSet:
