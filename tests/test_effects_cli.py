@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from tuning_helpers import assert_bad_study_rejected
 
 BAD = {
     "negative bandwidth": ("[uncertainty]\nvalve_bandwidth = [-10.0, 200.0]\n",
@@ -29,15 +27,4 @@ BAD = {
 @pytest.mark.parametrize("case", sorted(BAD))
 def test_bad_effect_settings(case: str, tmp_path: Path) -> None:
     body, key = BAD[case]
-    study = tmp_path / "bad.toml"
-    study.write_text(f'[study]\nname = "bad"\ncontrollers = ["stabc"]\n{body}', encoding="utf-8")
-    res = tmp_path / "results"
-    r = subprocess.run(
-        [sys.executable, "-m", "ehstune", "tune", str(study), "--results", str(res), "--quiet"],
-        capture_output=True, text=True, env=os.environ.copy(), timeout=120,
-    )  # fmt: skip
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and key in lines[0], r.stderr
-    assert r.stdout == ""
-    assert not res.exists()
+    assert_bad_study_rejected(tmp_path, body, key)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -107,3 +108,20 @@ def count_complete(db: Path, name: str) -> int:
     except sqlite3.Error:
         return 0
     return int(n)
+
+
+def assert_bad_study_rejected(tmp_path: Path, body: str, key: str) -> None:
+    """``ehstune tune`` of a stabc study with ``body`` appended exits 2 with one stderr line
+    naming ``key``, prints nothing and writes no results directory."""
+    study = tmp_path / "bad.toml"
+    study.write_text(f'[study]\nname = "bad"\ncontrollers = ["stabc"]\n{body}', encoding="utf-8")
+    res = tmp_path / "results"
+    r = subprocess.run(
+        [sys.executable, "-m", "ehstune", "tune", str(study), "--results", str(res), "--quiet"],
+        capture_output=True, text=True, env=os.environ.copy(), timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0], r.stderr
+    assert r.stdout == ""
+    assert not res.exists()
