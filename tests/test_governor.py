@@ -122,6 +122,52 @@ def test_released_when_the_follower_keeps_up() -> None:
     assert out[2][1] >= AMP * W and out[2][2] >= AMP * W
 
 
+def _end_of_half_cycle(gs: tuple, ev: np.ndarray, k: int, gp: tuple) -> tuple:
+    """The state just after half-cycle ``k`` of ``ev`` ends (learning applied) from ``gs``."""
+    rd = reference_sine(ev[k + 1, 0], AMP, W)
+    return gov_step(ev[k + 1, 0], rd, rd[0], rd[1], 0.0, ev, gs, gp)[1]
+
+
+def test_a_first_limit_is_copied_to_the_other_direction() -> None:
+    """From the unlimited start, the first half-cycle that learns a limit gives the other,
+    still unlimited, direction the same estimate (a guess), so the next half-cycle is shaped
+    already; the lagging follower then loses only the start's half-cycle."""
+    ev = sine_events(AMP, W, 10.0)
+    gp = (UNLIMITED, 1.0, 0.0, 0.01, 1.0, 0.7, *VALVE)
+    gs = (0.0, UNLIMITED, UNLIMITED, 0.0, 0.8 * AMP * W, 0.2, 0.0, 0.0, 0.0)  # could not follow
+    after = _end_of_half_cycle(gs, ev, 0, gp)  # half-cycle 0 runs in the + direction
+    assert after[0] == 1.0 and after[1] == pytest.approx(0.8 * AMP * W, rel=1e-15)
+    assert after[2] == after[1] and after[8] == -1.0  # r̂₋ is r̂₊'s guess
+    # the follower: the first shaped half-cycle is the one after the first learnt one
+    shaped = []
+    g = gov_init(gp)
+    th = om = u = 0.0
+    for k in range(int(ev[4, 0] / TS)):
+        t = k * TS
+        rd = reference_sine(t, AMP, W)
+        r, g = gov_step(t, rd, th, om, u, ev, g, gp)
+        u = 50.0 * (r[0] - th) + r[1]
+        om = min(max(u, -VMAX), VMAX)
+        th += TS * om
+        shaped.append(r[0] != rd[0])
+    t = np.arange(len(shaped)) * TS
+    on = np.asarray(shaped)
+    assert not on[t < ev[1, 0]].any() and on[(t >= ev[1, 0]) & (t < ev[2, 0])].any()
+
+
+def test_a_guess_with_spare_flow_releases_only_its_own_direction() -> None:
+    """A copied estimate that its own half-cycle shows to be too low (spare valve flow) is
+    released alone; spare flow on a learnt estimate releases both (the plant got faster)."""
+    ev = sine_events(AMP, W, 10.0)
+    gp = (UNLIMITED, 1.0, 0.0, 0.01, 1.0, 0.7, *VALVE)
+    r = 0.8 * AMP * W
+    spare = (1.0, r, r, 3.0, r, 0.0, 0.1 * r * 100.0, 100.0)  # half-cycle 1 (−), valve at 10 %
+    guess = _end_of_half_cycle((*spare, -1.0), ev, 1, gp)
+    assert guess[2] == UNLIMITED and guess[1] == r and guess[8] == 0.0
+    learnt = _end_of_half_cycle((*spare, 0.0), ev, 1, gp)
+    assert learnt[1] == UNLIMITED and learnt[2] == UNLIMITED
+
+
 @nb.njit(cache=False)
 def _follow_valve(amp, w, umax, t_sw, gain, ts, n, events, gp):  # type: ignore[no-untyped-def]
     """A follower whose speed is k·clip(u, ±umax), u = (K·(θr − θ) + θ̇r)/k, with the flow
@@ -239,6 +285,11 @@ def test_governor_off_and_inactive_governor_are_bit_identical(controller: str) -
     assert np.array_equal(base.metrics, off.metrics)
     assert np.array_equal(base.metrics, idle.metrics, equal_nan=True)
     assert base.metrics.tobytes() == idle.metrics.tobytes()
+    # parameters of the kind tuned on the paper case (tight tolerance, quick learning) start
+    # unlimited and never act where the valve has flow to spare (|δf| ≤ 0.2)
+    tuned = Governor(kind="rate", down=0.9, up=0.01, tolerance_deg=0.02, usage=0.95)
+    keen = run_batch(PLANT, [g], MILD, SIM, REF, governor=tuned)
+    assert base.metrics.tobytes() == keen.metrics.tobytes()
 
 
 def test_governor_acts_on_the_paper_case_and_the_recorder_agrees() -> None:
@@ -298,19 +349,21 @@ scenarios = 2
 paper_case = true
 [governor]
 kind = "rate"
-init_factor = 0.7
+init_factor = {init}
 tolerance_deg = 0.1
 """
 GOV_GAINS = {"c": 200.0, "k1": 200.0, "eta1": 80.0, "eta2": 2e5, "eta3": 2e7, "lambda": 1.5}
 
 
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
+@pytest.mark.parametrize("init", [0.7, 0.0])
 def test_export_runtime_c_and_verify_carry_the_governor(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    init: float, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The gains file carries the governor; the Python runtime and the generated C, fed the
     recorded measurements and θd, shape the reference themselves and give the recorder's
-    commands bit for bit; ``verify`` passes."""
+    commands bit for bit; ``verify`` passes. From a fixed start (0.7 × the no-load speed) and
+    from the unlimited one, whose first learnt limit is copied to the other direction."""
     from ehstune.cli import main
     from ehstune.deploy.codegen import generate_sources
     from ehstune.deploy.gainsfile import load_gains_file
@@ -318,14 +371,14 @@ def test_export_runtime_c_and_verify_carry_the_governor(
     from ehstune.deploy.runtime import Controller
     from ehstune.sim.kernel import R_STATE, R_U, R_UCMD
 
-    (tmp_path / "study.toml").write_text(GOV_STUDY)
+    (tmp_path / "study.toml").write_text(GOV_STUDY.format(init=init))
     (tmp_path / "g.json").write_text(json.dumps(GOV_GAINS))
     out = tmp_path / "export"
     args = ["export", "--gains", str(tmp_path / "g.json"), "--controller", "stabc"]
     assert main([*args, "--study", str(tmp_path / "study.toml"), "--out", str(out)]) == 0
     gf = load_gains_file(out)
     assert gf.governor is not None and gf.governor.kind == "rate"
-    assert gf.governor.init_factor == 0.7 and gf.governor.tolerance_deg == 0.1
+    assert gf.governor.init_factor == init and gf.governor.tolerance_deg == 0.1
     sim = gf.simulation()
     tr, div = record_closed_loop(
         gf.plant, gf.law_gains(), sample_sc(), 0, sim, gf.evaluation.reference,
@@ -333,7 +386,10 @@ def test_export_runtime_c_and_verify_carry_the_governor(
     )  # fmt: skip
     assert not div
     cols = {n: j for j, n in enumerate(record_columns("stabc"))}
-    assert np.any(tr[:, cols["theta_r"]] != tr[:, cols["theta_d"]])  # it shapes
+    shaped = tr[:, cols["theta_r"]] != tr[:, cols["theta_d"]]
+    assert np.any(shaped)  # it shapes, from the start's next half-cycle on (the copied guess)
+    t = np.arange(len(tr)) * sim.sample_time
+    assert shaped[(t > math.pi / 20.0) & (t < 3.0 * math.pi / 20.0)].any()
     meas = tr[:, 1:9]
     py = Controller(gf).run(meas)
     assert np.array_equal(py[:, 0], tr[:, R_U]) and np.array_equal(py[:, 1], tr[:, R_UCMD])

@@ -3,6 +3,7 @@ the report's re-simulation, ``simulate RESULTS --trial``, ``worst`` and ``sensit
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -119,7 +120,7 @@ def test_simulate_trial_equals_stored_metrics(gov_results, capsys) -> None:  # t
 
 
 def test_worst_and_sensitivity_run_behind_the_governor(  # type: ignore[no-untyped-def]
-    gov_results, monkeypatch: pytest.MonkeyPatch
+    gov_results, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     import ehstune.analysis.sensitivity as sens_mod
     from ehstune.analysis.sensitivity import sobol_sensitivity
@@ -132,6 +133,21 @@ def test_worst_and_sensitivity_run_behind_the_governor(  # type: ignore[no-untyp
     on = find_worst(res.study, "stabc", g, governor=gov, **kw)  # type: ignore[arg-type]
     off = find_worst(res.study, "stabc", g, governor=_no_governor(res), **kw)  # type: ignore[arg-type]
     assert math.isfinite(on.study_max) and on.study_max != off.study_max
+    # the cached worst case records the governor, and a cache of another governor is stale
+    from types import SimpleNamespace
+
+    from ehstune.analysis.worst import worst_file
+    from ehstune.report.robustness import read_worst
+
+    assert on.to_record(n)["governor"] == gov.params() and "governor" not in off.to_dict()
+    d = SimpleNamespace(path=tmp_path, objectives=[on.objective], study=res.study)
+    (tmp_path / worst_file("stabc")).write_text(json.dumps(on.to_record(n)))
+    assert read_worst(d, "stabc", n, g, gov).status == "ok"  # type: ignore[arg-type]
+    other = gov.with_params({"tolerance_deg": gov.tolerance_deg * 2.0})
+    stale = read_worst(d, "stabc", n, g, other)  # type: ignore[arg-type]
+    assert stale.status == "stale" and "reference governor is not that of trial" in stale.note
+    (tmp_path / worst_file("stabc")).write_text(json.dumps(off.to_record(n)))
+    assert read_worst(d, "stabc", n, g, gov).status == "stale"  # type: ignore[arg-type]
     # The indices of this tiny study can coincide (diverged samples dominate them), so compare
     # the per-sample metrics the analysis simulated: behind the governor they differ.
     seen: list[np.ndarray] = []

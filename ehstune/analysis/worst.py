@@ -64,6 +64,7 @@ class WorstResult:
     generations: int
     elapsed_s: float
     history: list[float] = field(default_factory=list)  # best value after each generation
+    governor: dict[str, float] | None = None  # the reference governor's parameters, when on
 
     def fixed_entry(self) -> dict[str, Any]:
         """The scenario as a ``[[uncertainty.fixed]]`` mapping."""
@@ -96,6 +97,7 @@ class WorstResult:
             "generations": self.generations,
             "elapsed_s": round(self.elapsed_s, 3),
             "history": [fin(v) for v in self.history],
+            **({"governor": self.governor} if self.governor is not None else {}),
         }
 
     def to_record(self, trial: int | None = None) -> dict[str, Any]:
@@ -269,6 +271,7 @@ def find_worst(
         generations=int(out.nit),
         elapsed_s=time.perf_counter() - t0,
         history=history,
+        governor=gov.params() if gov.on else None,
     )
 
 

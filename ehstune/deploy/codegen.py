@@ -39,7 +39,7 @@ from ..controllers import ControllerSpec, get
 from ..controllers.base import MEASUREMENTS, REFERENCE
 from ..controllers.outer import clip_casadi
 from ..fileio import atomic_write_text
-from ..sim.governor import UNLIMITED, preview
+from ..sim.governor import NGS, UNLIMITED, gov_init, preview
 from ..sim.sensors import speed_filter_alpha
 
 if TYPE_CHECKING:
@@ -334,9 +334,9 @@ _GOV_C = """
  * Reference governor (ehstune.sim.governor, kind "rate"; see docs/model.md): the law gets the
  * shaped reference theta_r instead of theta_d. The same operations in the same order as
  * gov_step, on the state ctl->gov (half-cycle index, r+, r-, phase, peak speed, peak error,
- * sum and count of sigma * clip(u_cmd) on the ramp) at t_k = k * sample_time. The preview
- * is the exported reference's over the evaluation horizon (after its last half-cycle the
- * reference passes through).
+ * sum and count of sigma * clip(u_cmd) on the ramp, which estimate is a copied guess) at
+ * t_k = k * sample_time. The preview is the exported reference's over the evaluation horizon
+ * (after its last half-cycle the reference passes through).
  */
 #define EHS_GOV_N_EVENTS ${n_events}
 static const double ehs_gov_p[8] = {${params}};
@@ -366,18 +366,37 @@ static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, do
 {
     const double *gp = ehs_gov_p;
     int i = (int)ctl->gov[0];
-    int spare;
+    int spare, was_guess;
     double rp = ctl->gov[1], rn = ctl->gov[2], phase = ctl->gov[3];
     double wpk = ctl->gov[4], emax = ctl->gov[5], usum = ctl->gov[6], un = ctl->gov[7];
-    double t_c, th_c, wc, sg, rr, ramp, d;
+    double guess = ctl->gov[8];
+    double t_c, th_c, wc, sg, rr, ramp, d, r_old, r_oth, r_new;
     while (i + 1 < EHS_GOV_N_EVENTS && t >= ehs_gov_events[i + 1][0]) {
         wc = ehs_gov_events[i][3];
-        spare = 0;
-        if (wc > 0.0) rp = ehs_gov_learn(rp, wc, wpk, emax, usum, un, &spare);
-        else if (wc < 0.0) rn = ehs_gov_learn(rn, wc, wpk, emax, usum, un, &spare);
-        if (spare) {
-            rp = ${unlimited};
-            rn = ${unlimited};
+        if (wc != 0.0) {
+            sg = wc > 0.0 ? 1.0 : -1.0;
+            r_old = wc > 0.0 ? rp : rn;
+            r_oth = wc > 0.0 ? rn : rp;
+            r_new = ehs_gov_learn(r_old, wc, wpk, emax, usum, un, &spare);
+            was_guess = guess == sg;
+            if (was_guess) guess = 0.0;
+            if (spare) {
+                r_new = ${unlimited};
+                if (!was_guess) {
+                    r_oth = ${unlimited};
+                    guess = 0.0;
+                }
+            } else if (r_new < fabs(wc) && fabs(wc) <= r_old && r_oth >= ${unlimited}) {
+                r_oth = r_new;
+                guess = -sg;
+            }
+            if (wc > 0.0) {
+                rp = r_new;
+                rn = r_oth;
+            } else {
+                rn = r_new;
+                rp = r_oth;
+            }
         }
         i += 1;
         phase = 0.0;
@@ -418,6 +437,7 @@ static void ehs_gov_step(ehs_controller *ctl, double t, double th, double om, do
     ctl->gov[5] = emax;
     ctl->gov[6] = usum;
     ctl->gov[7] = un;
+    ctl->gov[8] = guess;
 }
 """
 
@@ -453,13 +473,14 @@ def _governor_subs(gf: GainsFile) -> dict[str, str]:
         events=events,
         unlimited=c_literal(UNLIMITED),
     )
-    init = (0.0, gp[0], gp[0], 0.0, -UNLIMITED, 0.0, 0.0, 0.0)
+    init = gov_init(tuple(gp))
     reset = "".join(f"    ctl->gov[{j}] = {c_literal(v)};\n" for j, v in enumerate(init))
     return {
         "governor_code": code,
         "governor_reset": reset + "    ctl->gov_k = 0;\n",
         "governor_call": _GOV_CALL,
-        "governor_fields": "\n    double gov[8];      /* reference governor state (sim.governor) */"
+        "governor_fields": f"\n    double gov[{NGS}]; "
+        "     /* reference governor state (sim.governor) */"
         "\n    unsigned long gov_k; /* samples since the reset */",
     }
 

@@ -182,7 +182,7 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
                     d, c, cand.trial, gains[c], compute_worst and d.resim is not None, govs[c]
                 )
                 if chosen
-                else read_worst(d, c, cand.trial, gains[c])
+                else read_worst(d, c, cand.trial, gains[c], govs[c])
             )
     target = None
     if choice.chosen is not None and choice.chosen.controller in gains and d.resim is not None:

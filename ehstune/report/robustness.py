@@ -63,8 +63,17 @@ def _same_gains(a: object, b: dict[str, float]) -> bool:
     return all(math.isclose(_num(a[k]), b[k], rel_tol=1e-9, abs_tol=0.0) for k in b)
 
 
-def read_worst(d: ReportData, controller: str, trial: int, gains: Gains) -> WorstCase:
-    """``worst_<controller>.json`` of ``d``'s directory checked against ``trial``/``gains``."""
+def _same_governor(recorded: object, governor: Governor) -> bool:
+    if not governor.on:
+        return recorded is None
+    return _same_gains(recorded, governor.params())
+
+
+def read_worst(
+    d: ReportData, controller: str, trial: int, gains: Gains, governor: Governor | None = None
+) -> WorstCase:
+    """``worst_<controller>.json`` of ``d``'s directory checked against ``trial``/``gains`` and
+    the reference ``governor`` the trial ran behind (default the study's)."""
     obj = d.objectives[0]
     path = d.path / worst_file(controller)
     if not path.is_file():
@@ -78,6 +87,8 @@ def read_worst(d: ReportData, controller: str, trial: int, gains: Gains) -> Wors
         why.append(f"it records trial {w.get('trial')}, not {trial}")
     elif not _same_gains(w.get("gains"), gains.to_dict()):
         why.append(f"its gains are not those of trial {trial}")
+    elif not _same_governor(w.get("governor"), d.study.governor if governor is None else governor):
+        why.append(f"its reference governor is not that of trial {trial}")
     if w.get("objective") != obj:
         why.append(f"it maximises {w.get('objective')}, not {obj}")
     if why:
@@ -110,7 +121,7 @@ def worst_case(
     (``result``) and the report writes ``worst_<controller>.json`` together with its other
     files (:func:`ehstune.report.render.write_report`), so a report that fails writes nothing.
     """
-    got = read_worst(d, controller, trial, gains)
+    got = read_worst(d, controller, trial, gains, governor)
     if got.status == "ok" or not compute:
         return got
     from ..analysis.worst import find_worst

@@ -27,9 +27,15 @@ flow, so the speed, scales with the command: the speed the valve could give at t
 half-cycle whose spare flow alone releases its direction (r̂ ≥ |θ̇d(t_c)|) releases both: the
 plant got faster (a lower load, a δ_f switch). A half-cycle
 shapes only while r̂ < |θ̇d(t_c)| (released otherwise), and r̂ is kept ≥ ``floor`` × |θ̇d(t_c)|
-so that the ramp meets θd inside the half-cycle (a sine needs r̂ > 2/π·a·w). To lose no
-half-cycle while learning, r̂ starts at ``init_factor`` × the valve's no-load speed
-kt·u_max·√((Ps − Pr)/2)/A (the largest speed it can reach; ``init_factor`` = 0: unlimited).
+so that the ramp meets θd inside the half-cycle (a sine needs r̂ > 2/π·a·w).
+
+Start: r̂ is unlimited in both directions (``init_factor`` = 0), so a case with flow to spare
+is never shaped. The first half-cycle that learns a limit copies it to the other direction
+while that one is still unlimited (a guess, flagged in the state), so the next half-cycle is
+shaped already; a guess released by its own half-cycle's spare flow releases only itself.
+``init_factor`` > 0 starts r̂ at that multiple of the valve's no-load speed
+kt·u_max·√((Ps − Pr)/2)/A instead: it shapes from the first half-cycle, but a start below a
+milder case's peak reference speed costs that case its first half-cycles.
 
 Preview: ``events`` (n, 4), one row per half-cycle of θ̇d: (t_start, t_c, θd(t_c), θ̇d(t_c)),
 with t_start the zero of θ̇d that starts it (0 for the first) and t_c its peak-|θ̇d| instant.
@@ -54,9 +60,11 @@ GOV_PARAMS: tuple[str, ...] = (
 )  # fmt: skip
 #: The governor's state rows: half-cycle index, r̂₊, r̂₋ [rad/s], phase, peak σ·ω [rad/s],
 #: peak |θ − θr| [rad] of the current half-cycle, and the sum of σ·clip(u_cmd) [V] and the
-#: number of samples on its ramp.
+#: number of samples on its ramp; then which estimate is a guess copied from the other
+#: direction (+1: r̂₊, −1: r̂₋, 0: neither).
 GOV_STATE: tuple[str, ...] = (
     "gov_index", "gov_rp", "gov_rn", "gov_phase", "gov_wpk", "gov_emax", "gov_usum", "gov_un",
+    "gov_guess",
 )  # fmt: skip
 NGP, NGS = len(GOV_PARAMS), len(GOV_STATE)
 #: Searchable parameters of the ``rate`` governor (``[search.governor]``).
@@ -149,7 +157,7 @@ def _learn(
 @nb.njit(cache=True, inline="always")
 def gov_init(gp: tuple) -> tuple:
     """Initial governor state (:data:`GOV_STATE`) for the kernel row ``gp``."""
-    return (0.0, gp[0], gp[0], _WAIT, -UNLIMITED, 0.0, 0.0, 0.0)
+    return (0.0, gp[0], gp[0], _WAIT, -UNLIMITED, 0.0, 0.0, 0.0, 0.0)
 
 
 @nb.njit(cache=True, inline="always")
@@ -167,19 +175,27 @@ def gov_step(
     θ [rad] and ω [rad/s], the law's last command ``uc`` [V], the preview ``events``, the
     state ``gs`` (:data:`GOV_STATE`) and the kernel row ``gp`` (:data:`GOV_PARAMS`).
     Returns ((θr, θ̇r, θ̈r, θr⁽³⁾), state after)."""
-    idx, rp, rn, phase, wpk, emax, usum, un = gs
+    idx, rp, rn, phase, wpk, emax, usum, un, guess = gs
     n_ev = events.shape[0]
     i = int(idx)
     # advance to the half-cycle that contains t, learning at the end of each one
     while i + 1 < n_ev and t >= events[i + 1, 0]:
         wc = events[i, 3]
-        spare = False
-        if wc > 0.0:
-            rp, spare = _learn(rp, wc, wpk, emax, usum, un, gp)
-        elif wc < 0.0:
-            rn, spare = _learn(rn, wc, wpk, emax, usum, un, gp)
-        if spare:  # the plant changed (e.g. a lower load): release both directions
-            rp, rn = UNLIMITED, UNLIMITED
+        if wc != 0.0:
+            sg = 1.0 if wc > 0.0 else -1.0
+            r_old, r_oth = (rp, rn) if wc > 0.0 else (rn, rp)
+            r_new, spare = _learn(r_old, wc, wpk, emax, usum, un, gp)
+            was_guess = guess == sg
+            if was_guess:
+                guess = 0.0  # its own half-cycle has tested it
+            if spare:  # the plant got faster (a lower load, a δ_f switch): release both,
+                r_new = UNLIMITED  # unless this estimate was only the other one's guess
+                if not was_guess:
+                    r_oth = UNLIMITED
+                    guess = 0.0
+            elif r_new < abs(wc) <= r_old and r_oth >= UNLIMITED:
+                r_oth, guess = r_new, -sg  # a first limit: the other direction starts there
+            rp, rn = (r_new, r_oth) if wc > 0.0 else (r_oth, r_new)
         i += 1
         phase, wpk, emax, usum, un = _WAIT, -UNLIMITED, 0.0, 0.0, 0.0
     if n_ev == 0:
@@ -206,7 +222,7 @@ def gov_step(
         out = rd
     wpk = max(wpk, sg * om)
     emax = max(emax, abs(th - out[0]))
-    return out, (float(i), rp, rn, phase, wpk, emax, usum, un)
+    return out, (float(i), rp, rn, phase, wpk, emax, usum, un, guess)
 
 
 @nb.njit(cache=True, inline="always")
@@ -224,6 +240,7 @@ def gov_init_rows(w: np.ndarray, l: int, L: int, v0: int, gp: np.ndarray) -> Non
     w[(v0 + 5) * L + l] = 0.0
     w[(v0 + 6) * L + l] = 0.0
     w[(v0 + 7) * L + l] = 0.0
+    w[(v0 + 8) * L + l] = 0.0
 
 
 def preview(ref: Reference, duration: float) -> np.ndarray:
