@@ -175,3 +175,35 @@ def test_report_on_the_governor_study(gov_results, tmp_path: Path) -> None:  # t
     text = (out / "report.md").read_text()
     assert "governor" in text.lower()
     assert "init_factor" in text
+
+
+def test_limit_ratio_is_stated_with_and_without_the_governor(  # type: ignore[no-untyped-def]
+    gov_results, tmp_path: Path
+) -> None:
+    """With a ``limit.json``, the report gives each governed point's ratio to the limit behind
+    its governor and, for the same gains, with the governor off."""
+    import shutil
+
+    from ehstune.report.build import build_report
+    from ehstune.report.resim import paper_case_index, simulate_set
+
+    res = gov_results
+    path = tmp_path / "govds"
+    shutil.copytree(res.path, path)
+    ip = paper_case_index(res.scenarios)
+    assert ip is not None
+    window = [res.study.simulation.t_skip, res.study.simulation.duration]
+    lim = {"rms_error_deg": 0.3, "status": "Solve_Succeeded", "window": window,
+           "scenario_index": ip}  # fmt: skip
+    (path / "limit.json").write_text(json.dumps(lim))
+    rep = build_report(path, worst=False)
+    n, g = trial_gains(res, "stabc")
+    on = simulate_set(res.study, g, res.scenarios, trial_row_governor(res, "stabc", n))[0]
+    off = simulate_set(res.study, g, res.scenarios, _no_governor(res))[0]
+    j = METRIC_NAMES.index("rms_error_deg")
+    assert on[ip, j] != off[ip, j]
+    want = (
+        f"STABC {on[ip, j] / 0.3:.3g}× the limit "
+        f"({off[ip, j] / 0.3:.3g}× with its reference governor off)"
+    )
+    assert any(want in v for v in rep.verdict), rep.verdict

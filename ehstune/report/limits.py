@@ -39,8 +39,9 @@ def limit_value(d: ReportData) -> float:
     return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
 
 
-def limit_comparison(d: ReportData) -> tuple[str, dict[str, float]]:
-    """Where the physical limit applies and each recommended point's RMS error [deg] there.
+def limit_comparison(d: ReportData, ungoverned: bool = False) -> tuple[str, dict[str, float]]:
+    """Where the physical limit applies and each recommended point's RMS error [deg] there
+    (``ungoverned``: of the points behind a reference governor, with it switched off).
 
     The scenario of ``limit.json`` is found by ``scenario_index`` (an index into the study's
     set), else by its ``scenario`` record (a scenario of the set, or the paper's case traced for
@@ -67,7 +68,9 @@ def limit_comparison(d: ReportData) -> tuple[str, dict[str, float]]:
     if idx is None and isinstance(rec, int | str):
         idx = rec
     if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < len(d.scenarios):
-        return f"scenario {idx}", {c: float(m[idx, j]) for c, m in rs.metrics.items()}
+        per = rs.ungoverned if ungoverned else rs.metrics
+        return f"scenario {idx}", {c: float(m[idx, j]) for c, m in per.items()}
     if idx in ("paper", "paper_case") and case is not None:
-        return "the paper's case", {c: m["rms_error_deg"] for c, m in case.metrics.items()}
+        one = case.ungoverned if ungoverned else case.metrics
+        return "the paper's case", {c: m["rms_error_deg"] for c, m in one.items()}
     return "", {}

@@ -31,6 +31,8 @@ from ..tune.results import Results
 from .envelope import Envelope, response_view
 from .style import label
 
+OFF = Governor()  # the governor switched off: the same gains tracking θd
+
 
 @dataclass(frozen=True)
 class TraceCase:
@@ -42,6 +44,8 @@ class TraceCase:
     traces: dict[str, Envelope]  # controller → what its figure draws (full rate or min/max)
     metrics: dict[str, dict[str, float]]  # controller → metric → value on this scenario
     phases: dict[str, PhaseMetrics] = field(default_factory=dict)  # controller → its phases
+    #: controller → metric → value with the same gains and the governor off (governed only)
+    ungoverned: dict[str, dict[str, float]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,8 @@ class Resimulation:
     cases: list[TraceCase]
     #: controller → metrics by δ_f and load phase over the set (ehstune.sim.phases)
     phases: dict[str, PhaseMetrics] = field(default_factory=dict)
+    #: controller → (S, M) metrics of the same gains with the governor off (governed only)
+    ungoverned: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _labels(names: list[str]) -> str:
@@ -132,6 +138,7 @@ def resimulate(
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed, phases = {}, {}, {}, {}, {}, {}
     govs = {c: trial_governor(st, rows[c]) for c in recs}
+    off = {c: simulate_set(st, g, scen, OFF)[0] for c, g in recs.items() if govs[c].on}
     for c, g in recs.items():
         b = simulate_batch(st, g, scen, phases=True, governor=govs[c])
         metrics[c], diverged[c] = b.metrics[0], b.diverged[0]
@@ -164,7 +171,7 @@ def resimulate(
     cases = []  # every sample is recorded, then reduced to a min/max envelope if long
     for key, title, sset, i in wanted:
         sub = sset.subset([i])
-        traces, mets, ph = {}, {}, {}
+        traces, mets, ph, ung = {}, {}, {}, {}
         for c, g in recs.items():
             b = run_batch(
                 st.plant, [g], sub, st.simulation, st.reference, [(0, 0)], 1,
@@ -178,8 +185,13 @@ def resimulate(
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
             if b.phases:
                 ph[c] = b.phases[0]
-        cases.append(TraceCase(key, title, sub.record(0), traces, mets, ph))
-    return Resimulation(metrics, diverged, stored, recomputed, worst, worst_metric, cases, phases)
+            if govs[c].on:
+                u = simulate_set(st, g, sub, OFF)[0][0]
+                ung[c] = {m: float(u[k]) for k, m in enumerate(METRIC_NAMES)}
+        cases.append(TraceCase(key, title, sub.record(0), traces, mets, ph, ung))
+    return Resimulation(
+        metrics, diverged, stored, recomputed, worst, worst_metric, cases, phases, off
+    )
 
 
 def _with_theta_r(frame: pd.DataFrame, rec: pd.DataFrame) -> pd.DataFrame:

@@ -194,7 +194,12 @@ def _limit(d: ReportData) -> list[str]:
     s += fmt(x, "deg")
     where, got = limit_comparison(d)
     if got and x > 0:
-        parts = [f"{_name(c)} {v / x:.3g}× the limit" for c, v in got.items()]
+        off = limit_comparison(d, ungoverned=True)[1]
+        parts = [
+            f"{_name(c)} {v / x:.3g}× the limit"
+            + (f" ({off[c] / x:.3g}× with its reference governor off)" if c in off else "")
+            for c, v in got.items()
+        ]
         s += f"; recommended on {where}: " + ", ".join(parts)
     else:
         s += " (no recommended point was simulated on the same scenario and window)"
