@@ -25,11 +25,12 @@ run: $(STAMP)
 	$(BIN)/ehstune worst $(RUN_ROOT)/quickstart
 	$(BIN)/ehstune report $(RUN_ROOT)/quickstart
 
-# Regenerate the committed example results and reports (results/quickstart, results/paper):
+# Regenerate the committed example results and reports (results/quickstart, results/paper,
+# results/paper_governor):
 # tune, limit, sensitivity, the worst case of each recommended point, report; then
 # docs/findings.md from those results (tests/test_findings.py checks it against them).
 examples: $(STAMP)
-	for s in quickstart paper; do \
+	for s in quickstart paper paper_governor; do \
 	  rm -f results/$$s/study.db results/$$s/study.db-* results/$$s/study.db.lock; \
 	  $(BIN)/ehstune tune studies/$$s.toml --quiet && \
 	  $(BIN)/ehstune limit studies/$$s.toml && \
@@ -37,7 +38,8 @@ examples: $(STAMP)
 	  $(BIN)/ehstune worst results/$$s && \
 	  $(BIN)/ehstune report results/$$s || exit 1; \
 	done
-	$(BIN)/python -m ehstune.report.findings results/quickstart results/paper > docs/findings.md.tmp
+	$(BIN)/python -m ehstune.report.findings results/quickstart results/paper results/paper_governor \
+	  > docs/findings.md.tmp
 	mv docs/findings.md.tmp docs/findings.md
 
 lint: $(STAMP)

@@ -60,7 +60,7 @@ def _dom(page: Path, profile: Path) -> str:
 @pytest.mark.skipif(
     CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
 )
-@pytest.mark.parametrize("name", ["quickstart", "paper"])
+@pytest.mark.parametrize("name", ["quickstart", "paper", "paper_governor"])
 def test_committed_report_opens_with_a_decision(name: str, tmp_path: Path) -> None:
     results = ROOT / "results" / name
     dom = _dom(results / "report.html", tmp_path / "profile")

@@ -13,7 +13,7 @@ import pytest
 from ehstune.report.findings import findings_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
-DIRS = ["results/quickstart", "results/paper"]
+DIRS = ["results/quickstart", "results/paper", "results/paper_governor"]
 
 
 def test_committed_findings_match_the_committed_results(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -21,7 +21,8 @@ def test_committed_findings_match_the_committed_results(monkeypatch: pytest.Monk
     committed = (ROOT / "docs" / "findings.md").read_text(encoding="utf-8")
     assert committed == findings_markdown(DIRS), (
         "docs/findings.md is stale: regenerate it with "
-        "`python -m ehstune.report.findings results/quickstart results/paper > docs/findings.md`"
+        "`python -m ehstune.report.findings results/quickstart results/paper "
+        "results/paper_governor > docs/findings.md`"
     )
 
 
