@@ -220,3 +220,20 @@ def test_bench_short_and_invalid_durations(capsys: pytest.CaptureFixture[str]) -
         code, out, err = main(["bench", *args]), *capsys.readouterr()
         assert code == 2 and out == "" and err.startswith("ehstune bench: error: ")
         assert "\n" not in err.strip() and "Traceback" not in err
+
+
+def test_a_closed_pipe_stops_quietly(monkeypatch: pytest.MonkeyPatch, capsys) -> None:  # type: ignore[no-untyped-def]
+    """``ehstune simulate … | head``: the reader leaving ends the command with 141 (SIGPIPE)
+    and no traceback."""
+
+    class Closed:
+        def write(self, text: str) -> int:
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self) -> None:
+            raise BrokenPipeError(32, "Broken pipe")
+
+    quick = str(ROOT / "studies" / "quickstart.toml")
+    monkeypatch.setattr(sys, "stdout", Closed())
+    assert main(["simulate", quick, "--controller", "bsmc"]) == 141
+    assert capsys.readouterr().err == ""

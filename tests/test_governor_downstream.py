@@ -207,3 +207,45 @@ def test_limit_ratio_is_stated_with_and_without_the_governor(  # type: ignore[no
         f"({off[ip, j] / 0.3:.3g}× with its reference governor off)"
     )
     assert any(want in v for v in rep.verdict), rep.verdict
+
+
+OTHER_STUDY = """
+[study]
+name = "elsewhere"
+seed = 5
+[simulation]
+duration = 0.5
+t_skip = 0.05
+[uncertainty]
+scenarios = 2
+delta_f = [0.3, 0.5]
+"""
+
+
+def test_simulate_a_stored_trial_on_another_study_with_and_without_its_governor(  # type: ignore[no-untyped-def]
+    gov_results, tmp_path: Path, capsys
+) -> None:
+    """``simulate RESULTS --on STUDY.toml`` runs the trial's gains and governor with the other
+    study's settings and scenarios; ``--no-governor`` the same gains on θd."""
+    from ehstune.cli import main
+    from ehstune.report.resim import simulate_set
+    from ehstune.study import load_study
+
+    res = gov_results
+    other = tmp_path / "other.toml"
+    other.write_text(OTHER_STUDY)
+    st = load_study(other)
+    n, g = trial_gains(res, "stabc")
+    gov = trial_row_governor(res, "stabc", n)
+    for extra, governor in (([], gov), (["--no-governor"], _no_governor(res))):
+        assert main(["simulate", str(res.path), "--on", str(other), "--json", *extra]) == 0
+        got = json.loads(capsys.readouterr().out)
+        want = simulate_set(st, g, st.scenario_set(), governor)[0]
+        rms = [s["rms_error_deg"] for s in got["scenarios"]]
+        assert len(rms) == 2 and np.array_equal(rms, want[:, 0]), (extra, rms, want[:, 0])
+    assert main(["simulate", str(res.path), "--on", str(other)]) == 0
+    head = capsys.readouterr().out.splitlines()[0]
+    assert f"stabc trial {n} (recommended), simulated on study elsewhere (2 scenario(s))" in head
+    # --on belongs to a results directory
+    assert main(["simulate", str(other), "--controller", "bsmc", "--on", str(other)]) == 2
+    assert "--on" in capsys.readouterr().err

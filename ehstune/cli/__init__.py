@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import io
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -116,6 +118,15 @@ def _render(err: EhstuneError, flags: dict[str, str]) -> str:
     return str(ConfigError(flags[head] + sep + rest, err.message))
 
 
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's last flush cannot fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ehstune`` console script; returns the exit status."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -135,6 +146,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"ehstune {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader left (`ehstune ... | head`): stop quietly, as cat does
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE
     finally:
         signal.signal(signal.SIGTERM, old)
 

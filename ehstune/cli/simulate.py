@@ -54,6 +54,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="N|recommended",
         help="with RESULTS_DIR: the stored trial to re-simulate (default: recommended)",
     )
+    p.add_argument(
+        "--on",
+        metavar="STUDY.toml",
+        help="with RESULTS_DIR: simulate the trial with this study's plant, reference, sensors "
+        "and scenarios instead of its own",
+    )
+    p.add_argument(
+        "--no-governor",
+        action="store_true",
+        help="switch the reference governor off (the law tracks θd): what the governor gives",
+    )
     p.add_argument("--json", action="store_true", help="print the SPEC §8 JSON object")
     p.add_argument(
         "--trace",
@@ -75,6 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..sim.governor import Governor
     from ..sim.trace import check_scenario_index, check_trace_path, study_trace, write_trace
 
     # every output path and option is checked before anything is simulated
@@ -88,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("scenario", "applies to --trace and --plot only")
     index = 0 if args.scenario is None else args.scenario
     if Path(args.study).is_dir():
+        from ..study import load_study
         from ..tune.resimulate import RECOMMENDED, resimulate, stored_trial
         from ..tune.results import load_results
 
@@ -99,11 +112,15 @@ def run(args: argparse.Namespace) -> int:
         picked = stored_trial(
             res, args.controller, RECOMMENDED if args.trial is None else args.trial
         )
-        study, scen, controller, gains = res.study, res.scenarios, picked.controller, picked.gains
-        governor = picked.governor  # the trial's, also for --trace and --plot
+        on = load_study(args.on) if args.on else None
+        study = res.study if on is None else on
+        scen = res.scenarios if on is None else on.scenario_set()
+        controller, gains = picked.controller, picked.gains
+        # the trial's governor (or none), also for --trace and --plot
+        governor = Governor() if args.no_governor else picked.governor
         check_scenario_index(index, scen)
-        result = resimulate(picked)
-        header = None if args.json else picked.describe()
+        result = resimulate(picked, on, governor=not args.no_governor)
+        header = None if args.json else picked.describe(on, governor=not args.no_governor)
     else:
         from ..gainsio import resolve_gains
         from ..sim.simulation import simulate_study
@@ -112,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
         study = load_study(args.study)
         if args.trial is not None:
             raise ConfigError("trial", "applies to a results directory only")
+        if args.on is not None:
+            raise ConfigError("on", "applies to a results directory only")
         if args.controller is None:
             raise ConfigError("controller", "required with a study file")
         controller = args.controller
@@ -120,9 +139,9 @@ def run(args: argparse.Namespace) -> int:
         )
         scen = study.scenario_set()
         check_scenario_index(index, scen)
-        result = simulate_study(study, controller, gains, scenarios=scen)
+        governor = Governor() if args.no_governor else study.governor
+        result = simulate_study(study, controller, gains, scenarios=scen, governor=governor)
         header = None
-        governor = study.governor
     if header:
         print(header)
     print(result.to_json() if args.json else result.to_table())

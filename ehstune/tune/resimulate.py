@@ -8,6 +8,10 @@ several controllers needs the controller named; ``recommended`` is the trial the
 recommends (:func:`ehstune.tune.recommended.trial_gains`). A trial of a study with a reference
 governor runs behind the governor it was tuned with
 (:func:`ehstune.tune.recommended.trial_governor`).
+
+``--on STUDY.toml`` (:func:`resimulate` with ``on``) runs the same gains, and governor, with
+another study's plant, grid, sensors, reference and scenario set instead: how gains tuned on
+one case do on another. ``--no-governor`` switches a governor off (the same gains on θd).
 """
 
 from __future__ import annotations
@@ -20,12 +24,14 @@ from ..controllers import Gains
 from ..errors import ConfigError
 from ..sim.governor import Governor
 from ..sim.simulation import SimulationResult, simulate_study
+from ..study import Study
 from .pareto import NoFeasibleTrial
 from .recommended import trial_gains, trial_governor
 from .results import BASELINE_STATE, Results
 
 #: The ``--trial`` value that names the recommended trial.
 RECOMMENDED = "recommended"
+OFF = Governor()  # a governor switched off
 
 
 @dataclass(frozen=True)
@@ -44,15 +50,17 @@ class StoredTrial:
         """The reference governor the trial ran with (the study's, with its tuned values)."""
         return trial_governor(self.results.study, self.row)
 
-    def describe(self) -> str:
-        """One line: where the gains come from."""
+    def describe(self, on: Study | None = None, governor: bool = True) -> str:
+        """One line: where the gains come from and what they are simulated on."""
         how = " (recommended)" if self.recommended else ""
         paper = " (the paper baseline)" if bool(self.row.get("is_paper", False)) else ""
-        n = len(self.results.scenarios)
-        return (
-            f"{self.results.path}: {self.controller} trial {self.trial}{how}{paper}, "
-            f"re-simulated over the {n} stored scenario(s)"
-        )
+        if on is None:
+            where = f"re-simulated over the {len(self.results.scenarios)} stored scenario(s)"
+        else:
+            where = f"simulated on study {on.name} ({on.uncertainty.size()} scenario(s))"
+        off = ", governor off" if not governor and self.governor.on else ""
+        head = f"{self.results.path}: {self.controller} trial {self.trial}{how}{paper}"
+        return f"{head}, {where}{off}"
 
 
 def _controller(res: Results, controller: str | None) -> str:
@@ -108,10 +116,16 @@ def stored_trial(
     return StoredTrial(res, c, n, rec, gains, row)
 
 
-def resimulate(trial: StoredTrial) -> SimulationResult:
+def resimulate(
+    trial: StoredTrial, on: Study | None = None, governor: bool = True
+) -> SimulationResult:
     """``trial``'s gains over the scenario set stored with its results (the study's settings,
-    the trial's governor)."""
+    the trial's governor), or with the settings and scenario set of the study ``on``;
+    ``governor=False``: with the governor off (the law tracks θd)."""
     res = trial.results
+    gov = trial.governor if governor else OFF
+    if on is not None:
+        return simulate_study(on, trial.controller, trial.gains, governor=gov)
     return simulate_study(
-        res.study, trial.controller, trial.gains, scenarios=res.scenarios, governor=trial.governor
+        res.study, trial.controller, trial.gains, scenarios=res.scenarios, governor=gov
     )
