@@ -86,7 +86,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..sim.governor import Governor
+    from ..sim.governor import OFF
     from ..sim.trace import check_scenario_index, check_trace_path, study_trace, write_trace
 
     # every output path and option is checked before anything is simulated
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         scen = res.scenarios if on is None else on.scenario_set()
         controller, gains = picked.controller, picked.gains
         # the trial's governor (or none), also for --trace and --plot
-        governor = Governor() if args.no_governor else picked.governor
+        governor = OFF if args.no_governor else picked.governor
         check_scenario_index(index, scen)
         result = resimulate(picked, on, governor=not args.no_governor)
         header = None if args.json else picked.describe(on, governor=not args.no_governor)
@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
         )
         scen = study.scenario_set()
         check_scenario_index(index, scen)
-        governor = Governor() if args.no_governor else study.governor
+        governor = OFF if args.no_governor else study.governor
         result = simulate_study(study, controller, gains, scenarios=scen, governor=governor)
         header = None
     if header:

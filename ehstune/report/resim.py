@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from ..controllers import Gains
-from ..sim.governor import Governor
+from ..sim.governor import OFF, Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.phases import PhaseMetrics
 from ..sim.scenarios import PAPER_CASE, ScenarioSet, Uncertainty, sample_scenarios
@@ -30,8 +30,6 @@ from ..tune.recommended import trial_governor
 from ..tune.results import Results
 from .envelope import Envelope, response_view
 from .style import label
-
-OFF = Governor()  # the governor switched off: the same gains tracking θd
 
 
 @dataclass(frozen=True)
@@ -185,8 +183,8 @@ def resimulate(
             mets[c] = {m: float(b.metrics[0, 0, k]) for k, m in enumerate(METRIC_NAMES)}
             if b.phases:
                 ph[c] = b.phases[0]
-            if govs[c].on:
-                u = simulate_set(st, g, sub, OFF)[0][0]
+            if govs[c].on:  # a scenario of the set: its row of ``off``; else simulated here
+                u = off[c][i] if sset is scen else simulate_set(st, g, sub, OFF)[0][0]
                 ung[c] = {m: float(u[k]) for k, m in enumerate(METRIC_NAMES)}
         cases.append(TraceCase(key, title, sub.record(0), traces, mets, ph, ung))
     return Resimulation(

@@ -133,6 +133,7 @@ def sine_events(amp: float, w: float, duration: float) -> np.ndarray:
 
 
 NO_EVENTS = np.zeros((0, 4))  # the preview of a loop without governor
+OFF = Governor()  # the governor switched off: the law tracks θd
 
 
 @nb.njit(cache=True, inline="always")

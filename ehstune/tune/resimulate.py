@@ -22,7 +22,7 @@ import pandas as pd
 
 from ..controllers import Gains
 from ..errors import ConfigError
-from ..sim.governor import Governor
+from ..sim.governor import OFF, Governor
 from ..sim.simulation import SimulationResult, simulate_study
 from ..study import Study
 from .pareto import NoFeasibleTrial
@@ -31,7 +31,6 @@ from .results import BASELINE_STATE, Results
 
 #: The ``--trial`` value that names the recommended trial.
 RECOMMENDED = "recommended"
-OFF = Governor()  # a governor switched off
 
 
 @dataclass(frozen=True)
@@ -123,9 +122,6 @@ def resimulate(
     the trial's governor), or with the settings and scenario set of the study ``on``;
     ``governor=False``: with the governor off (the law tracks θd)."""
     res = trial.results
+    study, scen = (res.study, res.scenarios) if on is None else (on, None)
     gov = trial.governor if governor else OFF
-    if on is not None:
-        return simulate_study(on, trial.controller, trial.gains, governor=gov)
-    return simulate_study(
-        res.study, trial.controller, trial.gains, scenarios=res.scenarios, governor=gov
-    )
+    return simulate_study(study, trial.controller, trial.gains, scenarios=scen, governor=gov)
