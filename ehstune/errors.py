@@ -41,6 +41,11 @@ class ConfigError(EhstuneError):
         return ConfigError(self.key, self.message, source)
 
 
+class StorageError(EhstuneError):
+    """The storage cannot be read or written (damaged database, full disk, lost server, a
+    lock held too long, a schema that cannot be repaired)."""
+
+
 class InputFileError(ConfigError):
     """An input file is unreadable, too large, not UTF-8, too deeply nested, holds an integer
     that does not fit 64 bits, a non-finite number, or is not valid JSON/TOML."""

@@ -17,11 +17,13 @@ from pydantic import (
     Field,
     SerializerFunctionWrapHandler,
     ValidationError,
+    field_serializer,
     model_serializer,
     model_validator,
 )
 
 from .controllers import REGISTRY, get, names
+from .credentials import redact_url
 from .errors import ConfigError
 from .inputfiles import read_toml
 from .searchspace import GOVERNOR_KEY, GainRange, Search
@@ -57,6 +59,11 @@ class StudyMeta(BaseModel):
     controllers: list[str] = Field(default_factory=lambda: list(names()), min_length=1)
     storage: str | None = None  # optuna RDB URL; default SQLite in results/<name>/study.db
     description: str = ""
+
+    @field_serializer("storage")
+    def _no_password(self, v: str | None) -> str | None:
+        """A dump (study.json, reports) never holds the URL's password."""
+        return None if v is None else redact_url(v)
 
     @model_validator(mode="after")
     def _check(self) -> StudyMeta:

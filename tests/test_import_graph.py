@@ -11,7 +11,7 @@ PKG = Path(__file__).resolve().parents[1] / "ehstune"
 #: and the reference sit below the controllers (the laws use the plant's ``sgn``), the kernel,
 #: the recorder and the simulation above them (they run a controller's law).
 LAYERS: tuple[tuple[str, ...], ...] = (
-    ("errors", "inputfiles", "fileio"),
+    ("errors", "inputfiles", "fileio", "credentials"),
     ("sim.plant", "sim.reference", "sim.noise", "sim.sensors", "sim.memory", "sim.metrics"),
     ("controllers",),
     ("sim",),

@@ -15,12 +15,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..credentials import redact_url
     from ..tune.dashboard import dashboard_storage, serve_dashboard
 
     url = dashboard_storage(args.results, args.storage)
 
     def ready(address: str) -> None:
-        print(f"optuna-dashboard on {address} (storage {url}); Ctrl-C stops it", flush=True)
+        print(
+            f"optuna-dashboard on {address} (storage {redact_url(url)}); Ctrl-C stops it",
+            flush=True,
+        )
 
     serve_dashboard(url, args.host, args.port, ready)
     return 0

@@ -22,7 +22,10 @@ from wsgiref.simple_server import WSGIRequestHandler, make_server
 import optuna
 from optuna.trial import Trial
 
+from ..credentials import redact_url
 from ..errors import ConfigError, EhstuneError
+from .schema import db_message
+from .storage import open_storage
 
 #: The trial system attribute optuna-dashboard reads constraints from (optuna's
 #: ``_CONSTRAINTS_KEY``, the list written by samplers that take a ``constraints_func``).
@@ -73,11 +76,11 @@ def dashboard_storage(results: str | Path | None = None, storage: str | None = N
         db = Path(url.removeprefix("sqlite:///"))
         if not db.is_file():
             raise DashboardError(
-                f"{p}: the study's storage {url} is not here (the database is not committed: "
-                "re-run `ehstune tune`, or pass --storage)"
+                f"{p}: the study's storage {redact_url(url)} is not here (the database is not "
+                "committed: re-run `ehstune tune`, or pass --storage)"
             )
         return f"sqlite:///{db.resolve()}"
-    return url
+    return url  # its password is masked: the client reads it from PGPASSWORD or ~/.pgpass
 
 
 class _QuietHandler(WSGIRequestHandler):
@@ -107,11 +110,12 @@ def serve_dashboard(
     if not 0 <= port < 65536:
         raise ConfigError("--port", f"must be in [0, 65535], got {port}")
     logging.getLogger("optuna").setLevel(logging.WARNING)
+    storage = open_storage(url, create=False)  # reading creates no database, lock or table
     try:
-        app = optuna_dashboard.wsgi(url)
+        app = optuna_dashboard.wsgi(storage)
     except Exception as err:  # sqlalchemy and optuna raise many kinds; one line for all
-        msg = " ".join(str(err).split())[:200]
-        raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
+        msg = db_message(err, url)
+        raise ConfigError("--storage", f"cannot open storage {redact_url(url)!r}: {msg}") from None
     try:
         server = make_server(host, port, app, handler_class=_QuietHandler)
     except OSError as err:

@@ -22,6 +22,7 @@ from typing import Any
 import pandas as pd
 
 from ..controllers import all_gain_columns
+from ..credentials import redact_url
 from ..errors import ConfigError, EhstuneError
 from ..fileio import atomic_files
 from ..inputfiles import MAX_RESULTS_JSON_BYTES, read_json
@@ -245,7 +246,7 @@ def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) 
         "scenario_digest": scenarios.digest(),
         "n_scenarios": len(scenarios),
         "bounds": bounds.to_dict(),
-        "storage": storage,
+        "storage": redact_url(storage),  # never the password (ehstune.credentials)
         "controllers": list(study.study.controllers),
         "versions": package_versions(),
         "git_commit": _git_commit(),

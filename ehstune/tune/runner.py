@@ -28,6 +28,7 @@ from optuna.study import StudyDirection
 
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
 from ..controllers import get
+from ..credentials import redact_url
 from ..errors import ConfigError
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
@@ -101,7 +102,7 @@ class TuneSummary(NamedTuple):
     twin: TuneSummary | None = None
 
     def to_text(self) -> str:
-        lines = [f"storage: {self.storage}"]
+        lines = [f"storage: {redact_url(self.storage)}"]
         for c, (done, feas) in self.counts.items():
             note = "" if feas else "  — no trial is feasible under the enforced constraints"
             lines.append(f"{c}: {done} complete trials, {feas} feasible{note}")

@@ -1,8 +1,13 @@
-"""Optuna storage for tuning studies: URLs, SQLite tuning, heartbeats for batches, claim lock."""
+"""Optuna storage for tuning studies: URLs, opening (schema completed or repaired), SQLite
+tuning, heartbeats for batches, the claim lock.
+
+A URL's password never leaves this module in a message: every URL shown is
+:func:`~ehstune.credentials.redact_url`'s, and a URL with a masked password connects without
+one (the database client reads it from ``PGPASSWORD`` or ``~/.pgpass``).
+"""
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import threading
 import warnings
@@ -15,8 +20,11 @@ import optuna
 import sqlalchemy.exc
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
-from ..errors import ConfigError, EhstuneError
+from ..credentials import connect_url, hide_secrets, redact_url
+from ..errors import ConfigError, EhstuneError, StorageError
 from ..fileio import FileWriteError, check_target, ensure_dir
+from .schema import complete_schema, db_message, sqlite_database
+from .sqlitelock import sqlite_lock
 
 if TYPE_CHECKING:
     from ..study import Study
@@ -24,10 +32,7 @@ if TYPE_CHECKING:
 HEARTBEAT_S = 2  # worker heartbeat interval [s]
 GRACE_S = 10  # a RUNNING trial without a heartbeat for this long is failed and retried [s]
 MAX_RETRY = 3
-
-
-class StorageError(EhstuneError):
-    """The storage cannot be read or written (damaged database, full disk, lost server)."""
+SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 def storage_url(study: Study, storage: str | None, results_root: str | Path) -> str:
@@ -51,31 +56,23 @@ def storage_url(study: Study, storage: str | None, results_root: str | Path) -> 
 
 
 def _refuse_memory(url: str) -> None:
-    """An in-memory SQLite database lives in one connection: the heartbeat thread, the workers
-    and the results would each see another (empty) database, and nothing would survive."""
+    """Refuse a URL that is not one (one line, password hidden) and an in-memory SQLite
+    database: it lives in one connection, so the heartbeat thread, the workers and the
+    results would each see another (empty) database, and nothing would survive."""
     from sqlalchemy.engine import make_url
 
     try:
         u = make_url(url)
-    except sqlalchemy.exc.ArgumentError:
-        return  # open_storage reports it
+    except (sqlalchemy.exc.ArgumentError, ValueError) as err:
+        why = hide_secrets(" ".join(str(err).split())[:200], url)
+        raise ConfigError("storage", f"{redact_url(url)!r} is not a database URL: {why}") from None
     if u.get_backend_name() == "sqlite" and (
         u.database in (None, "", ":memory:") or "mode=memory" in str(u.query)
     ):
         raise ConfigError(
-            "storage", f"{url!r} is an in-memory database; use a file, e.g. sqlite:///study.db"
+            "storage",
+            f"{redact_url(url)!r} is an in-memory database; use a file, e.g. sqlite:///study.db",
         )
-
-
-def one_line(err: BaseException, limit: int = 200) -> str:
-    """``err`` as one short line: the database's own message where optuna or SQLAlchemy
-    wrapped it (their messages span several lines)."""
-    inner: BaseException = err
-    while isinstance(inner, optuna.exceptions.StorageInternalError) and inner.__cause__:
-        inner = inner.__cause__
-    orig = getattr(inner, "orig", None)  # the DB-API error inside SQLAlchemy's wrapper
-    text = " ".join(str(orig if orig is not None else inner).split())
-    return text[:limit] or inner.__class__.__name__
 
 
 @contextmanager
@@ -84,63 +81,90 @@ def storage_errors(url: str) -> Iterator[None]:
     try:
         yield
     except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
-        raise StorageError(f"storage {url!r}: {one_line(err)}") from None
+        raise StorageError(f"storage {redact_url(url)!r}: {db_message(err, url)}") from None
 
 
-def open_storage(url: str) -> RDBStorage:
-    """An RDB storage with heartbeats; stale trials are retried with the same parameters."""
+def open_storage(url: str, *, create: bool = True) -> RDBStorage:
+    """An RDB storage with heartbeats; stale trials are retried with the same parameters.
+
+    With ``create`` (``tune``) a new SQLite file is made and a missing or half-made schema
+    (a run killed while creating it) is completed in one transaction; without it (commands
+    that only read) nothing is created: the database must exist and hold optuna's tables,
+    and no lock file is made. ``url`` may hold a masked password (``***``): the database client
+    then reads the real one (``PGPASSWORD``, ``~/.pgpass``). Raises ``ConfigError`` (key
+    ``storage``, one line, password hidden) when the storage cannot be opened.
+    """
     _refuse_memory(url)
+    shown, real = redact_url(url), connect_url(url)
+    database = sqlite_database(real)
+    if database is not None:
+        _check_sqlite_file(Path(database), create)
     kwargs: dict[str, Any] = {"pool_pre_ping": True}
-    if url.startswith("sqlite"):
+    if database is not None:
         kwargs["connect_args"] = {"timeout": 120}
     try:
-        with _creation_lock(url), warnings.catch_warnings():
+        with _creation_lock(database if create else None), warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+            complete_schema(real, create)
             storage = RDBStorage(
-                url,
+                real,
                 engine_kwargs=kwargs,
                 heartbeat_interval=HEARTBEAT_S,
                 grace_period=GRACE_S,
                 heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
                     max_retry=MAX_RETRY
                 ),
+                skip_table_creation=not create,
             )
+    except EhstuneError:
+        raise  # already one line without the password (a lock held too long, a repair)
     except Exception as err:  # sqlalchemy raises many kinds; report them as one line
-        raise ConfigError("storage", f"cannot open storage {url!r}: {one_line(err)}") from None
-    if url.startswith("sqlite"):
+        raise ConfigError(
+            "storage", f"cannot open storage {shown!r}: {db_message(err, url)}"
+        ) from None
+    if database is not None and create:
         with storage_errors(url):
             _fast_sqlite(storage)
     return storage
 
 
+def _check_sqlite_file(path: Path, create: bool) -> None:
+    """Refuse a SQLite target that is a symbolic link (it or its folder), not a regular file,
+    in a missing folder or not a SQLite database, before anything (the lock file, the
+    database) is created. Without ``create`` the file must exist."""
+    if not create:
+        if not path.is_file():
+            raise ConfigError(
+                "storage", f"{path}: no such SQLite database (reading does not create one)"
+            )
+    else:
+        try:
+            for f in (path, path.with_name(path.name + ".lock")):
+                check_target(f)  # SQLite (and the lock) would write through a link
+        except FileWriteError as err:
+            raise ConfigError("storage", str(err)) from None
+        if not path.exists():
+            return
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(len(SQLITE_MAGIC))
+    except OSError as err:
+        raise ConfigError("storage", f"{path}: cannot read: {err.strerror or err}") from None
+    if head != SQLITE_MAGIC and (head or not create):
+        raise ConfigError("storage", f"{path}: not a SQLite database")
+
+
 @contextmanager
-def _creation_lock(url: str) -> Iterator[None]:
+def _creation_lock(database: str | None) -> Iterator[None]:
     """Serialise opening a SQLite storage between processes (the file lock of
     :func:`claim_lock`): optuna creates the schema of a new database on open, and two
     processes creating it at the same instant race (one fails with "table already exists").
-    Server databases create their schema in a transaction and need no lock."""
-    if not url.startswith("sqlite"):
+    Server databases create their schema in a transaction (and retry on a race)."""
+    if database is None:
         yield
         return
-    from sqlalchemy.engine import make_url
-
-    database = make_url(url).database
-    if database in (None, "", ":memory:"):
+    with sqlite_lock(database, "opening the storage"):
         yield
-        return
-    with _sqlite_lock(database):
-        yield
-
-
-@contextmanager
-def _sqlite_lock(database: str) -> Iterator[None]:
-    """An exclusive ``flock`` on the lock file beside the SQLite file ``database``."""
-    with open(f"{database}.lock", "a+b") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def _fast_sqlite(storage: RDBStorage) -> None:
@@ -217,7 +241,7 @@ def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
             finally:
                 conn.execute(text("SELECT RELEASE_LOCK(:n)"), {"n": f"ehstune{key}"[:64]})
     elif dialect == "sqlite" and engine.url.database not in (None, "", ":memory:"):
-        with _sqlite_lock(engine.url.database):
+        with sqlite_lock(engine.url.database, "claiming trials"):
             yield
     else:  # a single in-memory database has a single worker
         yield
