@@ -4,13 +4,31 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install run test lint bench examples clean
+.PHONY: install run test lint bench examples clean check-build-log
+
+# The build's warnings are errors: a Python warning printed by the build backend (setuptools'
+# deprecations arrive as `file:line: BuildBackendWarning: ...`) fails the install the day it
+# appears, not the day the feature is removed. setuptools' notice on every editable install
+# and pip's own WARNING/notice lines are not Python warnings and pass.
+BUILD_WARNING  := ^[[:space:]]*[^[:space:]]+:[0-9]+: [A-Za-z]*Warning:
+BUILD_HARMLESS := Warning: Editable installation\.$$
+INSTALL_LOG    := $(VENV)/install.log
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev,dashboard]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,dashboard]' >$(INSTALL_LOG) 2>&1 \
+	  || { cat $(INSTALL_LOG); exit 1; }
+	@cat $(INSTALL_LOG)
+	@$(MAKE) --no-print-directory check-build-log LOG=$(INSTALL_LOG)
 	touch $(STAMP)
+
+# Fails if the build output LOG holds a Python warning other than the harmless notices.
+check-build-log:
+	@if grep -E '$(BUILD_WARNING)' '$(LOG)' | grep -vE '$(BUILD_HARMLESS)'; then \
+	  echo "make install: the build printed the warnings above; fix them (warnings are errors)" >&2; \
+	  exit 1; \
+	fi
 
 install: $(STAMP)
 
