@@ -231,6 +231,51 @@ def test_keyed_signature(
     assert st["gains file"] == "PASS" and st["signature"] == "FAIL"
 
 
+def test_reexport_checks_the_seal_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 19, item 5: export --gains SIGNED/gains.json --key-file KEY checks the existing
+    seal before anything else: a forged and re-checksummed file, one signed under another key
+    and one whose signature was stripped are refused with one line, and nothing is written."""
+    monkeypatch.delenv("EHSTUNE_SIGNING_KEY", raising=False)
+    key_file = tmp_path / "key"
+    key_file.write_text(KEY + "\n")
+    other = tmp_path / "other"
+    other.write_text("another key of enough length\n")
+    signed = _signed_export(tmp_path, key_file)
+    capsys.readouterr()
+    gf = load_gains_file(signed / "gains.json")
+
+    def forged(**update: object) -> Path:
+        d = tmp_path / f"forged{len(list(tmp_path.glob('forged*')))}"
+        shutil.copytree(signed, d)
+        f = gf.model_copy(update=update)
+        f = f.model_copy(update={"sha256": f.compute_sha256()})
+        (d / "gains.json").write_text(f.to_json())
+        return d / "gains.json"
+
+    prov = gf.provenance.model_copy(update={"study": "forged", "trial": 7})
+    cases = [
+        (forged(provenance=prov), key_file, "does not match the key"),
+        (signed / "gains.json", other, "does not match the key"),  # signed under another key
+        (forged(provenance=prov, signature=None), key_file, "not signed"),
+    ]
+    for i, (src, key, why) in enumerate(cases):
+        out = tmp_path / f"re{i}"
+        args = ["export", "--gains", str(src), "--controller", "stabc", "--out", str(out)]
+        assert main([*args, "--key-file", str(key)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and f"{src}: signature: " in err and why in err, err
+        assert not out.exists()
+    # the right key on the untouched file re-exports it, and verify passes
+    out = tmp_path / "re-ok"
+    args = ["export", "--gains", str(signed / "gains.json"), "--controller", "stabc"]
+    assert main([*args, "--out", str(out), "--key-file", str(key_file)]) == 0
+    assert (out / "gains.json").read_bytes() == (signed / "gains.json").read_bytes()
+    capsys.readouterr()
+    assert main(["verify", str(out), "--samples", "2000", "--key-file", str(key_file)]) == 0
+
+
 def test_short_or_missing_keys_are_usage_errors(
     fresh: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -51,6 +51,7 @@ from .gainsfile import (
     GAINS_FILE,
     SCHEMA_VERSION,
     GainsFile,
+    check_seal,
     gains_table,
     load_gains_file,
     make_gains_file,
@@ -386,21 +387,25 @@ def export_from_gains(
 ) -> ExportSummary:
     """Export gains given without a results directory (see the module docstring).
 
-    With ``key`` the gains file is (re-)sealed with HMAC-SHA256 (``signature``).
+    With ``key`` the gains file is (re-)sealed with HMAC-SHA256 (``signature``); an exported
+    gains file is first checked: its checksum, and with ``key`` its signature, which must be
+    ``key``'s (:func:`~ehstune.deploy.gainsfile.check_seal`), before anything else.
     """
     src = Path(str(source))
     inputs: tuple[Path, ...] = (src,) if str(source) != "paper" else ()
-    _check_out(Path(out), force, inputs)
     if str(source) != "paper" and src.is_file() and _is_exported(src):
+        gf = load_gains_file(src)
+        check_seal(gf, key, str(src))
+        _check_out(Path(out), force, inputs)
         if study is not None or options is not None:
             raise ConfigError("source", "an exported gains file carries its own study context")
-        gf = load_gains_file(src)
         if gf.controller != controller:
             raise ConfigError("controller", f"{src} holds {gf.controller} gains, not {controller}")
         scen = load_scenarios(src.parent / SCENARIOS_FILE, gf.provenance.seed)
         inputs = (src, src.parent / SCENARIOS_FILE)
         gf = _sign(gf, key)
         return ExportSummary(Path(out), gf, write_export(gf, scen, out, force, inputs))
+    _check_out(Path(out), force, inputs)
     ctx = study or default_study()
     if options is not None:
         check_options(controller, options)

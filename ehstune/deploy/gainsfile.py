@@ -378,6 +378,29 @@ def signature_ok(gf: GainsFile, key: bytes) -> bool:
     return gf.signature is not None and hmac.compare_digest(gf.signature, _hmac(gf, key))
 
 
+def check_seal(gf: GainsFile, key: bytes | None, source: str | None = None) -> None:
+    """Refuse to use ``gf`` again under ``key`` unless ``key`` sealed it: an unsigned file, an
+    edit re-checksummed after signing (its sha256 holds, its HMAC does not) or a file signed
+    under another key raise :class:`GainsFileError` (key ``signature``). No key: nothing to
+    check beyond the checksum that loading verified."""
+    if key is None:
+        return
+    if gf.signature is None:
+        raise _err(
+            "signature",
+            "not signed, so the key cannot vouch for it: export the results directory or "
+            "the flat gains with the key instead",
+            source,
+        )
+    if not signature_ok(gf, key):
+        raise _err(
+            "signature",
+            "HMAC-SHA256 does not match the key: edited after it was signed, or signed under "
+            "another key; export refused",
+            source,
+        )
+
+
 def _check_key(key: bytes, name: str) -> bytes:
     if len(key) < MIN_KEY_BYTES:
         raise ConfigError(name, f"a signing key needs at least {MIN_KEY_BYTES} bytes")
