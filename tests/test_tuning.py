@@ -13,6 +13,7 @@ from pathlib import Path
 import optuna
 import pandas as pd
 import pytest
+from tuning_helpers import count_complete
 
 from ehstune.errors import ConfigError
 from ehstune.study import load_study
@@ -201,37 +202,38 @@ def test_lmi_constraint_has_feasible_front(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_sigkill_and_resume(tmp_path: Path) -> None:
-    path = write_tiny(tmp_path, trials=40, population=4, duration=0.3)
+    target = 24
+    path = write_tiny(tmp_path, trials=target, population=4, duration=0.3)
     root = tmp_path / "res"
-    url = f"sqlite:///{root / 'tiny' / 'study.db'}"
+    db = root / "tiny" / "study.db"
+    url = f"sqlite:///{db}"
     cmd = ehstune_cmd("tune", str(path), "--results", str(root), "--quiet")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 300
     before: dict[int, tuple[float, ...]] = {}
+    # Polled read-only: opening the file through optuna while the tuner creates its schema
+    # raced it (optuna creates missing tables on open; CI once failed "table study_directions
+    # already exists").
     while time.monotonic() < deadline:
-        time.sleep(0.3)
+        time.sleep(0.01)
         if proc.poll() is not None:
             pytest.fail(f"tune finished before it could be killed: {proc.stderr.read()!r}")
-        try:
-            done = states(url, "tiny/bsmc").get("COMPLETE", [])
-        except Exception:  # storage not created yet
-            continue
-        if len(done) >= 8:
+        if count_complete(db, "tiny/bsmc") >= 8:
             break
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     before = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc").get("COMPLETE", [])}
-    assert 8 <= len(before) < 40, "the kill must land mid-way"
+    assert 8 <= len(before) < target, "the kill must land mid-way"
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     for name in ("tiny/bsmc", "tiny/stabc"):
         st = states(url, name)
-        assert len(st["COMPLETE"]) == 40
+        assert len(st["COMPLETE"]) == target
         assert "RUNNING" not in st and "WAITING" not in st
     after = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc")["COMPLETE"]}
     assert all(after[n] == v for n, v in before.items())  # nothing completed was lost
     res = load_results(root / "tiny")
-    assert (res.trials["state"] == "COMPLETE").sum() == 80
+    assert (res.trials["state"] == "COMPLETE").sum() == 2 * target
 
 
 @pytest.mark.slow
