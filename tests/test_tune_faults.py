@@ -16,7 +16,9 @@ from __future__ import annotations
 import os
 import random
 import signal
+import sqlite3
 import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -218,3 +220,88 @@ def test_kill9_rounds_on_postgresql_with_workers(tmp_path: Path) -> None:
     tally = _run_rounds(tmp_path, url, 2, ("bsmc",), phases)
     print(f"fault injection, PostgreSQL, 2 workers: {tally}")
     assert tally["survived"] == ROUNDS and tally["ask"] >= 3
+
+
+#: Runs ``ehstune`` (argv[2:]) and SIGKILLs itself right after the argv[1]-th CREATE statement
+#: any engine executes, or with ``legacy`` first creates the schema the way optuna alone does
+#: (each CREATE committed by itself), killed the same way: the moment is exact, and the library
+#: has no hook for it.
+_KILL_AT_CREATE = """
+import os, signal, sys
+import sqlalchemy
+from sqlalchemy import event
+n, seen = int(sys.argv[1]), [0]
+@event.listens_for(sqlalchemy.engine.Engine, "after_cursor_execute")
+def _kill(conn, cursor, statement, *args):
+    if statement.lstrip().upper().startswith("CREATE"):
+        seen[0] += 1
+        if seen[0] == n:
+            os.kill(os.getpid(), signal.SIGKILL)
+if sys.argv[2] == "legacy":
+    import optuna
+    optuna.storages.RDBStorage(sys.argv[3])
+    sys.exit(0)
+from ehstune.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def _schema(db: Path) -> set[str]:
+    if not db.exists():
+        return set()
+    with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as conn:
+        rows = conn.execute("SELECT name FROM sqlite_master WHERE name NOT LIKE 'sqlite_%'")
+        return {n for (n,) in rows}
+
+
+@pytest.mark.slow
+def test_kill9_while_the_schema_is_created(tmp_path: Path) -> None:
+    """Issue 19, item 7: ``ehstune tune`` killed after each of several CREATE statements of a
+    new SQLite storage leaves no schema or a whole one, and the next run tunes on it; a schema
+    half-made by optuna itself (a table without its unique index) is repaired on open."""
+    from optuna.storages._rdb import models
+
+    name = f"fc_{uuid.uuid4().hex[:8]}"
+    path = write_study(tmp_path, name=name, trials=4, population=2, duration=0.1)
+    root = tmp_path / "res"
+    db = root / name / "study.db"
+    argv = ["tune", str(path), "--results", str(root), "--quiet"]
+    tables = {t.name for t in models.BaseModel.metadata.sorted_tables}
+    indexes = {str(i.name) for t in models.BaseModel.metadata.sorted_tables for i in t.indexes}
+    whole = tables | indexes
+    n_creates = len(whole)  # optuna's own alembic stamp comes after these
+    kills = 0
+    # the first table without its index, a table with it, the last CREATE of the schema, and
+    # optuna's version stamp after it (tests/test_storage.py kills after every CREATE)
+    for n in (1, 2, n_creates, n_creates + 1):
+        p = subprocess.run(
+            [sys.executable, "-c", _KILL_AT_CREATE, str(n), *argv],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        assert p.returncode == -signal.SIGKILL, (n, p.returncode, p.stderr)
+        kills += 1
+        left = _schema(db) - {"alembic_version"}
+        assert left in (set(), whole), (n, sorted(whole - left))
+        assert (
+            _n_trials(sqlalchemy.create_engine(f"sqlite:///file:{db}?mode=ro&uri=true"), name) == 0
+        )
+    final = subprocess.run(cli(*argv), capture_output=True, text=True, timeout=600)
+    assert final.returncode == 0, final.stderr
+    assert len(by_state(f"sqlite:///{db}", f"{name}/bsmc")["COMPLETE"]) == 4
+    # optuna alone (no ehstune) killed after CREATE TABLE studies, before its unique index
+    legacy = root / "legacy.db"
+    p = subprocess.run(
+        [sys.executable, "-c", _KILL_AT_CREATE, "1", "legacy", f"sqlite:///{legacy}"],
+        capture_output=True,
+        timeout=600,
+    )
+    assert p.returncode == -signal.SIGKILL and _schema(legacy) == {"studies"}
+    resumed = subprocess.run(
+        cli(*argv, "--storage", f"sqlite:///{legacy}"), capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert whole <= _schema(legacy)  # ix_studies_study_name included
+    assert len(by_state(f"sqlite:///{legacy}", f"{name}/bsmc")["COMPLETE"]) == 4
+    print(f"fault injection, schema creation: {kills} kills, all or nothing")
