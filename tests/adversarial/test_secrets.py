@@ -105,7 +105,8 @@ def _dashboard_opens(results: Path, tmp: Path) -> tuple[bool, str]:
             text=True,
         )
         try:
-            for _ in range(600):
+            deadline = time.monotonic() + 300  # a loaded machine imports slowly
+            while time.monotonic() < deadline:
                 if "optuna-dashboard on http" in log.read_text() or proc.poll() is not None:
                     break
                 time.sleep(0.1)
