@@ -134,6 +134,11 @@ def _search_section(controller: str, raw: Any) -> ControllerSearch:
                 f"search.{controller}.{g.name}: the gain must be {rel} {g.low:g}, "
                 f"so low must be {rel} {g.low:g}"
             )
+        if r.high > g.high:
+            raise ValueError(
+                f"search.{controller}.{g.name}: the gain must be <= {g.high:g}, "
+                f"so high must be <= {g.high:g}"
+            )
         ranges[g.name] = r
     options = {}
     for o in spec.options:

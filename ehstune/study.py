@@ -305,6 +305,17 @@ class Study(BaseModel):
         d["report"]["transfer"] = False
         return parse_study(d)
 
+    def with_meta(self, **update: Any) -> Study:
+        """The study with ``[study]`` keys replaced (``trials``, ``seed``: the overrides of
+        ``ehstune tune``), validated like the file; :class:`ConfigError` names the key alone
+        (``trials``) so that the CLI can name its flag."""
+        meta = {**self.study.model_dump(), **update}
+        try:
+            return Study.model_validate({**dict(self), "study": StudyMeta.model_validate(meta)})
+        except ValidationError as err:
+            e = config_error(err)
+            raise ConfigError(e.key.removeprefix("study."), e.message) from None
+
     def governor_ranges(self) -> dict[str, GainRange]:
         """Governor parameter → search range (``[search.governor]``; empty: none searched)."""
         sec = self.search.get(GOVERNOR_KEY)

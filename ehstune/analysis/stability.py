@@ -114,8 +114,12 @@ class LmiResult(NamedTuple):
 
 
 def _log_margin(value: float, bound: float) -> float:
-    """log(value/bound); +inf when the bound is 0 (the condition holds for any value > 0)."""
-    return math.inf if bound <= 0.0 else math.log(value / bound)
+    """log(value/bound); +inf when the bound is 0 (the condition holds for any value > 0),
+    −inf when it is +inf or NaN (an overflowing bound holds for no value). Taken as a
+    difference of logs so that value/bound cannot underflow to 0."""
+    if not bound < math.inf:
+        return -math.inf
+    return math.inf if bound <= 0.0 else math.log(value) - math.log(bound)
 
 
 def check_outer(gains: Gains, bounds: PerturbationBounds) -> CheckResult:
@@ -142,11 +146,18 @@ def paper_bound(eps: float, lambda_: float, delta1: float, delta2: float) -> flo
     """Right-hand side of the paper's STABC inequality, exactly as printed:
 
     [δ1(λ+4ε²) − ε(4δ2+1)]/λ + [2εδ1 − 2δ2 − λ − 4ε²]²/(12ελ).
+
+    A result beyond the float range (the square overflows, 12ελ underflows to 0, or ∞ − ∞)
+    is +inf: the inequality then holds for no finite η2.
     """
     e, lam = eps, lambda_
-    first = (delta1 * (lam + 4.0 * e * e) - e * (4.0 * delta2 + 1.0)) / lam
-    second = (2.0 * e * delta1 - 2.0 * delta2 - lam - 4.0 * e * e) ** 2 / (12.0 * e * lam)
-    return first + second
+    try:
+        first = (delta1 * (lam + 4.0 * e * e) - e * (4.0 * delta2 + 1.0)) / lam
+        second = (2.0 * e * delta1 - 2.0 * delta2 - lam - 4.0 * e * e) ** 2 / (12.0 * e * lam)
+    except (OverflowError, ZeroDivisionError):
+        return math.inf
+    total = first + second
+    return total if math.isfinite(total) or total == -math.inf else math.inf
 
 
 def check_paper_inequality(gains: Gains, bounds: PerturbationBounds) -> CheckResult:

@@ -39,15 +39,19 @@ REFERENCE: tuple[str, ...] = ("theta_d", "theta_d1", "theta_d2", "theta_d3")
 
 #: Search modes of a default range: linear or logarithmic.
 Scale = str
+#: Default upper bound of every gain: 1e15 is five decades above the largest paper gain
+#: (the BSMC's η2 = 5e10) and keeps the laws' products and the stability checks' squares of
+#: gains inside the float range.
+GAIN_MAX = 1e15
 
 
 @dataclass(frozen=True, slots=True)
 class Gain:
     """One free gain: name (SPEC §3.4), unit, lower bound, default and search range.
 
-    ``low`` is exclusive unless ``inclusive``; a gain with a ``default`` may be omitted.
-    ``search`` is the default ``[search.<controller>]`` range: (low, high, "log"|"lin"), or a
-    single fixed value as (v, v, "lin").
+    ``low`` is exclusive unless ``inclusive``, ``high`` inclusive; a gain with a ``default``
+    may be omitted. ``search`` is the default ``[search.<controller>]`` range: (low, high,
+    "log"|"lin"), or a single fixed value as (v, v, "lin").
     """
 
     name: str
@@ -57,11 +61,14 @@ class Gain:
     inclusive: bool = False
     default: float | None = None
     description: str = ""
+    high: float = GAIN_MAX
 
     def __post_init__(self) -> None:
         lo, hi, scale = self.search
         if scale not in ("log", "lin") or not lo <= hi or (scale == "log" and lo <= 0.0):
             raise ValueError(f"gain {self.name}: bad default search range {self.search}")
+        if not (math.isfinite(self.high) and self.low < self.high and hi <= self.high):
+            raise ValueError(f"gain {self.name}: bad upper bound {self.high}")
 
     @property
     def field_name(self) -> str:
@@ -255,6 +262,7 @@ def _gain_model(spec: ControllerSpec) -> type[GainSet]:
     fields: dict[str, Any] = {}
     for g in spec.gains:
         bound: dict[str, Any] = {"ge": g.low} if g.inclusive else {"gt": g.low}
+        bound["le"] = g.high
         alias = g.name if g.field_name != g.name else None
         default: Any = ... if g.default is None else g.default
         fields[g.field_name] = (float, Field(default, alias=alias, allow_inf_nan=False, **bound))
@@ -264,8 +272,12 @@ def _gain_model(spec: ControllerSpec) -> type[GainSet]:
     def _check(self: GainSet) -> GainSet:
         d = self.free()
         for x in spec.derived:
-            if not math.isfinite(x.compute(d)):
-                raise ValueError(f"{x.name} = {x.formula} is not finite")
+            v = x.compute(d)
+            if not (math.isfinite(v) and abs(v) <= GAIN_MAX):
+                raise ValueError(
+                    f"{x.name} = {x.formula} must be finite and at most {GAIN_MAX:g} in "
+                    f"magnitude (got {v:.4g})"
+                )
         if spec.validate is not None:
             spec.validate(d, self.options())
         return self

@@ -24,7 +24,7 @@ STABC_GAINS: tuple[Gain, ...] = (
     Gain("eta1", "rad/s^2", (20.0, 500.0, "log"), description="outer-loop switching gain"),
     Gain("eta2", "rad^0.5/s^2", (1e3, 1e7, "log"), description="super-twisting gain"),
     Gain("eta3", "rad/s^4", (1e5, 1e10, "log"), description="super-twisting integral gain"),
-    Gain("lambda", "1", (0.5, 4.0, "lin"), description="cross-term parameter λ"),
+    Gain("lambda", "1", (0.5, 4.0, "lin"), description="cross-term parameter λ", high=1e6),
 )
 EPS = Derived("eps", "1", "eta3/(2*eta2)", lambda g: g["eta3"] / (2.0 * g["eta2"]))
 CROSS_TERM = Option(
@@ -56,8 +56,10 @@ def stabc_row(g: Mapping[str, float], opts: Mapping[str, str]) -> tuple[float, .
 
 
 def validate_stabc(g: Mapping[str, float], opts: Mapping[str, str]) -> None:
-    if opts.get("cross_term", "paper") == "paper" and not cross_denominator(g) > 0.0:
-        raise ValueError("lambda + 4*eps^2 - 2*eps must be positive for the paper cross term")
+    if opts.get("cross_term", "paper") == "paper" and not 0.0 < cross_denominator(g) < math.inf:
+        raise ValueError(
+            "lambda + 4*eps^2 - 2*eps must be positive and finite for the paper cross term"
+        )
 
 
 def c_conditions_stabc(opts: Mapping[str, str]) -> tuple[str, ...]:

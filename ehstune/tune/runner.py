@@ -32,6 +32,7 @@ from ..errors import ConfigError
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .baseline import ensure_baselines
+from .capacity import check_workers
 from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
@@ -117,13 +118,8 @@ class TuneSummary(NamedTuple):
 
 def resolve_study(study: Study, opts: TuneOptions) -> Study:
     """The study with the overrides of ``opts`` (``trials``, ``seed``) applied."""
-    meta = study.study.model_copy(
-        update={
-            "trials": opts.trials if opts.trials is not None else study.study.trials,
-            "seed": opts.seed if opts.seed is not None else study.study.seed,
-        }
-    )
-    return study.model_copy(update={"study": meta})
+    over = {"trials": opts.trials, "seed": opts.seed}
+    return study.with_meta(**{k: v for k, v in over.items() if v is not None})
 
 
 def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
@@ -178,8 +174,7 @@ def tune(
     ``Interrupted`` after SIGINT/SIGTERM (from the main thread), ``StorageError`` for a damaged
     or full storage, ``ResultsError`` when the results cannot be written.
     """
-    if workers < 1:
-        raise ConfigError("workers", "must be >= 1")
+    check_workers(workers)  # before anything is started
     study = resolve_study(study, opts)
     make_sampler(study, study.study.controllers[0], 0)  # a missing sampler dependency fails here
     t0 = time.perf_counter()
