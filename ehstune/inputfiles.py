@@ -49,14 +49,15 @@ def _size(n: int) -> str:
     return f"{n / (1 << 20):.3g} MiB" if n >= 1 << 20 else f"{n} bytes"
 
 
-def read_text(
+def read_bytes(
     path: str | Path,
     what: str,
     max_bytes: int = MAX_INPUT_BYTES,
     error: type[ConfigError] = InputFileError,
-) -> str:
-    """The UTF-8 text of the regular file ``path`` (at most ``max_bytes``); ``what`` names the
-    kind of file in messages ("study file")."""
+) -> bytes:
+    """The bytes of the regular file ``path`` (at most ``max_bytes``, read with that cap
+    whatever its size says); a FIFO, a device or a directory is refused without reading or
+    blocking. ``what`` names the kind of file in messages ("key file")."""
     p = str(path)
     try:
         fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
@@ -84,6 +85,19 @@ def read_text(
     data = b"".join(chunks)
     if len(data) > max_bytes:
         raise error("", f"{what} is above the limit of {_size(max_bytes)}", p)
+    return data
+
+
+def read_text(
+    path: str | Path,
+    what: str,
+    max_bytes: int = MAX_INPUT_BYTES,
+    error: type[ConfigError] = InputFileError,
+) -> str:
+    """The UTF-8 text of the regular file ``path`` (at most ``max_bytes``, see
+    :func:`read_bytes`); ``what`` names the kind of file in messages ("study file")."""
+    p = str(path)
+    data = read_bytes(path, what, max_bytes, error)
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as err:

@@ -229,6 +229,7 @@ class Study(BaseModel):
                 f"reference.f1: the chirp's frequency reaches {ref.frequency_at(dur):.4g} rad/s "
                 f"at the end of the run ({dur:g} s); it must stay > 0"
             )
+        ref.check_sampling(dur, self.simulation.sample_time)
         if not self.simulation.effects and (
             self.plant.valve_order or self.sensors.active or self.sensors.delay_samples
         ):

@@ -32,7 +32,7 @@ from pydantic import (
 from ..controllers import REGISTRY, Gains, g_floor, get, names
 from ..errors import ConfigError
 from ..fileio import atomic_write_text
-from ..inputfiles import parse_json, read_text
+from ..inputfiles import parse_json, read_bytes, read_text
 from ..sim.governor import Governor
 from ..sim.metrics import BASE_METRICS, METRIC_NAMES, MetricName, parse_aggregate
 from ..sim.plant import PlantParams
@@ -388,13 +388,10 @@ def signing_key(key_file: str | Path | None, environ: Mapping[str, str]) -> byte
     """The signing key: the bytes of ``key_file`` (trailing newline dropped), else the value
     of ``EHSTUNE_SIGNING_KEY`` in ``environ``, else None. Keys under 16 bytes are refused."""
     if key_file is not None:
-        p = Path(key_file)
-        try:
-            if p.stat().st_size > _MAX_KEY_FILE_BYTES:
-                raise ConfigError("key_file", f"{p}: larger than {_MAX_KEY_FILE_BYTES} bytes")
-            data = p.read_bytes()
-        except OSError as err:
-            raise ConfigError("key_file", f"cannot read {p}: {err.strerror or err}") from None
+        try:  # a regular file only, read with the cap: never a FIFO or a device
+            data = read_bytes(key_file, "key file", _MAX_KEY_FILE_BYTES)
+        except ConfigError as err:
+            raise ConfigError("key_file", f"{key_file}: {err.message}") from None
         return _check_key(data.rstrip(b"\r\n"), "key_file")
     value = environ.get(SIGNING_KEY_ENV)
     if value:

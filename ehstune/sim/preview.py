@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.optimize import brentq
 
+from .memory import check_memory
 from .reference import MultisineReference, SineReference, TrapezoidReference
 
 if TYPE_CHECKING:
@@ -35,6 +36,18 @@ ROOT_TOL = 1e-12
 #: the fastest component by at most (2π/GRID_PER_PERIOD)²/8 ≈ 7.5e-5 of its amplitude).
 GRID_MARGIN = 1e-3
 _CHUNK = 1 << 20  # grid points evaluated at once
+#: Memory per half-cycle row of :func:`events` (zeros, peaks, starts, the five derivative
+#: rows and the (n, 4) result) and per grid point of the numerical preview (the grid, its
+#: five derivative rows and the sign-change masks) [bytes].
+EVENT_BYTES = 16 * 8
+GRID_POINT_BYTES = 8 * 8
+
+
+def _check_size(n: float, per_item: int, what: str) -> None:
+    """Refuse (``ConfigError`` naming ``reference``) before allocating ``n`` items."""
+    if not math.isfinite(n):
+        n = float(1 << 62)
+    check_memory(int(min(n, 1 << 62)) * per_item, what, "reference")
 
 
 def events(ref: ReferenceModel, duration: float) -> np.ndarray:
@@ -43,12 +56,15 @@ def events(ref: ReferenceModel, duration: float) -> np.ndarray:
         raise ValueError(f"duration must be a finite number > 0 s (got {duration!r})")
     if isinstance(ref, SineReference):
         w = ref.frequency
+        _check_size(duration * w / math.pi + 2.0, EVENT_BYTES, "the list of the sine's half-cycles")
         n = max(math.floor(duration * w / math.pi - 0.5) + 1, 0)
         zeros = (0.5 + np.arange(n)) * math.pi / w
         zeros = zeros[zeros < duration]
         peaks = np.arange(zeros.size + 1) * math.pi / w
     elif isinstance(ref, TrapezoidReference):
         tr, half = ref.ramp_time, 0.5 * ref.period()
+        n_est = (duration + 0.5 * tr) / half + 2.0
+        _check_size(n_est, EVENT_BYTES, "the list of the trapezoid's ramps")
         n = max(math.ceil((duration + 0.5 * tr) / half), 1)
         zeros = np.arange(1, n + 1) * half - 0.5 * tr  # ramp starts after the first
         zeros = zeros[zeros < duration]
@@ -62,6 +78,10 @@ def events(ref: ReferenceModel, duration: float) -> np.ndarray:
 
 
 def _grid(ref: ReferenceModel, duration: float) -> np.ndarray:
+    """The preview grid: :data:`GRID_PER_PERIOD` points per shortest period over
+    [0, duration]; its memory is estimated before it is allocated."""
+    n_est = duration * ref.max_frequency(duration) * GRID_PER_PERIOD / (2.0 * math.pi)
+    _check_size(n_est + 17.0, GRID_POINT_BYTES, f"the preview grid of {ref.label()}")
     step = 2.0 * math.pi / (ref.max_frequency(duration) * GRID_PER_PERIOD)
     n = max(math.ceil(duration / step), 16)
     return np.linspace(0.0, duration, n + 1)

@@ -21,7 +21,7 @@ governor previews) lives in :mod:`ehstune.sim.preview`.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numba as nb
 import numpy as np
@@ -31,6 +31,13 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_valida
 MAX_COMPONENTS = 8
 #: Largest total amplitude Σ|a_i| [°] of any kind.
 MAX_AMPLITUDE_DEG = 45.0
+#: Largest angular frequency [rad/s] of any kind: of a sine or a multisine component, of a
+#: chirp anywhere in the run (f0, f1 and the frequency it reaches at the end of the run).
+MAX_FREQUENCY = 1000.0
+#: Fewest controller samples per shortest period of the reference (π/corner_time for the
+#: trapezoid): at 4 the fastest feature is still sampled twice per half-period; below 2 it
+#: aliases (Nyquist) and the sampled loop cannot follow it.
+MIN_SAMPLES_PER_PERIOD = 4
 #: Kind → code in ``params()[0]``.
 KIND_CODES: dict[str, int] = {"sine": 0, "multisine": 1, "trapezoid": 2, "chirp": 3}
 #: Length of every parameter vector: code, count, then (a, w, φ) per multisine component.
@@ -65,6 +72,26 @@ class _Base(BaseModel):
         """Largest instantaneous angular frequency [rad/s] over [0, duration]."""
         raise NotImplementedError
 
+    #: The key that sets :meth:`max_frequency` (named by the sampling check).
+    fastest_key: ClassVar[str] = "frequency"
+
+    def check_sampling(self, duration: float, sample_time: float) -> None:
+        """Raise ``ValueError`` ("reference.<key>: …") unless the reference's fastest feature
+        over [0, ``duration``] is sampled at least :data:`MIN_SAMPLES_PER_PERIOD` times per
+        period by ``sample_time`` [s]."""
+        w = self.max_frequency(duration)
+        w_max = 2.0 * math.pi / (MIN_SAMPLES_PER_PERIOD * sample_time)
+        if not w <= w_max:
+            raise ValueError(
+                f"reference.{self.fastest_key}: the reference's fastest feature "
+                f"({w:.4g} rad/s) must be sampled at least {MIN_SAMPLES_PER_PERIOD} times per "
+                f"period: at most {w_max:.4g} rad/s for sample_time = {sample_time:g} s"
+                + self._sampling_hint(sample_time)
+            )
+
+    def _sampling_hint(self, sample_time: float) -> str:
+        return ""
+
     def evaluate(self, t: np.ndarray) -> np.ndarray:
         """θd and its first three derivatives at times ``t`` [s]; shape (4, len(t)), SI."""
         return _evaluate(np.ascontiguousarray(np.ravel(t), dtype=np.float64), self.params())[:4]
@@ -95,7 +122,7 @@ class SineReference(_Base):
 
     kind: Literal["sine"] = "sine"
     amplitude_deg: float = Field(17.0, gt=0.0, le=MAX_AMPLITUDE_DEG, allow_inf_nan=False)
-    frequency: float = Field(10.0, gt=0.0, le=1000.0, allow_inf_nan=False)  # rad/s
+    frequency: float = Field(10.0, gt=0.0, le=MAX_FREQUENCY, allow_inf_nan=False)  # rad/s
 
     @property
     def amplitude(self) -> float:
@@ -127,7 +154,7 @@ class Component(BaseModel):
     model_config = _FROZEN
 
     amplitude_deg: float = Field(gt=0.0, le=MAX_AMPLITUDE_DEG, allow_inf_nan=False)
-    frequency: float = Field(gt=0.0, le=1000.0, allow_inf_nan=False)  # rad/s
+    frequency: float = Field(gt=0.0, le=MAX_FREQUENCY, allow_inf_nan=False)  # rad/s
     phase_deg: float = Field(0.0, ge=-360.0, le=360.0, allow_inf_nan=False)
 
 
@@ -136,6 +163,7 @@ class MultisineReference(_Base):
 
     kind: Literal["multisine"] = "multisine"
     components: list[Component] = Field(min_length=1, max_length=MAX_COMPONENTS)
+    fastest_key: ClassVar[str] = "components"
 
     @model_validator(mode="after")
     def _check(self) -> MultisineReference:
@@ -179,6 +207,7 @@ class TrapezoidReference(_Base):
     ramp_time: float = Field(0.25, gt=0.0, le=1e4, allow_inf_nan=False)  # s, one rise
     hold_time: float = Field(0.05, ge=0.0, le=1e4, allow_inf_nan=False)  # s, at each end
     corner_time: float = Field(0.05, gt=0.0, le=1e4, allow_inf_nan=False)  # s, speed blend
+    fastest_key: ClassVar[str] = "corner_time"
 
     @model_validator(mode="after")
     def _check(self) -> TrapezoidReference:
@@ -218,15 +247,32 @@ class TrapezoidReference(_Base):
     def max_frequency(self, duration: float) -> float:
         return math.pi / self.corner_time  # the corner blends are the fastest features
 
+    def _sampling_hint(self, sample_time: float) -> str:
+        low = MIN_SAMPLES_PER_PERIOD * sample_time / 2.0
+        return f" (corner_time >= {low:g} s, so ramp_time >= {2.0 * low:g} s)"
+
 
 class ChirpReference(_Base):
     """θd = a·sin(w0·t + (w1 − w0)·t²/(2·sweep_time)); frequencies in rad/s."""
 
     kind: Literal["chirp"] = "chirp"
     amplitude_deg: float = Field(17.0, gt=0.0, le=MAX_AMPLITUDE_DEG, allow_inf_nan=False)
-    f0: float = Field(2.0, gt=0.0, le=1000.0, allow_inf_nan=False)  # rad/s at t = 0
-    f1: float = Field(20.0, gt=0.0, le=1000.0, allow_inf_nan=False)  # rad/s at sweep_time
+    f0: float = Field(2.0, gt=0.0, le=MAX_FREQUENCY, allow_inf_nan=False)  # rad/s at t = 0
+    f1: float = Field(20.0, gt=0.0, le=MAX_FREQUENCY, allow_inf_nan=False)  # rad/s at sweep_time
     sweep_time: float = Field(10.0, gt=0.0, le=1e6, allow_inf_nan=False)  # s
+    fastest_key: ClassVar[str] = "sweep_time"
+
+    def check_sampling(self, duration: float, sample_time: float) -> None:
+        """Also: the frequency reached at the end of the run stays ≤ :data:`MAX_FREQUENCY`."""
+        w = self.frequency_at(duration)
+        if not w <= MAX_FREQUENCY:
+            raise ValueError(
+                f"reference.sweep_time: the chirp's frequency reaches {w:.4g} rad/s at the end "
+                f"of the run ({duration:g} s); it must stay <= {MAX_FREQUENCY:g} rad/s "
+                f"(sweep_time >= {(self.f1 - self.f0) * duration / (MAX_FREQUENCY - self.f0):.4g}"
+                " s)"
+            )
+        super().check_sampling(duration, sample_time)
 
     @property
     def amplitude(self) -> float:
