@@ -44,9 +44,10 @@ def _as_range(v: Any) -> Any:
 
 
 class GainRange(BaseModel):
-    """A search range; ``low == high`` is a fixed value."""
+    """A search range; ``low == high`` is a fixed value (strict: no bool or string for a
+    bound, no number for ``log``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
     low: float
     high: float

@@ -223,6 +223,12 @@ class Study(BaseModel):
                 "uncertainty.delay_samples: give delay_samples in [sensors] or in "
                 "[uncertainty], not both"
             )
+        if self.sensors.omega_noise > 0.0 and self.sensors.speed == "difference":
+            raise ValueError(
+                'sensors.omega_noise: has no effect with speed = "difference" (the speed is '
+                "then the filtered difference of the encoder angle); set omega_noise = 0 or "
+                'speed = "exact"'
+            )
         ref, dur = self.reference, self.simulation.duration
         if isinstance(ref, ChirpReference) and ref.frequency_at(dur) <= 0.0:
             raise ValueError(

@@ -6,12 +6,13 @@ State ``x = (theta, omega, P1, P2)`` in rad, rad/s, Pa, Pa. Everything is SI.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 import numba as nb
 import numpy as np
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     SerializerFunctionWrapHandler,
@@ -41,6 +42,13 @@ PLANT_RANGES: dict[str, tuple[float, float]] = {
 }
 
 
+def _strict_int(v: Any) -> Any:
+    """An integer only: a Literal of ints alone takes ``true`` as 1 and ``1.0`` as 1."""
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ValueError(f"must be an integer (got {v!r})")
+    return v
+
+
 class PlantParams(BaseModel):
     """Nominal plant parameters (SPEC §1 table; ``A`` corrected to 1.2e-4 m³/rad), each in
     its :data:`PLANT_RANGES` interval."""
@@ -60,7 +68,8 @@ class PlantParams(BaseModel):
     c2: float = Field(2.7594e-12, allow_inf_nan=False)  # m³/s/Pa, leakage
     c3: float = Field(-0.2e-5, allow_inf_nan=False)  # m³/s, leakage
     u_max: float = Field(10.0, gt=0.0, allow_inf_nan=False)  # V, valve command limit
-    valve_order: Literal[0, 1, 2] = 0  # servo-valve dynamics (SPEC §10), 0 = ideal
+    # servo-valve dynamics (SPEC §10), 0 = ideal; an integer, never true/false or 1.0
+    valve_order: Annotated[Literal[0, 1, 2], BeforeValidator(_strict_int)] = 0
 
     @model_validator(mode="after")
     def _check_pressures(self) -> PlantParams:

@@ -19,12 +19,16 @@ from typing import Literal
 
 import numba as nb
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .noise import N_CHANNELS, normal
 
 #: Largest supported ``delay_samples`` (the per-lane delay buffer of the kernel).
 MAX_DELAY = 16
+#: Finest encoder resolution [rad]: 2π/1e-9 ≈ 6e9 counts per turn, beyond 32-bit encoders.
+#: The kernel rounds θ/q with ``math.floor`` (an int64 in numba): with q ≥ 1e-9 rad every
+#: angle below the divergence limit stays far inside the int64 range, where 1e-20 wrapped.
+MIN_ENCODER_RESOLUTION = 1e-9
 
 
 class Sensors(BaseModel):
@@ -32,13 +36,24 @@ class Sensors(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
-    encoder_resolution: float = Field(0.0, ge=0.0, le=0.1, allow_inf_nan=False)  # rad, 0 = exact
+    # rad, 0 = exact, else at least MIN_ENCODER_RESOLUTION (θ/q must stay an int64 count)
+    encoder_resolution: float = Field(0.0, ge=0.0, le=0.1, allow_inf_nan=False)
     speed: Literal["exact", "difference"] = "exact"
     speed_filter_hz: float = Field(1000.0, gt=0.0, le=1e7, allow_inf_nan=False)  # Hz
     theta_noise: float = Field(0.0, ge=0.0, le=1.0, allow_inf_nan=False)  # rad
     omega_noise: float = Field(0.0, ge=0.0, le=1e3, allow_inf_nan=False)  # rad/s
     pressure_noise: float = Field(0.0, ge=0.0, le=1e7, allow_inf_nan=False)  # Pa
     delay_samples: int = Field(0, ge=0, le=MAX_DELAY)  # computation delay [samples]
+
+    @model_validator(mode="after")
+    def _check(self) -> Sensors:
+        q = self.encoder_resolution
+        if 0.0 < q < MIN_ENCODER_RESOLUTION:
+            raise ValueError(
+                f"encoder_resolution must be 0 (exact) or at least {MIN_ENCODER_RESOLUTION:g} "
+                f"rad (got {q!r})"
+            )
+        return self
 
     @property
     def noisy(self) -> bool:
