@@ -74,11 +74,17 @@ class _Base(BaseModel):
 
     #: The key that sets :meth:`max_frequency` (named by the sampling check).
     fastest_key: ClassVar[str] = "frequency"
+    #: Whether :meth:`check_sampling` applies: the kinds whose fastest feature has no fixed
+    #: bound of its own (a trapezoid's corner, a chirp's sweep); a sine or multisine
+    #: component is at most :data:`MAX_FREQUENCY`.
+    sampled: ClassVar[bool] = False
 
     def check_sampling(self, duration: float, sample_time: float) -> None:
         """Raise ``ValueError`` ("reference.<key>: …") unless the reference's fastest feature
         over [0, ``duration``] is sampled at least :data:`MIN_SAMPLES_PER_PERIOD` times per
-        period by ``sample_time`` [s]."""
+        period by ``sample_time`` [s] (for the kinds that are :attr:`sampled`)."""
+        if not self.sampled:
+            return
         w = self.max_frequency(duration)
         w_max = 2.0 * math.pi / (MIN_SAMPLES_PER_PERIOD * sample_time)
         if not w <= w_max:
@@ -163,7 +169,6 @@ class MultisineReference(_Base):
 
     kind: Literal["multisine"] = "multisine"
     components: list[Component] = Field(min_length=1, max_length=MAX_COMPONENTS)
-    fastest_key: ClassVar[str] = "components"
 
     @model_validator(mode="after")
     def _check(self) -> MultisineReference:
@@ -208,6 +213,7 @@ class TrapezoidReference(_Base):
     hold_time: float = Field(0.05, ge=0.0, le=1e4, allow_inf_nan=False)  # s, at each end
     corner_time: float = Field(0.05, gt=0.0, le=1e4, allow_inf_nan=False)  # s, speed blend
     fastest_key: ClassVar[str] = "corner_time"
+    sampled: ClassVar[bool] = True
 
     @model_validator(mode="after")
     def _check(self) -> TrapezoidReference:
@@ -261,6 +267,7 @@ class ChirpReference(_Base):
     f1: float = Field(20.0, gt=0.0, le=MAX_FREQUENCY, allow_inf_nan=False)  # rad/s at sweep_time
     sweep_time: float = Field(10.0, gt=0.0, le=1e6, allow_inf_nan=False)  # s
     fastest_key: ClassVar[str] = "sweep_time"
+    sampled: ClassVar[bool] = True
 
     def check_sampling(self, duration: float, sample_time: float) -> None:
         """Also: the frequency reached at the end of the run stays ≤ :data:`MAX_FREQUENCY`."""
