@@ -391,7 +391,8 @@ def signing_key(key_file: str | Path | None, environ: Mapping[str, str]) -> byte
         try:  # a regular file only, read with the cap: never a FIFO or a device
             data = read_bytes(key_file, "key file", _MAX_KEY_FILE_BYTES)
         except ConfigError as err:
-            raise ConfigError("key_file", f"{key_file}: {err.message}") from None
+            why = err.message.removeprefix("cannot read key file").lstrip(": ")
+            raise ConfigError("key_file", f"cannot read {key_file}: {why}") from None
         return _check_key(data.rstrip(b"\r\n"), "key_file")
     value = environ.get(SIGNING_KEY_ENV)
     if value:

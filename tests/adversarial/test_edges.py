@@ -219,7 +219,7 @@ def test_key_files_that_are_not_small_regular_files(
             else ["export", "--gains", str(g), "--controller", "stabc", "--study", s,
                   "--out", "x", "--key-file", key]
         )  # fmt: skip
-        res = _clean_error(tally, argv, tmp_path, f"--key-file: {key}: ", timeout=20.0)
+        res = _clean_error(tally, argv, tmp_path, f"--key-file: cannot read {key}: ", timeout=20.0)
         assert why in res.stderr, res.stderr
     assert not (tmp_path / "x").exists()
 
