@@ -32,6 +32,7 @@ from ehstune.report.render import _md_text
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PLANT_RANGES, PlantParams
 from ehstune.sim.reference import ChirpReference, ReferenceModel, TrapezoidReference
+from ehstune.sim.sensors import Sensors, quantise
 from ehstune.sim.simulation import simulate_study
 from ehstune.study import load_study, parse_study
 from ehstune.tune import capacity
@@ -339,3 +340,17 @@ def test_key_files_are_small_regular_files(tmp_path: Path, target: str) -> None:
     ok = tmp_path / "ok.key"
     ok.write_bytes(b"0123456789abcdef\n")
     assert signing_key(ok, {}) == b"0123456789abcdef"
+
+
+@given(
+    q=st.floats(min_value=5e-324, max_value=0.1),
+    x=st.floats(min_value=-1e6, max_value=1e6),  # beyond any plant's divergence limit
+)
+@settings(max_examples=300, deadline=None, derandomize=True)
+def test_an_accepted_encoder_resolution_quantises_within_half_a_step(q: float, x: float) -> None:
+    """θ/q is rounded through an int64 in the kernel: an accepted q never wraps it."""
+    try:
+        Sensors(encoder_resolution=q)
+    except ValidationError:
+        return
+    assert abs(quantise(x, q) - x) <= 0.5 * q * (1.0 + 1e-9) + 4.0 * math.ulp(x)
