@@ -208,7 +208,7 @@ def test_log_margins_never_raise(value: float, bound: float) -> None:
     assert (m > 0.0) == (value > bound) or math.isclose(value, bound, rel_tol=1e-15)
 
 
-_GAIN = st.floats(min_value=1e-320, max_value=1e15).filter(lambda x: x > 0.0)
+_GAIN = st.floats(min_value=1e-320, max_value=1e18).filter(lambda x: x > 0.0)
 
 
 @given(eta2=_GAIN, eta3=_GAIN, lam=st.floats(min_value=1e-300, max_value=1e6))
@@ -229,7 +229,7 @@ def test_every_accepted_stabc_gain_set_gets_a_verdict(eta2: float, eta3: float, 
 PAPER_STABC = {"c": 200.0, "k1": 200.0, "eta1": 70.0, "eta2": 1e9, "eta3": 5e7, "lambda": 1.0475}
 
 
-@pytest.mark.parametrize("value", [1e16, 1e300, 1e308])
+@pytest.mark.parametrize("value", [1e19, 1e300, 1e308])
 def test_gains_above_the_cap_are_refused(value: float) -> None:
     for c in ("stabc", "bsmc", "pidf"):
         spec = get_controller(c)

@@ -39,10 +39,11 @@ REFERENCE: tuple[str, ...] = ("theta_d", "theta_d1", "theta_d2", "theta_d3")
 
 #: Search modes of a default range: linear or logarithmic.
 Scale = str
-#: Default upper bound of every gain: 1e15 is five decades above the largest paper gain
-#: (the BSMC's η2 = 5e10) and keeps the laws' products and the stability checks' squares of
-#: gains inside the float range.
-GAIN_MAX = 1e15
+#: Default upper bound of every gain: 1e18 is seven decades above the largest paper gain
+#: (the BSMC's η2 = 5e10), two above the η2 ≈ 1e15 the paper's printed STABC inequality asks
+#: for (docs/stability.md), and keeps the laws' products and the stability checks' squares
+#: of gains inside the float range.
+GAIN_MAX = 1e18
 
 
 @dataclass(frozen=True, slots=True)

@@ -99,7 +99,7 @@ def test_workers_one_above_the_cap_are_refused_before_starting(
 
 @given(
     name=st.sampled_from(sorted(MODERATE)),
-    value=st.sampled_from([1e16, 1e100, 1e300, 1e308, 1.7976931348623157e308]),
+    value=st.sampled_from([1e19, 1e100, 1e300, 1e308, 1.7976931348623157e308]),
 )
 @EDGE
 def test_huge_gains_are_one_line_errors(
@@ -266,7 +266,7 @@ def test_no_bool_or_float_for_an_integer(
         ("[sensors]\nencoder_resolution = 5e-324", "sensors.encoder_resolution: must be 0"),
         ("[search.stabc]\nlambda = {low = true, high = 2.0}", "search.stabc.lambda: "),
         ('[search.stabc]\nlambda = {low = 1.0, high = "3"}', "search.stabc.lambda: "),
-        ("[search.stabc]\neta3 = [1e5, 1e16]", "search.stabc.eta3: the gain must be <= 1e+15"),
+        ("[search.stabc]\neta3 = [1e5, 1e19]", "search.stabc.eta3: the gain must be <= 1e+18"),
     ],
 )
 def test_settings_without_effect_or_out_of_range_are_refused(
