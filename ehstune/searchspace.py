@@ -44,9 +44,10 @@ def _as_range(v: Any) -> Any:
 
 
 class GainRange(BaseModel):
-    """A search range; ``low == high`` is a fixed value."""
+    """A search range; ``low == high`` is a fixed value (strict: no bool or string for a
+    bound, no number for ``log``)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
     low: float
     high: float
@@ -133,6 +134,11 @@ def _search_section(controller: str, raw: Any) -> ControllerSearch:
             raise ValueError(
                 f"search.{controller}.{g.name}: the gain must be {rel} {g.low:g}, "
                 f"so low must be {rel} {g.low:g}"
+            )
+        if r.high > g.high:
+            raise ValueError(
+                f"search.{controller}.{g.name}: the gain must be <= {g.high:g}, "
+                f"so high must be <= {g.high:g}"
             )
         ranges[g.name] = r
     options = {}

@@ -230,12 +230,19 @@ class Study(BaseModel):
                 "uncertainty.delay_samples: give delay_samples in [sensors] or in "
                 "[uncertainty], not both"
             )
+        if self.sensors.omega_noise > 0.0 and self.sensors.speed == "difference":
+            raise ValueError(
+                'sensors.omega_noise: has no effect with speed = "difference" (the speed is '
+                "then the filtered difference of the encoder angle); set omega_noise = 0 or "
+                'speed = "exact"'
+            )
         ref, dur = self.reference, self.simulation.duration
         if isinstance(ref, ChirpReference) and ref.frequency_at(dur) <= 0.0:
             raise ValueError(
                 f"reference.f1: the chirp's frequency reaches {ref.frequency_at(dur):.4g} rad/s "
                 f"at the end of the run ({dur:g} s); it must stay > 0"
             )
+        ref.check_sampling(dur, self.simulation.sample_time)
         if not self.simulation.effects and (
             self.plant.valve_order or self.sensors.active or self.sensors.delay_samples
         ):
@@ -311,6 +318,17 @@ class Study(BaseModel):
         d["simulation"]["effects"] = False
         d["report"]["transfer"] = False
         return parse_study(d)
+
+    def with_meta(self, **update: Any) -> Study:
+        """The study with ``[study]`` keys replaced (``trials``, ``seed``: the overrides of
+        ``ehstune tune``), validated like the file; :class:`ConfigError` names the key alone
+        (``trials``) so that the CLI can name its flag."""
+        meta = {**self.study.model_dump(), **update}
+        try:
+            return Study.model_validate({**dict(self), "study": StudyMeta.model_validate(meta)})
+        except ValidationError as err:
+            e = config_error(err)
+            raise ConfigError(e.key.removeprefix("study."), e.message) from None
 
     def governor_ranges(self) -> dict[str, GainRange]:
         """Governor parameter → search range (``[search.governor]``; empty: none searched)."""
