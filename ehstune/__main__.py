@@ -2,6 +2,6 @@ from __future__ import annotations
 
 import sys
 
-from .cli import main
+from .entry import run
 
-sys.exit(main())
+sys.exit(run())

@@ -16,8 +16,10 @@ import io
 import os
 import signal
 import sys
+import threading
 from collections.abc import Sequence
 from types import FrameType
+from typing import Any
 
 from ..errors import ConfigError, EhstuneError, Interrupted, one_line
 
@@ -128,29 +130,49 @@ def _silence_stdout() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``ehstune`` console script; returns the exit status."""
+    """Entry point of the ``ehstune`` console script; returns the exit status.
+
+    Parsing and the command run inside one ``try``. When the command starts, SIGINT raises
+    ``KeyboardInterrupt`` and SIGTERM :class:`Interrupted` (before, the handlers of
+    :mod:`ehstune.entry` exit at once); either ends the command with one line and 130/143.
+    The previous handlers are restored on return.
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
-    parser = build_parser(_command_of(argv))
-    args = parser.parse_args(argv)
-    old = signal.signal(signal.SIGTERM, _terminate)  # a command may install its own meanwhile
+    command = _command_of(argv) or "ehstune"
+    flags: dict[str, str] = {}
+    old: dict[signal.Signals, Any] = {}
     try:
+        args = build_parser(_command_of(argv)).parse_args(argv)
+        command, flags = args.command, args._flags
+        _raising_handlers(old)
         return int(args._run(args))
     except Interrupted as err:
-        print(f"ehstune {args.command}: {err}", file=sys.stderr)
+        print(f"ehstune {command}: {err}", file=sys.stderr)
         return err.exit_status
     except EhstuneError as err:
-        print(
-            f"ehstune {args.command}: error: {one_line(_render(err, args._flags))}", file=sys.stderr
-        )
+        print(f"ehstune {command}: error: {one_line(_render(err, flags))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"ehstune {args.command}: interrupted", file=sys.stderr)
+        print(f"ehstune {command}: interrupted by SIGINT", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader left (`ehstune ... | head`): stop quietly, as cat does
         _silence_stdout()
         return 141  # 128 + SIGPIPE
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _raising_handlers(old: dict[signal.Signals, Any]) -> None:
+    """Install the handlers of a running command (SIGINT: ``KeyboardInterrupt``, SIGTERM:
+    :func:`_terminate`), first recording the previous ones in ``old``. A command may install
+    its own meanwhile (tune: ``StopSignals``). Nothing is changed off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for s in (signal.SIGINT, signal.SIGTERM):
+        old[s] = signal.getsignal(s)
+    signal.signal(signal.SIGTERM, _terminate)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _terminate(signum: int, _frame: FrameType | None) -> None:

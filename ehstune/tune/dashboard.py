@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from socketserver import BaseServer
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
@@ -119,4 +121,27 @@ def serve_dashboard(
     with server:
         if ready is not None:
             ready(f"http://{host}:{server.server_port}/")
-        server.serve_forever()
+        _serve_until_stopped(server)
+
+
+def _serve_until_stopped(server: BaseServer, poll_s: float = 0.2) -> None:
+    """Serve ``server`` in a daemon thread while the calling (main) thread waits.
+
+    wsgiref handles a request under a bare ``except`` that logs whatever it catches, a
+    ``KeyboardInterrupt`` included, and goes on serving: a Ctrl-C landing during one of the
+    dashboard's API polls would be swallowed. Signals are delivered to the main thread, which
+    here only waits, so SIGINT (``KeyboardInterrupt``) and SIGTERM (``Interrupted``) raise
+    here; the server is then shut down (at most ``2 s`` waited for) and the error propagates.
+    """
+    thread = threading.Thread(
+        target=server.serve_forever, kwargs={"poll_interval": poll_s}, daemon=True
+    )
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(poll_s)
+        raise DashboardError("the dashboard's server stopped unexpectedly")
+    finally:
+        stopper = threading.Thread(target=server.shutdown, daemon=True)
+        stopper.start()
+        stopper.join(2.0)
