@@ -12,6 +12,19 @@ whose directory is one, is refused: ehstune never writes through a link to where
 - :func:`atomic_files`: several files that appear together (a report): every file is written
   into a private staging directory first and moved into place only when all are written.
 
+The output-path policy, the same for every file any command writes (:func:`check_target`
+for every write, :func:`check_output` and :func:`check_output_dir` for the paths a user
+gives, checked before any work and again at the write):
+
+- never through a symbolic link at the last component, never into a directory that is one
+  (nor create directories inside one);
+- never over something that is not a regular file (a directory, FIFO, device, socket), nor
+  over a read-only file (the write bits are what counts, also for root);
+- never into a results directory (:data:`RESULTS_MARKERS`) or an export directory
+  (:data:`EXPORT_MARKER`) unless the writer owns that file (:class:`Owned`), so that
+  ``simulate --trace RESULTS/trials.parquet`` is refused instead of replacing the trials;
+- never over one of the command's own inputs (``limit --out study.toml``).
+
 A process killed in the middle of a write (SIGKILL, power loss) leaves its temporary file or
 staging directory behind; the next write into the same directory removes such leftovers once
 they are older than :data:`STALE_AFTER_S` (:func:`sweep_leftovers`), so a concurrent writer's
@@ -20,14 +33,17 @@ files in progress are never touched.
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import re
 import secrets
 import shutil
+import stat
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import EhstuneError
@@ -55,19 +71,159 @@ def name_part(name: str) -> str:
     return name
 
 
+#: Files that mark a results directory of ``ehstune tune`` (any one of them).
+RESULTS_MARKERS = ("study.json", "trials.parquet", "study.db")
+#: The file that marks an export directory of ``ehstune export``.
+EXPORT_MARKER = "ehstune-export.json"
+
+
+def directory_kind(d: str | Path) -> str | None:
+    """``"results"``, ``"export"`` or None: what ehstune directory ``d`` is."""
+    p = Path(d)
+    try:
+        if (p / EXPORT_MARKER).exists():
+            return "export"
+        if any((p / m).exists() for m in RESULTS_MARKERS):
+            return "results"
+    except OSError:
+        return None
+    return None
+
+
+@dataclass(frozen=True)
+class Owned:
+    """Files a writer owns in the directory ``directory`` of kind ``kind`` (``results`` or
+    ``export``): the names matching one of ``patterns`` (``fnmatch``, e.g. ``"worst_*.json"``)."""
+
+    directory: Path
+    patterns: tuple[str, ...]
+    kind: str = "results"
+
+    def covers(self, path: Path, kind: str) -> bool:
+        return (
+            kind == self.kind
+            and _same_dir(path.parent, self.directory)
+            and any(fnmatch.fnmatchcase(path.name, pat) for pat in self.patterns)
+        )
+
+
+def _same_dir(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except (OSError, RuntimeError):
+        return False
+
+
+def _read_only(st: os.stat_result) -> bool:
+    return not st.st_mode & 0o222
+
+
 def check_target(path: str | Path) -> Path:
-    """``path`` as a Path, or FileWriteError if it or its directory is a symlink / not a file."""
+    """``path`` as a Path, or FileWriteError if it or its directory is a symlink, it exists
+    and is not a writable regular file, or its directory is missing."""
     p = Path(path)
     if p.is_symlink():
         raise FileWriteError(f"{p}: refusing to write through a symbolic link")
     parent = p.parent
     if parent.is_symlink():
         raise FileWriteError(f"{parent}: refusing to write into a symbolically linked directory")
-    if p.exists() and not p.is_file():
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as err:
+        raise FileWriteError(f"{p}: cannot write: {_os_message(err)}") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
         raise FileWriteError(f"{p}: exists and is not a regular file")
+    if st is not None and _read_only(st):
+        raise FileWriteError(f"{p}: is read-only; not replacing it")
     if not parent.is_dir():
         raise FileWriteError(f"{parent}: no such directory")
+    if _read_only(parent.stat()):
+        raise FileWriteError(f"{parent}: the directory is read-only; not writing into it")
     return p
+
+
+def _check_new_dirs(d: Path) -> None:
+    """Directories that would be created for ``d`` must not start inside a symlink, a file
+    or a results/export directory's file."""
+    anc = d
+    while not anc.exists() and not anc.is_symlink() and anc != anc.parent:
+        anc = anc.parent
+    if anc.is_symlink():
+        raise FileWriteError(f"{anc}: refusing to write into a symbolically linked directory")
+    if anc.exists() and not anc.is_dir():
+        raise FileWriteError(f"{anc}: exists and is not a directory")
+    if anc.is_dir() and _read_only(anc.stat()):
+        raise FileWriteError(f"{anc}: the directory is read-only; not writing into it")
+
+
+def _foreign(p: Path, owned: Sequence[Owned], what: str) -> None:
+    kind = directory_kind(p.parent)
+    if kind is None or any(o.covers(p, kind) for o in owned):
+        return
+    raise FileWriteError(
+        f"{p}: is in the {kind} directory {p.parent}, whose files {what} does not own; "
+        "write it elsewhere"
+    )
+
+
+def _an_input(p: Path, inputs: Sequence[str | Path]) -> None:
+    for i in inputs:
+        try:
+            if p.exists() and Path(i).exists() and os.path.samefile(p, i):
+                raise FileWriteError(f"{p}: is an input of this command; not overwriting it")
+        except OSError:
+            continue
+
+
+def check_output(
+    path: str | Path,
+    owned: Sequence[Owned] = (),
+    inputs: Sequence[str | Path] = (),
+    what: str = "this command",
+) -> Path:
+    """``path`` as a Path if a command may write the file there (the policy of this module);
+    FileWriteError saying why not otherwise. A missing directory is allowed (the writer
+    creates it) unless it would be created inside a symlink or a file."""
+    p = Path(path)
+    if str(p) in ("", ".") or p.name in ("", ".", ".."):
+        raise FileWriteError(f"{str(path)!r}: not a file name")
+    if p.parent.exists() or p.parent.is_symlink():
+        check_target(p)
+    else:
+        _check_new_dirs(p.parent)
+    _foreign(p, owned, what)
+    _an_input(p, inputs)
+    return p
+
+
+def check_output_dir(path: str | Path, own: str | None = None, what: str = "this command") -> Path:
+    """``path`` as a Path if a command may create or write into the directory ``path``: not
+    a symlink, nor inside one, not a file; not a results or export directory unless it is of
+    kind ``own`` ("results" or "export"), and not inside an export directory."""
+    d = Path(path)
+    if str(d) == "":
+        raise FileWriteError("'': not a directory name")
+    if d.is_symlink():
+        raise FileWriteError(
+            f"{d}: is a symbolic link; refusing to write into a directory through it"
+        )
+    if d.exists() and not d.is_dir():
+        raise FileWriteError(f"{d}: exists and is not a directory")
+    if d.is_dir() and _read_only(d.stat()):
+        raise FileWriteError(f"{d}: the directory is read-only; not writing into it")
+    if not d.exists():
+        _check_new_dirs(d)
+    elif d.parent.is_symlink():
+        raise FileWriteError(f"{d.parent}: refusing to write into a symbolically linked directory")
+    kind = directory_kind(d) if d.is_dir() else None
+    if kind is not None and kind != own:
+        article = "an export" if kind == "export" else "a results"
+        raise FileWriteError(f"{d}: is {article} directory, which {what} does not write into")
+    if directory_kind(d.parent) == "export":
+        raise FileWriteError(f"{d}: is inside the export directory {d.parent}")
+    return d
 
 
 def ensure_dir(path: str | Path) -> Path:
@@ -77,6 +233,8 @@ def ensure_dir(path: str | Path) -> Path:
         raise FileWriteError(f"{p}: refusing to write into a symbolically linked directory")
     if p.exists() and not p.is_dir():
         raise FileWriteError(f"{p}: exists and is not a directory")
+    if not p.exists():
+        _check_new_dirs(p)
     try:
         p.mkdir(parents=True, exist_ok=True)
     except OSError as err:

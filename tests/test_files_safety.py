@@ -328,7 +328,8 @@ def test_force_never_replaces_a_results_directory_or_its_parent(results: Path, c
         rc = main(["export", str(results), "--controller", "stabc", "--pick", "trial:0",
                    "--out", str(out), "--force"])  # fmt: skip
         assert rc == 2
-        assert "input" in _one_line_error(capsys)
+        err = _one_line_error(capsys)  # the results directory itself is refused up front
+        assert ("input" in err) if out != results else ("is a results directory" in err), err
     assert _snapshot(results.parent) == before
 
 

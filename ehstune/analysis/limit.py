@@ -42,6 +42,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from ..errors import ConfigError
-from ..fileio import atomic_write_text, ensure_dir
+from ..fileio import Owned, atomic_write_text, check_output, ensure_dir
 from ..sim.effects import replay_command_fx
 from ..sim.kernel import replay_command
 from ..sim.plant import PlantParams
@@ -131,11 +132,12 @@ class LimitResult:
         """The text of ``limit.json`` (indented, newline-terminated, no NaN)."""
         return json.dumps(self.to_record(study), indent=2, allow_nan=False) + "\n"
 
-    def save(self, path: str | Path, study: str) -> Path:
-        """Write :meth:`to_json` to the file ``path`` atomically (never through a symlink).
-
-        The directory of ``path`` is created if it is missing.
+    def save(self, path: str | Path, study: str, owned: Sequence[Owned] = ()) -> Path:
+        """Write :meth:`to_json` to the file ``path`` atomically, under the output-path policy
+        (:func:`ehstune.fileio.check_output`; ``owned``: the results directory whose
+        ``limit.json`` this is). The directory of ``path`` is created if it is missing.
         """
+        check_output(path, owned, what="limit")
         ensure_dir(Path(path).parent)
         return atomic_write_text(path, self.to_json(study))
 
@@ -167,7 +169,8 @@ def valve_text(limit: dict[str, Any] | None, study_valve_order: int | None = Non
 
 def write_limit(results_dir: str | Path, result: LimitResult, study: str) -> Path:
     """Write ``result`` as ``limit.json`` into the results directory ``results_dir``."""
-    return result.save(Path(results_dir) / LIMIT_FILE, study)
+    d = Path(results_dir)
+    return result.save(d / LIMIT_FILE, study, (Owned(d, (LIMIT_FILE,)),))
 
 
 def _finite(x: float) -> float | None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,8 @@ from scipy.stats import qmc
 
 from ..controllers import Gains
 from ..errors import ConfigError, EhstuneError
-from ..fileio import atomic_write_text, name_part
+from ..fileio import atomic_write_text, check_output, check_target, name_part
+from ..inputfiles import MAX_INPUT_BYTES, parse_toml, read_text
 from ..sim.factors import factor_box
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
@@ -285,11 +285,23 @@ def _toml_value(v: Any) -> str:
 
 
 def _parse_toml(text: str, source: str) -> Study:
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError("", f"invalid TOML: {' '.join(str(err).split())}", source) from None
-    return parse_study(data, source)
+    return parse_study(parse_toml(text, source), source)
+
+
+def check_append_target(path: str | Path) -> tuple[Path, str, Study]:
+    """The study copy ``path`` that :func:`append_fixed` would rewrite, its text and study.
+
+    Refused (FileWriteError / ConfigError, one line) unless ``path`` is an existing, writable
+    regular file (no symlink, not a file of a results or export directory) that the study
+    loader accepts: at most :data:`~ehstune.inputfiles.MAX_INPUT_BYTES`, UTF-8, a valid study.
+    Called before a search, so a file that could not be rewritten costs no search.
+    """
+    p = Path(path)
+    if not p.exists() and not p.is_symlink():
+        raise ConfigError("path", f"{p} does not exist (copy the study file there first)")
+    check_output(p, what="worst --append")
+    text = read_text(p, "study file")
+    return p, text, _parse_toml(text, str(p))
 
 
 def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str = "") -> Study:
@@ -299,10 +311,7 @@ def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str =
     validated before it is replaced (atomically, never through a symlink): if the result is
     invalid, ConfigError is raised and the file is unchanged. Returns the new study.
     """
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError("path", f"{p} does not exist (copy the study file there first)")
-    old = p.read_text(encoding="utf-8")
+    p, old, _ = check_append_target(path)
     blocks = []
     for e in entries:
         lines = [f"# {' '.join(comment.split())}"] if comment else []
@@ -310,6 +319,11 @@ def append_fixed(path: str | Path, entries: list[dict[str, Any]], comment: str =
         lines += [f"{k} = {_toml_value(v)}" for k, v in e.items()]
         blocks.append("\n".join(lines))
     new = old.rstrip("\n") + "\n\n" + "\n\n".join(blocks) + "\n"
+    if len(new.encode("utf-8")) > MAX_INPUT_BYTES:  # the loader would refuse the result
+        raise ConfigError(
+            "path", f"{p}: appending would pass the study file limit of {MAX_INPUT_BYTES} bytes"
+        )
     study = _parse_toml(new, str(p))  # validate before the file changes
+    check_target(p)
     atomic_write_text(p, new)
     return study

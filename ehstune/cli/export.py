@@ -9,8 +9,10 @@ from ..controllers import names
 from ..deploy.exportdir import export_from_gains, export_from_results
 from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..errors import ConfigError
+from ..fileio import check_output_dir
 from ..gainsio import parse_options
 from ..study import load_study
+from ._args import Output, checked
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"source": "--gains", "results_dir": "RESULTS_DIR"}
@@ -39,7 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME=VALUE",
         help="with --gains: a controller option, e.g. cross_term=none (repeatable)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="export directory to create")
+    p.add_argument(
+        "--out",
+        type=Output("dir"),
+        required=True,
+        metavar="DIR",
+        help="export directory to create (or, with --force, an earlier export to replace)",
+    )
     p.add_argument(
         "--force", action="store_true", help="replace DIR if it is an earlier ehstune export"
     )
@@ -51,6 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    checked("out", lambda: check_output_dir(args.out, own="export", what="export"))
     key = signing_key(args.key_file, os.environ)
     if (args.results is None) == (args.gains is None):
         raise ConfigError("export", "give either RESULTS_DIR or --gains FILE")

@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from pydantic import ValidationError
 
-from ..analysis.limit import LimitGrid, compute_limit, valve_text, write_limit
+from ..analysis.limit import LIMIT_FILE, LimitGrid, compute_limit, valve_text
 from ..errors import ConfigError
+from ..fileio import Owned, check_output, check_output_dir
 from ..study import load_study
 from ..tune.results import study_dir
+from ._args import Output, checked
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,8 +24,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="index in the study's scenario set, or 'paper' (default: largest flow demand)",
     )
     p.add_argument("--json", action="store_true", help="print the limit.json object")
-    p.add_argument("--out", metavar="FILE", help="write limit.json here")
-    p.add_argument("--results", default="results", help="results root (default results)")
+    p.add_argument("--out", type=Output("file"), metavar="FILE", help="write limit.json here")
+    p.add_argument(
+        "--results",
+        type=Output("root"),
+        default="results",
+        help="results root (default results): limit.json goes into <root>/<name>/ if it exists",
+    )
     p.add_argument("--t-end", type=float, help="end of the horizon [s] (default: duration)")
     p.add_argument("--control-interval", type=float, default=1e-3, help="[s], default 1e-3")
     p.add_argument("--substeps", type=int, default=4, help="RK4 steps per interval (default 4)")
@@ -65,8 +73,26 @@ def _text(d: dict[str, object], valve_order: int) -> str:
     return "\n".join(lines)
 
 
+def _target(args: argparse.Namespace, name: str) -> tuple[Path | None, tuple[Owned, ...]]:
+    """Where limit.json goes (None: nowhere) and what the command owns; checked up front."""
+    results = study_dir(name, args.results)
+    owned = (Owned(results, (LIMIT_FILE,)),)
+    if args.out:
+        what = "limit --out"
+        out = checked("out", lambda: check_output(args.out, owned, [args.study], what))
+        return out, owned
+    if results.exists() or results.is_symlink():  # written into: never through a link
+        checked("results", lambda: check_output_dir(results, own="results", what="limit"))
+    if not results.is_dir():
+        return None, owned
+    target = results / LIMIT_FILE
+    checked("results", lambda: check_output(target, owned, [args.study], "limit"))
+    return target, owned
+
+
 def run(args: argparse.Namespace) -> int:
     study = load_study(args.study)
+    target, owned = _target(args, study.name)
     try:
         grid = LimitGrid(control_interval=args.control_interval, substeps=args.substeps)
     except ValidationError as err:
@@ -80,13 +106,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         json.dumps(d, indent=2, allow_nan=False) if args.json else _text(d, study.plant.valve_order)
     )
-    results = study_dir(study.name, args.results)
-    if args.out:
-        written = res.save(args.out, study.name)
-    elif results.is_dir():
-        written = write_limit(results, res, study.name)
-    else:
+    if target is None:
         return 0
+    written = res.save(target, study.name, owned)
     if not args.json:
         print(f"written to {written}")
     return 0

@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import argparse
+from functools import partial
 
-from ..analysis.sensitivity import sobol_sensitivity, write_sensitivity
+from ..analysis.sensitivity import sensitivity_file, sobol_sensitivity, write_sensitivity
 from ..controllers import names
+from ..fileio import Owned, check_output
 from ..tune.recommended import trial_gains, trial_row_governor
 from ..tune.results import load_results
-from ._args import seed_arg
+from ._args import Output, checked, seed_arg
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
+    p.add_argument(
+        "results_dir",
+        type=Output("results"),
+        metavar="RESULTS_DIR",
+        help="results directory of a study (sensitivity_<controller>.csv is written into it)",
+    )
     p.add_argument("--controller", choices=names(), help="default: every controller")
     p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
     p.add_argument(
@@ -26,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     res = load_results(args.results_dir)
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
+    owned = (Owned(res.path, ("sensitivity_*.csv",)),)
+    for target in [res.path / sensitivity_file(c) for c in controllers]:
+        checked("RESULTS_DIR", partial(check_output, target, owned, what="sensitivity"))
     for c in controllers:
         trial, gains = trial_gains(res, c, args.trial)
         gov = trial_row_governor(res, c, trial)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..controllers import names
 from ..errors import ConfigError
+from ._args import Output, checked
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"out": "--plot", "sets": "--set"}
@@ -68,6 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the SPEC §8 JSON object")
     p.add_argument(
         "--trace",
+        type=Output("file"),
         metavar="OUT.parquet|OUT.csv",
         help="write every sample of scenario --scenario (t, θ, θd, ω, P1, P2, u_cmd, u, x_v …)",
     )
@@ -80,22 +82,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--plot",
+        type=Output("file"),
         metavar="OUT.png",
         help="draw Figs. 3-5 of scenario --scenario (every sample, or a min/max envelope)",
     )
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..fileio import check_output
     from ..sim.governor import OFF
     from ..sim.trace import check_scenario_index, check_trace_path, study_trace, write_trace
 
     # every output path and option is checked before anything is simulated
+
+    inputs = [p for p in (args.study, args.gains, args.on) if p and p != "paper"]
     if args.plot:
         from ..report.plotting import check_figure_path
 
         check_figure_path(args.plot)
+        checked("plot", lambda: check_output(args.plot, inputs=inputs, what="simulate --plot"))
     if args.trace:
         check_trace_path(args.trace)
+        checked("trace", lambda: check_output(args.trace, inputs=inputs, what="simulate --trace"))
     if args.scenario is not None and not (args.trace or args.plot):
         raise ConfigError("scenario", "applies to --trace and --plot only")
     index = 0 if args.scenario is None else args.scenario

@@ -7,6 +7,8 @@ import os
 
 from ..deploy.gainsfile import SIGNING_KEY_ENV, signing_key
 from ..deploy.verify import DEFAULT_SAMPLES, verify_export
+from ..fileio import check_output_dir
+from ._args import Output, checked
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"n_samples": "--samples"}
@@ -20,7 +22,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=DEFAULT_SAMPLES,
         help=f"length of the closed-loop trace compared (default {DEFAULT_SAMPLES})",
     )
-    p.add_argument("--build-dir", metavar="DIR", help="keep the compiled objects here")
+    p.add_argument(
+        "--build-dir",
+        type=Output("dir"),
+        metavar="DIR",
+        help="keep the compiled objects here (not a results or export directory)",
+    )
     p.add_argument(
         "--key-file",
         metavar="FILE",
@@ -29,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.build_dir is not None:
+        checked("build_dir", lambda: check_output_dir(args.build_dir, what="verify --build-dir"))
     key = signing_key(args.key_file, os.environ)
     report = verify_export(args.dir, args.samples, args.build_dir, key)
     print(report.to_text())

@@ -4,24 +4,39 @@ from __future__ import annotations
 
 import argparse
 import json
+from functools import partial
 
-from ..analysis.worst import WorstOptions, append_fixed, find_worst, write_worst
+from ..analysis.worst import (
+    WorstOptions,
+    append_fixed,
+    check_append_target,
+    find_worst,
+    worst_file,
+    write_worst,
+)
 from ..controllers import names
+from ..fileio import Owned, check_output
 from ..tune.recommended import trial_gains, trial_row_governor
 from ..tune.results import load_results
-from ._args import seed_arg
+from ._args import Output, checked, seed_arg
 
 #: Library parameters whose flag has another name.
 FLAG_NAMES = {"path": "--append"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("results_dir", metavar="RESULTS_DIR", help="results directory of a study")
+    p.add_argument(
+        "results_dir",
+        type=Output("results"),
+        metavar="RESULTS_DIR",
+        help="results directory of a study (worst_<controller>.json is written into it)",
+    )
     p.add_argument("--controller", choices=names(), help="default: every controller")
     p.add_argument("--objective", help="metric to maximise (default: the study's first objective)")
     p.add_argument("--trial", type=int, help="use this trial's gains instead of the recommended")
     p.add_argument(
         "--append",
+        type=Output("edit"),
         metavar="STUDY_COPY.toml",
         help="append the worst scenario as [[uncertainty.fixed]] to this copy of the study file",
     )
@@ -36,8 +51,13 @@ def run(args: argparse.Namespace) -> int:
     opts = WorstOptions.of(
         objective=args.objective, seed=args.seed, popsize=args.popsize, maxiter=args.maxiter
     )
+    if args.append:  # a copy that cannot be rewritten is refused before any search
+        checked("append", lambda: check_append_target(args.append))
     res = load_results(args.results_dir)
     controllers = [args.controller] if args.controller else list(res.study.study.controllers)
+    owned = (Owned(res.path, ("worst_*.json",)),)
+    for target in [res.path / worst_file(c) for c in controllers]:
+        checked("RESULTS_DIR", partial(check_output, target, owned, what="worst"))
     found = []
     for c in controllers:
         trial, gains = trial_gains(res, c, args.trial)

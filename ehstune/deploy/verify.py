@@ -36,7 +36,7 @@ import numpy as np
 
 from ..controllers import get
 from ..errors import ConfigError
-from ..fileio import FileWriteError, atomic_write_text, ensure_dir
+from ..fileio import FileWriteError, atomic_write_text, check_output_dir, ensure_dir
 from ..sim.closedloop import record_closed_loop, record_columns, trace_metrics
 from ..sim.kernel import R_REF, R_STATE, R_U, R_UCMD, R_X
 from ..sim.metrics import METRIC_NAMES, aggregate
@@ -258,7 +258,7 @@ def _build_root(build_dir: str | Path | None, tmp: str) -> Path:
     if b.is_symlink() or (b.exists() and not b.is_dir()):
         raise ConfigError("build_dir", f"{b} exists and is not a directory")
     try:
-        return ensure_dir(b)
+        return ensure_dir(check_output_dir(b, what="verify --build-dir"))
     except FileWriteError as err:
         raise ConfigError("build_dir", str(err)) from None
 

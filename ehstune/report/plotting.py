@@ -89,14 +89,18 @@ def plot_response(
     area: float | None = None,
 ) -> Path:
     """Draw :func:`response_figure` of ``trace`` (see :func:`response_view`) into the image
-    file ``out``; returns its path."""
+    file ``out``; returns its path. The file is written atomically under the output-path
+    policy of :func:`ehstune.fileio.check_output` (never through a symlink, never into a
+    symlinked folder, never over a file of a results or export directory)."""
     from ..errors import EhstuneError
+    from ..fileio import atomic_path, check_output, ensure_dir
 
+    path = check_output(check_figure_path(out), what="a figure")
     fig = response_figure(response_view(trace, area), title)
-    path = check_figure_path(out)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=dpi)
+        ensure_dir(path.parent)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".").lower())
     except OSError as err:
         raise EhstuneError(f"cannot write figure {path}: {err.strerror or err}") from None
     finally:

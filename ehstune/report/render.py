@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import pandas as pd
 
 from ..analysis.worst import worst_file
 from ..controllers import all_gain_columns
-from ..fileio import atomic_files
+from ..fileio import FileWriteError, Owned, atomic_files, check_output, check_output_dir
 from ..sim.metrics import METRIC_NAMES
 from . import blocks as rb
 from .appendix import extras_blocks, stability_blocks
@@ -128,6 +129,29 @@ def to_markdown(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> st
     return "\n".join(out)
 
 
+#: The files of a report (with its PNG figures and the worst-case caches it may write).
+REPORT_FILES = ("report.html", "report.md", "fronts.csv", "dominance.csv", "*.png", "worst_*.json")
+
+
+def check_report_dest(results_dir: str | Path, out: str | Path | None = None) -> Path:
+    """The directory a report of ``results_dir`` goes to (``out``, default ``results_dir``),
+    or FileWriteError: ``out`` must not be a symlink, a file, another results directory or an
+    export directory, and no file of the report may be a symlink, a non-file or read-only."""
+    src = Path(results_dir)
+    dest = src if out is None else Path(out)
+    if dest.exists() and src.exists() and os.path.samefile(dest, src):
+        dest = src
+    else:
+        check_output_dir(dest, what="report --out")
+    owned = (Owned(src, REPORT_FILES),)
+    if dest.is_dir():
+        for name in ("report.html", "report.md", "fronts.csv", "dominance.csv"):
+            check_output(dest / name, owned, what="report")
+    elif dest.exists():
+        raise FileWriteError(f"{dest}: exists and is not a directory")
+    return dest
+
+
 def write_report(
     results_dir: str | Path,
     out: str | Path | None = None,
@@ -143,9 +167,9 @@ def write_report(
     partial files; nothing is ever written through a symbolic link. ``worst``: see
     :func:`~ehstune.report.build.build_report`.
     """
+    dest = check_report_dest(results_dir, out)
     rep = build_report(results_dir, worst=worst)
     data = rep.data
-    dest = Path(out) if out is not None else Path(results_dir)
     with atomic_files(dest) as stage:
         figs = draw_all(data, stage.staging)
         for p in figs.values():

@@ -23,7 +23,7 @@ import pandas as pd
 
 from ..controllers import Gains
 from ..errors import ConfigError
-from ..fileio import atomic_path, ensure_dir
+from ..fileio import atomic_path, check_output, ensure_dir
 from .closedloop import record_closed_loop, record_columns
 from .governor import Governor
 from .memory import check_memory
@@ -187,9 +187,11 @@ def study_trace(
 def write_trace(frame: pd.DataFrame, path: str | Path) -> Path:
     """Write ``frame`` to ``path`` as parquet or CSV (by suffix), atomically; returns the path.
 
-    CSV floats are written with 17 significant digits, so they read back bit for bit.
+    CSV floats are written with 17 significant digits, so they read back bit for bit. The path
+    follows :func:`ehstune.fileio.check_output` (no symlink, no file of a results or export
+    directory).
     """
-    p = check_trace_path(path)
+    p = check_output(check_trace_path(path), what="a trace")
     ensure_dir(p.parent)
     with atomic_path(p) as tmp:
         if TRACE_FORMATS[p.suffix.lower()] == "parquet":
