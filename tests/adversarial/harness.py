@@ -59,7 +59,7 @@ class Tally:
         out = [
             f"attempts {self.attempts}",
             f"clean errors {c['clean error']}, failed verifications {c['failed verification']}, "
-            f"ok {c['ok']}",
+            f"ok {c['ok']}, clean interrupts {c['clean interrupt']}",
             f"tracebacks {c['traceback']}, data lost {c['data lost']}, writes outside the "
             f"target {c['write outside']}, hangs {c['hang']}, wrong exit {c['wrong exit']}",
         ]
