@@ -324,3 +324,26 @@ def test_outputs_cover_every_writing_command() -> None:
     writers = {cmd for cmd, _ in outputs()}
     assert writers == {"simulate", "limit", "tune", "export", "verify", "report", "worst",
                        "sensitivity"}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("limit", "{S}", "--out", "{S}"),  # the study file read, as the output
+        ("limit", "{S}", "--out", "{G}"),  # a file that is not an input of limit: replaced
+    ],
+    ids=["limit-out-is-its-study", "limit-out-is-a-json-file"],
+)
+def test_an_input_is_never_an_output(argv: tuple[str, ...], ws: Path, tally: Tally) -> None:
+    m = {"{S}": str(ws / "study.toml"), "{G}": str(ws / "gains.json")}
+    args = [m.get(a, a) for a in argv]
+    if args[-1] == m["{G}"]:  # not an input of limit: written (the policy refuses inputs only)
+        res = run_case(args, ws, "ok", allow=("gains.json",), timeout=120.0)
+        tally.add(res, None)
+        assert not res.problems, res.describe()
+        assert '"rms_error_deg"' in (ws / "gains.json").read_text()
+        return
+    res = run_case(args, ws, "error", timeout=60.0)
+    tally.add(res, None)
+    assert not res.problems, res.describe()
+    assert "is an input of this command" in res.stderr, res.stderr
