@@ -71,8 +71,9 @@ def name_part(name: str) -> str:
     return name
 
 
-#: Files that mark a results directory of ``ehstune tune`` (any one of them).
-RESULTS_MARKERS = ("study.json", "trials.parquet", "study.db")
+#: Files that mark a results directory of ``ehstune tune`` (any one of them; not ``study.db``
+#: alone, a name a storage given with ``--storage`` may have in any directory).
+RESULTS_MARKERS = ("study.json", "trials.parquet")
 #: The file that marks an export directory of ``ehstune export``.
 EXPORT_MARKER = "ehstune-export.json"
 
