@@ -138,22 +138,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     The previous handlers are restored on return.
     """
     argv = sys.argv[1:] if argv is None else list(argv)
-    command = _command_of(argv) or "ehstune"
+    command = _command_of(argv)
+    who = f"ehstune {command}" if command else "ehstune"
     flags: dict[str, str] = {}
     old: dict[signal.Signals, Any] = {}
     try:
-        args = build_parser(_command_of(argv)).parse_args(argv)
-        command, flags = args.command, args._flags
+        args = build_parser(command).parse_args(argv)
+        who, flags = f"ehstune {args.command}", args._flags
         _raising_handlers(old)
         return int(args._run(args))
     except Interrupted as err:
-        print(f"ehstune {command}: {err}", file=sys.stderr)
+        print(f"{who}: {err}", file=sys.stderr)
         return err.exit_status
     except EhstuneError as err:
-        print(f"ehstune {command}: error: {one_line(_render(err, flags))}", file=sys.stderr)
+        print(f"{who}: error: {one_line(_render(err, flags))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"ehstune {command}: interrupted by SIGINT", file=sys.stderr)
+        print(f"{who}: interrupted by SIGINT", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader left (`ehstune ... | head`): stop quietly, as cat does
         _silence_stdout()
