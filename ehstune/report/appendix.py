@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 import math
 
+from ..analysis.limit import LIMIT_FILE
 from .blocks import Block, _flat, _h, _p, _table, _value
 from .data import ReportData, StabilityRow
 from .fmt import fmt
@@ -95,10 +96,15 @@ def extras_blocks(d: ReportData) -> list[Block]:
             rows = [(label(c), fmt(v, "deg"), f"{v / x:.3g}") for c, v in got.items()]
             out.append(_p(f"Recommended points against the limit, on {html.escape(where)}:"))
             out.append(_table(("controller", "rms_error_deg", "recommended / limit"), rows))
+    elif (bad := d.unreadable_text(LIMIT_FILE)) is not None:
+        out.append(_p(html.escape(bad)))
     else:
         out.append(_p("Not computed (no <code>limit.json</code> in the results directory)."))
     out.append(_h("Sensitivity"))
-    if not d.sensitivity:
+    broken = [d.unreadable_text(n) for n in d.unreadable if n.startswith("sensitivity_")]
+    for line in broken:
+        out.append(_p(html.escape(str(line))))
+    if not d.sensitivity and not broken:
         out.append(_p("Not computed (no <code>sensitivity_&lt;controller&gt;.csv</code>)."))
     for c, df in d.sensitivity.items():
         out.append(

@@ -10,9 +10,8 @@ assembled :class:`~ehstune.report.build.Report`) → blocks, appendix, figures �
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ from pydantic import ValidationError
 from ..controllers import REGISTRY, Gains, all_gain_columns, get
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
-from ..tune import pareto
+from ..tune import pareto, resultsfiles
 from ..tune.results import BASELINE_STATE, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
@@ -90,6 +89,13 @@ class ReportData:
     sensitivity: dict[str, pd.DataFrame]
     notes: list[str]
     transfer: TransferGap | None = None  # the study has deployment effects (SPEC §10)
+    #: damaged optional files (``limit.json``, ``sensitivity_<controller>.csv``): name → why
+    unreadable: dict[str, str] = field(default_factory=dict)
+
+    def unreadable_text(self, name: str) -> str | None:
+        """ "unreadable: FILE: why" for the damaged optional file ``name``, else None."""
+        why = self.unreadable.get(name)
+        return None if why is None else f"unreadable: {name}: {why}"
 
 
 def gain_columns(row: pd.Series) -> list[str]:
@@ -224,16 +230,27 @@ def _computed_paper_margins(res: Results, c: str) -> StabilityRow:
         return StabilityRow(c, "paper gains", {}, "unavailable")
 
 
-def _read_extras(path: Path) -> tuple[dict[str, Any] | None, dict[str, pd.DataFrame]]:
+def _read_extras(
+    path: Path,
+) -> tuple[dict[str, Any] | None, dict[str, pd.DataFrame], dict[str, str]]:
+    """``limit.json`` and the ``sensitivity_<controller>.csv`` tables, and for each damaged one
+    file name → why (:class:`~ehstune.tune.resultsfiles.UnreadableFile`)."""
+    unreadable: dict[str, str] = {}
     limit = None
-    if (path / "limit.json").is_file():
-        limit = json.loads((path / "limit.json").read_text(encoding="utf-8"))
+    try:
+        limit = resultsfiles.read_limit(path)
+    except resultsfiles.UnreadableFile as err:
+        unreadable[err.file] = err.why
     sens = {}
-    for f in sorted(path.glob("sensitivity_*.csv")):
-        df = pd.read_csv(f)
-        if {"objective", "factor", "S1", "ST"} <= set(df.columns):
-            sens[f.stem.removeprefix("sensitivity_")] = df
-    return limit, sens
+    for c in resultsfiles.sensitivity_controllers(path):
+        try:
+            df = resultsfiles.read_sensitivity(path, c)
+        except resultsfiles.UnreadableFile as err:
+            unreadable[err.file] = err.why
+            continue
+        if df is not None:
+            sens[c] = df
+    return limit, sens, unreadable
 
 
 def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
@@ -269,7 +286,7 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         if recs and st.has_effects
         else None
     )
-    limit, sens = _read_extras(res.path)
+    limit, sens, unreadable = _read_extras(res.path)
     return ReportData(
         name=st.name,
         description=st.study.description,
@@ -289,6 +306,7 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         sensitivity=sens,
         notes=notes,
         transfer=gap,
+        unreadable=unreadable,
     )
 
 

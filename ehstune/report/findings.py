@@ -10,7 +10,6 @@ comes from a file of a results directory (``study.json``, ``trials.parquet``, ``
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from collections.abc import Sequence
@@ -20,6 +19,9 @@ from typing import Any
 import pandas as pd
 
 from ..sim.metrics import METRICS
+from ..study import Study
+from ..tune import resultsfiles
+from ..tune.results import load_results
 from .fmt import fmt, pct, times
 from .limits import valve_text
 
@@ -37,11 +39,13 @@ degrees, chattering in V², saturation is a share of samples.
 """
 
 
-def _json(path: Path) -> dict[str, Any] | None:
-    if not path.is_file():
-        return None
-    data = json.loads(path.read_text(encoding="utf-8"))
-    return data if isinstance(data, dict) else None
+def _optional(read: Any, *args: str | Path) -> tuple[Any, str]:
+    """(content, "") of an optional file read by ``read`` (None when absent), or
+    (None, "unreadable: FILE: why") when it is damaged."""
+    try:
+        return read(*args), ""
+    except resultsfiles.UnreadableFile as err:
+        return None, f"unreadable: {err}"
 
 
 def _num(x: Any, unit: str = "") -> str:
@@ -68,21 +72,19 @@ def _label(m: str) -> str:
     return f"{m} [{'°' if unit == 'deg' else unit}]" if unit else m
 
 
-def _study_lines(name: str, meta: dict[str, Any], controllers: list[str]) -> list[str]:
-    cfg = meta["config"]
-    sim, obj = cfg["simulation"], cfg["objectives"]
-    desc = cfg["study"].get("description") or ""
-    n = int(meta["n_scenarios"])
+def _study_lines(st: Study, n: int, controllers: list[str]) -> list[str]:
+    """The study's settings (``n``: its number of scenarios)."""
+    desc = st.study.description or ""
     return [
-        f"Study `{cfg['study']['name']}`"
+        f"Study `{st.study.name}`"
         + (f" ({desc})" if desc else "")
         + ": controllers "
         + ", ".join(f"`{c}`" for c in controllers)
-        + f"; {n} scenario{'' if n == 1 else 's'} of {fmt(sim['duration'])} s at Ts = "
-        f"{fmt(sim['sample_time'])} s; objectives "
-        + ", ".join(f"`{o}`" for o in obj["names"])
-        + f" aggregated as `{obj['aggregate']}`; stability constraint "
-        f"`{cfg['stability']['constraint']}`; seed {cfg['study']['seed']}.",
+        + f"; {n} scenario{'' if n == 1 else 's'} of {fmt(st.simulation.duration)} s at Ts = "
+        f"{fmt(st.simulation.sample_time)} s; objectives "
+        + ", ".join(f"`{o}`" for o in st.objectives.names)
+        + f" aggregated as `{st.objectives.aggregate}`; stability constraint "
+        f"`{st.stability.constraint}`; seed {st.study.seed}.",
         "",
     ]
 
@@ -171,8 +173,10 @@ def _recommended_lines(
     return [*out, ""]
 
 
-def _limit_lines(limit: dict[str, Any] | None) -> list[str]:
+def _limit_lines(limit: dict[str, Any] | None, bad: str = "") -> list[str]:
     out = ["### Physical limit (`limit.json`)", ""]
+    if bad:
+        return [*out, bad + ".", ""]
     if limit is None:
         return [*out, "No `limit.json`: not computed.", ""]
     idx = limit.get("scenario_index")
@@ -214,7 +218,10 @@ def _worst_lines(directory: Path, controllers: list[str]) -> list[str]:
     out = ["### Worst case in the uncertainty box (`worst_<controller>.json`)", ""]
     rows = []
     for c in controllers:
-        w = _json(directory / f"worst_{c}.json")
+        w, bad = _optional(resultsfiles.read_worst, directory, c)
+        if bad:
+            rows.append([f"`{c}`", "—", "—", bad, "—", "—", "—", "—"])
+            continue
         if w is None:
             rows.append([f"`{c}`", "—", "—", "not computed", "—", "—", "—", "—"])
             continue
@@ -280,11 +287,10 @@ def _sensitivity_lines(directory: Path, controllers: list[str]) -> list[str]:
     out = ["### Sensitivity (`sensitivity_<controller>.csv`)", ""]
     rows = []
     for c in controllers:
-        path = directory / f"sensitivity_{c}.csv"
-        if not path.is_file():
-            rows.append([f"`{c}`", "—", "not computed"])
+        tab, bad = _optional(resultsfiles.read_sensitivity, directory, c)
+        if tab is None:
+            rows.append([f"`{c}`", "—", bad or "not computed"])
             continue
-        tab = pd.read_csv(path)
         for obj, grp in tab.groupby("objective", sort=False):
             if not grp["ST"].notna().any():
                 rows.append([f"`{c}`", f"`{obj}`", "NaN: no finite variance over the sample"])
@@ -303,23 +309,22 @@ def _sensitivity_lines(directory: Path, controllers: list[str]) -> list[str]:
 def study_findings(directory: str | Path) -> list[str]:
     """The section of one results directory, as Markdown lines."""
     d = Path(directory)
-    meta = _json(d / "study.json")
-    if meta is None:
-        raise FileNotFoundError(f"{d / 'study.json'}: not a results directory")
-    controllers = [str(c) for c in meta["controllers"]]
-    objectives = list(meta["config"]["objectives"]["names"])
-    trials = pd.read_parquet(d / "trials.parquet")
+    res = load_results(d)  # study.json, trials.parquet, scenarios.parquet, validated
+    meta = res.meta
+    controllers = [str(c) for c in meta.get("controllers") or res.study.study.controllers]
+    objectives = list(res.study.objectives.names)
+    trials = res.trials
     fronts = pd.read_csv(d / "fronts.csv") if (d / "fronts.csv").is_file() else None
-    limit = _json(d / "limit.json")
+    limit, limit_bad = _optional(resultsfiles.read_limit, d)
     shown = d.as_posix()
     out = [f"## `{shown}`", ""]
     if not d.is_absolute() and (d / "report.md").is_file():
         out += [f"Report: [{shown}/report.md](../{shown}/report.md).", ""]
-    out += _study_lines(str(meta["name"]), meta, controllers)
+    out += _study_lines(res.study, len(res.scenarios), controllers)
     out += _decision_lines(d)
     out += _trial_lines(trials, controllers, fronts, objectives)
     out += _recommended_lines(fronts, limit, objectives)
-    out += _limit_lines(limit)
+    out += _limit_lines(limit, limit_bad)
     out += _worst_lines(d, controllers)
     out += _dominance_lines(d, controllers)
     out += _sensitivity_lines(d, controllers)

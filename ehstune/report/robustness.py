@@ -14,7 +14,6 @@ tracking target, and what the stability certificates of the study cover.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -31,6 +30,7 @@ from ..sim.factors import factor_box
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch
+from ..tune import resultsfiles
 from .data import ReportData, _enforced
 
 #: z of a two-sided 95 % interval.
@@ -39,7 +39,8 @@ Z95 = 1.959963984540054
 
 @dataclass(frozen=True)
 class WorstCase:
-    """The box worst case of one point; ``status`` ok | computed | missing | stale | failed."""
+    """The box worst case of one point; ``status`` ok | computed | missing | stale | failed |
+    unreadable (a damaged file: ``note`` is "FILE: why"; never searched anew over it)."""
 
     controller: str
     trial: int
@@ -75,13 +76,13 @@ def read_worst(
     """``worst_<controller>.json`` of ``d``'s directory checked against ``trial``/``gains`` and
     the reference ``governor`` the trial ran behind (default the study's)."""
     obj = d.objectives[0]
-    path = d.path / worst_file(controller)
-    if not path.is_file():
-        return WorstCase(controller, trial, "missing", obj, note=f"no {path.name}")
     try:
-        w = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        return WorstCase(controller, trial, "stale", obj, note=f"{path.name} unreadable ({err})")
+        w = resultsfiles.read_worst(d.path, controller)
+    except resultsfiles.UnreadableFile as err:
+        return WorstCase(controller, trial, "unreadable", obj, note=f"{err.file}: {err.why}")
+    if w is None:
+        return WorstCase(controller, trial, "missing", obj, note=f"no {worst_file(controller)}")
+    name = worst_file(controller)
     why = []
     if w.get("trial") != trial:
         why.append(f"it records trial {w.get('trial')}, not {trial}")
@@ -92,7 +93,7 @@ def read_worst(
     if w.get("objective") != obj:
         why.append(f"it maximises {w.get('objective')}, not {obj}")
     if why:
-        return WorstCase(controller, trial, "stale", obj, note=f"{path.name}: " + "; ".join(why))
+        return WorstCase(controller, trial, "stale", obj, note=f"{name}: " + "; ".join(why))
     value = math.inf if w.get("diverged") else _num(w.get("value"))
     return WorstCase(
         controller,
@@ -122,7 +123,7 @@ def worst_case(
     files (:func:`ehstune.report.render.write_report`), so a report that fails writes nothing.
     """
     got = read_worst(d, controller, trial, gains, governor)
-    if got.status == "ok" or not compute:
+    if got.status in ("ok", "unreadable") or not compute:  # a damaged file is shown, not replaced
         return got
     from ..analysis.worst import find_worst
 

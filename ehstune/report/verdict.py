@@ -186,7 +186,8 @@ def _tracking(d: ReportData) -> list[str]:
 def _limit(d: ReportData) -> list[str]:
     lim = d.limit
     if not lim:
-        return []
+        bad = d.unreadable_text("limit.json")
+        return [f"Physical limit: {bad}."] if bad else []
     x = limit_value(d)
     if math.isnan(x):
         return [f"Physical limit: no finite value (solver status {lim.get('status', '?')})."]

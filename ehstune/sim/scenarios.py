@@ -350,6 +350,21 @@ def _check_frame(df: pd.DataFrame, source: str | None) -> None:
         raise bad("switch_time", "values must be >= 0 s (inf for a constant delta_f)")
     if not df["source"].map(lambda v: isinstance(v, str)).all():
         raise bad("source", "expected string values")
+    for col, (_, lo, hi) in EFFECT_FACTORS.items():  # deployment factors, when stored
+        if col not in df.columns:
+            continue
+        s = df[col]
+        if not pt.is_numeric_dtype(s) or pt.is_bool_dtype(s):
+            raise bad(col, f"expected numeric values (dtype {s.dtype})")
+        x = s.to_numpy(float)
+        low_ok = x > 0.0 if col in ("valve_bandwidth", "valve_damping") else x >= lo
+        ok = low_ok & (x <= hi)
+        if col == "delay_samples":
+            ok &= x == np.round(x)
+        if not ok.all():
+            raise bad(col, f"value out of range (got {float(x[~ok][0])!r})")
+    if "noise_seed" in df.columns and not pt.is_integer_dtype(df["noise_seed"]):
+        raise bad("noise_seed", f"expected integer values (dtype {df['noise_seed'].dtype})")
 
 
 PAPER_CASE = FixedScenario(

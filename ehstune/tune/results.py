@@ -1,7 +1,8 @@
 """The results directory of a tuning study (``results/<name>/``): names, writing, loading.
 
 Every file of the directory, its writer and its schema are documented in one place,
-``docs/results-format.md``; the file names are the constants below. Written by
+``docs/results-format.md``; the file names and the validated readers are in
+:mod:`ehstune.tune.resultsfiles`. Written by
 :mod:`ehstune.tune.runner` (trials, scenarios, study.json), :mod:`ehstune.analysis`
 (limit, sensitivity, worst) and :mod:`ehstune.report.render`; every write goes through
 :mod:`ehstune.fileio` (atomic, never through a symlink).
@@ -22,11 +23,18 @@ from typing import Any
 import pandas as pd
 
 from ..controllers import all_gain_columns
-from ..errors import ConfigError, EhstuneError
+from ..errors import ConfigError
 from ..fileio import atomic_files
-from ..inputfiles import MAX_RESULTS_JSON_BYTES, read_json
 from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
+from .resultsfiles import BASELINE_STATE as BASELINE_STATE
+from .resultsfiles import BASELINE_TRIAL as BASELINE_TRIAL
+from .resultsfiles import SCENARIOS_FILE as SCENARIOS_FILE
+from .resultsfiles import STUDY_FILE as STUDY_FILE
+from .resultsfiles import TRIALS_CSV as TRIALS_CSV
+from .resultsfiles import TRIALS_FILE as TRIALS_FILE
+from .resultsfiles import ResultsError as ResultsError
+from .resultsfiles import read_scenarios, read_study_meta, read_trials
 
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "controller",  # a registered controller name
@@ -46,24 +54,13 @@ def gain_columns(controllers: Sequence[str] | None = None) -> tuple[str, ...]:
     return all_gain_columns(list(controllers) if controllers is not None else None)
 
 
-STUDY_FILE = "study.json"
-SCENARIOS_FILE = "scenarios.parquet"
-TRIALS_FILE = "trials.parquet"
-TRIALS_CSV = "trials.csv"
 #: Subdirectory holding the results of the study's ideal twin (a results directory itself).
 IDEAL_DIR = "ideal"
-#: ``trial`` and ``state`` of the paper baseline row (not an optuna trial).
-BASELINE_TRIAL = -1
-BASELINE_STATE = "BASELINE"
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:
     """``<root>/<name>``: where a study's results live."""
     return Path(root) / name
-
-
-class ResultsError(EhstuneError):
-    """A results directory is missing or incomplete."""
 
 
 @dataclass(frozen=True)
@@ -81,98 +78,9 @@ class Results:
         return self.trials[self.trials["controller"] == controller]
 
 
-#: Largest ``trials.parquet`` / ``scenarios.parquet`` that :func:`load_results` reads [bytes].
-MAX_PARQUET_BYTES = 1 << 30
-
-
-def _read_parquet(path: Path) -> pd.DataFrame:
-    """A parquet file of a results directory, or one-line :class:`ResultsError`."""
-    try:
-        size = path.stat().st_size
-        if size > MAX_PARQUET_BYTES:
-            raise ResultsError(f"{path}: {size} bytes, above the limit of {MAX_PARQUET_BYTES}")
-        return pd.read_parquet(path)
-    except ResultsError:
-        raise
-    except Exception as err:  # pyarrow raises many types for a damaged file; all mean "corrupt"
-        msg = " ".join(str(err).split())[:160]
-        raise ResultsError(
-            f"{path}: not a readable parquet file ({err.__class__.__name__}: {msg})"
-        ) from None
-
-
-def _check_trials(df: pd.DataFrame, src: Path) -> None:
-    """Required columns with their dtypes and the values the readers rely on."""
-    from pandas.api import types as pt
-
-    from ..controllers import REGISTRY
-    from ..sim.metrics import METRIC_NAMES
-
-    def need(cols: tuple[str, ...], ok: Any, kind: str) -> None:
-        for c in cols:
-            if c not in df.columns:
-                raise ResultsError(f"{src}: {c}: required column is missing")
-            if not ok(df[c]):
-                raise ResultsError(f"{src}: {c}: expected {kind} values (dtype {df[c].dtype})")
-
-    def strings(s: pd.Series) -> bool:
-        return bool(s.map(lambda v: isinstance(v, str)).all())
-
-    def floats(s: pd.Series) -> bool:
-        return bool(pt.is_numeric_dtype(s) and not pt.is_bool_dtype(s))
-
-    need(("controller", "state", "reason"), strings, "string")
-    need(("trial",), pt.is_integer_dtype, "integer")
-    need(("feasible", "diverged", "is_paper"), pt.is_bool_dtype, "boolean")
-    # a controller this installation does not know (a plug-in registered elsewhere) is read as
-    # stored; its gain columns are not required
-    known = [c for c in dict.fromkeys(df["controller"]) if c in REGISTRY]
-    need(("duration_s", *gain_columns(known), *METRIC_NAMES), floats, "numeric")
-    need(tuple(c for c in df.columns if c.startswith("margin_")), floats, "numeric")
-    bad = (df["trial"] < 0) & ~((df["trial"] == BASELINE_TRIAL) & (df["state"] == BASELINE_STATE))
-    if bad.any():
-        raise ResultsError(f"{src}: trial: trial numbers must be >= 0 (-1: the paper baseline)")
-    if df.duplicated(["controller", "trial"]).any():
-        raise ResultsError(f"{src}: trial: a (controller, trial) pair repeats")
-
-
-def _check_meta(meta: Any, src: Path) -> dict[str, Any]:
-    """``study.json``: an object with a ``config`` object and well-typed known keys."""
-    if not isinstance(meta, dict):
-        raise ResultsError(f"{src}: must be a JSON object")
-    if not isinstance(meta.get("config"), dict):
-        raise ResultsError(f"{src}: config: required object is missing")
-    seed = meta.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
-        raise ResultsError(f"{src}: seed: must be an integer in [0, 2^32) (got {seed!r})")
-    for key, kind in (("scenario_digest", str), ("n_scenarios", int), ("bounds", dict)):
-        v = meta.get(key)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, kind)):
-            raise ResultsError(f"{src}: {key}: expected {kind.__name__} (got {v!r:.40})")
-    created = meta.get("created_utc")
-    if created is not None:
-        from datetime import datetime
-
-        try:
-            datetime.fromisoformat(created)
-        except (TypeError, ValueError):
-            raise ResultsError(
-                f"{src}: created_utc: must be an ISO 8601 time (got {created!r:.40})"
-            ) from None
-    if meta.get("bounds") is not None:
-        from ..analysis.bounds import PerturbationBounds
-
-        try:
-            PerturbationBounds.from_dict(meta["bounds"])
-        except (KeyError, TypeError, ValueError, AttributeError) as err:
-            raise ResultsError(
-                f"{src}: bounds: malformed ({err.__class__.__name__}: {err})"
-            ) from None
-    return meta
-
-
 def load_results(path: str | Path) -> Results:
-    """Load and validate ``study.json``, ``trials.parquet`` and ``scenarios.parquet``.
+    """Load and validate ``study.json``, ``trials.parquet`` and ``scenarios.parquet``
+    (the readers of :mod:`ehstune.tune.resultsfiles`).
 
     Every defect (unreadable or corrupt file, missing column, wrong dtype, a scenario set that
     does not match ``study.json``) is a one-line :class:`ResultsError` naming the file.
@@ -184,18 +92,14 @@ def load_results(path: str | Path) -> Results:
         if not (p / f).is_file():
             raise ResultsError(f"{p}: no {f} (run `ehstune tune` first)")
     src = p / STUDY_FILE
+    meta = read_study_meta(src)
     try:
-        meta = _check_meta(read_json(src, "study.json", MAX_RESULTS_JSON_BYTES), src)
         study = parse_study(meta["config"], str(src))
     except ConfigError as err:
         raise ResultsError(str(err)) from None
-    trials = _read_parquet(p / TRIALS_FILE)
-    _check_trials(trials, p / TRIALS_FILE)
+    trials = read_trials(p / TRIALS_FILE, study)
     sp = p / SCENARIOS_FILE
-    try:
-        scen = ScenarioSet.from_frame(_read_parquet(sp), int(meta.get("seed", 0)), str(sp))
-    except ConfigError as err:
-        raise ResultsError(str(err)) from None
+    scen = read_scenarios(sp, int(meta.get("seed", 0)))
     digest = meta.get("scenario_digest")
     if digest is not None and digest != scen.digest():
         raise ResultsError(f"{sp}: does not match the scenario_digest of {src}")
