@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 
 from .harness import Tally
-from .workspace import build_workspace
+from .workspace import build_full_workspace, build_workspace
 
 _TALLY = pytest.StashKey[Tally]()
 
@@ -44,4 +44,19 @@ def ws(pristine: Path, tmp_path: Path) -> Iterator[Path]:
     """A private copy of the pristine workspace for one case."""
     root = tmp_path / "ws"
     shutil.copytree(pristine, root, symlinks=True)
+    yield root
+
+
+@pytest.fixture(scope="session")
+def full_pristine(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``full.toml`` (every study section) and its results directory with every file, built
+    once by the real commands (:func:`workspace.build_full_workspace`)."""
+    return build_full_workspace(tmp_path_factory.mktemp("adv-full"))
+
+
+@pytest.fixture
+def full_ws(full_pristine: Path, tmp_path: Path) -> Iterator[Path]:
+    """A private copy of the full workspace for one case."""
+    root = tmp_path / "full"
+    shutil.copytree(full_pristine, root, symlinks=True)
     yield root

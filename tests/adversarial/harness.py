@@ -25,6 +25,7 @@ import traceback
 from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from fnmatch import fnmatch
 from pathlib import Path
 
 from ehstune.cli import main
@@ -113,7 +114,11 @@ def snapshot(root: Path) -> dict[str, str]:
 
 
 def _allowed(rel: str, allow: Sequence[str]) -> bool:
-    return any(rel == a or rel.startswith(a.rstrip("/") + "/") for a in allow)
+    """``rel`` is an allowed path, lies under one, or matches one that is a glob pattern."""
+    return any(
+        rel == a or rel.startswith(a.rstrip("/") + "/") or ("*" in a and fnmatch(rel, a))
+        for a in allow
+    )
 
 
 @contextlib.contextmanager
@@ -161,7 +166,8 @@ def run_case(
 
     ``expect`` is ``error`` (exit 2, one line), ``fail`` (exit 1), ``ok`` or ``any`` (one of
     them: fuzzed input may be valid); ``allow`` lists
-    the paths (relative to ``root``) that the command may create or change.
+    the paths (relative to ``root``; a pattern with ``*`` matches as :func:`fnmatch.fnmatch`)
+    that the command may create or change.
     """
     before = snapshot(root)
     problems: list[str] = []
