@@ -369,6 +369,10 @@ def sensitivity_controllers(results_dir: str | Path) -> list[str]:
     return out
 
 
+#: Columns a sensitivity table must have (``S1_conf`` and ``ST_conf`` are read as NaN without).
+REQUIRED_SENSITIVITY = ("objective", "factor", "S1", "ST")
+
+
 def _cell(text: str, col: str, line: int, path: Path) -> float:
     """A numeric cell: a finite number, or empty / ``nan`` for NaN."""
     if text.strip() in ("", "nan", "NaN"):
@@ -383,9 +387,9 @@ def _cell(text: str, col: str, line: int, path: Path) -> float:
 
 
 def read_sensitivity(results_dir: str | Path, controller: str) -> pd.DataFrame | None:
-    """``sensitivity_<controller>.csv``: the columns of ``analysis.sensitivity.COLUMNS``, one
-    row per (objective, factor) pair, numbers finite or NaN; ``None`` when absent,
-    :class:`UnreadableFile` when damaged."""
+    """``sensitivity_<controller>.csv``: the columns of ``analysis.sensitivity.COLUMNS`` (the
+    ``_conf`` ones may be absent: NaN), one row per (objective, factor) pair, numbers finite
+    or NaN; ``None`` when absent, :class:`UnreadableFile` when damaged."""
     from ..analysis.sensitivity import COLUMNS as SENSITIVITY_COLUMNS
     from ..analysis.sensitivity import sensitivity_file
 
@@ -402,18 +406,22 @@ def read_sensitivity(results_dir: str | Path, controller: str) -> pd.DataFrame |
         raise UnreadableFile(path, f"not a CSV table ({err})") from None
     if not rows:
         raise UnreadableFile(path, "empty (expected a header and one row per pair)")
-    if tuple(rows[0]) != SENSITIVITY_COLUMNS:
-        raise UnreadableFile(path, f"header must be {','.join(SENSITIVITY_COLUMNS)}")
+    header = rows[0]
+    missing = [c for c in REQUIRED_SENSITIVITY if c not in header]
+    if missing or len(set(header)) != len(header) or not set(header) <= set(SENSITIVITY_COLUMNS):
+        raise UnreadableFile(
+            path, f"header must be {','.join(SENSITIVITY_COLUMNS)} (the _conf columns optional)"
+        )
     body = rows[1:]
     if not body:
         raise UnreadableFile(path, "no rows")
     table: dict[str, list[Any]] = {c: [] for c in SENSITIVITY_COLUMNS}
     for i, row in enumerate(body, start=2):
-        if len(row) != len(SENSITIVITY_COLUMNS):
-            raise UnreadableFile(
-                path, f"line {i}: {len(row)} fields, expected {len(SENSITIVITY_COLUMNS)}"
-            )
-        for col, cell in zip(SENSITIVITY_COLUMNS, row, strict=True):
+        if len(row) != len(header):
+            raise UnreadableFile(path, f"line {i}: {len(row)} fields, expected {len(header)}")
+        cells = dict(zip(header, row, strict=True))
+        for col in SENSITIVITY_COLUMNS:
+            cell = cells.get(col, "")
             if col in ("objective", "factor"):
                 if not cell:
                     raise UnreadableFile(path, f"line {i}: {col}: empty")
