@@ -30,8 +30,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import pandas as pd
-
 from .. import __version__
 from ..analysis.stability import SIMULATION_ONLY, PerturbationBounds, check_all, estimate_bounds
 from ..controllers import Gains, g_floor, get
@@ -46,6 +44,7 @@ from ..sim.simulation import run_batch
 from ..study import Study, parse_study
 from ..tune.recommended import trial_governor
 from ..tune.results import Results, _git_commit, load_results
+from ..tune.resultsfiles import ResultsError, read_scenarios
 from .codegen import C_FILES, write_sources
 from .gainsfile import (
     GAINS_FILE,
@@ -306,9 +305,9 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
     """The scenario set stored beside a gains file (``scenarios.parquet``)."""
     p = Path(path)
     try:
-        return ScenarioSet.from_frame(pd.read_parquet(p), seed, str(p))
-    except (OSError, KeyError, ValueError, ConfigError) as err:
-        raise ExportError(f"{p}: cannot read the scenario set ({err})") from None
+        return read_scenarios(p, seed)
+    except ResultsError as err:
+        raise ExportError(f"cannot read the scenario set: {err}") from None
 
 
 def export_from_results(

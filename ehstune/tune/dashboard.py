@@ -11,7 +11,6 @@ that NSGA-II and TPE rank infeasible trials by is doubled, which keeps their ord
 
 from __future__ import annotations
 
-import json
 import logging
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -23,6 +22,7 @@ import optuna
 from optuna.trial import Trial
 
 from ..errors import ConfigError, EhstuneError
+from .resultsfiles import STUDY_FILE, ResultsError, read_study_meta
 
 #: The trial system attribute optuna-dashboard reads constraints from (optuna's
 #: ``_CONSTRAINTS_KEY``, the list written by samplers that take a ``constraints_func``).
@@ -64,8 +64,8 @@ def dashboard_storage(results: str | Path | None = None, storage: str | None = N
     if (p / "study.db").is_file():
         return f"sqlite:///{(p / 'study.db').resolve()}"
     try:
-        url = json.loads((p / "study.json").read_text(encoding="utf-8")).get("storage")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        url = read_study_meta(p / STUDY_FILE).get("storage")
+    except ResultsError:
         url = None
     if not isinstance(url, str) or not url:
         raise DashboardError(f"{p}: no study.db and no storage URL in study.json; use --storage")
