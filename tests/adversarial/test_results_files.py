@@ -422,11 +422,31 @@ def _col(col: str, value: Any, row: int | None = None) -> Callable[[pd.DataFrame
     return edit
 
 
+def _resealed_scenarios(edit: Callable[[pd.DataFrame], None]) -> Callable[[Path], None]:
+    """Edit scenarios.parquet and write its new digest into study.json (as a hand-edited
+    directory would), so that only the reader's own checks can refuse it."""
+    from unittest import mock
+
+    from ehstune.sim.scenarios import ScenarioSet
+
+    def f(ws: Path) -> None:
+        _frame("scenarios.parquet", edit)(ws)
+        with mock.patch("ehstune.sim.scenarios._check_frame", lambda df, src: None):
+            frame = pd.read_parquet(ws / FULL / "scenarios.parquet")
+            digest = ScenarioSet.from_frame(frame).digest()
+        meta = json.loads((ws / FULL / "study.json").read_text())
+        meta["scenario_digest"] = digest
+        (ws / FULL / "study.json").write_text(json.dumps(meta))
+
+    return f
+
+
 REQUIRED_CASES: dict[str, Callable[[Path], None]] = {
     "governor-down-7": _frame("trials.parquet", _col("governor_down", 7.0)),
     "governor-down-string": _frame("trials.parquet", _col("governor_down", "0.7")),
     "rms-all-nan": _frame("trials.parquet", _col("rms_error_deg", float("nan"))),
-    "valve-bandwidth-negative": _frame("scenarios.parquet", _col("valve_bandwidth", -150.0)),
+    "valve-bandwidth-negative": _resealed_scenarios(_col("valve_bandwidth", -150.0)),
+    "delay-half-sample": _resealed_scenarios(_col("delay_samples", 0.5)),
 }
 REQUIRED_COMMANDS = {
     "report": REPORT,
@@ -445,8 +465,8 @@ def test_damaged_required_file_is_one_line(
         REQUIRED_CASES[case](ws)
         res = run_case(REQUIRED_COMMANDS[command], ws, "error", timeout=300)
         _judge(res, tally)
-        name = "scenarios.parquet" if case.startswith("valve") else "trials.parquet"
-        assert name in res.stderr, res.stderr
+        name = "scenarios.parquet" if case.startswith(("valve", "delay")) else "trials.parquet"
+        assert name in res.stderr and "digest" not in res.stderr, res.stderr
 
 
 TRIAL_COLUMNS = [
