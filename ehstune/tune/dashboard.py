@@ -11,7 +11,6 @@ that NSGA-II and TPE rank infeasible trials by is doubled, which keeps their ord
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import warnings
@@ -26,6 +25,7 @@ from optuna.trial import Trial
 
 from ..credentials import redact_url
 from ..errors import ConfigError, EhstuneError
+from .resultsfiles import STUDY_FILE, ResultsError, read_study_meta
 from .schema import db_message
 from .storage import open_storage
 
@@ -69,8 +69,8 @@ def dashboard_storage(results: str | Path | None = None, storage: str | None = N
     if (p / "study.db").is_file():
         return f"sqlite:///{(p / 'study.db').resolve()}"
     try:
-        url = json.loads((p / "study.json").read_text(encoding="utf-8")).get("storage")
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        url = read_study_meta(p / STUDY_FILE).get("storage")
+    except ResultsError:
         url = None
     if not isinstance(url, str) or not url:
         raise DashboardError(f"{p}: no study.db and no storage URL in study.json; use --storage")
