@@ -47,8 +47,12 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check ehstune tests
 	$(BIN)/mypy
 
+# The whole suite on every core (pytest-xdist); an idle worker takes queued tests from a busy
+# one. Parallel-safe tests: tests/README.md.
+TEST_CMD := $(BIN)/pytest -q -n auto --dist worksteal --durations=30
+
 test: lint
-	$(BIN)/pytest -q
+	$(TEST_CMD)
 
 bench: $(STAMP)
 	$(BIN)/ehstune bench

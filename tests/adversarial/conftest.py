@@ -1,36 +1,33 @@
-"""Fixtures of the adversarial suite: a session tally and one workspace of valid inputs."""
+"""Fixtures of the adversarial suite: a session tally and one workspace of valid inputs.
+
+The tally is printed by the terminal summary of tests/conftest.py, which also sums the tallies
+of pytest-xdist workers (each worker sends its own at the end of its session)."""
 
 from __future__ import annotations
 
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
-from .harness import Tally
+from .harness import TALLY, WORKER_OUTPUT, Tally
 from .workspace import build_workspace
-
-_TALLY = pytest.StashKey[Tally]()
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.stash[_TALLY] = Tally()
+    config.stash.setdefault(TALLY, Tally())
 
 
-def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
-    tally = config.stash.get(_TALLY, None)
-    if tally is None or tally.attempts == 0:
-        return
-    terminalreporter.section("adversarial tally")
-    for line in tally.lines():
-        terminalreporter.write_line(line)
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    workeroutput = getattr(session.config, "workeroutput", None)  # set on an xdist worker only
+    if workeroutput is not None:
+        workeroutput[WORKER_OUTPUT] = session.config.stash[TALLY].as_dict()
 
 
 @pytest.fixture(scope="session")
 def tally(pytestconfig: pytest.Config) -> Tally:
-    return pytestconfig.stash[_TALLY]
+    return pytestconfig.stash[TALLY]
 
 
 @pytest.fixture(scope="session")

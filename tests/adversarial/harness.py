@@ -26,6 +26,9 @@ from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from ehstune.cli import main
 
@@ -54,6 +57,20 @@ class Tally:
         for o in result.problems or [result.outcome]:
             (self.elsewhere if owner else self.counts)[o] += 1
 
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data (JSON-able) of the counts, for sending from an xdist worker."""
+        return {
+            "attempts": self.attempts,
+            "counts": dict(self.counts),
+            "elsewhere": dict(self.elsewhere),
+        }
+
+    def merge(self, data: dict[str, Any]) -> None:
+        """Add the counts of another tally's :meth:`as_dict` (another xdist worker's)."""
+        self.attempts += int(data["attempts"])
+        self.counts.update(data["counts"])
+        self.elsewhere.update(data["elsewhere"])
+
     def lines(self) -> list[str]:
         c = self.counts
         out = [
@@ -69,6 +86,13 @@ class Tally:
                 + ", ".join(f"{k} {v}" for k, v in sorted(self.elsewhere.items()))
             )
         return out
+
+
+#: Where the session's :class:`Tally` lives (``config.stash``). Under pytest-xdist each worker
+#: sends its tally's :meth:`Tally.as_dict` in ``workeroutput[WORKER_OUTPUT]`` and the controller
+#: merges them into its own (tests/conftest.py), which the terminal summary prints.
+TALLY = pytest.StashKey[Tally]()
+WORKER_OUTPUT = "adversarial_tally"
 
 
 @dataclass
