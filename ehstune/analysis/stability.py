@@ -209,7 +209,7 @@ class _LmiProblem:
                 try:
                     with warnings.catch_warnings():  # "inaccurate" is reported in the status
                         warnings.simplefilter("ignore", UserWarning)
-                        self.problem.solve(solver=name, **opts)
+                        self.problem.solve(solver=name, warm_start=False, **opts)
                 except Exception as err:  # any solver/interface failure becomes a status
                     status = f"solver_error ({err.__class__.__name__}: {str(err)[:80]})"
                     continue

@@ -1,4 +1,5 @@
-"""``ehstune bench``: kernel throughput in closed-loop scenario-steps per second."""
+"""``ehstune bench``: kernel throughput in closed-loop scenario-steps per second, or with
+``--study`` where a study's tuning time goes (simulation, checks, sampler, storage, results)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="also time the same run with every deployment effect on (SPEC §10)",
     )  # fmt: skip
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--study", metavar="STUDY.toml",
+        help="tune this study afresh (temporary storage) and print where its time goes",
+    )  # fmt: skip
+    p.add_argument("--trials", type=int, help="with --study: trials per controller")
+    p.add_argument("--storage", help="with --study: an RDB URL (a fresh study name, deleted after)")
+    p.add_argument("--workers", type=int, default=1, help="with --study: worker processes")
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.study:
+        return _run_study(args)
     r = benchmark(args.scenarios, args.duration, args.controller, effects=args.effects)
     if args.json:
         print(json.dumps(r.to_dict()))
@@ -36,4 +46,18 @@ def run(args: argparse.Namespace) -> int:
                 f"effects_best_s {r.effects_best_s:.4f}\n"
                 f"effects_ratio {r.effects_steps_per_s / r.scenario_steps_per_s:.3f}"
             )
+    return 0
+
+
+def _run_study(args: argparse.Namespace) -> int:
+    from ..errors import ConfigError
+    from ..study import load_study
+    from ..tune.profile import profile_study
+
+    if args.trials is not None and args.trials < 1:
+        raise ConfigError("--trials", "must be >= 1")
+    if args.workers < 1:
+        raise ConfigError("--workers", "must be >= 1")
+    prof = profile_study(load_study(args.study), args.trials, args.storage, args.workers)
+    print(json.dumps(prof.to_dict()) if args.json else prof.to_text())
     return 0

@@ -27,6 +27,7 @@ from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study
+from .clock import Clock
 
 #: A diverged trial's unclipped peak command is told as at least this multiple of u_max.
 DIVERGED_PEAK_FACTOR = 100.0
@@ -100,9 +101,11 @@ def evaluate_batch(
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
     governors: Sequence[Governor] | None = None,
+    clock: Clock | None = None,
 ) -> list[Evaluation]:
     """Simulate every gain set against every scenario in one kernel call and score them;
-    ``governors``: the reference governor of each gain set (none: the study's)."""
+    ``governors``: the reference governor of each gain set (none: the study's); ``clock``
+    receives the time of the simulations and of the stability checks."""
     if not gains:
         return []
     mode = study.stability.constraint
@@ -112,7 +115,8 @@ def evaluate_batch(
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
         governor=study.governor if governors is None else governors,
     )  # fmt: skip
-    share = (time.perf_counter() - t0) / len(gains)
+    t_sim = time.perf_counter() - t0
+    share = t_sim / len(gains)
     agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
     out = []
     for i, g in enumerate(gains):
@@ -135,4 +139,7 @@ def evaluate_batch(
         out.append(
             Evaluation(metrics, values, cons_all, margins, feasible, diverged, reason, share)
         )
+    if clock is not None:
+        clock.add("simulation", t_sim)
+        clock.add("checks", time.perf_counter() - t0 - t_sim)
     return out

@@ -1,15 +1,21 @@
 """The tuning loop of one worker: batch ask → one kernel call → tell, until the target.
 
-Several workers (processes or machines) may share one storage. Counting the missing trials and
-asking for them happens under the storage's claim lock; stale RUNNING trials are failed (and
-retried with the same parameters) by whichever worker sees them first. Stop signals are
-honoured at safe points (:mod:`ehstune.tune.signals`): the unfinished trials of the round are
-failed, with the reason stored, and never a trial that was already told.
+The sampler works on an in-memory copy of each study (:mod:`.mirror`); a round claims one
+generation of trials in the storage (one transaction: RUNNING, heartbeat, owner), asks the
+sampler for them, stores their parameters, evaluates them in one kernel call (or shares the
+batch out to evaluation processes, :mod:`.workers`) and stores their results (one
+transaction), in the order they were asked. Several workers (processes or machines) may share
+one storage: counting the missing trials and claiming them happens under the storage's claim
+lock; stale RUNNING trials are failed (and retried with the same parameters) by whichever
+worker sees them first. Stop signals are honoured at safe points
+(:mod:`ehstune.tune.signals`): the unfinished trials of the round are failed, with the reason
+stored, and never a trial that was already told.
 """
 
 from __future__ import annotations
 
 import signal
+import sys
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -18,7 +24,7 @@ import numpy as np
 import optuna
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
-from optuna.storages import RDBStorage
+from optuna.storages import BaseStorage
 from optuna.trial import Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -27,11 +33,13 @@ from ..errors import ConfigError, EhstuneError, Interrupted
 from ..sim.governor import Governor
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
+from .clock import Clock
 from .dashboard import record_constraints
 from .evaluation import Evaluation, diverged_values, evaluate_batch
+from .mirror import Mirror
 from .records import INFO, counts, info_record, study_name
 from .signals import StopSignals
-from .stale import FAIL_REASON, WORKER, fail_stale_trials, running_trials, waiting_note, worker_tag
+from .stale import FAIL_REASON, fail_stale_trials, owner_attrs, running_trials, waiting_note
 from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage
 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
@@ -95,6 +103,9 @@ def _quiet_optuna() -> Iterator[None]:
         yield
 
 
+Evaluate = Callable[[str, list[Gains], list[Governor]], list[Evaluation]]
+
+
 def run_worker(
     study: Study,
     url: str,
@@ -106,61 +117,74 @@ def run_worker(
     progress: Progress | None = None,
     worker: int = 0,
     note: Callable[[str], None] | None = None,
+    evaluate: Evaluate | None = None,
+    clock: Clock | None = None,
 ) -> None:
     """Work on every controller's study until each has ``target`` COMPLETE trials.
 
-    Each round asks up to one population of trials, evaluates them in one kernel call and
-    tells them. ``worker`` is this worker's index, which enters its sampler seed; ``note``
-    receives what the worker waits for when it has nothing to ask and trials are silent.
+    Each round claims up to one population of trials, evaluates them in one kernel call (or
+    with ``evaluate``, which must return what :func:`evaluate_batch` would) and tells them.
+    ``worker`` is this worker's index, which enters its sampler seed; ``note`` receives what
+    the worker waits for when it has nothing to ask and trials are silent, and trials found
+    finished elsewhere; ``clock`` accumulates where the time went.
     """
-    storage = open_storage(url)
-    tag = worker_tag()
+    clock = clock if clock is not None else Clock()
+    log = note or _stderr_note
+    if evaluate is None:
+
+        def evaluate(c: str, gains: list[Gains], govs: list[Governor]) -> list[Evaluation]:
+            return evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
+
+    with clock("storage"):
+        storage = open_storage(url)
+    owner = owner_attrs()
     for c in study.study.controllers:
         name = study_name(study, c)
-        study_id = storage.get_study_id_from_name(name)
-        n_before = len(storage.get_all_trials(study_id, deepcopy=False))
-        s = optuna.load_study(
-            study_name=name,
-            storage=storage,
-            sampler=make_sampler(study, c, sampler_seed(seed, c, worker, n_before)),
-        )
+        with clock("storage"):
+            s = optuna.load_study(
+                study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
+            )
+            mirror = Mirror(storage, name)
+        mirror.use_sampler(make_sampler(study, c, sampler_seed(seed, c, worker, mirror.n_trials)))
         while True:
             stop.check()
-            fail_stale_trials(s, storage, GRACE_S)
-            done, running, feas = counts(s)
+            with clock("storage"):
+                fail_stale_trials(s, storage, GRACE_S)
+                with claim_lock(storage, name):
+                    mirror.sync()
+                    done, running, feas = counts(mirror.study)
+                    k = min(study.study.population, target - done - running)
+                    asked = _ask(mirror, k, stop, owner, clock) if k > 0 and done < target else []
             if progress:
-                progress(c, done, target, feas, s)
+                progress(c, done, target, feas, mirror.study)
             if done >= target:
                 break
-            with claim_lock(storage, s.study_name):
-                done, running, _ = counts(s)
-                k = min(study.study.population, target - done - running)
-                asked = _ask(s, k, stop, tag) if k > 0 else []
             if not asked:  # the rest is being worked on elsewhere (or is about to go stale)
-                msg = waiting_note(running_trials(storage, study_id), GRACE_S, 2 * HEARTBEAT_S)
-                if msg and note:
-                    note(f"{c}: {msg}")
+                msg = waiting_note(running_trials(storage, s._study_id), GRACE_S, 2 * HEARTBEAT_S)
+                if msg:
+                    log(f"{c}: {msg}")
                 stop.sleep(HEARTBEAT_S)
                 continue
-            _round(s, storage, study, c, asked, scenarios, bounds, stop)
+            with BatchHeartbeat(storage, [t._trial_id for t in asked]):
+                _round(s, mirror, study, c, asked, evaluate, stop, log, clock)
 
 
-def _ask(s: optuna.Study, k: int, stop: StopSignals, tag: str) -> list[Trial]:
-    """Ask ``k`` trials, each with its first heartbeat and owner at once (stale detection).
+def _stderr_note(text: str) -> None:
+    print(f"ehstune tune: {text}", file=sys.stderr, flush=True)
 
-    A stop signal fails the trials asked so far, so none is left RUNNING.
-    """
+
+def _ask(
+    mirror: Mirror, k: int, stop: StopSignals, owner: dict[str, str | int], clock: Clock
+) -> list[Trial]:
+    """Claim and ask ``k`` trials, each with its first heartbeat and owner at once (stale
+    detection). A stop signal fails the trials asked so far, so none is left RUNNING."""
     asked: list[Trial] = []
     try:
-        with _quiet_optuna():
-            for _ in range(k):
-                t = s.ask()
-                asked.append(t)
-                s._storage.record_heartbeat(t._trial_id)  # type: ignore[attr-defined]
-                s._storage.set_trial_system_attr(t._trial_id, WORKER, tag)
-                stop.check()
+        with clock("sampler"), _quiet_optuna():
+            asked = mirror.ask(k, owner)
+        stop.check()
     except BaseException as err:
-        fail_unfinished(s, asked, _why(err))
+        fail_unfinished_ids(mirror.storage, mirror.last_claimed, _why(err))
         raise
     return asked
 
@@ -178,13 +202,18 @@ def fail_unfinished(s: optuna.Study, trials: list[Trial], reason: str) -> int:
     A trial already told (or failed elsewhere) is left alone. When the storage itself fails
     (full disk, lost server) the rest stay RUNNING and go stale, to be failed by the next run.
     """
+    return fail_unfinished_ids(s._storage, [t._trial_id for t in trials], reason)
+
+
+def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str) -> int:
+    """:func:`fail_unfinished` by trial id."""
     n = 0
-    for t in trials:
+    for tid in trial_ids:
         try:
-            if s._storage.get_trial(t._trial_id).state != TrialState.RUNNING:
+            if storage.get_trial(tid).state != TrialState.RUNNING:
                 continue
-            s._storage.set_trial_system_attr(t._trial_id, FAIL_REASON, reason)
-            if s._storage.set_trial_state_values(t._trial_id, state=TrialState.FAIL):
+            storage.set_trial_system_attr(tid, FAIL_REASON, reason)
+            if storage.set_trial_state_values(tid, state=TrialState.FAIL):
                 n += 1
         except optuna.exceptions.UpdateFinishedTrialError:
             continue
@@ -206,43 +235,62 @@ def _tell(
 
 def _round(
     s: optuna.Study,
-    storage: RDBStorage,
+    mirror: Mirror,
     study: Study,
     c: str,
     asked: list[Trial],
-    scenarios: ScenarioSet,
-    bounds: PerturbationBounds,
+    evaluate: Evaluate,
     stop: StopSignals,
+    log: Callable[[str], None],
+    clock: Clock,
 ) -> None:
-    """Evaluate the ``asked`` trials in one kernel call and tell them.
+    """Suggest the ``asked`` trials' parameters, store them, evaluate the trials in one call
+    and store their results, in the order they were asked.
 
-    A stop signal during the batch is honoured after the tells (the results are there); on an
-    error the trials of this round that are not told yet are failed, so that a later run asks
-    new ones at once instead of waiting for them to go stale.
+    A stop signal during the batch is honoured after the results are stored; on an error
+    the trials of this round that are not stored yet are failed, so that a later run asks
+    new ones at once instead of waiting for them to go stale. A trial found finished in the
+    storage meanwhile (failed elsewhere) is reported to ``log`` and left as it is.
     """
     told: set[int] = set()
+    m = mirror.study
     try:
         gains, govs, ok, bad = [], [], [], []
+        with clock("sampler"):
+            for t in asked:
+                try:
+                    g = suggest_gains(t, study, c)
+                    govs.append(suggest_governor(t, study))
+                    gains.append(g)
+                    ok.append(t)
+                except ValueError as err:  # e.g. a non-positive cross-term denominator
+                    bad.append((t, str(err).splitlines()[-1]))
+        with clock("storage"):
+            gone = mirror.publish(asked)
+        if gone:  # failed elsewhere since they were claimed: not evaluated
+            keep = [t._trial_id not in gone for t in ok]
+            ok = [t for t, k in zip(ok, keep, strict=True) if k]
+            gains = [g for g, k in zip(gains, keep, strict=True) if k]
+            govs = [g for g, k in zip(govs, keep, strict=True) if k]
+            bad = [(t, why) for t, why in bad if t._trial_id not in gone]
+        evals = evaluate(c, gains, govs) if gains else []
+        with clock("sampler"):
+            for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
+                _tell(m, t, ev, g, gv)
+            for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
+                record_constraints(t, {"invalid_gains": 1.0})
+                info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
+                t.set_user_attr(INFO, info)
+                m.tell(t, diverged_values(study))
+        with clock("storage"):
+            gone |= mirror.publish([t for t in asked if t._trial_id not in gone])
+        told = {t._trial_id for t in asked}
         for t in asked:
-            try:
-                g = suggest_gains(t, study, c)
-                govs.append(suggest_governor(t, study))
-                gains.append(g)
-                ok.append(t)
-            except ValueError as err:  # e.g. a non-positive cross-term denominator
-                bad.append((t, str(err).splitlines()[-1]))
-        with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-            evals = evaluate_batch(study, c, gains, scenarios, bounds, govs)
-        for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
-            _tell(s, t, ev, g, gv)
-            told.add(t.number)
-        for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
-            record_constraints(t, {"invalid_gains": 1.0})
-            info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
-            t.set_user_attr(INFO, info)
-            s.tell(t, diverged_values(study))
-            told.add(t.number)
+            if t._trial_id in gone:
+                log(f"{c}: trial {t.number} was already finished in the storage; its result "
+                    "was not stored")  # fmt: skip
     except BaseException as err:
-        fail_unfinished(s, [t for t in asked if t.number not in told], _why(err))
+        left = [t._trial_id for t in asked if t._trial_id not in told]
+        fail_unfinished_ids(s._storage, left, _why(err))
         raise
     stop.check()

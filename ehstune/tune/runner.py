@@ -32,6 +32,7 @@ from ..errors import ConfigError
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .baseline import ensure_baselines
+from .clock import Clock
 from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
@@ -41,7 +42,7 @@ from .records import counts, study_name
 from .results import IDEAL_DIR, build_meta, write_results
 from .signals import StopSignals
 from .storage import open_storage, storage_errors, storage_url
-from .workers import run_processes
+from .workers import EvaluationPool
 
 __all__ = [
     "TuneOptions",
@@ -166,7 +167,11 @@ def _write(
 
 
 def tune(
-    study: Study, opts: TuneOptions = TuneOptions(), workers: int = 1, quiet: bool = False
+    study: Study,
+    opts: TuneOptions = TuneOptions(),
+    workers: int = 1,
+    quiet: bool = False,
+    clock: Clock | None = None,
 ) -> TuneSummary:
     """Run (or resume) the study until every controller has ``trials`` COMPLETE trials.
 
@@ -174,7 +179,8 @@ def tune(
     written to ``<results_root>/<name>/`` at the end, also after an interruption, but never
     when the storage could not be read. When the study has deployment effects (and
     ``[report] transfer`` is not false) its ideal twin (:meth:`Study.without_effects`) is
-    tuned next, the same way, in the same storage, into ``<name>/ideal/``. Raises
+    tuned next, the same way, in the same storage, into ``<name>/ideal/``. ``clock``
+    receives where the time went (:mod:`.clock`). Raises
     ``Interrupted`` after SIGINT/SIGTERM (from the main thread), ``StorageError`` for a damaged
     or full storage, ``ResultsError`` when the results cannot be written.
     """
@@ -187,12 +193,14 @@ def tune(
     out_dir = Path(opts.results_root) / study.name
     twin = study.without_effects() if study.tunes_twin else None
     with StopSignals() as stop:
-        counts_, files = _tune_one(study, url, out_dir, workers, quiet, stop)
+        counts_, files = _tune_one(study, url, out_dir, workers, quiet, stop, clock=clock)
         twin_summary = None
         if twin is not None:
             t1 = time.perf_counter()
             twin_dir = out_dir / IDEAL_DIR
-            twin_counts, twin_files = _tune_one(twin, url, twin_dir, workers, quiet, stop, "ideal ")
+            twin_counts, twin_files = _tune_one(
+                twin, url, twin_dir, workers, quiet, stop, "ideal ", clock
+            )
             twin_summary = TuneSummary(
                 twin_dir, url, twin_counts, time.perf_counter() - t1, twin_files
             )
@@ -208,10 +216,12 @@ def _tune_one(
     quiet: bool,
     stop: StopSignals,
     tag: str = "",
+    clock: Clock | None = None,
 ) -> tuple[dict[str, tuple[int, int]], list[Path]]:
     """Run or resume one study's optuna studies to their target and write ``out_dir``;
     (controller → (complete, feasible), files written)."""
     target, seed = study.study.trials, study.study.seed
+    clock = clock if clock is not None else Clock()
     with storage_errors(url):
         storage = open_storage(url)
         scenarios = study.scenario_set()
@@ -226,14 +236,20 @@ def _tune_one(
                 stop.check()
                 if workers == 1:
                     run_worker(
-                        study, url, target, seed, scenarios, bounds, stop, bar.update, 0, bar.note
-                    )
+                        study, url, target, seed, scenarios, bounds, stop,
+                        bar.update, 0, bar.note, clock=clock,
+                    )  # fmt: skip
                 else:
-                    run_processes(study, url, target, seed, workers, studies, bar, stop)
+                    with EvaluationPool(study, url, workers, scenarios, bounds, clock) as pool:
+                        run_worker(
+                            study, url, target, seed, scenarios, bounds, stop,
+                            bar.update, 0, bar.note, evaluate=pool, clock=clock,
+                        )  # fmt: skip
         except BaseException:
             # Save what there is; a failure to do so must not hide why the run stopped.
             with contextlib.suppress(Exception):
                 _write(out_dir, study, studies, url, scenarios, bounds)
             raise
-        files = _write(out_dir, study, studies, url, scenarios, bounds)
+        with clock("results"):
+            files = _write(out_dir, study, studies, url, scenarios, bounds)
         return {c: counts(s)[::2] for c, s in studies.items()}, files

@@ -1,11 +1,19 @@
 """Stale RUNNING trials: failed (and retried) whether or not they ever sent a heartbeat.
 
-Optuna's own ``fail_stale_trials`` skips RUNNING trials that have no heartbeat row, which a kill
-between ``ask()`` and the first heartbeat (or a full disk) leaves behind; a resume would then
-wait for them forever. Here a RUNNING trial is stale when its last heartbeat, or its start when
-it has none, is older than the grace period. The reason is stored on the trial (system
-attribute :data:`FAIL_REASON`) before it is failed, and the storage's stale-trial callback
-(a retry with the same parameters) runs as in optuna.
+A trial is created with its heartbeat row and its owner (system attributes :data:`WORKER`,
+``host:pid``, and :data:`WORKER_START`, the process's start time) in one transaction, and its
+owner's heartbeat thread beats every ``HEARTBEAT_S`` until its result is stored. A RUNNING
+trial is stale when
+
+- its owner is a process of this host that no longer exists (at once: the pid is gone or now
+  belongs to a process started at another time), or
+- its owner is not known to be alive (another host, or no owner recorded) and its last
+  heartbeat, or its start when it has none, is older than the grace period ``GRACE_S``.
+
+A trial whose owner is a live process of this host is never failed as stale, however long the
+machine's load keeps its heartbeat thread from running. The reason is stored on the trial
+(system attribute :data:`FAIL_REASON`) before it is failed, and the storage's stale-trial
+callback (a retry with the same parameters) runs as in optuna.
 """
 
 from __future__ import annotations
@@ -14,6 +22,7 @@ import copy
 import datetime as dt
 import os
 import socket
+from pathlib import Path
 from typing import NamedTuple
 
 import optuna
@@ -24,6 +33,9 @@ from optuna.trial import TrialState
 
 #: Trial system attribute: who asked the trial (``host:pid``).
 WORKER = "ehstune:worker"
+#: Trial system attribute: when the process that asked the trial started (clock ticks since
+#: boot, ``/proc/<pid>/stat``; 0 where unknown), so that a reused pid is not taken for it.
+WORKER_START = "ehstune:worker_start"
 #: Trial system attribute: why ehstune failed the trial (stale, interrupted, ...).
 FAIL_REASON = "ehstune:fail_reason"
 
@@ -31,6 +43,45 @@ FAIL_REASON = "ehstune:fail_reason"
 def worker_tag(pid: int | None = None) -> str:
     """A process of this host (default: this one) as the owner of trials: ``host:pid``."""
     return f"{socket.gethostname()}:{os.getpid() if pid is None else pid}"
+
+
+def process_start(pid: int) -> int | None:
+    """The start time of process ``pid`` (clock ticks since boot), 0 if this system does not
+    tell, None if there is no such process."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return None
+    except OSError:
+        return _exists(pid)
+    return int(stat.rsplit(")", 1)[1].split()[19])
+
+
+def _exists(pid: int) -> int | None:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass
+    return 0
+
+
+def owner_attrs() -> dict[str, str | int]:
+    """The system attributes that name this process as the owner of a trial."""
+    return {WORKER: worker_tag(), WORKER_START: process_start(os.getpid()) or 0}
+
+
+def owner_alive(tag: str, start: int | None) -> bool | None:
+    """Whether the owner ``tag`` (``host:pid``, started at ``start``) is alive: None when it
+    is not a process of this host (or unknown)."""
+    host, _, pid = tag.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit():
+        return None
+    now = process_start(int(pid)) if Path("/proc").is_dir() else _exists(int(pid))
+    if now is None:
+        return False
+    return not start or not now or now == start
 
 
 class Running(NamedTuple):
@@ -41,6 +92,11 @@ class Running(NamedTuple):
     worker: str  # WORKER attribute, "?" if unset
     idle_s: float  # since the last heartbeat, or since the start when it has none [s]
     has_heartbeat: bool
+    alive: bool | None = None  # its owner: a live (dead) process of this host; None: unknown
+
+    def stale(self, grace_s: float) -> bool:
+        """Stale: its owner is dead, or not known alive and silent for over ``grace_s``."""
+        return self.alive is False or (self.alive is None and self.idle_s > grace_s)
 
 
 def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
@@ -68,7 +124,8 @@ def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
         else:
             idle = 0.0
         worker = str(t.system_attrs.get(WORKER, "?"))
-        out.append(Running(t._trial_id, t.number, worker, idle, beat is not None))
+        alive = owner_alive(worker, t.system_attrs.get(WORKER_START))
+        out.append(Running(t._trial_id, t.number, worker, idle, beat is not None, alive))
     return out
 
 
@@ -79,10 +136,12 @@ def fail_stale_trials(s: optuna.Study, storage: RDBStorage, grace_s: float) -> l
     """
     failed = []
     for r in running_trials(storage, s._study_id):
-        if r.idle_s <= grace_s:
+        if not r.stale(grace_s):
             continue
         since = "heartbeat" if r.has_heartbeat else "heartbeat (none sent since its start)"
         why = f"stale: no {since} for {r.idle_s:.0f} s from worker {r.worker}"
+        if r.alive is False:
+            why = f"stale: its worker {r.worker} is no longer running"
         try:
             storage.set_trial_system_attr(r.trial_id, FAIL_REASON, why)
             if storage.set_trial_state_values(r.trial_id, state=TrialState.FAIL):
@@ -121,6 +180,13 @@ def waiting_note(running: list[Running], grace_s: float, quiet_s: float) -> str 
     silent = [r for r in running if r.idle_s > quiet_s]
     if not silent:
         return None
+    if all(r.alive for r in silent):
+        workers = sorted({r.worker for r in silent})
+        return (
+            f"waiting for {len(silent)} RUNNING trial{'s' if len(silent) > 1 else ''} of live "
+            f"worker {', '.join(workers)} (silent under load; never failed while it runs)"
+        )
+    silent = [r for r in silent if not r.alive]
     workers = sorted({r.worker for r in silent})
     left = max(0.0, grace_s - max(r.idle_s for r in silent))
     n = len(silent)

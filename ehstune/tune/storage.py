@@ -22,7 +22,10 @@ if TYPE_CHECKING:
     from ..study import Study
 
 HEARTBEAT_S = 2  # worker heartbeat interval [s]
-GRACE_S = 10  # a RUNNING trial without a heartbeat for this long is failed and retried [s]
+#: A RUNNING trial of an owner not known to be alive (another host) without a heartbeat for
+#: this long is failed and retried [s]: 15 missed beats, a heartbeat thread starved for 30 s
+#: (a live local owner's trials are never failed, a dead one's at once: :mod:`.stale`).
+GRACE_S = 15 * HEARTBEAT_S
 MAX_RETRY = 3
 
 
@@ -162,7 +165,8 @@ def _fast_sqlite(storage: RDBStorage) -> None:
 
 
 class BatchHeartbeat:
-    """Record optuna heartbeats for a whole batch of RUNNING trials from a background thread.
+    """Record optuna heartbeats for a whole batch of RUNNING trials from a background thread,
+    from their claim (which writes the first heartbeat) until their results are stored.
 
     Optuna's ask-and-tell interface sends no heartbeats by itself; the kernel releases the GIL
     (``nogil=True``) so this thread keeps beating during a long batch.
@@ -174,9 +178,10 @@ class BatchHeartbeat:
         self._thread = threading.Thread(target=self._beat, daemon=True)
 
     def _beat(self) -> None:
+        from .batchwrite import beat
+
         while True:
-            for tid in self._ids:
-                self._storage.record_heartbeat(tid)
+            beat(self._storage, self._ids)  # one transaction for the whole batch
             if self._stop.wait(HEARTBEAT_S):
                 return
 

@@ -1,10 +1,17 @@
-"""Local worker processes for ``ehstune tune --workers K`` (they share one RDB storage).
+"""Local evaluation processes for ``ehstune tune --workers K``.
+
+One process (the tuner) asks every generation of the sampler, in order, and stores the
+results in that order; the K worker processes only evaluate: each round's gain sets are cut
+into K contiguous shares, one per worker, and the evaluations are put back together in the
+order asked. A gain set's evaluation does not depend on the batch it is simulated in (the
+kernel's runs are independent, the checks per gain set), so ``--workers K`` stores the same
+trials, bit for bit, as ``--workers 1`` for the same seed; only the time they take differs.
 
 Workers die with their parent: each asks the kernel for SIGTERM when its parent dies
-(``prctl(PR_SET_PDEATHSIG)`` on Linux) and also polls its parent's pid, so killing the parent,
-even with SIGKILL, leaves no orphan past its current batch. Workers start with SIGINT ignored
-(a terminal's Ctrl-C reaches the parent, which stops them with SIGTERM); SIGTERM makes a worker
-finish its batch, fail the rest of its round and exit with status 143.
+(``prctl(PR_SET_PDEATHSIG)`` on Linux) and also polls its parent's pid; a worker whose parent
+died fails the trials its parent left RUNNING (they would be failed as stale by the next run
+anyway) and exits. Workers start with SIGINT ignored (a terminal's Ctrl-C reaches the parent,
+which finishes its round and then closes them).
 """
 
 from __future__ import annotations
@@ -16,29 +23,33 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
+from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 import numba
 import optuna
-from optuna.storages import RDBStorage
 
-from ..errors import EhstuneError, Interrupted
-from .records import counts
-from .signals import StopSignals
-from .stale import fail_trials_of, running_trials, waiting_note, worker_tag
-from .storage import GRACE_S, HEARTBEAT_S, open_storage
+from ..errors import EhstuneError
+from .clock import Clock
+from .records import study_name
+from .stale import fail_trials_of, worker_tag
 
 if TYPE_CHECKING:
-    import optuna
+    from multiprocessing.connection import Connection
 
+    from ..analysis.stability import PerturbationBounds
+    from ..controllers import Gains
+    from ..sim.governor import Governor
+    from ..sim.scenarios import ScenarioSet
     from ..study import Study
-    from .progress import TuneProgress
+    from .evaluation import Evaluation
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 PARENT_POLL_S = 1.0  # fallback poll of the parent's pid [s]
 
 
-def _die_with_parent(parent: int) -> None:
+def _die_with_parent(parent: int, on_death: Any = None) -> None:
     """SIGTERM this process when ``parent`` dies (prctl on Linux, plus a polling thread)."""
     if sys.platform.startswith("linux"):
         try:
@@ -55,111 +66,164 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=_poll, daemon=True, name="ehstune-parent-poll").start()
 
 
-def _worker_main(payload: dict[str, Any]) -> None:  # pragma: no cover - runs in a subprocess
-    _die_with_parent(payload["parent"])
-    from ..analysis.stability import estimate_study_bounds
-    from ..study import parse_study
-    from .loop import run_worker
+def shares(n: int, k: int) -> list[slice]:
+    """``n`` items cut into ``k`` contiguous shares as equal as possible (empty ones left
+    out), in order."""
+    out, start = [], 0
+    for i in range(k):
+        size = n // k + (1 if i < n % k else 0)
+        if size:
+            out.append(slice(start, start + size))
+        start += size
+    return out
 
-    optuna.logging.set_verbosity(payload["verbosity"])  # the parent's (the caller's) choice
+
+def _fail_parents_trials(payload: dict[str, Any]) -> None:  # pragma: no cover
+    """Once the parent is gone for sure (reparented), fail the trials it left RUNNING."""
+    deadline = time.monotonic() + 5.0
+    while os.getppid() == payload["parent"]:
+        if time.monotonic() > deadline:
+            return  # still alive: it stores or fails its trials itself
+        time.sleep(0.05)
+    try:
+        from .storage import open_storage
+
+        storage = open_storage(payload["url"])
+        reason = f"interrupted: the tuner {payload['owner']} was killed"
+        for name in payload["studies"]:
+            sid = storage.get_study_id_from_name(name)
+            fail_trials_of(storage, sid, {payload["owner"]}, reason)
+    except Exception:  # the next run fails them as stale
+        pass
+
+
+def _worker_main(payload: dict[str, Any], conn: Connection) -> None:  # pragma: no cover
+    parent = payload["parent"]
+
+    def _on_term(_signum: int, _frame: Any) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the prctl and the poll both send one
+        if os.getppid() != parent:  # the tuner died: fail what it left RUNNING
+            _fail_parents_trials(payload)
+        os._exit(143)
+
+    signal.signal(signal.SIGTERM, _on_term)
+    _die_with_parent(parent)
+    from ..controllers import get
+    from ..study import parse_study
+    from .evaluation import evaluate_batch
+
+    optuna.logging.set_verbosity(payload["verbosity"])
     numba.set_num_threads(payload["threads"])
     study = parse_study(payload["config"])
-    with StopSignals((signal.SIGTERM,)) as stop:
+    scenarios, bounds = payload["scenarios"], payload["bounds"]
+    while True:
         try:
-            run_worker(
-                study,
-                payload["url"],
-                payload["target"],
-                payload["seed"],
-                study.scenario_set(),
-                estimate_study_bounds(study),
-                stop,
-                worker=payload["worker"],
-            )
-        except Interrupted as err:
-            sys.exit(err.exit_status)
-        except EhstuneError as err:
-            print(f"ehstune worker {payload['worker']}: error: {err}", file=sys.stderr)
-            sys.exit(2)
+            msg = conn.recv()
+        except (EOFError, OSError):  # the tuner closed the pipe without a goodbye: it died
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+            _fail_parents_trials(payload)
+            return
+        if msg is None:
+            return
+        c, rows, govs = msg
+        gains = [get(c).make_gains(free, opts) for free, opts in rows]
+        clock = Clock()
+        try:
+            evals = evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
+            conn.send(("ok", evals, clock.seconds))
+        except Exception as err:
+            conn.send(("error", f"{type(err).__name__}: {err}", {}))
 
 
-def run_processes(
-    study: Study,
-    url: str,
-    target: int,
-    seed: int,
-    workers: int,
-    studies: dict[str, optuna.Study],
-    bar: TuneProgress,
-    stop: StopSignals,
-) -> None:
-    """Start ``workers`` processes on ``url`` and poll the storage for progress until done.
+class EvaluationPool:
+    """``workers`` evaluation processes for one study; calling it evaluates one round like
+    :func:`~ehstune.tune.evaluation.evaluate_batch`, shared out and put back in order.
 
-    Each worker gets ``max(1, threads // workers)`` kernel threads. On a stop signal the
-    workers are sent SIGTERM and awaited (a second SIGINT kills them), then ``Interrupted`` is
-    raised. Raises EhstuneError if a worker fails (the trials it completed stay in the storage).
+    Each worker gets ``max(1, threads // workers)`` kernel threads. Use as a context manager:
+    leaving it closes the workers (SIGTERM, then SIGKILL for one that does not stop).
     """
-    ctx = mp.get_context("spawn")
-    payload = {
-        "config": study.model_dump(mode="json", by_alias=True),
-        "url": url,
-        "target": target,
-        "seed": seed,
-        "threads": max(1, numba.get_num_threads() // workers),
-        "parent": os.getpid(),
-        "verbosity": optuna.logging.get_verbosity(),
-    }
-    storage = open_storage(url)
-    procs = [
-        ctx.Process(target=_worker_main, args=({**payload, "worker": i},), daemon=False)
-        for i in range(workers)
-    ]
-    main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None  # inherited by workers
-    try:
-        for p in procs:
-            p.start()
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, old)
-    try:
-        while any(p.is_alive() for p in procs):
-            stop.check()
-            for c, s in studies.items():
-                done, _, feas = counts(s)
-                bar.update(c, done, target, feas, s)
-                msg = waiting_note(running_trials(storage, s._study_id), GRACE_S, 2 * HEARTBEAT_S)
-                if msg:
-                    bar.note(f"{c}: {msg}")
-            stop.sleep(1.0)
-    except BaseException:
-        _stop_workers(procs, storage, studies)
-        raise
-    finally:
-        for p in procs:
-            p.join()
-    bad = [p.exitcode for p in procs if p.exitcode != 0]
-    if bad:
-        raise EhstuneError(
-            f"{len(bad)} of {workers} workers failed (exit codes {bad}); "
-            "completed trials are kept — re-run the same command to finish"
-        )
 
+    def __init__(
+        self,
+        study: Study,
+        url: str,
+        workers: int,
+        scenarios: ScenarioSet,
+        bounds: PerturbationBounds,
+        clock: Clock | None = None,
+    ) -> None:
+        self.clock = clock
+        ctx = mp.get_context("spawn")
+        payload = {
+            "config": study.model_dump(mode="json", by_alias=True),
+            "url": url,
+            "scenarios": scenarios,
+            "bounds": bounds,
+            "threads": max(1, numba.get_num_threads() // workers),
+            "parent": os.getpid(),
+            "owner": worker_tag(),
+            "studies": [study_name(study, c) for c in study.study.controllers],
+            "verbosity": optuna.logging.get_verbosity(),
+        }
+        self._conns: list[Connection] = []
+        self._procs: list[Any] = []
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None  # inherited
+        try:
+            for _ in range(workers):
+                ours, theirs = ctx.Pipe()
+                p = ctx.Process(target=_worker_main, args=(payload, theirs), daemon=False)
+                p.start()
+                theirs.close()
+                self._conns.append(ours)
+                self._procs.append(p)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
 
-def _stop_workers(procs: list[Any], storage: RDBStorage, studies: dict[str, optuna.Study]) -> None:
-    """SIGTERM every worker and wait; a second SIGINT meanwhile kills them and fails the
-    trials they left RUNNING."""
-    for p in procs:
-        if p.is_alive():
-            p.terminate()
-    try:
-        for p in procs:
-            p.join()
-    except BaseException:
-        for p in procs:
-            p.kill()
-            p.join()
-        tags = {worker_tag(p.pid) for p in procs}
-        for s in studies.values():
-            fail_trials_of(storage, s._study_id, tags, "interrupted: worker killed on abort")
-        raise
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
+
+    def __call__(self, c: str, gains: list[Gains], govs: Sequence[Governor]) -> list[Evaluation]:
+        parts = shares(len(gains), len(self._conns))
+        for conn, part in zip(self._conns, parts, strict=False):
+            rows = [(g.free(), g.options()) for g in gains[part]]  # gain models do not pickle
+            conn.send((c, rows, list(govs[part])))
+        out: list[Evaluation] = []
+        for i, (conn, _) in enumerate(zip(self._conns, parts, strict=False)):
+            try:
+                kind, body, seconds = conn.recv()
+            except (EOFError, OSError):
+                code = self._procs[i].exitcode
+                raise EhstuneError(f"evaluation worker {i} died (exit code {code})") from None
+            if kind != "ok":
+                raise EhstuneError(f"evaluation worker {i} failed: {body}")
+            out += body
+            if self.clock is not None:
+                for k, v in seconds.items():
+                    self.clock.add(k, v / len(parts))  # wall time: the shares run at once
+        return out
+
+    def __enter__(self) -> EvaluationPool:
+        return self
+
+    def __exit__(
+        self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(None)
+            except OSError:
+                pass
+        clean = et is None
+        for p in self._procs:
+            p.join(timeout=30 if clean else 0.5)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=10)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        for conn in self._conns:
+            conn.close()
