@@ -61,6 +61,11 @@ def claim_trials(
     return out
 
 
+def _utc(t: dt.datetime) -> dt.datetime:
+    """A local naive time as the naive UTC time optuna's tables hold."""
+    return t.astimezone(dt.UTC).replace(tzinfo=None)
+
+
 def _claim_rdb(
     storage: RDBStorage,
     study_id: int,
@@ -68,33 +73,53 @@ def _claim_rdb(
     n_new: int,
     attrs: Mapping[str, Any],
 ) -> list[tuple[int, int]]:
-    T = models.TrialModel
+    T = models.TrialModel.__table__
     with _create_scoped_session(storage.scoped_session, True) as session:
         # optuna's own lock for numbering new trials (a row lock on the study)
         models.StudyModel.find_or_raise_by_id(study_id, session, for_update=True)
-        now = dt.datetime.now()
-        rows = []
-        for tid in waiting:
-            row = session.get(T, tid, with_for_update=True)
-            if row is None or row.state != TrialState.WAITING:
-                raise RuntimeError(f"trial id {tid} was taken from the queue by another client")
-            row.state = TrialState.RUNNING
-            row.datetime_start = now
-            rows.append(row)
-        first = None
-        for i in range(n_new):
-            row = T(study_id=study_id, number=None, state=TrialState.RUNNING, datetime_start=now)
-            session.add(row)
-            session.flush()
-            if first is None:
-                first = row.count_past_trials(session)
-            row.number = first + i
-            rows.append(row)
-        session.flush()
-        ids = [r.trial_id for r in rows]
+        now = _utc(dt.datetime.now())
+        out: list[tuple[int, int]] = []
+        if waiting:
+            rows = session.execute(
+                sqlalchemy.select(T.c.trial_id, T.c.number, T.c.state)
+                .where(T.c.trial_id.in_(list(waiting)))
+                .with_for_update()
+            ).all()
+            found = {r.trial_id: r for r in rows}
+            for tid in waiting:
+                r = found.get(tid)
+                if r is None or r.state != TrialState.WAITING:
+                    raise RuntimeError(f"trial id {tid} was taken from the queue by another client")
+                out.append((tid, r.number))
+            session.execute(
+                sqlalchemy.update(T)
+                .where(T.c.trial_id.in_(list(waiting)))
+                .values(state=TrialState.RUNNING, datetime_start=now)
+            )
+        if n_new:
+            first = session.execute(
+                sqlalchemy.select(sqlalchemy.func.count(T.c.trial_id)).where(
+                    T.c.study_id == study_id
+                )
+            ).scalar_one()
+            new = [
+                {"study_id": study_id, "number": first + i, "state": TrialState.RUNNING,
+                 "datetime_start": now}
+                for i in range(n_new)
+            ]  # fmt: skip
+            ids = (
+                session.execute(
+                    sqlalchemy.insert(T).returning(T.c.trial_id, sort_by_parameter_order=True), new
+                )
+                .scalars()
+                .all()
+            )
+            out += [(int(tid), first + i) for i, tid in enumerate(ids)]
+        ids = [tid for tid, _ in out]
         _upsert(session, models.TrialSystemAttributeModel, {t: dict(attrs) for t in ids})
-        session.add_all([models.TrialHeartbeatModel(trial_id=t) for t in ids])
-        out = [(r.trial_id, r.number) for r in rows]
+        hb = models.TrialHeartbeatModel.__table__
+        beats = [{"trial_id": t, "heartbeat": sqlalchemy.func.now()} for t in ids]
+        session.execute(sqlalchemy.insert(hb).values(beats))
     return out
 
 
@@ -161,64 +186,86 @@ def _publish_rdb(
     changes: Sequence[tuple[FrozenTrial, FrozenTrial]],
     study_attrs: Mapping[str, Any],
 ) -> set[int]:
-    T = models.TrialModel
+    T = models.TrialModel.__table__
     skipped: set[int] = set()
     with _create_scoped_session(storage.scoped_session, True) as session:
         ids = [new._trial_id for _, new in changes]
-        rows = {
-            r.trial_id: r
-            for r in session.scalars(
-                sqlalchemy.select(T).where(T.trial_id.in_(ids)).with_for_update()
-            )
-        }
+        states: dict[int, TrialState] = dict(
+            session.execute(
+                sqlalchemy.select(T.c.trial_id, T.c.state)
+                .where(T.c.trial_id.in_(ids))
+                .with_for_update()
+            ).all()
+        )
         now = dt.datetime.now()
         sys_attrs: dict[int, dict[str, Any]] = {}
         user_attrs: dict[int, dict[str, Any]] = {}
-        params, values = [], []
+        params: list[dict[str, Any]] = []
+        values: list[dict[str, Any]] = []
+        finished: list[dict[str, Any]] = []
         for old, new in changes:
             tid = new._trial_id
-            row = rows.get(tid)
-            if row is None or row.state != TrialState.RUNNING:
+            if states.get(tid) != TrialState.RUNNING:
                 skipped.add(tid)
                 continue
             for name in new.params.keys() - old.params.keys():
                 d = new.distributions[name]
-                params.append(
-                    models.TrialParamModel(
-                        trial_id=tid,
-                        param_name=name,
-                        param_value=d.to_internal_repr(new.params[name]),
-                        distribution_json=distribution_to_json(d),
-                    )
-                )
+                params.append({
+                    "trial_id": tid, "param_name": name,
+                    "param_value": d.to_internal_repr(new.params[name]),
+                    "distribution_json": distribution_to_json(d),
+                })  # fmt: skip
             sys_attrs[tid] = _diff(old.system_attrs, new.system_attrs)
             user_attrs[tid] = _diff(old.user_attrs, new.user_attrs)
             if new.state.is_finished():
                 for objective, v in enumerate(new.values or []):
                     stored, kind = models.TrialValueModel.value_to_stored_repr(v)
                     values.append(
-                        models.TrialValueModel(
-                            trial_id=tid, objective=objective, value=stored, value_type=kind
-                        )
-                    )
-                row.state = new.state
-                row.datetime_complete = new.datetime_complete or now
-        session.add_all(params + values)
+                        {"trial_id": tid, "objective": objective, "value": stored,
+                         "value_type": kind}
+                    )  # fmt: skip
+                finished.append({
+                    "b_id": tid, "b_state": new.state,
+                    "b_done": _utc(new.datetime_complete or now),
+                })  # fmt: skip
+        if params:
+            session.execute(sqlalchemy.insert(models.TrialParamModel.__table__), params)
+        if values:
+            session.execute(sqlalchemy.insert(models.TrialValueModel.__table__), values)
         _upsert(session, models.TrialSystemAttributeModel, sys_attrs)
         _upsert(session, models.TrialUserAttributeModel, user_attrs)
+        if finished:
+            session.execute(
+                sqlalchemy.update(T)
+                .where(T.c.trial_id == sqlalchemy.bindparam("b_id"))
+                .values(
+                    state=sqlalchemy.bindparam("b_state"),
+                    datetime_complete=sqlalchemy.bindparam("b_done"),
+                ),
+                finished,
+            )
         if study_attrs:
-            m = models.StudySystemAttributeModel
-            old_rows = {
-                r.key: r
-                for r in session.scalars(
-                    sqlalchemy.select(m).where(m.study_id == study_id, m.key.in_(list(study_attrs)))
-                )
-            }
+            m = models.StudySystemAttributeModel.__table__
+            have = set(
+                session.execute(
+                    sqlalchemy.select(m.c.key).where(
+                        m.c.study_id == study_id, m.c.key.in_(list(study_attrs))
+                    )
+                ).scalars()
+            )
             for k, v in study_attrs.items():
-                if k in old_rows:
-                    old_rows[k].value_json = json.dumps(v)
+                if k in have:
+                    session.execute(
+                        sqlalchemy.update(m)
+                        .where(m.c.study_id == study_id, m.c.key == k)
+                        .values(value_json=json.dumps(v))
+                    )
                 else:
-                    session.add(m(study_id=study_id, key=k, value_json=json.dumps(v)))
+                    session.execute(
+                        sqlalchemy.insert(m).values(
+                            study_id=study_id, key=k, value_json=json.dumps(v)
+                        )
+                    )
     return skipped
 
 
@@ -227,20 +274,35 @@ def _upsert(
     model: type[models.TrialSystemAttributeModel] | type[models.TrialUserAttributeModel],
     attrs: Mapping[int, Mapping[str, Any]],
 ) -> None:
-    """Set the attributes ``attrs`` (trial id → key → value) of ``model``'s table: an existing
-    row is updated, a missing one inserted."""
+    """Set the attributes ``attrs`` (trial id → key → value) of ``model``'s table: existing
+    rows are updated, missing ones inserted (two statements, each for many rows)."""
     attrs = {t: a for t, a in attrs.items() if a}
     if not attrs:
         return
-    existing = {
-        (r.trial_id, r.key): r
-        for r in session.scalars(sqlalchemy.select(model).where(model.trial_id.in_(list(attrs))))
-    }
+    table = model.__table__
+    have = set(
+        session.execute(
+            sqlalchemy.select(table.c.trial_id, table.c.key).where(
+                table.c.trial_id.in_(list(attrs))
+            )
+        ).all()
+    )
+    ins, upd = [], []
     for tid, kv in attrs.items():
         for k, v in kv.items():
-            text = json.dumps(v)
-            row = existing.get((tid, k))
-            if row is None:
-                session.add(model(trial_id=tid, key=k, value_json=text))
+            if (tid, k) in have:
+                upd.append({"b_id": tid, "b_key": k, "b_json": json.dumps(v)})
             else:
-                row.value_json = text
+                ins.append({"trial_id": tid, "key": k, "value_json": json.dumps(v)})
+    if ins:
+        session.execute(sqlalchemy.insert(table), ins)
+    if upd:
+        session.execute(
+            sqlalchemy.update(table)
+            .where(
+                table.c.trial_id == sqlalchemy.bindparam("b_id"),
+                table.c.key == sqlalchemy.bindparam("b_key"),
+            )
+            .values(value_json=sqlalchemy.bindparam("b_json")),
+            upd,
+        )
