@@ -22,6 +22,7 @@ from ..analysis.stability import PerturbationBounds
 from ..controllers import Gains, get
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
+from .clock import Clock
 from .evaluation import evaluate_batch
 from .records import finite, info_record
 
@@ -47,9 +48,10 @@ def ensure_baselines(
     studies: dict[str, optuna.Study],
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
+    clock: Clock | None = None,
 ) -> list[str]:
     """Evaluate and store the baseline of each controller that has paper gains but no baseline
-    record yet; returns the controllers evaluated now."""
+    record yet; returns the controllers evaluated now (``clock``: their evaluation time)."""
     done = []
     for c, s in studies.items():
         if BASELINE in s.user_attrs:
@@ -57,7 +59,7 @@ def ensure_baselines(
         gains = baseline_gains(study, c)
         if gains is None:
             continue
-        (ev,) = evaluate_batch(study, c, [gains], scenarios, bounds)
+        (ev,) = evaluate_batch(study, c, [gains], scenarios, bounds, None, clock)
         record = {
             "kind": "paper",
             **info_record(ev, gains, study.governor),

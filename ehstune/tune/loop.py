@@ -24,7 +24,7 @@ import numpy as np
 import optuna
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
-from optuna.storages import BaseStorage
+from optuna.storages import BaseStorage, RDBStorage
 from optuna.trial import Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -119,6 +119,7 @@ def run_worker(
     note: Callable[[str], None] | None = None,
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
+    storage: RDBStorage | None = None,
 ) -> None:
     """Work on every controller's study until each has ``target`` COMPLETE trials.
 
@@ -126,7 +127,8 @@ def run_worker(
     with ``evaluate``, which must return what :func:`evaluate_batch` would) and tells them.
     ``worker`` is this worker's index, which enters its sampler seed; ``note`` receives what
     the worker waits for when it has nothing to ask and trials are silent, and trials found
-    finished elsewhere; ``clock`` accumulates where the time went.
+    finished elsewhere; ``clock`` accumulates where the time went; ``storage``: ``url``
+    already open.
     """
     clock = clock if clock is not None else Clock()
     log = note or _stderr_note
@@ -135,8 +137,9 @@ def run_worker(
         def evaluate(c: str, gains: list[Gains], govs: list[Governor]) -> list[Evaluation]:
             return evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
 
-    with clock("storage"):
-        storage = open_storage(url)
+    if storage is None:
+        with clock("storage"):
+            storage = open_storage(url)
     owner = owner_attrs()
     for c in study.study.controllers:
         name = study_name(study, c)

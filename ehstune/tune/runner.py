@@ -232,18 +232,19 @@ def _tune_one(
             describe_study(s, study.objectives.names, constraint_keys(study, c))
         try:
             with TuneProgress(study, target, quiet, tag) as bar:
-                ensure_baselines(study, studies, scenarios, bounds)
+                ensure_baselines(study, studies, scenarios, bounds, clock)
                 stop.check()
                 if workers == 1:
                     run_worker(
                         study, url, target, seed, scenarios, bounds, stop,
-                        bar.update, 0, bar.note, clock=clock,
+                        bar.update, 0, bar.note, clock=clock, storage=storage,
                     )  # fmt: skip
                 else:
                     with EvaluationPool(study, url, workers, scenarios, bounds, clock) as pool:
                         run_worker(
                             study, url, target, seed, scenarios, bounds, stop,
                             bar.update, 0, bar.note, evaluate=pool, clock=clock,
+                            storage=storage,
                         )  # fmt: skip
         except BaseException:
             # Save what there is; a failure to do so must not hide why the run stopped.
