@@ -25,7 +25,7 @@ import optuna
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
 from optuna.storages import BaseStorage, RDBStorage
-from optuna.trial import Trial, TrialState
+from optuna.trial import FrozenTrial, Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
 from ..controllers import REGISTRY, Gains, get
@@ -55,12 +55,44 @@ def sampler_seed(seed: int, controller: str, worker: int, n_before: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
+class _NSGAIISampler(optuna.samplers.NSGAIISampler):
+    """optuna's NSGA-II, with each generation's parent population looked up once.
+
+    optuna finds the cached parents of a generation by scanning every trial of the study
+    for their ids, once per proposal: a cost that grows with the square of the trial count.
+    Parents are finished trials, which never change, so the lookup is kept per generation
+    and cached id list: the same trials, in the same order, as optuna's scan returns.
+    """
+
+    def __init__(self, population_size: int, seed: int) -> None:
+        super().__init__(population_size=population_size, seed=seed)
+        self._parents: dict[tuple[int, int, tuple[int, ...]], list[FrozenTrial]] = {}
+
+    def get_parent_population(self, study: optuna.Study, generation: int) -> list[FrozenTrial]:
+        if generation == 0:
+            return []
+        key = self._get_parent_cache_key_prefix() + str(generation)
+        ids = study._storage.get_study_system_attrs(study._study_id).get(key)
+        if ids is None:  # not selected yet: optuna selects and stores them
+            return super().get_parent_population(study, generation)
+        memo = (study._study_id, generation, tuple(ids))
+        if memo not in self._parents:
+            self._parents[memo] = super().get_parent_population(study, generation)
+        return list(self._parents[memo])
+
+
+# optuna names a GA sampler's storage keys after its class: keep NSGA-II's, so that stored
+# studies, resumes and the dashboard see the same attributes as with optuna's own sampler.
+_NSGAIISampler._GENERATION_KEY = optuna.samplers.NSGAIISampler._GENERATION_KEY
+_NSGAIISampler._PARENT_CACHE_KEY_PREFIX = optuna.samplers.NSGAIISampler._PARENT_CACHE_KEY_PREFIX
+
+
 def make_sampler(study: Study, controller: str, seed: int) -> BaseSampler:
     """The study's sampler with the given seed (constraints come from ``set_constraint``)."""
     s = seed
     kind = study.study.sampler
     if kind == "nsga2":
-        return optuna.samplers.NSGAIISampler(population_size=study.study.population, seed=s)
+        return _NSGAIISampler(population_size=study.study.population, seed=s)
     if kind == "tpe":
         return optuna.samplers.TPESampler(seed=s, multivariate=True, constant_liar=True)
     if kind == "random":
