@@ -17,21 +17,26 @@ class Clock:
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
-        self._stack: list[list[float]] = []  # [start, time in inner sections]
+        self.cpu_seconds: dict[str, float] = {}  # CPU time of this process, all its threads
+        self._stack: list[list[float]] = []  # [start, cpu start, inner wall, inner cpu]
 
     @contextmanager
     def __call__(self, kind: str) -> Iterator[None]:
-        frame = [time.perf_counter(), 0.0]
+        frame = [time.perf_counter(), time.process_time(), 0.0, 0.0]
         self._stack.append(frame)
         try:
             yield
         finally:
             self._stack.pop()
-            total = time.perf_counter() - frame[0]
-            self.seconds[kind] = self.seconds.get(kind, 0.0) + total - frame[1]
+            wall = time.perf_counter() - frame[0]
+            cpu = time.process_time() - frame[1]
+            self.add(kind, wall - frame[2], cpu - frame[3])
             if self._stack:
-                self._stack[-1][1] += total
+                self._stack[-1][2] += wall
+                self._stack[-1][3] += cpu
 
-    def add(self, kind: str, seconds: float) -> None:
-        """Count ``seconds`` of ``kind`` measured elsewhere (an evaluation process)."""
+    def add(self, kind: str, seconds: float, cpu_seconds: float | None = None) -> None:
+        """Count ``seconds`` of wall time (and CPU time) of ``kind`` measured elsewhere."""
         self.seconds[kind] = self.seconds.get(kind, 0.0) + seconds
+        if cpu_seconds is not None:
+            self.cpu_seconds[kind] = self.cpu_seconds.get(kind, 0.0) + cpu_seconds

@@ -109,13 +109,13 @@ def evaluate_batch(
     if not gains:
         return []
     mode = study.stability.constraint
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = run_batch(
         study.plant, gains, scenarios, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
         governor=study.governor if governors is None else governors,
     )  # fmt: skip
-    t_sim = time.perf_counter() - t0
+    t_sim, c_sim = time.perf_counter() - t0, time.process_time() - c0
     share = t_sim / len(gains)
     agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
     out = []
@@ -140,6 +140,6 @@ def evaluate_batch(
             Evaluation(metrics, values, cons_all, margins, feasible, diverged, reason, share)
         )
     if clock is not None:
-        clock.add("simulation", t_sim)
-        clock.add("checks", time.perf_counter() - t0 - t_sim)
+        clock.add("simulation", t_sim, c_sim)
+        clock.add("checks", time.perf_counter() - t0 - t_sim, time.process_time() - c0 - c_sim)
     return out

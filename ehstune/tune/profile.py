@@ -30,6 +30,7 @@ class StudyProfile:
     wall_s: float
     cpu_s: float  # this process and its finished children (evaluation workers) [s]
     seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: dict[str, float] = field(default_factory=dict)
 
     @property
     def other_s(self) -> float:
@@ -44,20 +45,30 @@ class StudyProfile:
             "wall_s": self.wall_s,
             "cpu_s": self.cpu_s,
             "seconds": {**self.seconds, "other": self.other_s},
+            "cpu_seconds": {
+                **self.cpu_seconds,
+                "other": max(0.0, self.cpu_s - sum(self.cpu_seconds.values())),
+            },
         }
 
     def to_text(self) -> str:
         lines = [
             f"study {self.study}: {self.trials} trials per controller, {self.workers} worker(s)",
             f"storage {self.storage}",
-            f"{'':12}{'wall s':>9}{'share':>8}",
+            f"{'':12}{'wall s':>9}{'share':>8}{'CPU s':>9}",
         ]
-        rows = [(k, self.seconds.get(k, 0.0)) for k in KINDS] + [("other", self.other_s)]
-        for k, v in rows:
-            lines.append(f"{k:12}{v:9.2f}{v / self.wall_s:8.1%}")
+        cpu_other = max(0.0, self.cpu_s - sum(self.cpu_seconds.values()))
+        rows = [(k, self.seconds.get(k, 0.0), self.cpu_seconds.get(k, 0.0)) for k in KINDS]
+        rows.append(("other", self.other_s, cpu_other))
+        for k, v, c in rows:
+            lines.append(f"{k:12}{v:9.2f}{v / self.wall_s:8.1%}{c:9.2f}")
         sc = self.seconds.get("simulation", 0.0) + self.seconds.get("checks", 0.0)
         lines.append(f"{'total':12}{self.wall_s:9.2f}   (CPU {self.cpu_s:.2f} s)")
-        lines.append(f"simulation + checks: {sc / self.wall_s:.1%} of the wall time")
+        cc = self.cpu_seconds.get("simulation", 0.0) + self.cpu_seconds.get("checks", 0.0)
+        lines.append(
+            f"simulation + checks: {sc / self.wall_s:.1%} of the wall time, "
+            f"{cc / max(self.cpu_s, 1e-9):.1%} of the CPU time"
+        )
         return "\n".join(lines)
 
 
@@ -81,6 +92,7 @@ def profile_study(
         cpu0, t0 = _cpu_s(), time.perf_counter()
         try:
             summary = tune(study, opts, workers=workers, quiet=True, clock=clock)
+            wall, cpu = time.perf_counter() - t0, _cpu_s() - cpu0
         finally:
             if storage:
                 names = [study_name(study, c) for c in study.study.controllers]
@@ -92,7 +104,8 @@ def profile_study(
                         optuna.delete_study(study_name=name, storage=storage)
                     except KeyError:
                         pass
-        wall, cpu = time.perf_counter() - t0, _cpu_s() - cpu0
     n = trials if trials is not None else study.study.trials
     where = summary.storage if storage else "sqlite (a temporary file)"
-    return StudyProfile(study.name, n, workers, where, wall, cpu, dict(clock.seconds))
+    return StudyProfile(
+        study.name, n, workers, where, wall, cpu, dict(clock.seconds), dict(clock.cpu_seconds)
+    )

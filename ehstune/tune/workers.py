@@ -130,9 +130,9 @@ def _worker_main(payload: dict[str, Any], conn: Connection) -> None:  # pragma: 
         clock = Clock()
         try:
             evals = evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
-            conn.send(("ok", evals, clock.seconds))
+            conn.send(("ok", evals, clock.seconds, clock.cpu_seconds))
         except Exception as err:
-            conn.send(("error", f"{type(err).__name__}: {err}", {}))
+            conn.send(("error", f"{type(err).__name__}: {err}", {}, {}))
 
 
 class EvaluationPool:
@@ -193,7 +193,7 @@ class EvaluationPool:
         out: list[Evaluation] = []
         for i, (conn, _) in enumerate(zip(self._conns, parts, strict=False)):
             try:
-                kind, body, seconds = conn.recv()
+                kind, body, seconds, cpu = conn.recv()
             except (EOFError, OSError):
                 code = self._procs[i].exitcode
                 raise EhstuneError(f"evaluation worker {i} died (exit code {code})") from None
@@ -201,8 +201,8 @@ class EvaluationPool:
                 raise EhstuneError(f"evaluation worker {i} failed: {body}")
             out += body
             if self.clock is not None:
-                for k, v in seconds.items():
-                    self.clock.add(k, v / len(parts))  # wall time: the shares run at once
+                for k, v in seconds.items():  # wall time: the shares run at once
+                    self.clock.add(k, v / len(parts), cpu.get(k))
         return out
 
     def __enter__(self) -> EvaluationPool:
