@@ -207,29 +207,36 @@ def test_sigkill_and_resume(tmp_path: Path) -> None:
     cmd = ehstune_cmd("tune", str(path), "--results", str(root), "--quiet")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 300
-    before: dict[int, tuple[float, ...]] = {}
+    names = ("tiny/bsmc", "tiny/stabc")
+
+    def complete() -> dict[tuple[str, int], tuple[float, ...]]:
+        out = {}
+        for name in names:
+            try:
+                done = states(url, name).get("COMPLETE", [])
+            except Exception:  # storage or study not created yet
+                continue
+            out.update({(name, t.number): tuple(t.values) for t in done})
+        return out
+
     while time.monotonic() < deadline:
         time.sleep(0.3)
         if proc.poll() is not None:
             pytest.fail(f"tune finished before it could be killed: {proc.stderr.read()!r}")
-        try:
-            done = states(url, "tiny/bsmc").get("COMPLETE", [])
-        except Exception:  # storage not created yet
-            continue
-        if len(done) >= 8:
+        if len(complete()) >= 8:  # the controllers are tuned one after the other
             break
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
-    before = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc").get("COMPLETE", [])}
-    assert 8 <= len(before) < 40, "the kill must land mid-way"
+    before = complete()
+    assert 8 <= len(before) < 80, "the kill must land mid-way"
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
-    for name in ("tiny/bsmc", "tiny/stabc"):
+    for name in names:
         st = states(url, name)
         assert len(st["COMPLETE"]) == 40
         assert "RUNNING" not in st and "WAITING" not in st
-    after = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc")["COMPLETE"]}
-    assert all(after[n] == v for n, v in before.items())  # nothing completed was lost
+    after = complete()
+    assert all(after[k] == v for k, v in before.items())  # nothing completed was lost
     res = load_results(root / "tiny")
     assert (res.trials["state"] == "COMPLETE").sum() == 80
 
