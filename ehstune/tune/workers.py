@@ -85,16 +85,19 @@ def _fail_parents_trials(payload: dict[str, Any]) -> None:  # pragma: no cover
         if time.monotonic() > deadline:
             return  # still alive: it stores or fails its trials itself
         time.sleep(0.05)
-    try:
-        from .storage import open_storage
+    from .storage import open_storage
 
-        storage = open_storage(payload["url"])
-        reason = f"interrupted: the tuner {payload['owner']} was killed"
-        for name in payload["studies"]:
-            sid = storage.get_study_id_from_name(name)
-            fail_trials_of(storage, sid, {payload["owner"]}, reason)
-    except Exception:  # the next run fails them as stale
-        pass
+    for _ in range(3):
+        try:
+            storage = open_storage(payload["url"])
+            reason = f"interrupted: the tuner {payload['owner']} was killed"
+            for name in payload["studies"]:
+                sid = storage.get_study_id_from_name(name)
+                fail_trials_of(storage, sid, {payload["owner"]}, reason)
+            return
+        except Exception as err:  # else the next run fails them as stale
+            print(f"ehstune worker: cannot fail the tuner's trials: {err}", file=sys.stderr)
+            time.sleep(0.5)
 
 
 def _worker_main(payload: dict[str, Any], conn: Connection) -> None:  # pragma: no cover
