@@ -179,6 +179,9 @@ def test_password_in_the_study_file_is_not_copied(tmp_path: Path) -> None:
         f"postgresql+psycopg2://postgres@127.0.0.1:1/test?password={PASSWORD}",
         f"sqlite:///{{tmp}}/missing/dir/x.db?password={PASSWORD}",
     ],
+    # fixed ids: the password is random per process, and pytest-xdist workers must collect
+    # the same test names
+    ids=["port-refused", "port-unparsable", "unknown-dialect", "query-password", "sqlite-query"],
 )
 def test_errors_never_echo_the_password(url: str, tmp_path: Path) -> None:
     study = tmp_path / "study.toml"
