@@ -107,8 +107,17 @@ def serve_dashboard(
     if not 0 <= port < 65536:
         raise ConfigError("--port", f"must be in [0, 65535], got {port}")
     logging.getLogger("optuna").setLevel(logging.WARNING)
+    from .journal import is_journal_url, journal_backend, journal_file
+
+    log = journal_file(url) if is_journal_url(url) else None
+    if log is not None and not log.is_file():  # the file backend would create an empty one
+        raise DashboardError(f"no journal file {log} (storage {url})")
     try:
-        app = optuna_dashboard.wsgi(url)
+        # optuna-dashboard does not parse journal:/// URLs nor ?prefix=: give it the storage
+        target = (
+            optuna.storages.JournalStorage(journal_backend(url)) if is_journal_url(url) else url
+        )
+        app = optuna_dashboard.wsgi(target)
     except Exception as err:  # sqlalchemy and optuna raise many kinds; one line for all
         msg = " ".join(str(err).split())[:200]
         raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None

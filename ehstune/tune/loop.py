@@ -16,9 +16,9 @@ from contextlib import contextmanager
 
 import numpy as np
 import optuna
+import redis.exceptions
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
-from optuna.storages import RDBStorage
 from optuna.trial import Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -32,7 +32,7 @@ from .evaluation import Evaluation, diverged_values, evaluate_batch
 from .records import INFO, counts, info_record, study_name
 from .signals import StopSignals
 from .stale import FAIL_REASON, WORKER, fail_stale_trials, running_trials, waiting_note, worker_tag
-from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage
+from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, open_storage
 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
 
@@ -190,6 +190,8 @@ def fail_unfinished(s: optuna.Study, trials: list[Trial], reason: str) -> int:
             continue
         except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError):
             break
+        except redis.exceptions.RedisError:  # a journal storage on a lost Redis server
+            break
     return n
 
 
@@ -206,7 +208,7 @@ def _tell(
 
 def _round(
     s: optuna.Study,
-    storage: RDBStorage,
+    storage: Storage,
     study: Study,
     c: str,
     asked: list[Trial],

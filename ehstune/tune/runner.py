@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import optuna
-from optuna.storages import RDBStorage
+from optuna.storages import BaseStorage
 from optuna.study import StudyDirection
 
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
@@ -72,7 +72,7 @@ class TuneOptions:
             raise ConfigError("seed", "must be in [0, 2^32)")
 
 
-def create_studies(study: Study, storage: RDBStorage) -> dict[str, optuna.Study]:
+def create_studies(study: Study, storage: BaseStorage) -> dict[str, optuna.Study]:
     """Create (or load) one optuna study per controller."""
     out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)

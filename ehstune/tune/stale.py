@@ -22,6 +22,9 @@ from optuna.storages import RDBStorage
 from optuna.storages._rdb import models
 from optuna.trial import TrialState
 
+from .journal import HeartbeatJournalStorage
+from .storage import Storage
+
 #: Trial system attribute: who asked the trial (``host:pid``).
 WORKER = "ehstune:worker"
 #: Trial system attribute: why ehstune failed the trial (stale, interrupted, ...).
@@ -43,12 +46,8 @@ class Running(NamedTuple):
     has_heartbeat: bool
 
 
-def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
-    """The RUNNING trials of one study with their silence (heartbeats on the storage clock)."""
-    trials = storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,))
-    if not trials:
-        return []
-    ids = [t._trial_id for t in trials]
+def _rdb_idle_s(storage: RDBStorage, ids: list[int]) -> dict[int, float]:
+    """Seconds since the last heartbeat of the trials ``ids`` that have one, on the DB clock."""
     hb = models.TrialHeartbeatModel
     with storage.engine.connect() as conn:
         db_now = conn.execute(sqlalchemy.select(sqlalchemy.func.now())).scalar_one()
@@ -56,13 +55,25 @@ def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
             sqlalchemy.select(hb.trial_id, hb.heartbeat).where(hb.trial_id.in_(ids))
         ).all()
     db_now = db_now.replace(tzinfo=None)  # as optuna does (PostgreSQL returns an aware time)
-    beats = {int(tid): beat.replace(tzinfo=None) for tid, beat in rows}
+    return {int(tid): (db_now - beat.replace(tzinfo=None)).total_seconds() for tid, beat in rows}
+
+
+def running_trials(storage: Storage, study_id: int) -> list[Running]:
+    """The RUNNING trials of one study with their silence (heartbeats on the storage clock:
+    the database's, or a journal's :meth:`~.journal.HeartbeatJournalStorage.clock`)."""
+    trials = storage.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,))
+    if not trials:
+        return []
+    if isinstance(storage, HeartbeatJournalStorage):
+        beats = storage.idle_s(trials)
+    else:
+        beats = _rdb_idle_s(storage, [t._trial_id for t in trials])
     local_now = dt.datetime.now()  # optuna stamps datetime_start with the asker's local clock
     out = []
     for t in trials:
         beat = beats.get(t._trial_id)
         if beat is not None:
-            idle = (db_now - beat).total_seconds()
+            idle = beat
         elif t.datetime_start is not None:
             idle = (local_now - t.datetime_start).total_seconds()
         else:
@@ -72,7 +83,7 @@ def running_trials(storage: RDBStorage, study_id: int) -> list[Running]:
     return out
 
 
-def fail_stale_trials(s: optuna.Study, storage: RDBStorage, grace_s: float) -> list[int]:
+def fail_stale_trials(s: optuna.Study, storage: Storage, grace_s: float) -> list[int]:
     """Fail the RUNNING trials of ``s`` silent for more than ``grace_s``; their numbers.
 
     A trial another process finishes (or fails) first is skipped.
@@ -99,7 +110,7 @@ def fail_stale_trials(s: optuna.Study, storage: RDBStorage, grace_s: float) -> l
     return numbers
 
 
-def fail_trials_of(storage: RDBStorage, study_id: int, workers: set[str], reason: str) -> int:
+def fail_trials_of(storage: Storage, study_id: int, workers: set[str], reason: str) -> int:
     """Fail the RUNNING trials of one study owned by ``workers`` (dead for sure); how many."""
     n = 0
     for r in running_trials(storage, study_id):

@@ -17,6 +17,7 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
 from ..errors import ConfigError, EhstuneError
 from ..fileio import FileWriteError, check_target, ensure_dir
+from .journal import HeartbeatJournalStorage, is_journal_url, journal_claim_lock, open_journal
 
 if TYPE_CHECKING:
     from ..study import Study
@@ -24,6 +25,9 @@ if TYPE_CHECKING:
 HEARTBEAT_S = 2  # worker heartbeat interval [s]
 GRACE_S = 10  # a RUNNING trial without a heartbeat for this long is failed and retried [s]
 MAX_RETRY = 3
+
+#: A tuning storage: an RDB, or a journal (file or Redis) with heartbeats (:mod:`.journal`).
+Storage = RDBStorage | HeartbeatJournalStorage
 
 
 class StorageError(EhstuneError):
@@ -38,7 +42,8 @@ def storage_url(study: Study, storage: str | None, results_root: str | Path) -> 
     """
     url = storage or study.study.storage
     if url:
-        _refuse_memory(url)
+        if not is_journal_url(url):
+            _refuse_memory(url)
         return url
     path = Path(results_root) / study.name / "study.db"
     try:
@@ -81,14 +86,26 @@ def one_line(err: BaseException, limit: int = 200) -> str:
 @contextmanager
 def storage_errors(url: str) -> Iterator[None]:
     """Turn the database errors raised inside the block into one-line :class:`StorageError`."""
+    import redis.exceptions
+
     try:
         yield
-    except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
+    except (
+        sqlalchemy.exc.SQLAlchemyError,
+        optuna.exceptions.StorageInternalError,
+        redis.exceptions.RedisError,
+    ) as err:
         raise StorageError(f"storage {url!r}: {one_line(err)}") from None
 
 
-def open_storage(url: str) -> RDBStorage:
-    """An RDB storage with heartbeats; stale trials are retried with the same parameters."""
+def open_storage(url: str) -> Storage:
+    """An RDB or journal storage with heartbeats; stale trials are retried with the same
+    parameters."""
+    if is_journal_url(url):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+            callback = RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+        return open_journal(url, HEARTBEAT_S, GRACE_S, callback)
     _refuse_memory(url)
     kwargs: dict[str, Any] = {"pool_pre_ping": True}
     if url.startswith("sqlite"):
@@ -168,7 +185,7 @@ class BatchHeartbeat:
     (``nogil=True``) so this thread keeps beating during a long batch.
     """
 
-    def __init__(self, storage: RDBStorage, trial_ids: list[int]) -> None:
+    def __init__(self, storage: Storage, trial_ids: list[int]) -> None:
         self._storage, self._ids = storage, trial_ids
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
@@ -190,14 +207,20 @@ class BatchHeartbeat:
 
 
 @contextmanager
-def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
+def claim_lock(storage: Storage, name: str) -> Iterator[None]:
     """A lock shared by every worker of one storage, held while trials are claimed.
 
     Counting the missing trials and asking for them must be atomic across workers, or two
     workers would both ask for the last ones and overshoot the target. PostgreSQL uses an
-    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database.
+    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database, a
+    journal :func:`~ehstune.tune.journal.journal_claim_lock`.
     """
     from sqlalchemy import text
+
+    if isinstance(storage, HeartbeatJournalStorage):
+        with journal_claim_lock(storage, name):
+            yield
+        return
 
     engine = storage.engine
     dialect = engine.dialect.name

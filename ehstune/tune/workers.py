@@ -20,13 +20,12 @@ from typing import TYPE_CHECKING, Any
 
 import numba
 import optuna
-from optuna.storages import RDBStorage
 
 from ..errors import EhstuneError, Interrupted
 from .records import counts
 from .signals import StopSignals
 from .stale import fail_trials_of, running_trials, waiting_note, worker_tag
-from .storage import GRACE_S, HEARTBEAT_S, open_storage
+from .storage import GRACE_S, HEARTBEAT_S, Storage, open_storage
 
 if TYPE_CHECKING:
     import optuna
@@ -146,7 +145,7 @@ def run_processes(
         )
 
 
-def _stop_workers(procs: list[Any], storage: RDBStorage, studies: dict[str, optuna.Study]) -> None:
+def _stop_workers(procs: list[Any], storage: Storage, studies: dict[str, optuna.Study]) -> None:
     """SIGTERM every worker and wait; a second SIGINT meanwhile kills them and fails the
     trials they left RUNNING."""
     for p in procs:

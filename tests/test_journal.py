@@ -1,0 +1,292 @@
+"""optuna's JournalStorage (file and Redis backends) as ``--storage``: the same trials as
+SQLite, workers, heartbeats and stale trials, SIGKILL and resume, the dashboard, clear errors.
+
+The Redis tests use the server on 127.0.0.1:6379 with a key prefix of their own (deleted
+afterwards), so they run in parallel with each other and with other users of the server.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import time
+import urllib.request
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import optuna
+import pandas as pd
+import pytest
+from optuna.trial import TrialState
+from tuning_helpers import alive, cli, write_study
+
+from ehstune.study import load_study
+from ehstune.tune.journal import HEARTBEAT, HeartbeatJournalStorage, journal_file
+from ehstune.tune.results import load_results
+from ehstune.tune.runner import TuneOptions, tune
+from ehstune.tune.stale import FAIL_REASON, WORKER, running_trials
+from ehstune.tune.storage import claim_lock, open_storage
+
+REDIS = "redis://127.0.0.1:6379/0"
+
+
+def _redis_up() -> bool:
+    import redis
+
+    try:
+        return bool(redis.Redis.from_url(REDIS, socket_connect_timeout=2).ping())
+    except redis.exceptions.RedisError:
+        return False
+
+
+@pytest.fixture
+def redis_url() -> Iterator[str]:
+    """A Redis storage URL with a unique key prefix; its keys are deleted afterwards."""
+    import redis
+
+    if not _redis_up():
+        pytest.skip(f"no Redis server answers on {REDIS}")
+    prefix = f"ehstune-test-{uuid.uuid4().hex[:12]}"
+    yield f"{REDIS}?prefix={prefix}"
+    r = redis.Redis.from_url(REDIS)
+    keys = list(r.scan_iter(f"{prefix}:*"))
+    if keys:
+        r.delete(*keys)
+
+
+@pytest.fixture(params=["file", "redis"])
+def journal_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "file":
+        return f"journal:///{tmp_path / 'study.log'}"
+    return str(request.getfixturevalue("redis_url"))
+
+
+def by_state(url: str, name: str) -> dict[str, list[optuna.trial.FrozenTrial]]:
+    s = optuna.load_study(study_name=name, storage=open_storage(url))
+    out: dict[str, list[optuna.trial.FrozenTrial]] = {}
+    for t in s.get_trials(deepcopy=False):
+        out.setdefault(t.state.name, []).append(t)
+    return out
+
+
+def _comparable(df: pd.DataFrame) -> pd.DataFrame:
+    return df.drop(columns=["duration_s"]).reset_index(drop=True)
+
+
+def test_journal_url_forms(tmp_path: Path) -> None:
+    assert journal_file("journal:///results/x.log") == Path("results/x.log")
+    assert journal_file("journal:////srv/x.log") == Path("/srv/x.log")
+    assert journal_file(REDIS) is None
+    for bad in ("journal://x.log", "journal:///"):
+        with pytest.raises(Exception, match="journal:///PATH"):
+            journal_file(bad)
+
+
+def test_journal_gives_the_sqlite_trials_and_resumes(tmp_path: Path, journal_url: str) -> None:
+    path = write_study(tmp_path, trials=6, population=3, controllers='["bsmc", "stabc"]')
+    sq = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "sq")), quiet=True)
+    opts = TuneOptions(results_root=str(tmp_path / "j"), storage=journal_url)
+    summary = tune(load_study(path), opts, quiet=True)
+    assert summary.counts == sq.counts and summary.storage == journal_url
+    ref = load_results(tmp_path / "sq" / "rel").trials
+    got = load_results(tmp_path / "j" / "rel").trials
+    pd.testing.assert_frame_equal(_comparable(got), _comparable(ref))  # bit-identical
+    more = TuneOptions(results_root=str(tmp_path / "j"), storage=journal_url, trials=9)
+    assert tune(load_study(path), more, quiet=True).counts["bsmc"][0] == 9
+    st = by_state(journal_url, "rel/bsmc")
+    assert set(st) == {"COMPLETE"} and len(st["COMPLETE"]) == 9
+    for t in st["COMPLETE"]:  # every trial beat while it ran, on the backend's clock
+        assert abs(float(t.system_attrs[HEARTBEAT]) - time.time()) < 600
+
+
+def test_journal_heartbeats_and_stale_trials(tmp_path: Path, journal_url: str) -> None:
+    path = write_study(tmp_path, trials=3, population=3)
+    opts = TuneOptions(results_root=str(tmp_path / "r"), storage=journal_url)
+    tune(load_study(path), opts, quiet=True)
+    storage = open_storage(journal_url)
+    assert isinstance(storage, HeartbeatJournalStorage)
+    assert optuna.storages._heartbeat.is_heartbeat_enabled(storage)
+    sid = storage.get_study_id_from_name("rel/bsmc")
+    # a ghost that never beat (killed between ask and its first heartbeat), one that beat long
+    # ago, and a live one
+    ghosts = []
+    for ago in (60.0, 30.0, 0.0):
+        tmpl = optuna.trial.create_trial(state=TrialState.RUNNING)
+        tmpl.datetime_start = dt.datetime.now() - dt.timedelta(seconds=ago)
+        tid = storage.create_new_trial(sid, template_trial=tmpl)
+        storage.set_trial_system_attr(tid, WORKER, f"ghost:{int(ago)}")
+        ghosts.append(tid)
+    storage.set_trial_system_attr(ghosts[1], HEARTBEAT, storage.clock() - 30.0)
+    storage.record_heartbeat(ghosts[2])
+    idle = {r.trial_id: r for r in running_trials(storage, sid)}
+    assert set(idle) == set(ghosts)
+    assert (
+        idle[ghosts[0]].idle_s == pytest.approx(60.0, abs=5) and not idle[ghosts[0]].has_heartbeat
+    )
+    assert idle[ghosts[1]].idle_s == pytest.approx(30.0, abs=5) and idle[ghosts[1]].has_heartbeat
+    assert idle[ghosts[2]].idle_s < 5
+    assert storage._get_stale_trial_ids(sid) == [ghosts[1]]  # optuna's rule: beats only
+    # the live one finishes; a resume fails the two stale ones (retried) and finishes
+    storage.set_trial_state_values(ghosts[2], TrialState.FAIL)
+    storage.record_heartbeat(ghosts[2])  # a late beat on a finished trial is dropped quietly
+    more = TuneOptions(results_root=str(tmp_path / "r"), storage=journal_url, trials=6)
+    assert tune(load_study(path), more, quiet=True).counts["bsmc"][0] == 6
+    st = by_state(journal_url, "rel/bsmc")
+    assert "RUNNING" not in st and len(st["COMPLETE"]) == 6
+    reasons = {t._trial_id: t.system_attrs.get(FAIL_REASON, "") for t in st["FAIL"]}
+    assert reasons[ghosts[0]].startswith("stale: no heartbeat (none sent since its start)")
+    assert reasons[ghosts[1]].startswith("stale: no heartbeat for")
+
+
+def test_claim_lock_excludes_other_processes(tmp_path: Path, journal_url: str) -> None:
+    storage = open_storage(journal_url)
+    code = (
+        "import sys, time; from ehstune.tune.storage import claim_lock, open_storage\n"
+        "s = open_storage(sys.argv[1]); print('ready', flush=True)\n"
+        "with claim_lock(s, 'n'): print(time.time(), flush=True)\n"
+    )
+    with claim_lock(storage, "n"):
+        proc = subprocess.Popen(
+            [cli()[0], "-c", code, journal_url], stdout=subprocess.PIPE, text=True
+        )
+        assert proc.stdout is not None
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(1.0)
+        released = time.time()
+    out, _ = proc.communicate(timeout=60)
+    assert float(out) >= released  # it got the lock only once this process let it go
+    with claim_lock(storage, "n"):  # and it is free again
+        pass
+
+
+@pytest.mark.slow
+def test_two_workers_on_redis_survive_sigkill_rounds(tmp_path: Path, redis_url: str) -> None:
+    """SIGKILL the tuner and its two workers at random moments, resume, and lose nothing."""
+    path = write_study(tmp_path, trials=6, population=3, controllers='["bsmc", "stabc"]')
+    base = cli("tune", str(path), "--storage", redis_url, "--results", str(tmp_path / "r"))
+    base += ["--workers", "2", "--quiet"]
+    first = subprocess.run([*base, "--trials", "6"], capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr
+    rng = random.Random(7)
+    target, kills = 6, 0
+    before = {t.number: t.values for t in by_state(redis_url, "rel/bsmc")["COMPLETE"]}
+    for _ in range(3):
+        target += 6
+        proc = subprocess.Popen(
+            [*base, "--trials", str(target)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
+        try:
+            proc.wait(timeout=rng.uniform(2.0, 8.0))
+        except subprocess.TimeoutExpired:
+            family = _descendants(proc.pid)
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+            deadline = time.monotonic() + 60
+            while any(alive(p) for p in family) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            kills += 1
+        now = {t.number: t.values for t in by_state(redis_url, "rel/bsmc")["COMPLETE"]}
+        assert all(now.get(n) == v for n, v in before.items()), "a COMPLETE trial was lost"
+        before = now
+    assert kills >= 1
+    final = subprocess.run([*base, "--trials", str(target)], capture_output=True, text=True)
+    assert final.returncode == 0, final.stderr
+    for c in ("bsmc", "stabc"):
+        st = by_state(redis_url, f"rel/{c}")
+        assert len(st["COMPLETE"]) == target and set(st) <= {"COMPLETE", "FAIL"}, c
+    assert (load_results(tmp_path / "r" / "rel").trials["state"] == "COMPLETE").sum() == 2 * target
+
+
+def _descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    stat = Path(f"/proc/{entry}/stat").read_text()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[1]) == p:
+                    out.append(int(entry))
+                    todo.append(int(entry))
+    return out
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_on_a_journal_file(tmp_path: Path) -> None:
+    path = write_study(tmp_path, trials=30, population=3, duration=0.3)
+    url = f"journal:///{tmp_path / 'study.log'}"
+    cmd = cli("tune", str(path), "--storage", url, "--results", str(tmp_path / "r"), "--quiet")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        time.sleep(0.3)
+        assert proc.poll() is None, "tune finished before it could be killed"
+        if (tmp_path / "study.log").exists():
+            try:
+                if len(by_state(url, "rel/bsmc").get("COMPLETE", [])) >= 6:
+                    break
+            except KeyError:  # the study is not created yet
+                continue
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate()
+    before = {t.number: t.values for t in by_state(url, "rel/bsmc")["COMPLETE"]}
+    assert 6 <= len(before) < 30
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0, rerun.stderr
+    st = by_state(url, "rel/bsmc")
+    assert len(st["COMPLETE"]) == 30 and set(st) <= {"COMPLETE", "FAIL"}
+    assert all({t.number: t.values for t in st["COMPLETE"]}[n] == v for n, v in before.items())
+
+
+def test_dashboard_serves_a_journal_storage(tmp_path: Path, journal_url: str) -> None:
+    pytest.importorskip("optuna_dashboard", reason="extra 'dashboard' not installed")
+    path = write_study(tmp_path, trials=3, population=3)
+    opts = TuneOptions(results_root=str(tmp_path / "r"), storage=journal_url)
+    tune(load_study(path), opts, quiet=True)
+    for args in (["--storage", journal_url], [str(tmp_path / "r" / "rel")]):  # URL, study.json
+        proc = subprocess.Popen(
+            cli("dashboard", *args, "--port", "0"), stdout=subprocess.PIPE, text=True
+        )
+        try:
+            assert proc.stdout is not None
+            m = re.search(r"http://127\.0\.0\.1:\d+/", proc.stdout.readline())
+            assert m, proc.poll()
+            with urllib.request.urlopen(m.group(0) + "api/studies", timeout=30) as r:
+                studies = json.loads(r.read())["study_summaries"]
+            assert [s["study_name"] for s in studies] == ["rel/bsmc"]
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+@pytest.mark.parametrize(
+    ("url", "says"),
+    [
+        ("journal://x.log", "journal:///PATH"),
+        ("journal:///no/such/dir/x.log", "directory no/such/dir does not exist"),
+        ("redis://127.0.0.1:1/0", "cannot open storage 'redis://127.0.0.1:1/0'"),
+    ],
+)
+def test_bad_journal_urls_are_one_line(tmp_path: Path, url: str, says: str) -> None:
+    path = write_study(tmp_path, trials=2, population=2)
+    proc = subprocess.run(
+        cli("tune", str(path), "--storage", url, "--results", str(tmp_path / "r")),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2
+    err = proc.stderr.strip()
+    assert len(err.splitlines()) == 1 and says in err and "--storage" in err, err
