@@ -7,6 +7,7 @@ import math
 import os
 import queue
 import re
+import shutil
 import subprocess
 import sys
 import threading
@@ -120,25 +121,30 @@ def test_dashboard_reads_the_study(tuned: tuple[Path, Any]) -> None:
             assert set(served) == set(rows.index)
             for n, t in served.items():
                 row = rows.loc[n]
-                assert t["state"] == "Complete"
                 # the dashboard's own rule: feasible iff every constraint value is <= 0
                 assert all(v <= 0 for v in t["constraints"]) == bool(row["feasible"]), n
                 assert len(t["constraints"]) >= 1
+                if row["diverged"]:  # PRUNED, without values: on no plot, in no front
+                    assert t["state"] == "Pruned" and "values" not in t, n
+                    info = next(a for a in t["user_attrs"] if a["key"] == "ehstune")["value"]
+                    assert "diverged in" in json.loads(info)["reason"]
+                    continue
+                assert t["state"] == "Complete"
                 values = t["values"]
                 assert all(isinstance(v, float) and math.isfinite(v) for v in values), n
-                if row["diverged"]:  # told the metrics' bounds (see metric_ceilings)
-                    assert values == pytest.approx([ceil[k] for k in names], rel=1e-12)
                 for name, v in zip(names, values, strict=True):
-                    assert v <= ceil[name] + 1e-9  # on the metrics' scale, no 1e12 penalty
-                    if not row["diverged"]:
-                        assert v == pytest.approx(float(row[name]), rel=1e-12)
-                        assert v < ceil[name] or name == "saturation"  # the bound holds
-            best = detail["best_trials"]  # the dashboard's front of all COMPLETE trials
+                    assert v == pytest.approx(float(row[name]), rel=1e-12)
+                    assert v < ceil[name] or name == "saturation"  # the bound holds
+            best = detail["best_trials"]  # the dashboard's front of the COMPLETE trials
             assert best, "no Pareto front served"
             for t in best:
                 assert not rows.loc[t["number"], "diverged"]  # dominated by any finished trial
             # the front its Pareto plot draws (non-dominated feasible trials) is the report's
-            feas = [t for t in served.values() if all(v <= 0 for v in t["constraints"])]
+            feas = [
+                t
+                for t in served.values()
+                if t["state"] == "Complete" and all(v <= 0 for v in t["constraints"])
+            ]
             drawn = {t["number"] for t in feas if not any(_dominates(o, t) for o in feas)}
             ours = set(front(trials[trials["controller"] == c], names)["trial"])
             assert drawn == ours and ours
@@ -179,3 +185,123 @@ def test_dashboard_storage_prefers_the_results_database(tmp_path: Path) -> None:
     assert dashboard_storage(tmp_path, "postgresql://h/other") == "postgresql://h/other"
     (tmp_path / "study.db").unlink()
     assert dashboard_storage(tmp_path) == "postgresql://h/db"
+
+
+CHROMIUM = shutil.which("chromium")
+
+
+SI = {"k": 1e3, "M": 1e6, "G": 1e9, "m": 1e-3, "μ": 1e-6, "µ": 1e-6, "n": 1e-9}
+
+
+def _tick_value(text: str) -> float | None:
+    """A plotly tick label as a number ("2.5k" = 2500, "−1" = -1), None when not numeric."""
+    t = text.replace("−", "-").replace(",", "")
+    scale = SI.get(t[-1:], 1.0) if t else 1.0
+    try:
+        return float(t[:-1] if scale != 1.0 else t) * scale
+    except ValueError:
+        return None
+
+
+def _plots(dom: str) -> dict[str, dict[str, Any]]:
+    """Per plotly figure of a page (by its element id): tick values of both axes, axis
+    titles and the number of markers drawn."""
+    starts = [
+        (m.start(), m.group(1) or m.group(2))
+        for m in re.finditer(
+            r'<div[^>]*?id="([^"]+)"[^>]*class="[^"]*js-plotly-plot'
+            r'|<div[^>]*class="[^"]*js-plotly-plot[^"]*"[^>]*?id="([^"]+)"',
+            dom,
+        )
+    ]
+    out = {}
+    for (s, name), (e, _) in zip(starts, [*starts[1:], (len(dom), "")], strict=True):
+        seg = dom[s:e]
+
+        def ticks(axis: str, seg: str = seg) -> list[float]:
+            found = re.findall(rf'class="{axis}tick"><text[^>]*data-unformatted="([^"]*)"', seg)
+            return [v for v in map(_tick_value, found) if v is not None]
+
+        out[name] = {
+            "x": ticks("x"),
+            "y": ticks("y"),
+            "titles": re.findall(r'class="[xy]title"[^>]*>([^<]*)<', seg),
+            "points": len(re.findall(r'class="point"', seg)),
+        }
+    return out
+
+
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)"
+)
+def test_dashboard_plots_in_chromium_are_on_the_feasible_scale(
+    tuned: tuple[Path, Any], tmp_path: Path
+) -> None:
+    """The dashboard's Pareto and history plots, rendered by headless Chromium: they draw
+    the COMPLETE trials only (diverged ones are PRUNED) and their axes span those trials'
+    values, not the diverged trials' ceilings (66.4°, 400 V²)."""
+    pytest.importorskip("optuna_dashboard", reason="extra 'dashboard' not installed")
+    results, study = tuned
+    trials = pd.read_parquet(results / "trials.parquet")
+    names = list(study.objectives.names)
+    ceil = metric_ceilings(study)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ehstune", "dashboard", str(results), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        m = re.search(r"http://127\.0\.0\.1:(\d+)/", _first_line(proc, timeout=60))
+        assert m, proc.poll()
+        base = m.group(0)
+        ids = {
+            s["study_name"]: s["study_id"] for s in _get(base + "api/studies")["study_summaries"]
+        }
+        low_axes = 0
+        for c in study.study.controllers:
+            rows = trials[(trials["controller"] == c) & (trials["state"] != "BASELINE")]
+            done = rows[rows["state"] == "COMPLETE"]
+            assert rows["diverged"].any() and not done["diverged"].any()
+            url = f"{base}dashboard/studies/{ids[f'{study.name}/{c}']}"
+            shot = tmp_path / f"{c}.png"
+            args = [
+                str(CHROMIUM),
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                f"--user-data-dir={tmp_path / 'profile'}",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+                "--no-first-run",
+                "--window-size=1400,2400",
+                "--virtual-time-budget=20000",
+            ]
+            dom = subprocess.run(
+                [*args, "--dump-dom", url], capture_output=True, text=True, timeout=180
+            ).stdout
+            subprocess.run([*args, f"--screenshot={shot}", url], capture_output=True, timeout=180)
+            assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+            plots = _plots(dom)
+            pareto, history = plots["graph-pareto-front"], plots["plot-history"]
+            assert history["titles"] == ["Trial", names[0]]
+            # one marker per COMPLETE trial: the diverged (PRUNED) ones are not drawn
+            assert pareto["points"] == len(done) and history["points"] == len(done)
+            for axis, ticks, name in (
+                ("Pareto x", pareto["x"], names[0]),
+                ("Pareto y", pareto["y"], names[1]),
+                ("history y", history["y"], names[0]),
+            ):
+                top = float(done[name].max())
+                # the axis ends within a tick step of the largest COMPLETE value ...
+                step = ticks[1] - ticks[0]
+                assert top - step <= max(ticks) <= top * 1.1 + step, (c, axis, ticks, top)
+                # ... not at the ceiling a diverged trial used to be told (unless one reaches it)
+                if top < 0.5 * ceil[name]:
+                    assert max(ticks) < 0.6 * ceil[name], (c, axis, ticks)
+                    low_axes += 1
+        assert low_axes >= 2  # the check above has bitten
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

@@ -24,7 +24,7 @@ import optuna
 import pandas as pd
 import pytest
 from optuna.trial import TrialState
-from tuning_helpers import alive, cli, write_study
+from tuning_helpers import alive, cli, evaluated, write_study
 
 from ehstune.study import load_study
 from ehstune.tune.journal import HEARTBEAT, HeartbeatJournalStorage, journal_file
@@ -100,7 +100,7 @@ def test_journal_gives_the_sqlite_trials_and_resumes(tmp_path: Path, journal_url
     more = TuneOptions(results_root=str(tmp_path / "j"), storage=journal_url, trials=9)
     assert tune(load_study(path), more, quiet=True).counts["bsmc"][0] == 9
     st = by_state(journal_url, "rel/bsmc")
-    assert set(st) == {"COMPLETE"} and len(st["COMPLETE"]) == 9
+    assert set(st) <= {"COMPLETE", "PRUNED"} and evaluated(st) == 9
     for t in st["COMPLETE"]:  # every trial beat while it ran, on the backend's clock
         assert abs(float(t.system_attrs[HEARTBEAT]) - time.time()) < 600
 
@@ -138,7 +138,7 @@ def test_journal_heartbeats_and_stale_trials(tmp_path: Path, journal_url: str) -
     more = TuneOptions(results_root=str(tmp_path / "r"), storage=journal_url, trials=6)
     assert tune(load_study(path), more, quiet=True).counts["bsmc"][0] == 6
     st = by_state(journal_url, "rel/bsmc")
-    assert "RUNNING" not in st and len(st["COMPLETE"]) == 6
+    assert "RUNNING" not in st and evaluated(st) == 6
     reasons = {t._trial_id: t.system_attrs.get(FAIL_REASON, "") for t in st["FAIL"]}
     assert reasons[ghosts[0]].startswith("stale: no heartbeat (none sent since its start)")
     assert reasons[ghosts[1]].startswith("stale: no heartbeat for")
@@ -202,8 +202,9 @@ def test_two_workers_on_redis_survive_sigkill_rounds(tmp_path: Path, redis_url: 
     assert final.returncode == 0, final.stderr
     for c in ("bsmc", "stabc"):
         st = by_state(redis_url, f"rel/{c}")
-        assert len(st["COMPLETE"]) == target and set(st) <= {"COMPLETE", "FAIL"}, c
-    assert (load_results(tmp_path / "r" / "rel").trials["state"] == "COMPLETE").sum() == 2 * target
+        assert evaluated(st) == target and set(st) <= {"COMPLETE", "PRUNED", "FAIL"}, c
+    states = load_results(tmp_path / "r" / "rel").trials["state"]
+    assert states.isin(["COMPLETE", "PRUNED"]).sum() == 2 * target
 
 
 def _descendants(pid: int) -> list[int]:
@@ -245,7 +246,7 @@ def test_sigkill_and_resume_on_a_journal_file(tmp_path: Path) -> None:
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     st = by_state(url, "rel/bsmc")
-    assert len(st["COMPLETE"]) == 30 and set(st) <= {"COMPLETE", "FAIL"}
+    assert evaluated(st) == 30 and set(st) <= {"COMPLETE", "PRUNED", "FAIL"}
     assert all({t.number: t.values for t in st["COMPLETE"]}[n] == v for n, v in before.items())
 
 

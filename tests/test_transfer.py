@@ -202,7 +202,7 @@ def test_twin_results_are_the_ideal_loop_of_the_same_scenarios(tuned: tuple[Path
     assert twin.scenarios.digest() == main.scenarios.without_effects().digest()
     np.testing.assert_array_equal(twin.scenarios.friction, main.scenarios.friction)
     for res in (main, twin):
-        done = res.trials[(res.trials["state"] == "COMPLETE")]
+        done = res.trials[res.trials["state"].isin(["COMPLETE", "PRUNED"])]
         assert len(done) == 11 and sorted(done["trial"]) == list(range(11))
 
 

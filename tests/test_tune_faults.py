@@ -25,7 +25,7 @@ from typing import Any
 import optuna
 import pytest
 import sqlalchemy
-from tuning_helpers import alive, by_state, children, cli, write_study
+from tuning_helpers import alive, by_state, children, cli, evaluated, write_study
 
 from ehstune.tune.baseline import BASELINE
 from ehstune.tune.results import load_results
@@ -184,8 +184,8 @@ def _run_rounds(
     assert final.returncode == 0, final.stderr
     for c in controllers:
         st = by_state(url, f"{name}/{c}")
-        assert len(st["COMPLETE"]) == target, c
-        assert set(st) <= {"COMPLETE", "FAIL"}, sorted(st)
+        assert evaluated(st) == target, c
+        assert set(st) <= {"COMPLETE", "PRUNED", "FAIL"}, sorted(st)
     after, base = _snapshot(url, name, controllers)
     assert all(after.get(k) == v for k, v in before.items())
     assert set(base) == set(controllers)  # all have paper gains
@@ -193,7 +193,7 @@ def _run_rounds(
     paper = res.trials[res.trials["is_paper"]]
     assert sorted(paper["controller"]) == sorted(controllers)
     assert set(paper["state"]) == {"BASELINE"}
-    assert (res.trials["state"] == "COMPLETE").sum() == len(controllers) * target
+    assert res.trials["state"].isin(["COMPLETE", "PRUNED"]).sum() == len(controllers) * target
     if storage:
         for c in controllers:
             optuna.delete_study(study_name=f"{name}/{c}", storage=storage)

@@ -19,7 +19,7 @@ from typing import Any
 import optuna
 import pytest
 from optuna.trial import TrialState
-from tuning_helpers import alive, by_state, children, cli, count_complete, write_study
+from tuning_helpers import alive, by_state, children, cli, count_complete, evaluated, write_study
 
 from ehstune.errors import ConfigError, EhstuneError
 from ehstune.study import load_study
@@ -59,7 +59,7 @@ def test_running_trial_without_heartbeat_is_failed_and_waited_for_aloud(
     err = capsys.readouterr().err
     assert "waiting for 1 RUNNING trial of worker ghost:1 (silent, stale in" in err
     st = by_state(url, "rel/bsmc")
-    assert "RUNNING" not in st and "WAITING" not in st and len(st["COMPLETE"]) == 8
+    assert "RUNNING" not in st and "WAITING" not in st and evaluated(st) == 8
     (failed,) = (t for t in st["FAIL"] if t.number == ghost)
     assert failed.system_attrs[FAIL_REASON].startswith("stale: no heartbeat (none sent")
     row = load_results(root / "rel").trials.query(f"trial == {ghost}").iloc[0]
@@ -160,11 +160,11 @@ def test_signal_fails_the_round_and_exits_with_one_line(
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert err.startswith(f"ehstune tune: interrupted by {sig.name}")
     st = by_state(url, "rel/bsmc")
-    assert set(st) <= {"COMPLETE", "FAIL"}
+    assert set(st) <= {"COMPLETE", "PRUNED", "FAIL"}
     reasons = {t.system_attrs[FAIL_REASON] for t in st.get("FAIL", [])}
     assert reasons <= {f"interrupted by {sig.name}"}
     trials = load_results(root / "rel").trials
-    assert (trials["state"] == "COMPLETE").sum() == len(st["COMPLETE"])  # results written
+    assert trials["state"].isin(["COMPLETE", "PRUNED"]).sum() == evaluated(st)  # written
 
 
 @pytest.mark.slow

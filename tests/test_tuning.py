@@ -111,7 +111,7 @@ def test_other_samplers(tmp_path: Path, sampler: str) -> None:
     s = tune(load_study(path), TuneOptions(results_root=str(tmp_path / "r")), quiet=True)
     assert s.counts["stabc"][0] == 6
     trials = load_results(tmp_path / "r" / "tiny").trials
-    trials = trials[trials["state"] == "COMPLETE"]
+    trials = trials[trials["state"].isin(["COMPLETE", "PRUNED"])]  # PRUNED: diverged
     assert trials["eta2"].nunique() == 6  # the sampler proposed distinct points
 
 
@@ -178,7 +178,7 @@ def test_infeasible_paper_constraint_completes(tmp_path: Path) -> None:
         timeout=600,
     )
     assert proc.returncode == 0, proc.stderr
-    assert "stabc: 8 complete trials, 0 feasible" in proc.stdout
+    assert "stabc: 8 evaluated trials, 0 feasible" in proc.stdout
     assert "no trial is feasible" in proc.stdout
     res = load_results(root / "tiny")
     assert not res.trials["feasible"].any()
@@ -226,12 +226,12 @@ def test_sigkill_and_resume(tmp_path: Path) -> None:
     assert rerun.returncode == 0, rerun.stderr
     for name in ("tiny/bsmc", "tiny/stabc"):
         st = states(url, name)
-        assert len(st["COMPLETE"]) == 40
+        assert len(st["COMPLETE"]) + len(st.get("PRUNED", [])) == 40
         assert "RUNNING" not in st and "WAITING" not in st
     after = {t.number: tuple(t.values) for t in states(url, "tiny/bsmc")["COMPLETE"]}
     assert all(after[n] == v for n, v in before.items())  # nothing completed was lost
     res = load_results(root / "tiny")
-    assert (res.trials["state"] == "COMPLETE").sum() == 80
+    assert res.trials["state"].isin(["COMPLETE", "PRUNED"]).sum() == 80
 
 
 @pytest.mark.slow
@@ -261,11 +261,12 @@ def test_four_workers_on_postgresql(tmp_path: Path) -> None:
         assert proc.returncode == 0, proc.stderr
         for c in ("bsmc", "stabc"):
             st = states(url, f"{name}/{c}")
-            assert len(st["COMPLETE"]) == 24
-            assert set(st) <= {"COMPLETE", "FAIL"}
+            done = st["COMPLETE"] + st.get("PRUNED", [])
+            assert len(done) == 24
+            assert set(st) <= {"COMPLETE", "PRUNED", "FAIL"}
             # workers are seeded apart; identically seeded ones would repeat each other's whole
             # first generation (12 proposals, 3 distinct). NSGA-II children may still repeat.
-            params = {tuple(sorted(t.params.items())) for t in st["COMPLETE"]}
+            params = {tuple(sorted(t.params.items())) for t in done}
             assert len(params) >= 18, f"{24 - len(params)} duplicated proposals"
     finally:
         for c in ("bsmc", "stabc"):

@@ -91,9 +91,15 @@ def alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[1].split()[0] != "Z"
 
 
+def evaluated(st: dict[str, list[optuna.trial.FrozenTrial]]) -> int:
+    """Evaluated trials of a :func:`by_state` result: COMPLETE, and PRUNED (diverged)."""
+    return len(st.get("COMPLETE", [])) + len(st.get("PRUNED", []))
+
+
 def count_complete(db: Path, name: str) -> int:
-    """COMPLETE trials of study ``name`` in SQLite file ``db``, read-only (0 while the file or
-    its schema does not exist yet: opening it through optuna would race the tuner's schema)."""
+    """Evaluated (COMPLETE or PRUNED) trials of study ``name`` in SQLite file ``db``, read-only
+    (0 while the file or its schema does not exist yet: opening it through optuna would race the
+    tuner's schema)."""
     import sqlite3
 
     if not db.exists():
@@ -102,7 +108,7 @@ def count_complete(db: Path, name: str) -> int:
         with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30) as conn:
             (n,) = conn.execute(
                 "SELECT count(*) FROM trials JOIN studies USING (study_id) "
-                "WHERE study_name = ? AND state = 'COMPLETE'",
+                "WHERE study_name = ? AND state IN ('COMPLETE', 'PRUNED')",
                 (name,),
             ).fetchone()
     except sqlite3.Error:

@@ -335,7 +335,7 @@ def export_from_results(
         raise ExportError(f"{res.path}: {controller} has no trial {number}")
     row = rows.iloc[0]
     if row["state"] != "COMPLETE" or bool(row["diverged"]):
-        why = "diverged" if row["state"] == "COMPLETE" else f"is {row['state']}"
+        why = "diverged" if bool(row["diverged"]) else f"is {row['state']}"
         raise ExportError(f"{res.path}: {controller} trial {number} {why}; refusing to export it")
     spec = get(controller)
     gains = spec.make_gains(

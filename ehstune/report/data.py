@@ -23,7 +23,7 @@ from ..controllers import REGISTRY, Gains, all_gain_columns, get
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from ..tune import pareto
-from ..tune.results import BASELINE_STATE, Results, load_results
+from ..tune.results import BASELINE_STATE, EVALUATED_STATES, Results, load_results
 from . import resim as report_resim
 from .resim import Resimulation
 from .style import label, report_order
@@ -139,7 +139,7 @@ def _controller_report(res: Results, c: str, objectives: list[str]) -> Controlle
     # The paper baseline row; results of older versions flag a COMPLETE trial instead.
     paper = rows[rows["is_paper"].astype(bool) & rows["state"].isin([BASELINE_STATE, "COMPLETE"])]
     paper = paper.sort_values("state", key=lambda s: s != BASELINE_STATE, kind="stable")
-    done = t[t["state"] == "COMPLETE"] if len(t) else t
+    done = t[t["state"].isin(EVALUATED_STATES)] if len(t) else t
     counts = {
         "trials": len(t),
         "complete": len(done),

@@ -18,6 +18,7 @@ import pandas as pd
 
 from ..sim.metrics import METRICS
 from ..tune import pareto
+from ..tune.results import EVALUATED_STATES
 from .data import ReportData
 from .limits import limit_comparison, limit_value, valve_included
 from .plotting import draw_channel
@@ -63,7 +64,7 @@ def log_axes(data: ReportData) -> dict[str, bool]:
 def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]) -> None:
     for pos, (c, r) in enumerate(data.controllers.items()):
         col, name = colour(c), label(c)
-        t = r.trials[r.trials["state"] == "COMPLETE"] if len(r.trials) else r.trials
+        t = r.trials[r.trials["state"].isin(EVALUATED_STATES)] if len(r.trials) else r.trials
         if t.empty:
             continue
         feas = t["feasible"].astype(bool)

@@ -20,6 +20,7 @@ from typing import Any
 import pandas as pd
 
 from ..sim.metrics import METRICS
+from ..tune.results import EVALUATED_STATES
 from .fmt import fmt, pct, times
 from .limits import valve_text
 
@@ -108,7 +109,7 @@ def _trial_lines(
     rows = []
     for c in controllers:
         t = trials[(trials["controller"] == c) & (trials["trial"] >= 0)]
-        done = t[t["state"] == "COMPLETE"]
+        done = t[t["state"].isin(EVALUATED_STATES)]
         n_front = "—" if fronts is None else str(int((fronts["controller"] == c).sum()))
         rows.append(
             [
@@ -122,7 +123,7 @@ def _trial_lines(
         )
     out = ["### Trials (`trials.parquet`, `fronts.csv`)", ""]
     out += _table(
-        ["controller", "trials", "COMPLETE", "feasible", "diverged", "front points"], rows
+        ["controller", "trials", "evaluated", "feasible", "diverged", "front points"], rows
     )
     paper = trials[trials["is_paper"]]
     if len(paper):

@@ -31,6 +31,7 @@ from ..sim.factors import factor_box
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch
+from ..tune.results import EVALUATED_STATES
 from .data import ReportData, _enforced
 
 #: z of a two-sided 95 % interval.
@@ -234,7 +235,7 @@ def certificate_counts(d: ReportData) -> dict[str, CertificateCount]:
         if not known or not checks_of(c):
             basis = ()
         t = r.trials
-        done = t[t["state"] == "COMPLETE"] if len(t) else t
+        done = t[t["state"].isin(EVALUATED_STATES)] if len(t) else t
         if not basis or not len(done):
             out[c] = CertificateCount(c, basis, bool(enforced), 0, 0)
             continue

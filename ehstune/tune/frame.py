@@ -3,8 +3,10 @@
 Optuna trials keep their number and state. The paper baseline of a controller
 (:mod:`.baseline`) is one more row with ``trial = -1`` (:data:`BASELINE_TRIAL`),
 ``state = "BASELINE"`` and ``is_paper = True``; optuna trials have ``is_paper = False``.
-A FAIL row's ``reason`` says why ehstune failed it (stale, interrupted) when it did. With a
-reference governor on, the last columns are its parameters (``governor_<name>``, the trial's).
+A diverged trial is PRUNED (:func:`.records.told_state`) with its metrics (+inf) and reason
+from its info record. A FAIL row's ``reason`` says why ehstune failed it (stale, interrupted)
+when it did. With a reference governor on, the last columns are its parameters
+(``governor_<name>``, the trial's).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from optuna.trial import FrozenTrial, TrialState
 from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ..sim.metrics import METRIC_NAMES
 from .baseline import baseline_record
-from .records import trial_info, unjson
+from .records import EVALUATED, trial_info, unjson
 from .results import BASELINE_STATE, BASELINE_TRIAL, TRIAL_BASE_COLUMNS, gain_columns
 from .stale import FAIL_REASON
 
@@ -49,7 +51,7 @@ def _row(c: str, info: dict[str, Any], complete: bool) -> dict[str, Any]:
 
 def _trial_row(c: str, t: FrozenTrial, gain_cols: tuple[str, ...]) -> dict[str, Any]:
     info = trial_info(t)
-    row = _row(c, info, t.state == TrialState.COMPLETE)
+    row = _row(c, info, t.state in EVALUATED)
     row.update(trial=t.number, state=t.state.name, is_paper=False)
     if t.state == TrialState.FAIL and not row["reason"]:
         row["reason"] = str(t.system_attrs.get(FAIL_REASON, ""))

@@ -28,8 +28,8 @@ from ..sim.governor import Governor
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .dashboard import record_constraints
-from .evaluation import Evaluation, diverged_values, evaluate_batch
-from .records import INFO, counts, info_record, study_name
+from .evaluation import Evaluation, evaluate_batch
+from .records import INFO, counts, info_record, study_name, told_state
 from .signals import StopSignals
 from .stale import FAIL_REASON, WORKER, fail_stale_trials, running_trials, waiting_note, worker_tag
 from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, open_storage
@@ -107,7 +107,7 @@ def run_worker(
     worker: int = 0,
     note: Callable[[str], None] | None = None,
 ) -> None:
-    """Work on every controller's study until each has ``target`` COMPLETE trials.
+    """Work on every controller's study until each has ``target`` evaluated trials.
 
     Each round asks up to one population of trials, evaluates them in one kernel call and
     tells them. ``worker`` is this worker's index, which enters its sampler seed; ``note``
@@ -201,8 +201,9 @@ def _tell(
     """Store constraints (by name and as the dashboard's list), one info record, the values."""
     record_constraints(trial, ev.constraints)
     trial.set_user_attr(INFO, info_record(ev, gains, gov))
-    frozen = s.tell(trial, ev.values)
-    if frozen.state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
+    state = told_state(ev.diverged)
+    frozen = s.tell(trial, ev.values if state == TrialState.COMPLETE else None, state=state)
+    if frozen.state != state:  # optuna refused the values: never loop on that
         raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
 
 
@@ -242,7 +243,7 @@ def _round(
             record_constraints(t, {"invalid_gains": 1.0})
             info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
             t.set_user_attr(INFO, info)
-            s.tell(t, diverged_values(study))
+            s.tell(t, state=told_state(True))
             told.add(t.number)
     except BaseException as err:
         fail_unfinished(s, [t for t in asked if t.number not in told], _why(err))

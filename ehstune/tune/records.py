@@ -22,6 +22,24 @@ from .evaluation import Evaluation
 #: User attribute of a trial holding its info record.
 INFO = "ehstune"
 
+#: States of an evaluated trial: COMPLETE (told its objective values), or PRUNED (it diverged,
+#: or its gains could not be simulated: stored without values, see :func:`told_state`).
+EVALUATED = (TrialState.COMPLETE, TrialState.PRUNED)
+
+
+def told_state(diverged: bool) -> TrialState:
+    """The state an evaluated trial is stored in: PRUNED when it diverged (or its gains were
+    invalid), else COMPLETE.
+
+    A diverged trial has no objective values to plot (its metrics are infinite); told as the
+    metrics' finite ceilings (66.4°, 400 V², ...) they set optuna-dashboard's axes and bury the
+    feasible points. PRUNED trials are drawn by neither its Pareto nor its history plot. Its
+    reason and metrics stay in the info record, its constraints (``divergence`` = +1) on the
+    trial: TPE ranks it among the infeasible trials by their violation as before; NSGA-II
+    fills each generation with COMPLETE trials (diverged ones no longer take places in it).
+    """
+    return TrialState.PRUNED if diverged else TrialState.COMPLETE
+
 
 def study_name(study: Study, controller: str) -> str:
     """Name of the optuna study of ``controller``: ``<study>/<controller>``."""
@@ -60,8 +78,9 @@ def info_record(ev: Evaluation, gains: Gains, governor: Governor | None = None) 
 
 
 def counts(s: optuna.Study) -> tuple[int, int, int]:
-    """(complete, running, feasible) trial counts of one controller's study."""
-    trials = s.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.RUNNING))
-    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    """(evaluated, running, feasible) trial counts of one controller's study (evaluated:
+    :data:`EVALUATED`, which the ``trials`` target counts)."""
+    trials = s.get_trials(deepcopy=False, states=(*EVALUATED, TrialState.RUNNING))
+    done = [t for t in trials if t.state in EVALUATED]
     feas = sum(1 for t in done if trial_info(t).get("feasible"))
     return len(done), len(trials) - len(done), feas

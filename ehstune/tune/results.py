@@ -31,7 +31,7 @@ from ..study import Study, parse_study
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "controller",  # a registered controller name
     "trial",  # optuna trial number within the controller's study; -1 for the paper baseline
-    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...; BASELINE for the paper baseline
+    "state",  # optuna state name: COMPLETE, PRUNED (diverged), FAIL, RUNNING; BASELINE (paper)
     "feasible",  # all enforced constraints <= 0 and not diverged
     "diverged",  # any scenario diverged
     "reason",  # why infeasible ("" when feasible); for FAIL why ehstune failed it
@@ -55,6 +55,9 @@ IDEAL_DIR = "ideal"
 #: ``trial`` and ``state`` of the paper baseline row (not an optuna trial).
 BASELINE_TRIAL = -1
 BASELINE_STATE = "BASELINE"
+#: ``state`` of the evaluated trials: COMPLETE, and PRUNED for a diverged one (or invalid
+#: gains), stored without objective values (:func:`ehstune.tune.records.told_state`).
+EVALUATED_STATES = ("COMPLETE", "PRUNED")
 
 
 def study_dir(name: str, root: str | Path = "results") -> Path:

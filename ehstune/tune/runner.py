@@ -95,7 +95,7 @@ class TuneSummary(NamedTuple):
 
     results_dir: Path
     storage: str
-    counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
+    counts: dict[str, tuple[int, int]]  # controller → (evaluated, feasible)
     wall_s: float
     files: list[Path]
     twin: TuneSummary | None = None
@@ -104,11 +104,11 @@ class TuneSummary(NamedTuple):
         lines = [f"storage: {self.storage}"]
         for c, (done, feas) in self.counts.items():
             note = "" if feas else "  — no trial is feasible under the enforced constraints"
-            lines.append(f"{c}: {done} complete trials, {feas} feasible{note}")
+            lines.append(f"{c}: {done} evaluated trials, {feas} feasible{note}")
         if self.twin is not None:
             lines.append("ideal twin (every deployment effect off, for the transfer gap):")
             for c, (done, feas) in self.twin.counts.items():
-                lines.append(f"  {c}: {done} complete trials, {feas} feasible")
+                lines.append(f"  {c}: {done} evaluated trials, {feas} feasible")
         lines.append(f"wall time: {self.wall_s:.1f} s")
         lines.append(f"results in {self.results_dir}/:")
         lines += [f"  {p.relative_to(self.results_dir)}" for p in self.files]
