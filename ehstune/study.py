@@ -55,7 +55,7 @@ class StudyMeta(BaseModel):
     sampler: Sampler = "nsga2"
     population: int = Field(32, ge=2, le=4096)  # trials asked and evaluated per kernel call
     controllers: list[str] = Field(default_factory=lambda: list(names()), min_length=1)
-    storage: str | None = None  # optuna RDB URL; default SQLite in results/<name>/study.db
+    storage: str | None = None  # optuna storage URL (RDB, journal:///, redis://); default SQLite
     description: str = ""
 
     @model_validator(mode="after")

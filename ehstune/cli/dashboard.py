@@ -9,7 +9,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "results", nargs="?", metavar="RESULTS_DIR", help="results directory of `ehstune tune`"
     )
-    p.add_argument("--storage", help="optuna RDB URL (instead of RESULTS_DIR)")
+    p.add_argument(
+        "--storage",
+        help="optuna storage URL: RDB, journal:///FILE or redis://... (not RESULTS_DIR)",
+    )
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0 = any free one)")
 

@@ -17,7 +17,11 @@ FLAG_NAMES = {"results_root": "--results"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("study", help="study TOML file")
     p.add_argument("--trials", type=int, help="total COMPLETE trials per controller")
-    p.add_argument("--storage", help="optuna RDB URL (default sqlite:///results/<name>/study.db)")
+    p.add_argument(
+        "--storage",
+        help="optuna storage: RDB URL (default sqlite:///results/<name>/study.db), "
+        "journal:///FILE or redis://HOST:PORT/DB",
+    )
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     p.add_argument("--seed", type=seed_arg, help="override [study].seed (samplers and scenarios)")
     p.add_argument("--results", default="results", help="results root directory")

@@ -61,7 +61,9 @@ class TuneOptions:
     """Options of one ``tune`` run (overrides of the study file)."""
 
     trials: int | None = None  # total target per controller; None = [study].trials
-    storage: str | None = None  # optuna RDB URL; None = [study].storage or SQLite default
+    storage: str | None = (
+        None  # optuna storage URL (RDB, journal, Redis); None = [study].storage or SQLite
+    )
     seed: int | None = None  # None = [study].seed
     results_root: str = "results"
 
