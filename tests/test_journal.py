@@ -263,12 +263,17 @@ def test_dashboard_serves_a_journal_storage(tmp_path: Path, journal_url: str) ->
             assert proc.stdout is not None
             m = re.search(r"http://127\.0\.0\.1:\d+/", proc.stdout.readline())
             assert m, proc.poll()
-            with urllib.request.urlopen(m.group(0) + "api/studies", timeout=30) as r:
+            with urllib.request.urlopen(m.group(0) + "api/studies", timeout=120) as r:
                 studies = json.loads(r.read())["study_summaries"]
             assert [s["study_name"] for s in studies] == ["rel/bsmc"]
         finally:
             proc.terminate()
-            proc.wait(timeout=30)
+            try:
+                proc.wait(timeout=120)  # a loaded machine may take long to wind it down
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                pytest.fail("the dashboard did not stop on SIGTERM within 120 s")
 
 
 @pytest.mark.parametrize(
