@@ -305,3 +305,31 @@ def test_dashboard_plots_in_chromium_are_on_the_feasible_scale(
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_pruned_diverged_trials_downstream(tuned: tuple[Path, Any], tmp_path: Path) -> None:
+    """The diverged trials of a real study are PRUNED rows: counted towards the target, with
+    their metrics (+inf) and reason, on no front, never recommended nor exported."""
+    from ehstune.deploy.exportdir import ExportError, export_from_results
+    from ehstune.tune.pareto import recommend
+    from ehstune.tune.results import load_results
+
+    results, study = tuned
+    res = load_results(results)
+    names = list(study.objectives.names)
+    for c in study.study.controllers:
+        rows = res.controller_trials(c)
+        rows = rows[rows["trial"] >= 0]
+        assert len(rows) == study.study.trials  # the target counts COMPLETE and PRUNED
+        pruned = rows[rows["state"] == "PRUNED"]
+        assert set(rows["state"]) == {"COMPLETE", "PRUNED"}
+        assert pruned["diverged"].all() and not pruned["feasible"].any()
+        assert (rows["state"] == "PRUNED").equals(rows["diverged"].astype(bool))
+        assert pruned["reason"].str.startswith("diverged in").all()
+        assert (pruned["rms_error_deg"] == math.inf).all()
+        assert (pruned["constraint_max"] > 0).all()  # the divergence constraint
+        assert not set(front(rows, names)["trial"]) & set(pruned["trial"])
+        assert recommend(rows, names, study.report) not in set(pruned["trial"])
+        n = int(pruned["trial"].iloc[0])
+        with pytest.raises(ExportError, match=f"trial {n} diverged"):
+            export_from_results(results, c, tmp_path / f"x_{c}", pick=f"trial:{n}")
