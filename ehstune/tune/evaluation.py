@@ -33,10 +33,12 @@ DIVERGED_PEAK_FACTOR = 100.0
 
 
 def metric_ceilings(study: Study) -> dict[str, float]:
-    """Per metric, the value told to optuna for a trial that diverged (SI, degrees for angles).
+    """Per metric, the finite stand-in for a run that diverged (SI, degrees for angles): the
+    ``values`` of a diverged :class:`Evaluation` (the paper baseline's record keeps them; a
+    tuning trial that diverged is stored PRUNED, without values: :func:`.records.told_state`).
 
-    Optuna stores no inf, and a huge stand-in (it was 1e12) squashes every plot of the study,
-    so a diverged trial is told a bound of each metric over runs that did not diverge: such a
+    A huge stand-in (it was 1e12) squashes every plot, so a diverged evaluation gets a bound of
+    each metric over runs that did not diverge: such a
     run keeps |θ| < θ_lim, so |e| = |θd − θ| < A + θ_lim; the applied command lies in ±u_max,
     so its sample-to-sample increment is at most 2·u_max, and so is the high-pass of SPEC §11
     (y = u − z with z a unit-gain low-pass of u that starts at u_0, so |z| ≤ u_max);
