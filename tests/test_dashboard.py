@@ -11,11 +11,13 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 import urllib.request
 import uuid
 from pathlib import Path
 from typing import Any
 
+import optuna
 import pandas as pd
 import pytest
 
@@ -333,3 +335,36 @@ def test_pruned_diverged_trials_downstream(tuned: tuple[Path, Any], tmp_path: Pa
         n = int(pruned["trial"].iloc[0])
         with pytest.raises(ExportError, match=f"trial {n} diverged"):
             export_from_results(results, c, tmp_path / f"x_{c}", pick=f"trial:{n}")
+
+
+def test_dashboard_stops_on_sigterm_that_arrives_during_a_request(tmp_path: Path) -> None:
+    """wsgiref swallows an exception raised while it serves a request: a SIGTERM then was lost
+    and the dashboard kept running. Now it stops (143, one line) once the request is over."""
+    import signal
+    import socket
+
+    pytest.importorskip("optuna_dashboard", reason="extra 'dashboard' not installed")
+    url = f"sqlite:///{tmp_path / 'd.db'}"
+    optuna.create_study(storage=url, study_name="d")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ehstune", "dashboard", "--storage", url, "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        m = re.search(r"http://127\.0\.0\.1:(\d+)/", _first_line(proc, timeout=60))
+        assert m, proc.poll()
+        with socket.create_connection(("127.0.0.1", int(m.group(1))), timeout=30) as sock:
+            sock.sendall(b"GET /api/studies HTTP/1.1\r\nHost: x\r\n")  # the request is not over
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(1.0)
+            assert proc.poll() is None  # it finishes the request first
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 143, err
+        assert err.strip() == "ehstune dashboard: interrupted by SIGTERM"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

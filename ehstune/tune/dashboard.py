@@ -13,16 +13,19 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
+import threading
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
-from wsgiref.simple_server import WSGIRequestHandler, make_server
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 import optuna
 from optuna.trial import Trial
 
-from ..errors import ConfigError, EhstuneError
+from ..errors import ConfigError, EhstuneError, Interrupted
 
 #: The trial system attribute optuna-dashboard reads constraints from (optuna's
 #: ``_CONSTRAINTS_KEY``, the list written by samplers that take a ``constraints_func``).
@@ -80,8 +83,41 @@ def dashboard_storage(results: str | Path | None = None, storage: str | None = N
     return url
 
 
+class _Server(WSGIServer):
+    """A WSGI server that stops on SIGINT/SIGTERM between requests: wsgiref's handler swallows
+    any exception raised while it serves a request (the signal would be lost and the server
+    keep running), so the signal only records :attr:`stop`, raised at the next loop pass."""
+
+    stop: Interrupted | None = None
+
+    def service_actions(self) -> None:
+        if self.stop is not None:
+            raise self.stop
+
+
+@contextmanager
+def _stop_on_signals(server: _Server) -> Iterator[None]:
+    """SIGINT/SIGTERM set ``server.stop`` while the block runs (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _record(signum: int, _frame: object) -> None:
+        server.stop = Interrupted(signum, f"interrupted by {signal.Signals(signum).name}")
+
+    old = {sig: signal.signal(sig, _record) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 class _QuietHandler(WSGIRequestHandler):
-    """No line per request: the dashboard polls the API every few seconds."""
+    """No line per request: the dashboard polls the API every few seconds. A client silent
+    for ``timeout`` seconds is dropped (one request at a time: it would hold up the rest)."""
+
+    timeout = 30
 
     def log_message(self, format: str, *args: Any) -> None:
         pass
@@ -122,10 +158,10 @@ def serve_dashboard(
         msg = " ".join(str(err).split())[:200]
         raise ConfigError("--storage", f"cannot open storage {url!r}: {msg}") from None
     try:
-        server = make_server(host, port, app, handler_class=_QuietHandler)
+        server = make_server(host, port, app, server_class=_Server, handler_class=_QuietHandler)
     except OSError as err:
         raise DashboardError(f"cannot listen on {host}:{port}: {err.strerror}") from None
-    with server:
+    with server, _stop_on_signals(server):
         if ready is not None:
             ready(f"http://{host}:{server.server_port}/")
-        server.serve_forever()
+        server.serve_forever(poll_interval=0.2)
