@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--storage",
         type=Output("storage"),
-        help="optuna RDB URL (default sqlite:///results/<name>/study.db)",
+        help="optuna storage: RDB URL (default sqlite:///results/<name>/study.db), "
+        "journal:///FILE or redis://HOST:PORT/DB",
     )
     p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
     p.add_argument("--seed", type=seed_arg, help="override [study].seed (samplers and scenarios)")

@@ -30,6 +30,7 @@ from ..sim.scenarios import ScenarioSet
 from ..study import Study, parse_study
 from .resultsfiles import BASELINE_STATE as BASELINE_STATE
 from .resultsfiles import BASELINE_TRIAL as BASELINE_TRIAL
+from .resultsfiles import EVALUATED_STATES as EVALUATED_STATES
 from .resultsfiles import SCENARIOS_FILE as SCENARIOS_FILE
 from .resultsfiles import STUDY_FILE as STUDY_FILE
 from .resultsfiles import TRIALS_CSV as TRIALS_CSV
@@ -40,7 +41,7 @@ from .resultsfiles import read_scenarios, read_study_meta, read_trials
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "controller",  # a registered controller name
     "trial",  # optuna trial number within the controller's study; -1 for the paper baseline
-    "state",  # optuna state name: COMPLETE, FAIL, RUNNING, ...; BASELINE for the paper baseline
+    "state",  # optuna state name: COMPLETE, PRUNED (diverged), FAIL, RUNNING; BASELINE (paper)
     "feasible",  # all enforced constraints <= 0 and not diverged
     "diverged",  # any scenario diverged
     "reason",  # why infeasible ("" when feasible); for FAIL why ehstune failed it

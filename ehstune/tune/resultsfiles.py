@@ -36,6 +36,9 @@ TRIALS_CSV = "trials.csv"
 #: ``trial`` and ``state`` of the paper baseline row of the trials table (not an optuna trial).
 BASELINE_TRIAL = -1
 BASELINE_STATE = "BASELINE"
+#: ``state`` of the evaluated trials: COMPLETE, and PRUNED for a diverged one (or invalid
+#: gains), stored without objective values (:func:`ehstune.tune.records.told_state`).
+EVALUATED_STATES = ("COMPLETE", "PRUNED")
 #: Largest ``trials.parquet`` / ``scenarios.parquet`` that the readers accept [bytes].
 MAX_PARQUET_BYTES = 1 << 30
 #: Largest ``sensitivity_<controller>.csv`` [bytes].
