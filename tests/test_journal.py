@@ -19,6 +19,7 @@ import urllib.request
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pandas as pd
@@ -30,8 +31,15 @@ from ehstune.study import load_study
 from ehstune.tune.journal import HEARTBEAT, HeartbeatJournalStorage, journal_file
 from ehstune.tune.results import load_results
 from ehstune.tune.runner import TuneOptions, tune
-from ehstune.tune.stale import FAIL_REASON, WORKER, running_trials
-from ehstune.tune.storage import claim_lock, open_storage
+from ehstune.tune.stale import (
+    FAIL_REASON,
+    WORKER,
+    WORKER_START,
+    process_start,
+    running_trials,
+    worker_tag,
+)
+from ehstune.tune.storage import GRACE_S, claim_lock, open_storage
 
 REDIS = "redis://127.0.0.1:6379/0"
 
@@ -122,16 +130,34 @@ def test_journal_heartbeats_and_stale_trials(tmp_path: Path, journal_url: str) -
         tid = storage.create_new_trial(sid, template_trial=tmpl)
         storage.set_trial_system_attr(tid, WORKER, f"ghost:{int(ago)}")
         ghosts.append(tid)
-    storage.set_trial_system_attr(ghosts[1], HEARTBEAT, storage.clock() - 30.0)
+    storage.set_trial_system_attr(ghosts[1], HEARTBEAT, storage.clock() - 45.0)
     storage.record_heartbeat(ghosts[2])
+    # this host: an owner that is gone (stale at once, though it beat just now) and a live one
+    # silent for a minute (never stale): the owner rule of ehstune.tune.stale on a journal
+    dead = subprocess.Popen([cli()[0], "-c", "pass"])
+    dead.wait()
+    local = {}
+    for who, start in ((dead.pid, 0), (os.getpid(), process_start(os.getpid()))):
+        tmpl = optuna.trial.create_trial(state=TrialState.RUNNING)
+        tid = storage.create_new_trial(sid, template_trial=tmpl)
+        storage.set_trial_system_attr(tid, WORKER, worker_tag(who))
+        storage.set_trial_system_attr(tid, WORKER_START, start)
+        local[who] = tid
+    storage.record_heartbeat(local[dead.pid])
+    storage.set_trial_system_attr(local[os.getpid()], HEARTBEAT, storage.clock() - 60.0)
     idle = {r.trial_id: r for r in running_trials(storage, sid)}
-    assert set(idle) == set(ghosts)
+    assert set(idle) == {*ghosts, *local.values()}
     assert (
         idle[ghosts[0]].idle_s == pytest.approx(60.0, abs=5) and not idle[ghosts[0]].has_heartbeat
     )
-    assert idle[ghosts[1]].idle_s == pytest.approx(30.0, abs=5) and idle[ghosts[1]].has_heartbeat
+    assert idle[ghosts[1]].idle_s == pytest.approx(45.0, abs=5) and idle[ghosts[1]].has_heartbeat
     assert idle[ghosts[2]].idle_s < 5
-    assert storage._get_stale_trial_ids(sid) == [ghosts[1]]  # optuna's rule: beats only
+    assert idle[local[dead.pid]].alive is False and idle[local[dead.pid]].stale(GRACE_S)
+    mine = idle[local[os.getpid()]]
+    assert mine.alive is True and mine.idle_s > GRACE_S and not mine.stale(GRACE_S)
+    # optuna's rule: beats only
+    assert storage._get_stale_trial_ids(sid) == [ghosts[1], local[os.getpid()]]
+    storage.set_trial_state_values(local[os.getpid()], TrialState.FAIL)  # ours: not resumed
     # the live one finishes; a resume fails the two stale ones (retried) and finishes
     storage.set_trial_state_values(ghosts[2], TrialState.FAIL)
     storage.record_heartbeat(ghosts[2])  # a late beat on a finished trial is dropped quietly
@@ -142,6 +168,9 @@ def test_journal_heartbeats_and_stale_trials(tmp_path: Path, journal_url: str) -
     reasons = {t._trial_id: t.system_attrs.get(FAIL_REASON, "") for t in st["FAIL"]}
     assert reasons[ghosts[0]].startswith("stale: no heartbeat (none sent since its start)")
     assert reasons[ghosts[1]].startswith("stale: no heartbeat for")
+    assert (
+        reasons[local[dead.pid]] == f"stale: its worker {worker_tag(dead.pid)} is no longer running"
+    )
 
 
 def test_claim_lock_excludes_other_processes(tmp_path: Path, journal_url: str) -> None:
@@ -296,3 +325,68 @@ def test_bad_journal_urls_are_one_line(tmp_path: Path, url: str, says: str) -> N
     assert proc.returncode == 2
     err = proc.stderr.strip()
     assert len(err.splitlines()) == 1 and says in err and "--storage" in err, err
+
+
+@pytest.fixture(params=["sqlite", "file", "redis"])
+def any_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'm.db'}"
+    if request.param == "file":
+        return f"journal:///{tmp_path / 'm.log'}"
+    return str(request.getfixturevalue("redis_url"))
+
+
+def _pruned_rounds(tell_in: optuna.Study, ask: Any, publish: Any, rounds: int) -> None:
+    """``rounds`` generations of 4: x > 0.6 'diverges' (PRUNED, constraint violated), the
+    others COMPLETE with two objectives; constraints stored as ehstune stores them."""
+    from ehstune.tune.dashboard import record_constraints
+
+    for _ in range(rounds):
+        asked = ask()
+        for t in asked:
+            t.suggest_float("x", 0.0, 1.0)
+            t.suggest_float("y", 0.0, 1.0)
+        publish(asked)
+        for t in asked:
+            x, y = t.params["x"], t.params["y"]
+            record_constraints(t, {"divergence": 1.0 if x > 0.6 else -1.0})
+            if x > 0.6:
+                tell_in.tell(t, state=TrialState.PRUNED)
+            else:
+                tell_in.tell(t, [x + y, (1 - x) ** 2 + y])
+        publish(asked)
+
+
+def test_mirror_sees_pruned_trials_as_optuna_does(tmp_path: Path, any_url: str) -> None:
+    """The in-memory copy with ehstune's NSGA-II, writing through batchwrite (RDB) or the
+    public storage API (journal file, Redis), proposes what optuna's own NSGA-II proposes on
+    the storage when diverged trials are PRUNED: same parameters, states and generations."""
+    from ehstune.tune.loop import _NSGAIISampler
+    from ehstune.tune.mirror import Mirror
+    from ehstune.tune.stale import owner_attrs
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    ref = optuna.create_study(
+        directions=["minimize"] * 2,
+        sampler=optuna.samplers.NSGAIISampler(population_size=4, seed=3),
+    )
+    _pruned_rounds(ref, lambda: [ref.ask() for _ in range(4)], lambda _: None, 6)
+    storage = open_storage(any_url)
+    optuna.create_study(storage=storage, study_name="m", directions=["minimize"] * 2)
+    mirror = Mirror(storage, "m")
+    mirror.use_sampler(_NSGAIISampler(population_size=4, seed=3))
+
+    def ask() -> list[optuna.trial.Trial]:
+        mirror.sync()
+        return mirror.ask(4, owner_attrs())
+
+    _pruned_rounds(mirror.study, ask, mirror.publish, 6)
+    got = optuna.load_study(study_name="m", storage=open_storage(any_url)).get_trials()
+    want = ref.get_trials()
+    assert sum(t.state == TrialState.PRUNED for t in want) >= 3  # the case is exercised
+    assert [(t.state, t.params, t.values) for t in got] == [
+        (t.state, t.params, t.values) for t in want
+    ]
+    key = optuna.samplers.NSGAIISampler._GENERATION_KEY
+    assert [t.system_attrs[key] for t in got] == [t.system_attrs[key] for t in want]
+    assert all(t.values is None for t in got if t.state == TrialState.PRUNED)
