@@ -178,6 +178,8 @@ def test_password_in_the_study_file_is_not_copied(tmp_path: Path) -> None:
         f"nosuchdb://postgres:{PASSWORD}@127.0.0.1/test",  # unknown dialect
         f"postgresql+psycopg2://postgres@127.0.0.1:1/test?password={PASSWORD}",
         f"sqlite:///{{tmp}}/missing/dir/x.db?password={PASSWORD}",
+        f"redis://:{PASSWORD}@127.0.0.1:1/0",  # a journal storage on Redis
+        f"rediss://user:{PASSWORD}@127.0.0.1:1/0?prefix=x",
     ],
 )
 def test_errors_never_echo_the_password(url: str, tmp_path: Path) -> None:
@@ -194,6 +196,40 @@ def test_errors_never_echo_the_password(url: str, tmp_path: Path) -> None:
         assert "Traceback" not in p.stderr
         assert _printed(p) == []
     assert _leaks(tmp_path, skip=(study,)) == []
+
+
+@pytest.mark.slow
+def test_redis_password_is_never_stored_or_printed(tmp_path: Path) -> None:
+    """The same for a journal storage on Redis: its password is masked in ``study.json`` and
+    every line, and the masked URL still opens the storage (the local Redis has no password,
+    so the client connects without one)."""
+    import redis
+
+    try:
+        redis.Redis.from_url("redis://127.0.0.1:6379/0", socket_connect_timeout=2).ping()
+    except redis.exceptions.RedisError:
+        pytest.skip("no Redis server answers on 127.0.0.1:6379")
+    prefix = f"ehstune-secret-{uuid.uuid4().hex[:12]}"
+    url = f"redis://:{PASSWORD}@127.0.0.1:6379/0?prefix={prefix}"
+    name = f"secret_{uuid.uuid4().hex[:8]}"
+    study = tmp_path / "study.toml"
+    study.write_text(TINY.format(name=name, storage=""))
+    res = tmp_path / "res"
+    try:
+        tune = _run("tune", str(study), "--storage", url, "--results", str(res))
+        assert tune.returncode == 0, tune.stderr
+        listened, dash = _dashboard_opens(res / name, tmp_path)
+        assert listened, dash  # the masked URL of study.json opens the storage
+        assert PASSWORD not in dash
+        assert _printed(tune) == []
+        assert _leaks(tmp_path) == []
+        meta = json.loads((res / name / "study.json").read_text())
+        assert meta["storage"] == f"redis://:{MASK}@127.0.0.1:6379/0?prefix={prefix}"
+    finally:
+        r = redis.Redis.from_url("redis://127.0.0.1:6379/0")
+        keys = list(r.scan_iter(f"{prefix}:*"))
+        if keys:
+            r.delete(*keys)
 
 
 def test_redacted_urls_connect_without_their_password() -> None:
