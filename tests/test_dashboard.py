@@ -166,7 +166,9 @@ def test_dashboard_errors_are_one_line(
 
     moved = tmp_path / "moved"
     moved.mkdir()
-    (moved / "study.json").write_text(json.dumps({"storage": "sqlite:///nowhere/study.db"}))
+    (moved / "study.json").write_text(
+        json.dumps({"config": {}, "storage": "sqlite:///nowhere/study.db"})
+    )
     assert main(["dashboard", str(moved)]) == 2
     err = capsys.readouterr().err.strip()
     assert "sqlite:///nowhere/study.db" in err and len(err.splitlines()) == 1
@@ -182,7 +184,7 @@ def test_dashboard_errors_are_one_line(
 
 def test_dashboard_storage_prefers_the_results_database(tmp_path: Path) -> None:
     (tmp_path / "study.db").write_bytes(b"")
-    (tmp_path / "study.json").write_text(json.dumps({"storage": "postgresql://h/db"}))
+    (tmp_path / "study.json").write_text(json.dumps({"config": {}, "storage": "postgresql://h/db"}))
     assert dashboard_storage(tmp_path) == f"sqlite:///{(tmp_path / 'study.db').resolve()}"
     assert dashboard_storage(tmp_path, "postgresql://h/other") == "postgresql://h/other"
     (tmp_path / "study.db").unlink()

@@ -390,3 +390,25 @@ def test_mirror_sees_pruned_trials_as_optuna_does(tmp_path: Path, any_url: str) 
     key = optuna.samplers.NSGAIISampler._GENERATION_KEY
     assert [t.system_attrs[key] for t in got] == [t.system_attrs[key] for t in want]
     assert all(t.values is None for t in got if t.state == TrialState.PRUNED)
+
+
+def test_journal_file_read_only_opening_and_links(tmp_path: Path) -> None:
+    """Reading (``create=False``: dashboard) never creates a journal file; writing refuses a
+    log file or claim lock that is a symbolic link, before anything is created."""
+    from ehstune.errors import ConfigError
+
+    missing = tmp_path / "missing.log"
+    with pytest.raises(ConfigError, match="no such journal file"):
+        open_storage(f"journal:///{missing}", create=False)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "link.log").symlink_to(tmp_path / "elsewhere.log")
+    with pytest.raises(ConfigError, match="symbolic link"):
+        open_storage(f"journal:///{tmp_path / 'link.log'}")
+    (tmp_path / "ok.log.claim").symlink_to(tmp_path / "elsewhere.claim")
+    with pytest.raises(ConfigError, match="symbolic link"):
+        open_storage(f"journal:///{tmp_path / 'ok.log'}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.log", "ok.log.claim"]
+    made = open_storage(f"journal:///{tmp_path / 'new.log'}")
+    assert isinstance(made, HeartbeatJournalStorage) and (tmp_path / "new.log").is_file()
+    again = open_storage(f"journal:///{tmp_path / 'new.log'}", create=False)
+    assert again.get_all_studies() == []

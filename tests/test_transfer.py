@@ -64,8 +64,10 @@ def _write(tmp: Path, trials: int = 8, report: str = "") -> Path:
 
 
 def _complete(url: str, name: str) -> int:
+    """Evaluated trials (COMPLETE, and PRUNED: diverged) of study ``name``."""
     s = optuna.load_study(study_name=name, storage=url)
-    return len(s.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    return len(s.get_trials(deepcopy=False, states=done))
 
 
 # ---- the "same study with effects off" transformation ------------------------------------

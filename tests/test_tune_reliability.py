@@ -211,7 +211,13 @@ def test_in_memory_storage_is_refused(tmp_path: Path) -> None:
 
 
 def _digests(d: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(d.iterdir())}
+    """Digest of each file of ``d``; the SQLite lock file is left out: every run that opens
+    the storage writes its holder line there (ehstune.tune.sqlitelock), by design."""
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(d.iterdir())
+        if not p.name.endswith(".db.lock")
+    }
 
 
 def test_damaged_study_db_is_one_line_and_destroys_nothing(tmp_path: Path) -> None:

@@ -79,7 +79,7 @@ def _check_workers_match_one(tmp_path: Path, storage: str | None) -> None:
                 for c in controllers:
                     optuna.delete_study(study_name=f"{name}/{c}", storage=storage)
     one, two = runs[1], runs[2]
-    assert len(one) == 20 and {v[0] for v in one.values()} == {"COMPLETE"}  # none failed
+    assert len(one) == 20 and {v[0] for v in one.values()} <= {"COMPLETE", "PRUNED"}  # no FAIL
     assert two == one
 
 

@@ -215,9 +215,9 @@ def test_sigkill_and_resume(tmp_path: Path) -> None:
     def complete() -> dict[tuple[str, int], tuple[float, ...]]:
         out = {}
         for name in names:
-            out.update(
-                {(name, t.number): tuple(t.values) for t in states(url, name).get("COMPLETE", [])}
-            )
+            st = states(url, name)  # evaluated: COMPLETE, and PRUNED (diverged, no values)
+            done = st.get("COMPLETE", []) + st.get("PRUNED", [])
+            out.update({(name, t.number): tuple(t.values or ()) for t in done})
         return out
 
     # Polled read-only: opening the file through optuna while the tuner creates its schema

@@ -39,6 +39,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from ..credentials import connect_url, hide_secrets, redact_url
 from ..errors import ConfigError
+from ..fileio import FileWriteError, check_target
 
 #: URL schemes of the journal storages.
 FILE_SCHEME = "journal"
@@ -96,6 +97,12 @@ def journal_backend(url: str, create: bool = True) -> BaseJournalBackend:
             raise ConfigError(
                 "storage", f"{path}: no such journal file (reading does not create one)"
             )
+        if create:  # the output-path policy of SQLite files (ehstune.fileio.check_target)
+            try:
+                for f in (path, path.with_name(path.name + ".claim")):
+                    check_target(f)  # appends (and the claim lock) would go through a link
+            except FileWriteError as err:
+                raise ConfigError("storage", str(err)) from None
         lock = JournalFileSymlinkLock(str(path), grace_period=FILE_LOCK_GRACE_S)
         return JournalFileBackend(str(path), lock_obj=lock)
     plain, prefix = _redis_parts(connect_url(url))
