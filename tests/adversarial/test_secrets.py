@@ -258,7 +258,7 @@ def test_redacted_url_that_cannot_connect_says_where_the_password_comes_from(
     shown = make_url(base).set(username="nobody_" + uuid.uuid4().hex[:6], password=MASK)
     results = tmp_path / "res"
     results.mkdir()
-    text = json.dumps({"storage": shown.render_as_string(hide_password=False)})
+    text = json.dumps({"config": {}, "storage": shown.render_as_string(hide_password=False)})
     (results / "study.json").write_text(text)
     p = _run("dashboard", str(results), "--port", "0", env={"PGPASSWORD": ""})
     assert p.returncode == 2, p.stderr
