@@ -64,8 +64,10 @@ def _write(tmp: Path, trials: int = 8, report: str = "") -> Path:
 
 
 def _complete(url: str, name: str) -> int:
+    """Evaluated trials (COMPLETE, and PRUNED: diverged) of study ``name``."""
     s = optuna.load_study(study_name=name, storage=url)
-    return len(s.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+    done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)
+    return len(s.get_trials(deepcopy=False, states=done))
 
 
 # ---- the "same study with effects off" transformation ------------------------------------
@@ -202,7 +204,7 @@ def test_twin_results_are_the_ideal_loop_of_the_same_scenarios(tuned: tuple[Path
     assert twin.scenarios.digest() == main.scenarios.without_effects().digest()
     np.testing.assert_array_equal(twin.scenarios.friction, main.scenarios.friction)
     for res in (main, twin):
-        done = res.trials[(res.trials["state"] == "COMPLETE")]
+        done = res.trials[res.trials["state"].isin(["COMPLETE", "PRUNED"])]
         assert len(done) == 11 and sorted(done["trial"]) == list(range(11))
 
 

@@ -21,7 +21,7 @@ import pandas as pd
 from ..sim.metrics import METRICS
 from ..study import Study
 from ..tune import resultsfiles
-from ..tune.results import load_results
+from ..tune.results import EVALUATED_STATES, load_results
 from .fmt import fmt, pct, times
 from .limits import valve_text
 
@@ -110,7 +110,7 @@ def _trial_lines(
     rows = []
     for c in controllers:
         t = trials[(trials["controller"] == c) & (trials["trial"] >= 0)]
-        done = t[t["state"] == "COMPLETE"]
+        done = t[t["state"].isin(EVALUATED_STATES)]
         n_front = "—" if fronts is None else str(int((fronts["controller"] == c).sum()))
         rows.append(
             [
@@ -124,7 +124,7 @@ def _trial_lines(
         )
     out = ["### Trials (`trials.parquet`, `fronts.csv`)", ""]
     out += _table(
-        ["controller", "trials", "COMPLETE", "feasible", "diverged", "front points"], rows
+        ["controller", "trials", "evaluated", "feasible", "diverged", "front points"], rows
     )
     paper = trials[trials["is_paper"]]
     if len(paper):

@@ -86,7 +86,10 @@ def dashboard_storage(results: str | Path | None = None, storage: str | None = N
 
 
 class _QuietHandler(WSGIRequestHandler):
-    """No line per request: the dashboard polls the API every few seconds."""
+    """No line per request: the dashboard polls the API every few seconds. A client silent
+    for ``timeout`` seconds is dropped (one request at a time: it would hold up the rest)."""
+
+    timeout = 30
 
     def log_message(self, format: str, *args: Any) -> None:
         pass

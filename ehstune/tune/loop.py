@@ -22,9 +22,10 @@ from contextlib import contextmanager
 
 import numpy as np
 import optuna
+import redis.exceptions
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
-from optuna.storages import BaseStorage, RDBStorage
+from optuna.storages import BaseStorage
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -35,12 +36,12 @@ from ..sim.scenarios import ScenarioSet
 from ..study import Study
 from .clock import Clock
 from .dashboard import record_constraints
-from .evaluation import Evaluation, diverged_values, evaluate_batch
+from .evaluation import Evaluation, evaluate_batch
 from .mirror import Mirror
-from .records import INFO, counts, info_record, study_name
+from .records import INFO, counts, info_record, study_name, told_state
 from .signals import StopSignals
 from .stale import FAIL_REASON, fail_stale_trials, owner_attrs, running_trials, waiting_note
-from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, claim_lock, open_storage
+from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, open_storage
 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
 
@@ -151,9 +152,9 @@ def run_worker(
     note: Callable[[str], None] | None = None,
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
-    storage: RDBStorage | None = None,
+    storage: Storage | None = None,
 ) -> None:
-    """Work on every controller's study until each has ``target`` COMPLETE trials.
+    """Work on every controller's study until each has ``target`` evaluated trials.
 
     Each round claims up to one population of trials, evaluates them in one kernel call (or
     with ``evaluate``, which must return what :func:`evaluate_batch` would) and tells them.
@@ -254,6 +255,8 @@ def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str)
             continue
         except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError):
             break
+        except redis.exceptions.RedisError:  # a journal storage on a lost Redis server
+            break
     return n
 
 
@@ -263,8 +266,9 @@ def _tell(
     """Store constraints (by name and as the dashboard's list), one info record, the values."""
     record_constraints(trial, ev.constraints)
     trial.set_user_attr(INFO, info_record(ev, gains, gov))
-    frozen = s.tell(trial, ev.values)
-    if frozen.state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
+    state = told_state(ev.diverged)
+    frozen = s.tell(trial, ev.values if state == TrialState.COMPLETE else None, state=state)
+    if frozen.state != state:  # optuna refused the values: never loop on that
         raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
 
 
@@ -316,7 +320,7 @@ def _round(
                 record_constraints(t, {"invalid_gains": 1.0})
                 info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
                 t.set_user_attr(INFO, info)
-                m.tell(t, diverged_values(study))
+                m.tell(t, state=told_state(True))
         with clock("storage"):
             gone |= mirror.publish([t for t in asked if t._trial_id not in gone])
         told = {t._trial_id for t in asked}

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import optuna
-from optuna.storages import RDBStorage
+from optuna.storages import BaseStorage
 from optuna.study import StudyDirection
 
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
@@ -64,7 +64,9 @@ class TuneOptions:
     """Options of one ``tune`` run (overrides of the study file)."""
 
     trials: int | None = None  # total target per controller; None = [study].trials
-    storage: str | None = None  # optuna RDB URL; None = [study].storage or SQLite default
+    storage: str | None = (
+        None  # optuna storage URL (RDB, journal, Redis); None = [study].storage or SQLite
+    )
     seed: int | None = None  # None = [study].seed
     results_root: str = "results"
 
@@ -75,7 +77,7 @@ class TuneOptions:
             raise ConfigError("seed", "must be in [0, 2^32)")
 
 
-def create_studies(study: Study, storage: RDBStorage) -> dict[str, optuna.Study]:
+def create_studies(study: Study, storage: BaseStorage) -> dict[str, optuna.Study]:
     """Create (or load) one optuna study per controller."""
     out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
@@ -98,7 +100,7 @@ class TuneSummary(NamedTuple):
 
     results_dir: Path
     storage: str
-    counts: dict[str, tuple[int, int]]  # controller → (complete, feasible)
+    counts: dict[str, tuple[int, int]]  # controller → (evaluated, feasible)
     wall_s: float
     files: list[Path]
     twin: TuneSummary | None = None
@@ -107,11 +109,11 @@ class TuneSummary(NamedTuple):
         lines = [f"storage: {redact_url(self.storage)}"]
         for c, (done, feas) in self.counts.items():
             note = "" if feas else "  — no trial is feasible under the enforced constraints"
-            lines.append(f"{c}: {done} complete trials, {feas} feasible{note}")
+            lines.append(f"{c}: {done} evaluated trials, {feas} feasible{note}")
         if self.twin is not None:
             lines.append("ideal twin (every deployment effect off, for the transfer gap):")
             for c, (done, feas) in self.twin.counts.items():
-                lines.append(f"  {c}: {done} complete trials, {feas} feasible")
+                lines.append(f"  {c}: {done} evaluated trials, {feas} feasible")
         lines.append(f"wall time: {self.wall_s:.1f} s")
         lines.append(f"results in {self.results_dir}/:")
         lines += [f"  {p.relative_to(self.results_dir)}" for p in self.files]

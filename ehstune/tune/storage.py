@@ -23,6 +23,7 @@ from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from ..credentials import connect_url, hide_secrets, redact_url
 from ..errors import ConfigError, EhstuneError, StorageError
 from ..fileio import FileWriteError, check_target, ensure_dir
+from .journal import HeartbeatJournalStorage, is_journal_url, journal_claim_lock, open_journal
 from .schema import complete_schema, db_message, sqlite_database
 from .sqlitelock import sqlite_lock
 
@@ -37,6 +38,9 @@ GRACE_S = 15 * HEARTBEAT_S
 MAX_RETRY = 3
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
+#: A tuning storage: an RDB, or a journal (file or Redis) with heartbeats (:mod:`.journal`).
+Storage = RDBStorage | HeartbeatJournalStorage
+
 
 def storage_url(study: Study, storage: str | None, results_root: str | Path) -> str:
     """The storage URL: ``storage``, then the study file, then ``<results_root>/<name>/study.db``.
@@ -46,7 +50,8 @@ def storage_url(study: Study, storage: str | None, results_root: str | Path) -> 
     """
     url = storage or study.study.storage
     if url:
-        _refuse_memory(url)
+        if not is_journal_url(url):
+            _refuse_memory(url)
         return url
     path = Path(results_root) / study.name / "study.db"
     try:
@@ -81,22 +86,35 @@ def _refuse_memory(url: str) -> None:
 @contextmanager
 def storage_errors(url: str) -> Iterator[None]:
     """Turn the database errors raised inside the block into one-line :class:`StorageError`."""
+    import redis.exceptions
+
     try:
         yield
-    except (sqlalchemy.exc.SQLAlchemyError, optuna.exceptions.StorageInternalError) as err:
+    except (
+        sqlalchemy.exc.SQLAlchemyError,
+        optuna.exceptions.StorageInternalError,
+        redis.exceptions.RedisError,
+    ) as err:
         raise StorageError(f"storage {redact_url(url)!r}: {db_message(err, url)}") from None
 
 
-def open_storage(url: str, *, create: bool = True) -> RDBStorage:
-    """An RDB storage with heartbeats; stale trials are retried with the same parameters.
+def open_storage(url: str, *, create: bool = True) -> Storage:
+    """An RDB or journal storage with heartbeats; stale trials are retried with the same
+    parameters.
 
     With ``create`` (``tune``) a new SQLite file is made and a missing or half-made schema
     (a run killed while creating it) is completed in one transaction; without it (commands
     that only read) nothing is created: the database must exist and hold optuna's tables,
     and no lock file is made. ``url`` may hold a masked password (``***``): the database client
     then reads the real one (``PGPASSWORD``, ``~/.pgpass``). Raises ``ConfigError`` (key
-    ``storage``, one line, password hidden) when the storage cannot be opened.
+    ``storage``, one line, password hidden) when the storage cannot be opened. Journal URLs
+    (``journal:///FILE``, ``redis://``) open optuna's JournalStorage (:mod:`.journal`).
     """
+    if is_journal_url(url):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+            callback = RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+        return open_journal(url, HEARTBEAT_S, GRACE_S, callback, create)
     _refuse_memory(url)
     shown, real = redact_url(url), connect_url(url)
     database = sqlite_database(real)
@@ -196,7 +214,7 @@ class BatchHeartbeat:
     (``nogil=True``) so this thread keeps beating during a long batch.
     """
 
-    def __init__(self, storage: RDBStorage, trial_ids: list[int]) -> None:
+    def __init__(self, storage: Storage, trial_ids: list[int]) -> None:
         self._storage, self._ids = storage, trial_ids
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
@@ -219,14 +237,20 @@ class BatchHeartbeat:
 
 
 @contextmanager
-def claim_lock(storage: RDBStorage, name: str) -> Iterator[None]:
+def claim_lock(storage: Storage, name: str) -> Iterator[None]:
     """A lock shared by every worker of one storage, held while trials are claimed.
 
     Counting the missing trials and asking for them must be atomic across workers, or two
     workers would both ask for the last ones and overshoot the target. PostgreSQL uses an
-    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database.
+    advisory lock, MySQL/MariaDB ``GET_LOCK``, SQLite a file lock beside the database, a
+    journal :func:`~ehstune.tune.journal.journal_claim_lock`.
     """
     from sqlalchemy import text
+
+    if isinstance(storage, HeartbeatJournalStorage):
+        with journal_claim_lock(storage, name):
+            yield
+        return
 
     engine = storage.engine
     dialect = engine.dialect.name
