@@ -18,7 +18,7 @@ from tuning_helpers import count_complete
 from ehstune.errors import ConfigError
 from ehstune.study import load_study
 from ehstune.tune.results import load_results
-from ehstune.tune.runner import TuneOptions, sampler_seed, tune
+from ehstune.tune.runner import TuneOptions, sampler_seed, trials_frame, tune
 
 TINY = """
 [study]
@@ -148,6 +148,23 @@ def test_results_files_and_target_is_total(tmp_path: Path) -> None:
     assert res.meta["scenario_digest"] == res.scenarios.digest()
     for f in ("trials.parquet", "trials.csv", "scenarios.parquet", "study.json", "study.db"):
         assert (Path(root) / "tiny" / f).is_file()
+
+
+def test_trials_table_is_what_the_storage_holds(tmp_path: Path) -> None:
+    """trials.parquet is built from the worker's in-memory copies: it must equal the table
+    built by reading every trial back from the storage (a fresh run, then a resume)."""
+    path = write_tiny(tmp_path, trials=6)
+    root = tmp_path / "res"
+    for n in (6, 10):
+        tune(load_study(path), TuneOptions(results_root=str(root), trials=n), quiet=True)
+        url = f"sqlite:///{root / 'tiny' / 'study.db'}"
+        studies = {
+            c: optuna.load_study(study_name=f"tiny/{c}", storage=url) for c in ("bsmc", "stabc")
+        }
+        stored = trials_frame(studies)
+        written = pd.read_parquet(root / "tiny" / "trials.parquet")
+        assert len(written) == 2 * n + 2
+        pd.testing.assert_frame_equal(written, stored, check_exact=True)
 
 
 def test_resume_with_changed_evaluation_is_refused(tmp_path: Path) -> None:

@@ -10,6 +10,7 @@ reference governor on, the last columns are its parameters (``governor_<name>``,
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import optuna
@@ -72,15 +73,21 @@ def _baseline_row(c: str, rec: dict[str, Any], gain_cols: tuple[str, ...]) -> di
     return row
 
 
-def trials_frame(studies: dict[str, optuna.Study]) -> pd.DataFrame:
-    """All trials of every controller, each baseline first, as one table."""
+def trials_frame(
+    studies: dict[str, optuna.Study],
+    trials: Mapping[str, Sequence[FrozenTrial]] | None = None,
+) -> pd.DataFrame:
+    """All trials of every controller, each baseline first, as one table; ``trials``: each
+    controller's trials as the storage holds them (e.g. :meth:`.Mirror.trials`), else they
+    are read from ``studies``."""
     gain_cols = gain_columns(list(studies))
     rows = []
     for c, s in studies.items():
         rec = baseline_record(s)
         if rec is not None:
             rows.append(_baseline_row(c, rec, gain_cols))
-        rows += [_trial_row(c, t, gain_cols) for t in s.get_trials(deepcopy=False)]
+        ts = trials[c] if trials is not None else s.get_trials(deepcopy=False)
+        rows += [_trial_row(c, t, gain_cols) for t in ts]
     cols = [*TRIAL_BASE_COLUMNS, *gain_cols, *METRIC_NAMES]
     df = pd.DataFrame(rows)
     if df.empty:

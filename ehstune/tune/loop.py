@@ -152,8 +152,9 @@ def run_worker(
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
     storage: RDBStorage | None = None,
-) -> None:
-    """Work on every controller's study until each has ``target`` COMPLETE trials.
+) -> dict[str, Mirror]:
+    """Work on every controller's study until each has ``target`` COMPLETE trials; returns
+    each controller's in-memory copy (:class:`.Mirror`), from which the results are built.
 
     Each round claims up to one population of trials, evaluates them in one kernel call (or
     with ``evaluate``, which must return what :func:`evaluate_batch` would) and tells them.
@@ -173,13 +174,14 @@ def run_worker(
         with clock("storage"):
             storage = open_storage(url)
     owner = owner_attrs()
+    mirrors: dict[str, Mirror] = {}
     for c in study.study.controllers:
         name = study_name(study, c)
         with clock("storage"):
             s = optuna.load_study(
                 study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
             )
-            mirror = Mirror(storage, name)
+            mirror = mirrors[c] = Mirror(storage, name)
         mirror.use_sampler(make_sampler(study, c, sampler_seed(seed, c, worker, mirror.n_trials)))
         while True:
             stop.check()
@@ -202,6 +204,7 @@ def run_worker(
                 continue
             with BatchHeartbeat(storage, [t._trial_id for t in asked]):
                 _round(s, mirror, study, c, asked, evaluate, stop, log, clock)
+    return mirrors
 
 
 def _stderr_note(text: str) -> None:

@@ -126,6 +126,13 @@ class Mirror:
                 self._mem.set_study_system_attr(self._sid, k, v)
         self._study_attrs = copy.deepcopy(attrs)
 
+    def trials(self) -> list[FrozenTrial]:
+        """Every trial of the study as the storage holds it now, by number: the copy, brought
+        up to date (:meth:`sync`: only the trials created since and those not finished are
+        read, finished trials never change)."""
+        self.sync()
+        return self._mem.get_all_trials(self._sid, deepcopy=False)
+
     def ask(self, k: int, attrs: Mapping[str, Any]) -> list[Trial]:
         """Claim ``k`` trials in the storage (one transaction: RUNNING, heartbeat, ``attrs``)
         and ask them of the sampler in the same order as ``Study.ask`` on the storage would

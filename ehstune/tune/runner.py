@@ -39,6 +39,7 @@ from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
 from .loop import make_sampler, run_worker, sampler_seed
+from .mirror import Mirror
 from .progress import TuneProgress
 from .records import counts, study_name
 from .results import IDEAL_DIR, build_meta, write_results
@@ -156,10 +157,13 @@ def _write(
     url: str,
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
+    mirrors: dict[str, Mirror] | None = None,
 ) -> list[Path]:
     """Write the results directory; the trials are read first, so an unreadable storage
-    raises before anything is written."""
-    frame = trials_frame(studies)
+    raises before anything is written. With ``mirrors`` (the worker's in-memory copies) only
+    what changed since their last sync is read; without, every trial is read."""
+    trials = {c: m.trials() for c, m in mirrors.items()} if mirrors is not None else None
+    frame = trials_frame(studies, trials)
     return write_results(out, study, frame, scenarios, build_meta(study, url, scenarios, bounds))
 
 
@@ -231,13 +235,13 @@ def _tune_one(
                 ensure_baselines(study, studies, scenarios, bounds, clock)
                 stop.check()
                 if workers == 1:
-                    run_worker(
+                    mirrors = run_worker(
                         study, url, target, seed, scenarios, bounds, stop,
                         bar.update, 0, bar.note, clock=clock, storage=storage,
                     )  # fmt: skip
                 else:
                     with EvaluationPool(study, url, workers, scenarios, bounds, clock) as pool:
-                        run_worker(
+                        mirrors = run_worker(
                             study, url, target, seed, scenarios, bounds, stop,
                             bar.update, 0, bar.note, evaluate=pool, clock=clock,
                             storage=storage,
@@ -248,5 +252,5 @@ def _tune_one(
                 _write(out_dir, study, studies, url, scenarios, bounds)
             raise
         with clock("results"):
-            files = _write(out_dir, study, studies, url, scenarios, bounds)
-        return {c: counts(s)[::2] for c, s in studies.items()}, files
+            files = _write(out_dir, study, studies, url, scenarios, bounds, mirrors)
+        return {c: counts(m.study)[::2] for c, m in mirrors.items()}, files
