@@ -25,6 +25,7 @@ import optuna
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
 from optuna.storages import BaseStorage, RDBStorage
+from optuna.study._tell import _tell_with_warning
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -263,12 +264,15 @@ def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str)
 def _tell(
     s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains, gov: Governor | None = None
 ) -> None:
-    """Store constraints (by name and as the dashboard's list), one info record, the values."""
+    """Store constraints (by name and as the dashboard's list), one info record, the values.
+
+    ``Study.tell`` less its deep copy of the told trial (a third of the tell's time), which
+    is only looked at for its state here."""
     record_constraints(trial, ev.constraints)
     trial.set_user_attr(INFO, info_record(ev, gains, gov))
-    frozen = s.tell(trial, ev.values)
-    if frozen.state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
-        raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
+    state, _, _ = _tell_with_warning(study=s, trial=trial, value_or_values=ev.values)
+    if state != TrialState.COMPLETE:  # optuna refused the values: never loop on that
+        raise EhstuneError(f"optuna stored trial {trial.number} as {state.name}")
 
 
 def _round(
