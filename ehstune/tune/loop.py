@@ -26,6 +26,7 @@ import redis.exceptions
 import sqlalchemy.exc
 from optuna.samplers import BaseSampler
 from optuna.storages import BaseStorage
+from optuna.study._tell import _tell_with_warning
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from ..analysis.stability import PerturbationBounds
@@ -153,8 +154,9 @@ def run_worker(
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
     storage: Storage | None = None,
-) -> None:
-    """Work on every controller's study until each has ``target`` evaluated trials.
+) -> dict[str, Mirror]:
+    """Work on every controller's study until each has ``target`` evaluated trials; returns
+    each controller's in-memory copy (:class:`.Mirror`), from which the results are built.
 
     Each round claims up to one population of trials, evaluates them in one kernel call (or
     with ``evaluate``, which must return what :func:`evaluate_batch` would) and tells them.
@@ -174,13 +176,14 @@ def run_worker(
         with clock("storage"):
             storage = open_storage(url)
     owner = owner_attrs()
+    mirrors: dict[str, Mirror] = {}
     for c in study.study.controllers:
         name = study_name(study, c)
         with clock("storage"):
             s = optuna.load_study(
                 study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
             )
-            mirror = Mirror(storage, name)
+            mirror = mirrors[c] = Mirror(storage, name)
         mirror.use_sampler(make_sampler(study, c, sampler_seed(seed, c, worker, mirror.n_trials)))
         while True:
             stop.check()
@@ -203,6 +206,7 @@ def run_worker(
                 continue
             with BatchHeartbeat(storage, [t._trial_id for t in asked]):
                 _round(s, mirror, study, c, asked, evaluate, stop, log, clock)
+    return mirrors
 
 
 def _stderr_note(text: str) -> None:
@@ -263,13 +267,17 @@ def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str)
 def _tell(
     s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains, gov: Governor | None = None
 ) -> None:
-    """Store constraints (by name and as the dashboard's list), one info record, the values."""
+    """Store constraints (by name and as the dashboard's list), one info record, the values.
+
+    ``Study.tell`` less its deep copy of the told trial (a third of the tell's time), which
+    is only looked at for its state here."""
     record_constraints(trial, ev.constraints)
     trial.set_user_attr(INFO, info_record(ev, gains, gov))
     state = told_state(ev.diverged)
-    frozen = s.tell(trial, ev.values if state == TrialState.COMPLETE else None, state=state)
-    if frozen.state != state:  # optuna refused the values: never loop on that
-        raise EhstuneError(f"optuna stored trial {trial.number} as {frozen.state.name}")
+    values = ev.values if state == TrialState.COMPLETE else None
+    told, _, _ = _tell_with_warning(study=s, trial=trial, value_or_values=values, state=state)
+    if told != state:  # optuna refused the values: never loop on that
+        raise EhstuneError(f"optuna stored trial {trial.number} as {told.name}")
 
 
 def _round(
