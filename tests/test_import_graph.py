@@ -20,7 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("tune",),
     ("report",),
     ("deploy",),
-    ("cli", "__init__", "__main__"),
+    ("cli", "__init__", "__main__", "entry"),
 )
 
 

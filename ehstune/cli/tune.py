@@ -11,6 +11,7 @@ from ..fileio import Owned, check_output, check_output_dir
 from ..study import load_study
 from ..tune.results import SCENARIOS_FILE, STUDY_FILE, TRIALS_CSV, TRIALS_FILE, study_dir
 from ..tune.runner import TuneOptions, tune
+from ..tune.storage import storage_file
 from ._args import Output, checked, seed_arg
 
 #: The files tune writes into ``<results>/<name>/`` (the storage's are checked where it opens).
@@ -48,6 +49,11 @@ def run(args: argparse.Namespace) -> int:
     owned = (Owned(out, TUNE_FILES),)
     for target in [out / n for n in TUNE_FILES]:
         checked("results", partial(check_output, target, owned, what="tune"))
+    if args.storage:  # a storage file of the user's: the same policy as every output
+        db = storage_file(args.storage)
+        if db is not None:
+            mine = (Owned(out, (*TUNE_FILES, db.name)),)
+            checked("storage", partial(check_output, db, mine, (args.study,), what="tune"))
     opts = TuneOptions(
         trials=args.trials, storage=args.storage, seed=args.seed, results_root=args.results
     )

@@ -63,6 +63,16 @@ def storage_url(study: Study, storage: str | None, results_root: str | Path) -> 
     return f"sqlite:///{path}"
 
 
+def storage_file(url: str) -> Path | None:
+    """The local file a storage URL writes (a SQLite database or a journal log), else None."""
+    if is_journal_url(url):
+        from .journal import journal_file
+
+        return journal_file(url)
+    db = sqlite_database(connect_url(url))
+    return None if db is None else Path(db)
+
+
 def _refuse_memory(url: str) -> None:
     """Refuse a URL that is not one (one line, password hidden) and an in-memory SQLite
     database: it lives in one connection, so the heartbeat thread, the workers and the

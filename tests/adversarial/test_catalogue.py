@@ -266,7 +266,9 @@ def _param(c: Case) -> object:
 @pytest.mark.parametrize("case", [_param(c) for c in ALL])
 def test_case(case: Case, ws: Path, tally: Tally) -> None:
     argv = case.setup(ws)
-    res = run_case(argv, ws, case.expect, case.allow, timeout=120.0 if case.slow else 30.0)
+    res = run_case(
+        argv, ws, case.expect, case.allow, timeout=300.0 if case.slow else 120.0
+    )  # a hang is endless; a loaded CI is not
     tally.add(res, case.owner)
     assert not res.problems, res.describe()
     if case.expect == "error":

@@ -34,7 +34,11 @@ E = "export/stabc"
 NOT_OUTPUTS: set[tuple[str, str]] = {
     *{("simulate", d) for d in ("study", "controller", "gains", "set", "trial", "on",
                                 "no_governor", "json", "scenario")},
-    *{("bench", d) for d in ("scenarios", "duration", "controller", "effects", "json")},
+    *{("bench", d) for d in ("scenarios", "duration", "controller", "effects", "json", "study",
+                             "trials", "workers")},
+    # a server URL for a temporary study, deleted after; a SQLite URL goes through
+    # open_storage's own checks (symlinks, folders, lock files: tests/test_storage.py)
+    ("bench", "storage"),
     *{("bounds", d) for d in ("study", "gains", "controller", "json")},
     *{("report", d) for d in ("format", "no_worst")},
     *{("tune", d) for d in ("study", "trials", "workers", "seed", "quiet")},
@@ -103,7 +107,7 @@ FOREIGN = {".csv": f"{R}/trials.csv", ".png": f"{R}/front.png", ".json": f"{R}/s
            ".toml": f"{R}/study.json", ".db": f"{R}/study.json"}  # fmt: skip
 
 #: Outputs whose checks live on another branch (the case is xfail here until it merges).
-OWNER = {("tune", "storage"): "secrets"}
+OWNER: dict[tuple[str, str], str] = {}
 
 PRECIOUS = "precious\n"
 
