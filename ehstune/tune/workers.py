@@ -78,9 +78,10 @@ def shares(n: int, k: int) -> list[slice]:
     return out
 
 
-def _fail_parents_trials(payload: dict[str, Any]) -> None:  # pragma: no cover
-    """Once the parent is gone for sure (reparented), fail the trials it left RUNNING."""
-    deadline = time.monotonic() + 5.0
+def _fail_parents_trials(payload: dict[str, Any], wait_s: float = 5.0) -> None:  # pragma: no cover
+    """Once the parent is gone for sure (reparented within ``wait_s``), fail the trials it
+    left RUNNING."""
+    deadline = time.monotonic() + wait_s
     while os.getppid() == payload["parent"]:
         if time.monotonic() > deadline:
             return  # still alive: it stores or fails its trials itself
@@ -105,8 +106,11 @@ def _worker_main(payload: dict[str, Any], conn: Connection) -> None:  # pragma: 
 
     def _on_term(_signum: int, _frame: Any) -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the prctl and the poll both send one
-        if os.getppid() != parent:  # the tuner died: fail what it left RUNNING
-            _fail_parents_trials(payload)
+        # The tuner's death signal can arrive before this process is reparented (getppid()
+        # still the tuner's): wait a moment for that, then fail what the tuner left RUNNING.
+        # A tuner that stops its workers itself is still alive after the wait and fails its
+        # own trials.
+        _fail_parents_trials(payload, wait_s=1.0)
         os._exit(143)
 
     signal.signal(signal.SIGTERM, _on_term)

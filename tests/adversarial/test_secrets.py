@@ -183,7 +183,15 @@ def test_password_in_the_study_file_is_not_copied(tmp_path: Path) -> None:
     ],
     # fixed ids: the password is random per process, and pytest-xdist workers must collect
     # the same test names
-    ids=["port-refused", "port-unparsable", "unknown-dialect", "query-password", "sqlite-query"],
+    ids=[
+        "port-refused",
+        "port-unparsable",
+        "unknown-dialect",
+        "query-password",
+        "sqlite-query",
+        "redis",
+        "rediss-prefix",
+    ],
 )
 def test_errors_never_echo_the_password(url: str, tmp_path: Path) -> None:
     study = tmp_path / "study.toml"
