@@ -127,20 +127,23 @@ def _precious(ws: Path, rel: str) -> Path:
     return p
 
 
-def _link(ws: Path, rel: str, to: Path) -> str:
+def _cleared(ws: Path, rel: str) -> Path:
+    """``ws / rel`` with its folder made and whatever was there removed."""
     p = ws / rel
     p.parent.mkdir(parents=True, exist_ok=True)
     if p.exists() or p.is_symlink():
         (shutil.rmtree if p.is_dir() and not p.is_symlink() else os.unlink)(p)
+    return p
+
+
+def _link(ws: Path, rel: str, to: Path) -> str:
+    p = _cleared(ws, rel)
     p.symlink_to(to)
     return str(p)
 
 
 def _fifo(ws: Path, rel: str) -> str:
-    p = ws / rel
-    p.parent.mkdir(parents=True, exist_ok=True)
-    if p.exists() or p.is_symlink():
-        (shutil.rmtree if p.is_dir() and not p.is_symlink() else os.unlink)(p)
+    p = _cleared(ws, rel)
     os.mkfifo(p)
     return str(p)
 

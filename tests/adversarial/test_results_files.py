@@ -16,10 +16,8 @@ examples, since a report through the CLI takes seconds.
 from __future__ import annotations
 
 import json
-import shutil
 import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -33,7 +31,7 @@ from ehstune.tune import resultsfiles
 
 from .cases import DEEP_JSON, MIB
 from .harness import Result, Tally, run_case
-from .test_fuzz import JSON_VALUES, _edit
+from .test_fuzz import JSON_VALUES, _edit, _judge, workspace
 from .workspace import FULL
 
 CONTROLLERS = ("stabc", "pidf")
@@ -53,19 +51,6 @@ def _settings(n: int) -> Any:
         suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
         derandomize=True,
     )
-
-
-@contextmanager
-def copy_of(pristine: Path) -> Iterator[Path]:
-    with tempfile.TemporaryDirectory(prefix="adv-files-") as tmp:
-        ws = Path(tmp) / "ws"
-        shutil.copytree(pristine, ws, symlinks=True)
-        yield ws
-
-
-def _judge(res: Result, tally: Tally) -> None:
-    tally.add(res, None)
-    assert not res.problems, res.describe()
 
 
 def put(path: Path, content: bytes | str) -> None:
@@ -321,7 +306,7 @@ def test_report_goes_on_past_damaged_optional_files(
     full_pristine: Path, deployable: tuple[str, ...], tally: Tally
 ) -> None:
     """Through the CLI: limit.json not JSON, sensitivity empty and S1=abc, worst = []."""
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         damaged = _damage_all(ws, 0)
         res = run_case(REPORT, ws, "ok", allow=REPORT_OUT, timeout=300)
         _judge(res, tally)
@@ -337,7 +322,7 @@ def test_report_sections_say_unreadable(
     from ehstune.report.build import build_report
     from ehstune.report.render import report_blocks, to_markdown
 
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         damaged = _damage_all(ws, i)
         rep = build_report(ws / FULL, worst=False)
         md = to_markdown(rep.data, report_blocks(rep, {}), {})
@@ -367,7 +352,7 @@ def test_fuzz_optional_files_through_report(
         SENS[0]: data.draw(damaged_csv(valid[SENS[0]])),
         WORST[1]: data.draw(damaged_json(valid[WORST[1]])),
     }
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         for name, content in contents.items():
             put(ws / FULL / name, content)
         res = run_case(REPORT, ws, "ok", allow=REPORT_OUT, timeout=300)
@@ -388,7 +373,7 @@ def test_other_commands_ignore_damaged_optional_files(
     command: str, full_pristine: Path, tally: Tally
 ) -> None:
     argv, allow = OTHER_COMMANDS[command]
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         put(ws / FULL / "limit.json", b"[" * 100_000)
         for name in (*SENS, *WORST):
             put(ws / FULL / name, b"\xff\xfe")
@@ -461,7 +446,7 @@ def test_damaged_required_file_is_one_line(
 ) -> None:
     """governor_* columns validated (down = 7, a string), rms_error_deg all NaN, a negative
     valve bandwidth: one line naming the file, exit 2, for every command."""
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         REQUIRED_CASES[case](ws)
         res = run_case(REQUIRED_COMMANDS[command], ws, "error", timeout=300)
         _judge(res, tally)
@@ -503,7 +488,7 @@ def test_fuzz_required_files(
 ) -> None:
     """A cell of trials.parquet (governor_*, metrics, gains, ...), of scenarios.parquet (the
     deployment factors, ...) or a node of study.json replaced: success or one line."""
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         if target == "study.json":
             p = ws / FULL / target
             p.write_text(json.dumps(_edit(json.loads(p.read_text()), path, jvalue)))
@@ -518,7 +503,7 @@ def test_fuzz_required_files(
 
 
 def test_huge_limit_file_is_unreadable_not_read(full_pristine: Path) -> None:
-    with copy_of(full_pristine) as ws:
+    with workspace(full_pristine) as ws:
         put(ws / FULL / "limit.json", b'{"x": "' + b"y" * 17 * MIB + b'"}')
         why = _reader_result(ws, "limit.json")
         assert why is not None and "above the limit" in why
