@@ -433,3 +433,17 @@ def test_processes_opening_a_new_sqlite_storage_at_once_do_not_race(tmp_path: Pa
         for p in procs:
             p.join(120)
         assert [queue.get(timeout=5) for _ in procs] == ["ok"] * 4
+
+
+def test_a_new_sqlite_storage_is_in_wal_mode_when_open_returns(tmp_path: Path) -> None:
+    """The switch to WAL happens under the creation lock, before ``open_storage`` returns: two
+    processes switching a new file at once fail at once with "database is locked" (the busy
+    timeout does not cover it), which made the race test above fail 1 round in ~25 on CI."""
+    import sqlite3
+
+    from ehstune.tune.storage import open_storage
+
+    path = tmp_path / "study.db"
+    open_storage(f"sqlite:///{path}")
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone() == ("wal",)

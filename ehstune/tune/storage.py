@@ -147,15 +147,14 @@ def open_storage(url: str, *, create: bool = True) -> Storage:
                 ),
                 skip_table_creation=not create,
             )
+            if database is not None and create:
+                _fast_sqlite(storage)  # under the lock: see _fast_sqlite
     except EhstuneError:
         raise  # already one line without the password (a lock held too long, a repair)
     except Exception as err:  # sqlalchemy raises many kinds; report them as one line
         raise ConfigError(
             "storage", f"cannot open storage {shown!r}: {db_message(err, url)}"
         ) from None
-    if database is not None and create:
-        with storage_errors(url):
-            _fast_sqlite(storage)
     return storage
 
 
@@ -202,7 +201,10 @@ def _fast_sqlite(storage: RDBStorage) -> None:
     """WAL journal with synchronous=NORMAL: a commit costs microseconds instead of an fsync.
 
     Committed trials still survive a killed process (the WAL is replayed on the next open);
-    only an OS crash or power loss may drop the last commits.
+    only an OS crash or power loss may drop the last commits. Called under the creation lock,
+    and the file is switched to WAL here, once: the mode is stored in the file, and two
+    processes switching a new file at once fail at once with "database is locked" (SQLite's
+    busy timeout does not cover that lock upgrade; 8 of 200 rounds of four processes).
     """
     from sqlalchemy import event
 
@@ -214,6 +216,8 @@ def _fast_sqlite(storage: RDBStorage) -> None:
 
     event.listen(storage.engine, "connect", _pragmas)
     storage.engine.dispose()
+    with storage.engine.connect():
+        pass  # the first connection switches the file to WAL, inside the lock
 
 
 class BatchHeartbeat:
