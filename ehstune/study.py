@@ -26,6 +26,7 @@ from .controllers import REGISTRY, get, names
 from .credentials import redact_url
 from .errors import ConfigError
 from .inputfiles import read_toml
+from .requirements import Requirements, ValidationConfig, effective_requirements
 from .searchspace import GOVERNOR_KEY, GainRange, Search
 from .sim.governor import Governor
 from .sim.memory import batch_bytes, check_memory
@@ -176,6 +177,18 @@ class Study(BaseModel):
     governor: Governor = Field(default_factory=Governor)
     search: Search = Field(default_factory=dict)
     report: ReportConfig = Field(default_factory=ReportConfig)
+    requirements: Requirements = Field(default_factory=Requirements)
+    validation: ValidationConfig = Field(default_factory=ValidationConfig)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
+        """``[requirements]`` and ``[validation]`` left at their defaults are not written out,
+        so study dumps (``study.json``) of studies without them keep their bytes."""
+        d: dict[str, object] = handler(self)
+        for key, default in (("requirements", Requirements()), ("validation", ValidationConfig())):
+            if getattr(self, key) == default:
+                d.pop(key, None)
+        return d
 
     @model_validator(mode="before")
     @classmethod
@@ -277,6 +290,17 @@ class Study(BaseModel):
     @property
     def name(self) -> str:
         return self.study.name
+
+    def effective_requirements(self) -> Requirements:
+        """``[requirements]`` with every default filled (:func:`effective_requirements`)."""
+        r = self.report
+        return effective_requirements(
+            self.requirements,
+            list(self.objectives.names),
+            r.max_saturation,
+            r.max_rail_reversal_hz,
+            r.tie_tolerance,
+        )
 
     def scenario_set(self) -> ScenarioSet:
         """The study's scenario set, seeded by ``[study].seed`` (common random numbers).

@@ -15,9 +15,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("sim.plant", "sim.reference", "sim.noise", "sim.sensors", "sim.memory", "sim.metrics"),
     ("controllers",),
     ("sim",),
-    ("searchspace", "study", "gainsio"),
+    ("searchspace", "requirements", "study", "gainsio"),
     ("analysis",),
     ("tune",),
+    ("decide",),  # candidates, validation and the decision: after tuning, before the report
     ("report",),
     ("deploy",),
     ("cli", "__init__", "__main__", "entry"),

@@ -134,6 +134,8 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
     cfg = study.model_dump(mode="json", by_alias=True)
     cfg.pop("study")
     cfg.pop("report")
+    cfg.pop("requirements", None)  # the decision's settings decide no trial's values
+    cfg.pop("validation", None)
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
