@@ -174,6 +174,7 @@ def run_batch(
     hf_cutoff_hz: float = 50.0,
     phases: bool = False,
     governor: Governor | Sequence[Governor] | None = None,
+    law: PlantParams | None = None,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
@@ -186,8 +187,11 @@ def run_batch(
     accumulators; the whole-window metrics are the same bits).
     ``governor``: the reference governor of every gain row (one setting, or one per row);
     none or ``kind = "off"``: the law tracks θd.
+    ``law``: the nominal plant the law and the governor are built from (default ``plant``); a
+    different ``plant`` is then the true one, e.g. a lower supply pressure (decide.margins).
     """
     sensors = Sensors() if sensors is None else sensors
+    law = plant if law is None else law
     spec = _spec_of(gains, controller)
     rows = np.ascontiguousarray(
         gains if isinstance(gains, np.ndarray) else np.array([g.row() for g in gains]),
@@ -214,11 +218,11 @@ def run_batch(
         rec[i_g * n_s + i_s] = slot
     trace = np.full((len(record), n_dec if record else 0, len(kernel.TRACE_CHANNELS)), np.nan)
     out = np.empty((rows.shape[0] * n_s, kernel.N_METRIC_COLUMNS + (N_OUT if phases else 0)))
-    gov_on, gov_rows = governor_rows(governor, rows.shape[0], plant)
+    gov_on, gov_rows = governor_rows(governor, rows.shape[0], law)
     flags = loop_flags(plant, sensors, scenarios, gov_on)._replace(phases=phases)
     lawloops.loops(spec, flags).batch(
         plant.to_array(),
-        law_plant(plant, sim.sample_time),
+        law_plant(law, sim.sample_time),
         true_p,
         scenario_array(scenarios),
         effect_array(scenarios),
