@@ -24,7 +24,8 @@ With ``cache`` (a results directory), the per-scenario rows are kept in ``valida
 (:mod:`ehstune.decide.validationfile`) and reused for every candidate with the same key
 (controller, replicate, trial, gains and governor); the file is rewritten after each step, so
 an interrupted validation resumes. ``frame.attrs`` holds ``simulated`` (closed loops run by this
-call), ``notes`` (one-line notes, e.g. a damaged cache recomputed) and ``digest``.
+call), ``notes`` (one-line notes, e.g. a damaged cache recomputed), ``digest`` and ``times``
+(step → (wall, CPU) seconds, for the steps ``set``, ``search`` and ``rail``).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import time
 import zlib
 from pathlib import Path
 
@@ -142,6 +144,19 @@ def _rows(key: Key, metrics: np.ndarray, div: np.ndarray, **cols: object) -> pd.
     d.update({m: metrics[:, j] for j, m in enumerate(METRIC_NAMES)})
     d.update(diverged=div.astype(bool), rail_reversal_hz=np.full(n, math.nan), **cols)
     return pd.DataFrame({k: v if isinstance(v, np.ndarray) else [v] * n for k, v in d.items()})
+
+
+class _Clock:
+    """Wall and CPU seconds (this process, every thread) of the steps of a call."""
+
+    def __init__(self) -> None:
+        self.laps: dict[str, tuple[float, float]] = {}
+        self._t = (time.perf_counter(), time.process_time())
+
+    def lap(self, name: str) -> None:
+        now = (time.perf_counter(), time.process_time())
+        self.laps[name] = (now[0] - self._t[0], now[1] - self._t[1])
+        self._t = now
 
 
 class _Run:
@@ -275,12 +290,14 @@ def validate(
     run = _Run(study, scenarios, cfg, req, path, validation_digest(study, scenarios, cfg, req))
     controllers = list(dict.fromkeys(k[0] for k in first))
     n_s = len(scenarios)
+    clock = _Clock()
     for c in controllers:  # 1. the set: one batch per controller
         todo = [(k, *gv) for k, gv in first.items() if k[0] == c]
         todo = [t for t in todo if run.rows(t[0])["source"].eq("set").sum() != n_s]
         if todo:
             run.simulate_set(todo)
             run.save()
+    clock.lap("set")
     searched: set[Key] = set()
     j_min = METRIC_NAMES.index(req.minimise or study.objectives.names[0])
     for c in controllers:  # 2. worst-case searches of the top candidates
@@ -295,13 +312,15 @@ def validate(
             run.search(k, *first[k])
             if run.sims != n_before:
                 run.save()
+    clock.lap("search")
     changed = [run.measure_rail(k, *gv, k in searched) for k, gv in first.items()]
     if any(changed):  # 3. rail-to-rail reversals
         run.save()
+    clock.lap("rail")
     stats = {k: candidate_stats(run.points(k), k in searched, run.exclude, req.statistic)
              for k in first}  # fmt: skip
     out = cands.copy()
     for col in empty_stats():
         out[col] = pd.Series([stats[k][col] for k in keys], index=out.index)
-    out.attrs.update(simulated=run.sims, notes=run.notes, digest=run.digest)
+    out.attrs.update(simulated=run.sims, notes=run.notes, digest=run.digest, times=clock.laps)
     return out
