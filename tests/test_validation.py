@@ -236,3 +236,30 @@ def test_search_seeds_depend_on_candidate_and_metric() -> None:
     assert s != search_seed(11, k, "rms_error_deg")
     assert s != search_seed(12, k, "saturation")
     assert s != search_seed(11, ("bsmc", 0, 6, k[3]), "saturation")
+
+
+def test_a_trials_governor_is_simulated_and_keys_the_cache(tmp_path: Path) -> None:
+    base = make_study()
+    d = base.model_dump(mode="json", by_alias=True)
+    d["governor"] = {"kind": "rate"}
+    d["study"]["controllers"] = ["bsmc"]
+    study = parse_study(d)
+    cfg = study.validation.model_copy(update={"corners": False})
+    scen = validation_scenarios(study, cfg)
+    g = MODERATE["bsmc"][0]
+    cands = pd.DataFrame(
+        [{"controller": "bsmc", "trial": t, "replicate": 0, **g, "governor_usage": u}
+         for t, u in ((0, 1.0), (1, 0.6), (2, 0.6))]
+    )  # fmt: skip
+    out = validate(study, cands, scen, cfg, study.requirements.model_copy(
+        update={"untrackable": "include"}), tmp_path)  # fmt: skip
+    gains = make_gains("bsmc", g)
+    for _, r in out[~out["searched"]].iterrows():
+        gov = study.governor.with_params({"usage": float(cands["governor_usage"][r.name])})
+        b = run_batch(study.plant, [gains], scen, study.simulation, study.reference, governor=gov)
+        assert r["val_rms_error_deg"] == b.metrics[0, :, 0].max()
+    assert out["val_rms_error_deg"].nunique() >= 2  # the governor changes the numbers
+    frame, _ = read_cache(tmp_path / VALIDATION_FILE, out.attrs["digest"])
+    assert frame is not None and frame["gains_key"].nunique() == 2  # trials 1, 2: same usage
+    empty = validate(study, cands.iloc[:0], scen, cfg, study.requirements, None)
+    assert len(empty) == 0 and "val_saturation" in empty and empty.attrs["simulated"] == 0

@@ -176,22 +176,25 @@ class _Run:
         self.exclude = req.untrackable == "exclude"
         self.excluded = flow_ratios(study, scen) > 1.0
         self.set_json = [scenario_json(scen, i) for i in range(len(scen))]
+        self._index: dict[Key, np.ndarray] | None = None
 
     def save(self) -> None:
         if self.path is not None:
             write_cache(self.path, self.raw, self.digest)
 
     def rows(self, k: Key) -> pd.DataFrame:
-        m = np.ones(len(self.raw), dtype=bool)
-        for col, v in zip(KEY_COLUMNS, k, strict=True):
-            m &= (self.raw[col] == v).to_numpy()
-        return self.raw[m]
+        """The cache rows of candidate ``k`` (an index of the rows by key, rebuilt on change)."""
+        if self._index is None:
+            g = self.raw.groupby(list(KEY_COLUMNS), sort=False).indices if len(self.raw) else {}
+            self._index = {(str(c), int(r), int(t), str(gk)): v for (c, r, t, gk), v in g.items()}
+        return self.raw.iloc[self._index.get(k, np.zeros(0, dtype=np.int64))]
 
     def points(self, k: Key) -> Points:
         return Points(self.rows(k), self.set_json, self.excluded, self.study)
 
     def add(self, rows: pd.DataFrame) -> None:
         self.raw = pd.concat([self.raw, rows], ignore_index=True) if len(self.raw) else rows
+        self._index = None
 
     def simulate_set(self, todo: list[tuple[Key, Gains, Governor]]) -> None:
         """Every candidate of ``todo`` (one controller) on every scenario: one batch."""
@@ -200,7 +203,8 @@ class _Run:
         self.sims += len(todo) * n_s
         for a, (k, _, _) in enumerate(todo):
             old = self.rows(k)
-            self.raw = self.raw.drop(old[old["source"].eq("set")].index)
+            self.raw = self.raw.drop(old[old["source"].eq("set")].index).reset_index(drop=True)
+            self._index = None
             rows = _rows(k, met[a], div[a], scenario=np.arange(n_s), source="set", scenario_json="")
             self.add(rows)
 

@@ -72,8 +72,12 @@ def search_worst(
             v = np.where(flow_ratios(study, s) > 1.0, -1.0, v)
         return v
 
+    def points(x: np.ndarray) -> ScenarioSet:  # (P, D) -> scenarios (the ideal loop: no effects)
+        s = box.scenarios(x, "worst")
+        return s if study.simulation.effects else s.without_effects()
+
     def negative(x: np.ndarray) -> np.ndarray:  # x: (D, P) -> (P,), minimised by DE
-        return -values(box.scenarios(np.asarray(x).T, "worst"))
+        return -values(points(np.asarray(x).T))
 
     rng = np.random.default_rng(seed)
     lo, hi = np.array(box.bounds).T
@@ -89,4 +93,4 @@ def search_worst(
     best = -float(out.fun)
     if not best > min(start_value, DIVERGED_VALUE):
         return start.record(0), True, n_eval
-    return box.scenarios(np.asarray(out.x)[None, :], "worst").record(0), False, n_eval
+    return points(np.asarray(out.x)[None, :]).record(0), False, n_eval
