@@ -185,8 +185,11 @@ class _Run:
     def rows(self, k: Key) -> pd.DataFrame:
         """The cache rows of candidate ``k`` (an index of the rows by key, rebuilt on change)."""
         if self._index is None:
-            g = self.raw.groupby(list(KEY_COLUMNS), sort=False).indices if len(self.raw) else {}
-            self._index = {(str(c), int(r), int(t), str(gk)): v for (c, r, t, gk), v in g.items()}
+            cols = [self.raw[c].tolist() for c in KEY_COLUMNS]
+            index: dict[Key, list[int]] = {}
+            for i, (c, r, t, gk) in enumerate(zip(*cols, strict=True)):
+                index.setdefault((str(c), int(r), int(t), str(gk)), []).append(i)
+            self._index = {k: np.array(v, dtype=np.int64) for k, v in index.items()}
         return self.raw.iloc[self._index.get(k, np.zeros(0, dtype=np.int64))]
 
     def points(self, k: Key) -> Points:
