@@ -177,6 +177,7 @@ class _Run:
         self.excluded = flow_ratios(study, scen) > 1.0
         self.set_json = [scenario_json(scen, i) for i in range(len(scen))]
         self._index: dict[Key, np.ndarray] | None = None
+        self._points: dict[Key, Points] = {}
 
     def save(self) -> None:
         if self.path is not None:
@@ -193,11 +194,18 @@ class _Run:
         return self.raw.iloc[self._index.get(k, np.zeros(0, dtype=np.int64))]
 
     def points(self, k: Key) -> Points:
-        return Points(self.rows(k), self.set_json, self.excluded, self.study)
+        """The validation points of ``k`` (kept until the cache frame changes)."""
+        if k not in self._points:
+            self._points[k] = Points(self.rows(k), self.set_json, self.excluded, self.study)
+        return self._points[k]
+
+    def changed(self) -> None:
+        self._index = None
+        self._points = {}
 
     def add(self, rows: pd.DataFrame) -> None:
         self.raw = pd.concat([self.raw, rows], ignore_index=True) if len(self.raw) else rows
-        self._index = None
+        self.changed()
 
     def simulate_set(self, todo: list[tuple[Key, Gains, Governor]]) -> None:
         """Every candidate of ``todo`` (one controller) on every scenario: one batch."""
@@ -207,7 +215,7 @@ class _Run:
         for a, (k, _, _) in enumerate(todo):
             old = self.rows(k)
             self.raw = self.raw.drop(old[old["source"].eq("set")].index).reset_index(drop=True)
-            self._index = None
+            self.changed()
             rows = _rows(k, met[a], div[a], scenario=np.arange(n_s), source="set", scenario_json="")
             self.add(rows)
 
@@ -260,6 +268,7 @@ class _Run:
         u = f["u"].to_numpy()[f["t"].to_numpy() >= st.t_skip - 1e-12]
         rate = rail_reversal_rate(u, st.sample_time, self.study.plant.u_max)
         self.raw.loc[p.row[a], "rail_reversal_hz"] = rate
+        self._points.pop(k, None)
         return True
 
 
