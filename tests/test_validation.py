@@ -263,3 +263,50 @@ def test_a_trials_governor_is_simulated_and_keys_the_cache(tmp_path: Path) -> No
     assert frame is not None and frame["gains_key"].nunique() == 2  # trials 1, 2: same usage
     empty = validate(study, cands.iloc[:0], scen, cfg, study.requirements, None)
     assert len(empty) == 0 and "val_saturation" in empty and empty.attrs["simulated"] == 0
+
+
+def test_an_interrupted_validation_resumes(tmp_path: Path) -> None:
+    study = make_study()
+    cfg = study.validation
+    scen = validation_scenarios(study, cfg)
+    cands = candidates(study)
+    part = validate(study, cands[cands["controller"] == "bsmc"], scen, cfg, study.requirements,
+                    tmp_path)  # fmt: skip
+    done, _ = read_cache(tmp_path / VALIDATION_FILE, part.attrs["digest"])
+    assert done is not None and set(done["controller"]) == {"bsmc"}
+    full = validate(study, cands, scen, cfg, study.requirements, tmp_path)
+    fresh = validate(study, cands, scen, cfg, study.requirements, None)
+    # only the other controller was simulated, and the frame is the one from scratch
+    assert full.attrs["simulated"] < fresh.attrs["simulated"]
+    assert full.attrs["simulated"] >= 2 * len(scen)
+    pd.testing.assert_frame_equal(full, fresh)
+
+
+@pytest.mark.parametrize("cut", [0, 4, 100, -200, -9, -1])
+def test_a_damaged_cache_is_a_note_never_an_error(tmp_path: Path, cut: int) -> None:
+    study = make_study()
+    cfg = study.validation
+    scen = validation_scenarios(study, cfg)
+    req = study.requirements.model_copy(update={"untrackable": "include"})
+    c = candidates(study).iloc[[0]]
+    out = validate(study, c, scen, cfg, req, tmp_path)
+    path = tmp_path / VALIDATION_FILE
+    data = path.read_bytes()
+    path.write_bytes(data[:cut] if cut else b"")
+    frame, note = read_cache(path, out.attrs["digest"])
+    assert frame is None and note is not None and "\n" not in note
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(flipped))
+    frame, note = read_cache(path, out.attrs["digest"])  # either still valid, or a note
+    assert (frame is None) == (note is not None)
+    if frame is not None:
+        assert len(frame) == len(read_cache_rows(data, tmp_path, out.attrs["digest"]))
+
+
+def read_cache_rows(data: bytes, d: Path, digest: str) -> pd.DataFrame:
+    p = d / "copy.parquet"
+    p.write_bytes(data)
+    frame, _ = read_cache(p, digest)
+    assert frame is not None
+    return frame
