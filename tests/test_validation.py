@@ -25,8 +25,10 @@ from ehstune.decide.valset import (
     MAX_CORNERS,
     SEED_TAG,
     flow_ratios,
+    n_corners,
     scenario_from_record,
     validation_seed,
+    validation_summary,
 )
 from ehstune.report.decision import rail_rates
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
@@ -93,6 +95,10 @@ def test_the_set_has_its_size_corners_and_its_own_seed() -> None:
     assert fixed_seed.seed == 7 and fixed_seed.digest() != scen.digest()
     no_corners = validation_scenarios(study, cfg.model_copy(update={"corners": False}))
     assert len(no_corners) == 9
+    assert n_corners(study) == 8
+    summary = validation_summary(study, cfg, scen)
+    assert summary == {"scenarios": 8, "corners": 8, "fixed": 1, "size": 17, "seed": want,
+                       "untrackable": int((flow_ratios(study, scen) > 1.0).sum())}  # fmt: skip
 
 
 def test_more_than_eight_ranged_factors_keep_256_distinct_corners() -> None:

@@ -162,3 +162,18 @@ def flow_ratios(study: Study, scen: ScenarioSet) -> np.ndarray:
     return np.array(
         [flow_demand(study.plant, study.reference, scen, i, dur)["ratio"] for i in range(len(scen))]
     )
+
+
+def validation_summary(study: Study, cfg: ValidationConfig, scen: ScenarioSet) -> dict[str, int]:
+    """What a decision says about its validation set: ``scenarios`` (box draws), ``corners``,
+    ``fixed`` (fixed rows and paper case), ``size``, ``seed`` and ``untrackable`` (scenarios
+    whose flow ratio is above 1)."""
+    src = scen.source
+    return {
+        "scenarios": sum(s in ("sobol", "lhs") for s in src),
+        "corners": sum(s == "corner" for s in src),
+        "fixed": sum(s in ("fixed", "paper") for s in src),
+        "size": len(scen),
+        "seed": validation_seed(study, cfg),
+        "untrackable": int(np.count_nonzero(flow_ratios(study, scen) > 1.0)),
+    }
