@@ -316,3 +316,12 @@ def read_cache_rows(data: bytes, d: Path, digest: str) -> pd.DataFrame:
     frame, _ = read_cache(p, digest)
     assert frame is not None
     return frame
+
+
+def test_the_ideal_loop_has_no_deployment_corners() -> None:
+    study = make_study(valve_bandwidth=[80.0, 150.0])
+    assert n_corners(study) == 16
+    twin = study.without_effects()
+    scen = validation_scenarios(twin, twin.validation)
+    assert n_corners(twin) == 8 and scen.source.count("corner") == 8
+    assert not scen.has_effects

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..analysis.flowbudget import flow_demand
 from ..requirements import ValidationConfig
-from ..sim.factors import factor_box
+from ..sim.factors import FactorBox, factor_box
 from ..sim.noise import noise_key
 from ..sim.plant import RELATIVE_FIELDS
 from ..sim.scenarios import EFFECT_FACTORS, EFFECT_NAMES, ScenarioSet, sample_scenarios
@@ -70,9 +70,20 @@ def concat_sets(parts: list[ScenarioSet], seed: int, keep_keys: bool = False) ->
     )
 
 
+def study_box(study: Study) -> FactorBox:
+    """The study's factor box; on the ideal loop (``[simulation] effects = false``) without the
+    deployment factors, which that loop does not simulate."""
+    u, delay = study.uncertainty, study.sensors.delay_samples
+    if not study.simulation.effects:
+        low = {n: u.effect_range(n, delay)[0] for n in EFFECT_NAMES}
+        low["delay_samples"] = int(low["delay_samples"])
+        u = u.model_copy(update=low)
+    return factor_box(u, delay)
+
+
 def box_corners(study: Study, seed: int) -> ScenarioSet:
     """The corners of the study's box (see the module docstring for the cap), as scenarios."""
-    box = factor_box(study.uncertainty, study.sensors.delay_samples)
+    box = study_box(study)
     d = len(box)
     lo = np.array([b[0] for b in box.bounds])
     hi = np.array([b[1] for b in box.bounds])
@@ -90,8 +101,7 @@ def box_corners(study: Study, seed: int) -> ScenarioSet:
 
 def n_corners(study: Study) -> int:
     """How many corners :func:`box_corners` gives for the study's box."""
-    d = len(factor_box(study.uncertainty, study.sensors.delay_samples))
-    return min(2**d, MAX_CORNERS)
+    return min(2 ** len(study_box(study)), MAX_CORNERS)
 
 
 def validation_scenarios(study: Study, cfg: ValidationConfig) -> ScenarioSet:

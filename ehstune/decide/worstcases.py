@@ -25,13 +25,12 @@ from scipy.stats import qmc
 from ..analysis.worst import DIVERGED_VALUE
 from ..controllers import Gains
 from ..requirements import Requirements, ValidationConfig
-from ..sim.factors import factor_box
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study
-from .valset import flow_ratios
+from .valset import flow_ratios, study_box
 
 
 def search_metrics(req: Requirements) -> tuple[str, ...]:
@@ -54,7 +53,7 @@ def search_worst(
 ) -> tuple[dict[str, Any], bool, int]:
     """(record of the worst scenario found, whether nothing beat ``start`` (one scenario, where
     ``metric`` is ``start_value``), closed loops simulated) of one search for ``metric``."""
-    box = factor_box(study.uncertainty, study.sensors.delay_samples)
+    box = study_box(study)
     if len(box) == 0:
         return start.record(0), True, 0
     col = METRIC_NAMES.index(metric)
