@@ -43,6 +43,9 @@ NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 #: Suffix of the name of a study's ideal twin (:meth:`Study.without_effects`).
 IDEAL_SUFFIX = "-ideal"
 
+#: Largest ``[study] replicates``.
+MAX_REPLICATES = 16
+
 Sampler = Literal["nsga2", "tpe", "random", "gp"]
 
 
@@ -56,6 +59,8 @@ class StudyMeta(BaseModel):
     trials: int = Field(64, ge=1, le=1_000_000)  # total target per controller
     sampler: Sampler = "nsga2"
     population: int = Field(32, ge=2, le=4096)  # trials asked and evaluated per kernel call
+    # independent sampler seeds on the same scenario set and budget (replicate 0: the run)
+    replicates: int = Field(1, ge=1, le=MAX_REPLICATES)
     controllers: list[str] = Field(default_factory=lambda: list(names()), min_length=1)
     storage: str | None = None  # optuna storage URL (RDB, journal:///, redis://); default SQLite
     description: str = ""

@@ -38,6 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default="results",
         help="results root directory (the results go to <root>/<name>/)",
     )
+    p.add_argument(
+        "--replicates",
+        type=int,
+        help="override [study].replicates (independent sampler seeds, same scenarios)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -55,7 +60,11 @@ def run(args: argparse.Namespace) -> int:
             mine = (Owned(out, (*TUNE_FILES, db.name)),)
             checked("storage", partial(check_output, db, mine, (args.study,), what="tune"))
     opts = TuneOptions(
-        trials=args.trials, storage=args.storage, seed=args.seed, results_root=args.results
+        trials=args.trials,
+        storage=args.storage,
+        seed=args.seed,
+        results_root=args.results,
+        replicates=args.replicates,
     )
     summary = tune(study, opts, workers=args.workers, quiet=args.quiet)
     print(summary.to_text())

@@ -78,18 +78,20 @@ def _baseline_row(c: str, rec: dict[str, Any], gain_cols: tuple[str, ...]) -> di
 def trials_frame(
     studies: dict[str, optuna.Study],
     trials: Mapping[str, Sequence[FrozenTrial]] | None = None,
+    replicate: int = 0,
 ) -> pd.DataFrame:
     """All trials of every controller, each baseline first, as one table; ``trials``: each
     controller's trials as the storage holds them (e.g. :meth:`.Mirror.trials`), else they
-    are read from ``studies``."""
+    are read from ``studies``; ``replicate``: the value of the ``replicate`` column (the
+    replicate ``studies`` are of)."""
     gain_cols = gain_columns(list(studies))
     rows = []
     for c, s in studies.items():
         rec = baseline_record(s)
         if rec is not None:
-            rows.append(_baseline_row(c, rec, gain_cols))
+            rows.append(_baseline_row(c, rec, gain_cols) | {"replicate": replicate})
         ts = trials[c] if trials is not None else s.get_trials(deepcopy=False)
-        rows += [_trial_row(c, t, gain_cols) for t in ts]
+        rows += [_trial_row(c, t, gain_cols) | {"replicate": replicate} for t in ts]
     cols = [*TRIAL_BASE_COLUMNS, *gain_cols, *METRIC_NAMES]
     df = pd.DataFrame(rows)
     if df.empty:

@@ -47,13 +47,15 @@ from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
 
 
-def sampler_seed(seed: int, controller: str, worker: int, n_before: int) -> int:
-    """Sampler seed of one worker: distinct per controller, worker and resume point.
+def sampler_seed(seed: int, controller: str, worker: int, n_before: int, replicate: int = 0) -> int:
+    """Sampler seed of one worker: distinct per controller, worker, resume point and replicate.
 
     A fresh single-worker run (worker 0, no trials yet) is reproducible from ``seed``; parallel
-    workers and resumed runs do not repeat each other's proposals.
+    workers and resumed runs do not repeat each other's proposals. Replicate 0 has the seeds
+    of a study without replicates; replicate r ≥ 1 appends r to the entropy.
     """
-    ss = np.random.SeedSequence([seed, REGISTRY.index(controller), worker, n_before])
+    key = [seed, REGISTRY.index(controller), worker, n_before]
+    ss = np.random.SeedSequence([*key, replicate] if replicate else key)
     return int(ss.generate_state(1)[0])
 
 
@@ -154,6 +156,7 @@ def run_worker(
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
     storage: Storage | None = None,
+    replicate: int = 0,
 ) -> dict[str, Mirror]:
     """Work on every controller's study until each has ``target`` evaluated trials; returns
     each controller's in-memory copy (:class:`.Mirror`), from which the results are built.
@@ -163,7 +166,7 @@ def run_worker(
     ``worker`` is this worker's index, which enters its sampler seed; ``note`` receives what
     the worker waits for when it has nothing to ask and trials are silent, and trials found
     finished elsewhere; ``clock`` accumulates where the time went; ``storage``: ``url``
-    already open.
+    already open; ``replicate``: which replicate's studies (:func:`.records.study_name`).
     """
     clock = clock if clock is not None else Clock()
     log = note or _stderr_note
@@ -178,13 +181,14 @@ def run_worker(
     owner = owner_attrs()
     mirrors: dict[str, Mirror] = {}
     for c in study.study.controllers:
-        name = study_name(study, c)
+        name = study_name(study, c, replicate)
         with clock("storage"):
             s = optuna.load_study(
                 study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
             )
             mirror = mirrors[c] = Mirror(storage, name)
-        mirror.use_sampler(make_sampler(study, c, sampler_seed(seed, c, worker, mirror.n_trials)))
+        ss = sampler_seed(seed, c, worker, mirror.n_trials, replicate)
+        mirror.use_sampler(make_sampler(study, c, ss))
         while True:
             stop.check()
             with clock("storage"):

@@ -95,10 +95,11 @@ def profile_study(
             wall, cpu = time.perf_counter() - t0, _cpu_s() - cpu0
         finally:
             if storage:
-                names = [study_name(study, c) for c in study.study.controllers]
+                reps = range(study.study.replicates)
+                names = [study_name(study, c, r) for r in reps for c in study.study.controllers]
                 if study.tunes_twin:
                     twin = study.without_effects()
-                    names += [study_name(twin, c) for c in twin.study.controllers]
+                    names += [study_name(twin, c, r) for r in reps for c in twin.study.controllers]
                 for name in names:
                     try:
                         optuna.delete_study(study_name=name, storage=storage)

@@ -21,8 +21,11 @@ from .pareto import recommend
 from .results import Results
 
 
-def trial_gains(res: Results, controller: str, trial: int | None = None) -> tuple[int, Gains]:
-    """(trial number, gains) of ``controller``'s trial ``trial``, or of its recommended trial.
+def trial_gains(
+    res: Results, controller: str, trial: int | None = None, replicate: int = 0
+) -> tuple[int, Gains]:
+    """(trial number, gains) of ``controller``'s trial ``trial``, or of its recommended trial,
+    in replicate ``replicate`` (``[study] replicates``; 0: the study's own run).
 
     Raises :class:`ConfigError` for an unknown controller or trial, and
     ``pareto.NoFeasibleTrial`` when there is nothing to recommend.
@@ -33,7 +36,9 @@ def trial_gains(res: Results, controller: str, trial: int | None = None) -> tupl
         )
     c = controller
     spec = get(c)
-    rows = res.controller_trials(c)
+    rows = res.controller_trials(c, replicate)
+    if rows.empty and replicate:
+        raise ConfigError("replicate", f"{controller} has no replicate {replicate}")
     if trial is None:
         trial = recommend(rows, list(res.study.objectives.names), res.study.report)
     hit = rows[rows["trial"] == trial]
@@ -58,11 +63,11 @@ def trial_governor(study: Study, row: Any) -> Governor:
     return study.governor.with_params(vals) if vals else study.governor
 
 
-def trial_row_governor(res: Results, controller: str, trial: int) -> Governor:
+def trial_row_governor(res: Results, controller: str, trial: int, replicate: int = 0) -> Governor:
     """The governor of ``controller``'s stored trial ``trial`` (the study's when none)."""
     if not res.study.governor.on:
         return res.study.governor
-    rows = res.controller_trials(controller)
+    rows = res.controller_trials(controller, replicate)
     hit = rows[rows["trial"] == trial]
     return trial_governor(res.study, hit.iloc[0]) if not hit.empty else res.study.governor
 

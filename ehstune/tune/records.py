@@ -41,9 +41,10 @@ def told_state(diverged: bool) -> TrialState:
     return TrialState.PRUNED if diverged else TrialState.COMPLETE
 
 
-def study_name(study: Study, controller: str) -> str:
-    """Name of the optuna study of ``controller``: ``<study>/<controller>``."""
-    return f"{study.name}/{controller}"
+def study_name(study: Study, controller: str, replicate: int = 0) -> str:
+    """Name of the optuna study of ``controller``: ``<study>/<controller>``; replicate
+    ``r`` ≥ 1 of it (``[study] replicates``): ``<study>/<controller>/r<r>``."""
+    return f"{study.name}/{controller}" + (f"/r{replicate}" if replicate else "")
 
 
 def trial_info(t: FrozenTrial) -> dict[str, Any]:

@@ -41,6 +41,7 @@ from .resultsfiles import read_scenarios, read_study_meta, read_trials
 TRIAL_BASE_COLUMNS: tuple[str, ...] = (
     "controller",  # a registered controller name
     "trial",  # optuna trial number within the controller's study; -1 for the paper baseline
+    "replicate",  # [study] replicates: which replicate's study (0: the study's own run)
     "state",  # optuna state name: COMPLETE, PRUNED (diverged), FAIL, RUNNING; BASELINE (paper)
     "feasible",  # all enforced constraints <= 0 and not diverged
     "diverged",  # any scenario diverged
@@ -75,9 +76,13 @@ class Results:
     trials: pd.DataFrame
     scenarios: ScenarioSet
 
-    def controller_trials(self, controller: str) -> pd.DataFrame:
-        """Trials of one controller (all states)."""
-        return self.trials[self.trials["controller"] == controller]
+    def controller_trials(self, controller: str, replicate: int | None = 0) -> pd.DataFrame:
+        """Trials of one controller (all states) of replicate ``replicate`` (default 0, the
+        study's own run; None: every replicate)."""
+        rows = self.trials["controller"] == controller
+        if replicate is not None:
+            rows &= self.trials["replicate"] == replicate
+        return self.trials[rows]
 
 
 def load_results(path: str | Path) -> Results:
@@ -140,6 +145,16 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+def replicate_seeds(study: Study) -> dict[str, list[int]]:
+    """Controller → the sampler seed of each replicate's fresh single-worker run
+    (:func:`ehstune.tune.loop.sampler_seed` of worker 0 before any trial; a resumed or
+    parallel run derives its own from the same rule)."""
+    from .loop import sampler_seed
+
+    seed, reps = study.study.seed, range(study.study.replicates)
+    return {c: [sampler_seed(seed, c, 0, 0, r) for r in reps] for c in study.study.controllers}
+
+
 def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) -> dict[str, Any]:
     """The ``study.json`` content (see the module docstring)."""
     from datetime import UTC, datetime
@@ -153,6 +168,8 @@ def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) 
         "bounds": bounds.to_dict(),
         "storage": redact_url(storage),  # never the password (ehstune.credentials)
         "controllers": list(study.study.controllers),
+        "replicates": study.study.replicates,
+        "replicate_seeds": replicate_seeds(study),
         "versions": package_versions(),
         "git_commit": _git_commit(),
         "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),

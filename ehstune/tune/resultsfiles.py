@@ -90,6 +90,8 @@ def read_study_meta(path: Path) -> dict[str, Any]:
         ("bounds", dict),
         ("storage", str),
         ("controllers", list),
+        ("replicates", int),
+        ("replicate_seeds", dict),
         ("versions", dict),
         ("git_commit", str),
     )
@@ -158,8 +160,11 @@ def read_scenarios(path: Path, seed: int) -> ScenarioSet:
 
 def read_trials(path: Path, study: Study) -> pd.DataFrame:
     """``trials.parquet``: required columns with their dtypes, the values the readers rely on
-    and, with a reference governor on, its ``governor_<name>`` columns (valid parameters)."""
+    and, with a reference governor on, its ``governor_<name>`` columns (valid parameters).
+    A file written before replicates (no ``replicate`` column) is read as replicate 0."""
     df = read_parquet(path)
+    if "replicate" not in df.columns:
+        df.insert(min(2, len(df.columns)), "replicate", pd.Series(0, index=df.index, dtype="int64"))
     _check_trials(df, path, study)
     return df
 
@@ -184,7 +189,7 @@ def _check_trials(df: pd.DataFrame, src: Path, study: Study) -> None:
         return bool(pt.is_numeric_dtype(s) and not pt.is_bool_dtype(s))
 
     need(("controller", "state", "reason"), strings, "string")
-    need(("trial",), pt.is_integer_dtype, "integer")
+    need(("trial", "replicate"), pt.is_integer_dtype, "integer")
     need(("feasible", "diverged", "is_paper"), pt.is_bool_dtype, "boolean")
     # a controller this installation does not know (a plug-in registered elsewhere) is read as
     # stored; its gain columns are not required
@@ -195,8 +200,10 @@ def _check_trials(df: pd.DataFrame, src: Path, study: Study) -> None:
     bad = (df["trial"] < 0) & ~((df["trial"] == BASELINE_TRIAL) & (df["state"] == BASELINE_STATE))
     if bad.any():
         raise ResultsError(f"{src}: trial: trial numbers must be >= 0 (-1: the paper baseline)")
-    if df.duplicated(["controller", "trial"]).any():
-        raise ResultsError(f"{src}: trial: a (controller, trial) pair repeats")
+    if (df["replicate"] < 0).any():
+        raise ResultsError(f"{src}: replicate: replicate numbers must be >= 0")
+    if df.duplicated(["controller", "replicate", "trial"]).any():
+        raise ResultsError(f"{src}: trial: a (controller, replicate, trial) triple repeats")
     # a completed evaluation has a value for every objective (+inf when it diverged)
     done = df["state"].isin(["COMPLETE", BASELINE_STATE]).to_numpy()
     for m in study.objectives.names:

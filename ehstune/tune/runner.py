@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 import optuna
+import pandas as pd
 from optuna.storages import BaseStorage
 from optuna.study import StudyDirection
 
@@ -31,7 +32,7 @@ from ..controllers import get
 from ..credentials import redact_url
 from ..errors import ConfigError
 from ..sim.scenarios import ScenarioSet
-from ..study import Study
+from ..study import MAX_REPLICATES, Study
 from .baseline import ensure_baselines
 from .capacity import check_workers
 from .clock import Clock
@@ -70,22 +71,27 @@ class TuneOptions:
     )
     seed: int | None = None  # None = [study].seed
     results_root: str = "results"
+    replicates: int | None = None  # None = [study].replicates
 
     def __post_init__(self) -> None:
         if self.trials is not None and self.trials < 1:
             raise ConfigError("trials", "must be >= 1")
+        if self.replicates is not None and not 1 <= self.replicates <= MAX_REPLICATES:
+            raise ConfigError("replicates", f"must be in [1, {MAX_REPLICATES}]")
         if self.seed is not None and not 0 <= self.seed < 2**32:
             raise ConfigError("seed", "must be in [0, 2^32)")
 
 
-def create_studies(study: Study, storage: BaseStorage) -> dict[str, optuna.Study]:
-    """Create (or load) one optuna study per controller."""
+def create_studies(
+    study: Study, storage: BaseStorage, replicate: int = 0
+) -> dict[str, optuna.Study]:
+    """Create (or load) one optuna study per controller (of replicate ``replicate``)."""
     out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
     for c in study.study.controllers:
         s = optuna.create_study(
             storage=storage,
-            study_name=study_name(study, c),
+            study_name=study_name(study, c, replicate),
             directions=directions,
             load_if_exists=True,
         )
@@ -122,8 +128,9 @@ class TuneSummary(NamedTuple):
 
 
 def resolve_study(study: Study, opts: TuneOptions) -> Study:
-    """The study with the overrides of ``opts`` (``trials``, ``seed``) applied."""
-    over = {"trials": opts.trials, "seed": opts.seed}
+    """The study with the overrides of ``opts`` (``trials``, ``seed``, ``replicates``)
+    applied."""
+    over = {"trials": opts.trials, "seed": opts.seed, "replicates": opts.replicates}
     return study.with_meta(**{k: v for k, v in over.items() if v is not None})
 
 
@@ -132,8 +139,8 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
     storage only if this is equal (scenarios, plant, grid, reference, objectives, stability,
     search ranges)."""
     cfg = study.model_dump(mode="json", by_alias=True)
-    cfg.pop("study")
-    cfg.pop("report")
+    for key in ("study", "report", "requirements", "validation"):  # not the trials' values
+        cfg.pop(key, None)
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
@@ -155,18 +162,24 @@ def _check_same_evaluation(studies: dict[str, optuna.Study], digest: str) -> Non
 def _write(
     out: Path,
     study: Study,
-    studies: dict[str, optuna.Study],
+    studies: list[dict[str, optuna.Study]],
     url: str,
     scenarios: ScenarioSet,
     bounds: PerturbationBounds,
-    mirrors: dict[str, Mirror] | None = None,
+    mirrors: list[dict[str, Mirror]] | None = None,
 ) -> list[Path]:
     """Write the results directory; the trials are read first, so an unreadable storage
-    raises before anything is written. With ``mirrors`` (the worker's in-memory copies) only
-    what changed since their last sync is read; without, every trial is read."""
-    trials = {c: m.trials() for c, m in mirrors.items()} if mirrors is not None else None
-    frame = trials_frame(studies, trials)
-    return write_results(out, study, frame, scenarios, build_meta(study, url, scenarios, bounds))
+    raises before anything is written. ``studies``: each replicate's, in order. With
+    ``mirrors`` (the worker's in-memory copies, per replicate) only what changed since their
+    last sync is read; without (or for a replicate not reached), every trial is read."""
+    frames = []
+    for r, reps in enumerate(studies):
+        got = mirrors[r] if mirrors is not None and r < len(mirrors) else None
+        trials = {c: m.trials() for c, m in got.items()} if got is not None else None
+        frames.append(trials_frame(reps, trials, r))
+    frame = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
+    meta = build_meta(study, url, scenarios, bounds)
+    return write_results(out, study, frame, scenarios, meta)
 
 
 def tune(
@@ -222,31 +235,37 @@ def _tune_one(
 ) -> tuple[dict[str, tuple[int, int]], list[Path]]:
     """Run or resume one study's optuna studies to their target and write ``out_dir``;
     (controller → (complete, feasible), files written)."""
-    target, seed = study.study.trials, study.study.seed
+    target, seed, n_rep = study.study.trials, study.study.seed, study.study.replicates
     clock = clock if clock is not None else Clock()
     with storage_errors(url):
         storage = open_storage(url)
         scenarios = study.scenario_set()
         bounds = estimate_study_bounds(study)
-        studies = create_studies(study, storage)
-        _check_same_evaluation(studies, evaluation_digest(study, scenarios))
-        for c, s in studies.items():  # after the check: names must match the stored trials
-            describe_study(s, study.objectives.names, constraint_keys(study, c))
+        studies = [create_studies(study, storage, r) for r in range(n_rep)]
+        digest = evaluation_digest(study, scenarios)
+        for reps in studies:
+            _check_same_evaluation(reps, digest)
+            for c, s in reps.items():  # after the check: names must match the stored trials
+                describe_study(s, study.objectives.names, constraint_keys(study, c))
+        mirrors: list[dict[str, Mirror]] = []
         try:
-            with TuneProgress(study, target, quiet, tag) as bar:
-                ensure_baselines(study, studies, scenarios, bounds, clock)
-                stop.check()
-                if workers == 1:
-                    mirrors = run_worker(
-                        study, url, target, seed, scenarios, bounds, stop,
-                        bar.update, 0, bar.note, clock=clock, storage=storage,
-                    )  # fmt: skip
-                else:
-                    with EvaluationPool(study, url, workers, scenarios, bounds, clock) as pool:
-                        mirrors = run_worker(
-                            study, url, target, seed, scenarios, bounds, stop,
-                            bar.update, 0, bar.note, evaluate=pool, clock=clock,
-                            storage=storage,
+            ensure_baselines(study, studies[0], scenarios, bounds, clock)
+            pool = (
+                EvaluationPool(study, url, workers, scenarios, bounds, clock)
+                if workers > 1
+                else contextlib.nullcontext(None)
+            )
+            with pool as evaluate:
+                for r in range(n_rep):
+                    rtag = f"{tag}r{r} " if n_rep > 1 else tag
+                    with TuneProgress(study, target, quiet, rtag) as bar:
+                        stop.check()
+                        mirrors.append(
+                            run_worker(
+                                study, url, target, seed, scenarios, bounds, stop,
+                                bar.update, 0, bar.note, evaluate=evaluate, clock=clock,
+                                storage=storage, replicate=r,
+                            )
                         )  # fmt: skip
         except BaseException:
             # Save what there is; a failure to do so must not hide why the run stopped.
@@ -255,4 +274,7 @@ def _tune_one(
             raise
         with clock("results"):
             files = _write(out_dir, study, studies, url, scenarios, bounds, mirrors)
-        return {c: counts(m.study)[::2] for c, m in mirrors.items()}, files
+        out: dict[str, tuple[int, int]] = {}
+        for r, got in enumerate(mirrors):
+            out |= {(f"{c}/r{r}" if r else c): counts(m.study)[::2] for c, m in got.items()}
+        return out, files

@@ -169,7 +169,11 @@ class EvaluationPool:
             "threads": max(1, numba.get_num_threads() // workers),
             "parent": os.getpid(),
             "owner": worker_tag(),
-            "studies": [study_name(study, c) for c in study.study.controllers],
+            "studies": [
+                study_name(study, c, r)
+                for r in range(study.study.replicates)
+                for c in study.study.controllers
+            ],
             "verbosity": optuna.logging.get_verbosity(),
         }
         self._conns: list[Connection] = []
