@@ -82,6 +82,37 @@ class StudyMeta(BaseModel):
         return self
 
 
+WorstPoint = Literal["best", "knee"]
+
+
+def _best_only() -> list[WorstPoint]:
+    return ["best"]
+
+
+class Adaptive(BaseModel):
+    """The ``[adaptive]`` section: worst cases of the box added to the tuning set while tuning
+    (:mod:`ehstune.tune.adaptive`)."""
+
+    model_config = _FROZEN
+
+    worst_every: int = Field(0, ge=0, le=10_000)  # generations between searches; 0: off
+    worst_max: int = Field(4, ge=1, le=64)  # scenarios added at most, per optuna study
+    # front points whose worst case is searched each time
+    worst_points: list[WorstPoint] = Field(default_factory=_best_only, min_length=1, max_length=2)
+    worst_popsize: int = Field(4, ge=1, le=100)  # differential evolution, per free factor
+    worst_maxiter: int = Field(6, ge=1, le=1000)  # differential evolution generations
+
+    @property
+    def on(self) -> bool:
+        return self.worst_every > 0
+
+    @model_validator(mode="after")
+    def _check(self) -> Adaptive:
+        if len(set(self.worst_points)) != len(self.worst_points):
+            raise ValueError("worst_points must not repeat")
+        return self
+
+
 class Objectives(BaseModel):
     """The ``[objectives]`` section: metrics to minimise and their aggregation."""
 
@@ -179,6 +210,7 @@ class Study(BaseModel):
     objectives: Objectives = Field(default_factory=Objectives)
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
     governor: Governor = Field(default_factory=Governor)
+    adaptive: Adaptive = Field(default_factory=Adaptive)
     search: Search = Field(default_factory=dict)
     report: ReportConfig = Field(default_factory=ReportConfig)
 
@@ -322,6 +354,7 @@ class Study(BaseModel):
         d["study"]["name"] = self.name + IDEAL_SUFFIX
         d["simulation"]["effects"] = False
         d["report"]["transfer"] = False
+        d["adaptive"]["worst_every"] = 0  # its box search would simulate the effects it drops
         return parse_study(d)
 
     def with_meta(self, **update: Any) -> Study:

@@ -44,6 +44,8 @@ def _row(c: str, info: dict[str, Any], complete: bool) -> dict[str, Any]:
         row[m] = unjson(metrics.get(m)) if complete else math.nan
     for k, v in (info.get("margins") or {}).items():
         row[f"margin_{k}"] = unjson(v)
+    if "scenarios" in info:  # [adaptive]: the size of the set the trial was first told on
+        row["first_scenarios"] = int(info.get("first_scenarios", info["scenarios"]))
     gov = info.get("governor") or {}
     for k in GOV_SEARCHABLE if gov else ():
         row[f"{GOV_PREFIX}{k}"] = float(gov[k])
@@ -79,15 +81,19 @@ def trials_frame(
     studies: dict[str, optuna.Study],
     trials: Mapping[str, Sequence[FrozenTrial]] | None = None,
     replicate: int = 0,
+    baselines: Mapping[str, dict[str, Any] | None] | None = None,
 ) -> pd.DataFrame:
     """All trials of every controller, each baseline first, as one table; ``trials``: each
     controller's trials as the storage holds them (e.g. :meth:`.Mirror.trials`), else they
     are read from ``studies``; ``replicate``: the value of the ``replicate`` column (the
-    replicate ``studies`` are of)."""
+    replicate ``studies`` are of); ``baselines``: each controller's baseline record instead of
+    the stored one (:mod:`.adaptive`: re-evaluated on the final set). With ``[adaptive]`` on,
+    ``first_scenarios`` (last column) is the size of the set each trial was first evaluated
+    on (the baseline's: the study's own set, 0 for a trial never evaluated)."""
     gain_cols = gain_columns(list(studies))
     rows = []
     for c, s in studies.items():
-        rec = baseline_record(s)
+        rec = baseline_record(s) if baselines is None else baselines.get(c)
         if rec is not None:
             rows.append(_baseline_row(c, rec, gain_cols) | {"replicate": replicate})
         ts = trials[c] if trials is not None else s.get_trials(deepcopy=False)
@@ -98,4 +104,5 @@ def trials_frame(
         return pd.DataFrame(columns=cols)
     margin_cols = sorted(c for c in df.columns if c.startswith("margin_"))
     gov_cols = [f"{GOV_PREFIX}{k}" for k in GOV_SEARCHABLE if f"{GOV_PREFIX}{k}" in df.columns]
-    return df[[*cols, *margin_cols, "constraint_max", *gov_cols]]
+    first = ["first_scenarios"] if "first_scenarios" in df.columns else []
+    return df[[*cols, *margin_cols, "constraint_max", *gov_cols, *first]]

@@ -35,6 +35,7 @@ from ..errors import ConfigError, EhstuneError, Interrupted
 from ..sim.governor import Governor
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
+from .adaptive import TuningSet
 from .clock import Clock
 from .dashboard import record_constraints
 from .evaluation import Evaluation, evaluate_batch
@@ -139,7 +140,8 @@ def _quiet_optuna() -> Iterator[None]:
         yield
 
 
-Evaluate = Callable[[str, list[Gains], list[Governor]], list[Evaluation]]
+#: Evaluate one batch of gain sets (and their governors) of a controller on a scenario set.
+Evaluate = Callable[[str, list[Gains], list[Governor], ScenarioSet], list[Evaluation]]
 
 
 def run_worker(
@@ -172,8 +174,10 @@ def run_worker(
     log = note or _stderr_note
     if evaluate is None:
 
-        def evaluate(c: str, gains: list[Gains], govs: list[Governor]) -> list[Evaluation]:
-            return evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
+        def evaluate(
+            c: str, gains: list[Gains], govs: list[Governor], scen: ScenarioSet
+        ) -> list[Evaluation]:
+            return evaluate_batch(study, c, gains, scen, bounds, govs, clock)
 
     if storage is None:
         with clock("storage"):
@@ -189,12 +193,20 @@ def run_worker(
             mirror = mirrors[c] = Mirror(storage, name)
         ss = sampler_seed(seed, c, worker, mirror.n_trials, replicate)
         mirror.use_sampler(make_sampler(study, c, ss))
+        tset = (
+            TuningSet(study, c, replicate, scenarios, storage, mirror.study_id, evaluate)
+            if study.adaptive.on
+            else None
+        )
         while True:
             stop.check()
             with clock("storage"):
                 fail_stale_trials(s, storage, GRACE_S)
                 with claim_lock(storage, name):
                     mirror.sync()
+                    if tset is not None:
+                        with clock("adaptive"):
+                            tset.step(mirror)
                     done, running, feas = counts(mirror.study)
                     k = min(study.study.population, target - done - running)
                     asked = _ask(mirror, k, stop, owner, clock) if k > 0 and done < target else []
@@ -208,8 +220,10 @@ def run_worker(
                     log(f"{c}: {msg}")
                 stop.sleep(HEARTBEAT_S)
                 continue
+            scen = tset.scenarios if tset is not None else scenarios
+            extra = {"scenarios": len(scen)} if tset is not None else {}
             with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-                _round(s, mirror, study, c, asked, evaluate, stop, log, clock)
+                _round(s, mirror, study, c, asked, evaluate, stop, log, clock, scen, extra)
     return mirrors
 
 
@@ -269,14 +283,19 @@ def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str)
 
 
 def _tell(
-    s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains, gov: Governor | None = None
+    s: optuna.Study,
+    trial: Trial,
+    ev: Evaluation,
+    gains: Gains,
+    gov: Governor | None = None,
+    extra: dict[str, int] | None = None,
 ) -> None:
     """Store constraints (by name and as the dashboard's list), one info record, the values.
 
     ``Study.tell`` less its deep copy of the told trial (a third of the tell's time), which
     is only looked at for its state here."""
     record_constraints(trial, ev.constraints)
-    trial.set_user_attr(INFO, info_record(ev, gains, gov))
+    trial.set_user_attr(INFO, info_record(ev, gains, gov) | (extra or {}))
     state = told_state(ev.diverged)
     values = ev.values if state == TrialState.COMPLETE else None
     told, _, _ = _tell_with_warning(study=s, trial=trial, value_or_values=values, state=state)
@@ -294,9 +313,12 @@ def _round(
     stop: StopSignals,
     log: Callable[[str], None],
     clock: Clock,
+    scenarios: ScenarioSet,
+    extra: dict[str, int],
 ) -> None:
     """Suggest the ``asked`` trials' parameters, store them, evaluate the trials in one call
-    and store their results, in the order they were asked.
+    on ``scenarios`` and store their results (info records with ``extra``), in the order
+    they were asked.
 
     A stop signal during the batch is honoured after the results are stored; on an error
     the trials of this round that are not stored yet are failed, so that a later run asks
@@ -324,10 +346,10 @@ def _round(
             gains = [g for g, k in zip(gains, keep, strict=True) if k]
             govs = [g for g, k in zip(govs, keep, strict=True) if k]
             bad = [(t, why) for t, why in bad if t._trial_id not in gone]
-        evals = evaluate(c, gains, govs) if gains else []
+        evals = evaluate(c, gains, govs, scenarios) if gains else []
         with clock("sampler"):
             for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
-                _tell(m, t, ev, g, gv)
+                _tell(m, t, ev, g, gv, extra)
             for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
                 record_constraints(t, {"invalid_gains": 1.0})
                 info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}

@@ -133,6 +133,11 @@ class Mirror:
         self.sync()
         return self._mem.get_all_trials(self._sid, deepcopy=False)
 
+    def revise(self, trial: FrozenTrial) -> None:
+        """Replace the copy of a finished trial by ``trial`` (the same trial re-evaluated on a
+        larger tuning set, :mod:`.adaptive`); the storage keeps what it was told."""
+        self._mem.replace(trial)
+
     def ask(self, k: int, attrs: Mapping[str, Any]) -> list[Trial]:
         """Claim ``k`` trials in the storage (one transaction: RUNNING, heartbeat, ``attrs``)
         and ask them of the sampler in the same order as ``Study.ask`` on the storage would

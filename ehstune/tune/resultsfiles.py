@@ -200,6 +200,8 @@ def _check_trials(df: pd.DataFrame, src: Path, study: Study) -> None:
     bad = (df["trial"] < 0) & ~((df["trial"] == BASELINE_TRIAL) & (df["state"] == BASELINE_STATE))
     if bad.any():
         raise ResultsError(f"{src}: trial: trial numbers must be >= 0 (-1: the paper baseline)")
+    if "first_scenarios" in df.columns:
+        need(("first_scenarios",), pt.is_integer_dtype, "integer")
     if (df["replicate"] < 0).any():
         raise ResultsError(f"{src}: replicate: replicate numbers must be >= 0")
     if df.duplicated(["controller", "replicate", "trial"]).any():

@@ -18,14 +18,16 @@ import contextlib
 import hashlib
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import optuna
 import pandas as pd
 from optuna.storages import BaseStorage
 from optuna.study import StudyDirection
+from optuna.trial import FrozenTrial
 
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
 from ..controllers import get
@@ -33,6 +35,7 @@ from ..credentials import redact_url
 from ..errors import ConfigError
 from ..sim.scenarios import ScenarioSet
 from ..study import MAX_REPLICATES, Study
+from .adaptivefinal import fill_first_scenarios, on_final_set
 from .baseline import ensure_baselines
 from .capacity import check_workers
 from .clock import Clock
@@ -141,6 +144,8 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
     cfg = study.model_dump(mode="json", by_alias=True)
     for key in ("study", "report", "requirements", "validation"):  # not the trials' values
         cfg.pop(key, None)
+    if not study.adaptive.on:  # studies tuned before [adaptive] keep their digest
+        cfg.pop("adaptive", None)
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
@@ -173,12 +178,26 @@ def _write(
     ``mirrors`` (the worker's in-memory copies, per replicate) only what changed since their
     last sync is read; without (or for a replicate not reached), every trial is read."""
     frames = []
+    trials: list[dict[str, Sequence[FrozenTrial]]] = []
     for r, reps in enumerate(studies):
         got = mirrors[r] if mirrors is not None and r < len(mirrors) else None
-        trials = {c: m.trials() for c, m in got.items()} if got is not None else None
-        frames.append(trials_frame(reps, trials, r))
+        trials.append(
+            {c: m.trials() for c, m in got.items()}
+            if got is not None
+            else {c: s.get_trials(deepcopy=False) for c, s in reps.items()}
+        )
+    extra: dict[str, Any] = {}
+    baselines = None
+    if study.adaptive.on:  # every trial on the final set (and the sampler never saw unlike sets)
+        scenarios, extra, trials, baselines = on_final_set(
+            study, studies, trials, scenarios, bounds
+        )
+    for r, reps in enumerate(studies):
+        frames.append(trials_frame(reps, trials[r], r, baselines[r] if baselines else None))
     frame = pd.concat(frames, ignore_index=True) if len(frames) > 1 else frames[0]
-    meta = build_meta(study, url, scenarios, bounds)
+    if study.adaptive.on:
+        frame = fill_first_scenarios(frame, extra["adaptive"]["base_scenarios"])
+    meta = build_meta(study, url, scenarios, bounds) | extra
     return write_results(out, study, frame, scenarios, meta)
 
 

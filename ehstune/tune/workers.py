@@ -132,11 +132,12 @@ def _worker_main(payload: dict[str, Any], conn: Connection) -> None:  # pragma: 
             return
         if msg is None:
             return
-        c, rows, govs = msg
+        c, rows, govs, scen = msg
         gains = [get(c).make_gains(free, opts) for free, opts in rows]
         clock = Clock()
         try:
-            evals = evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
+            scen = scenarios if scen is None else scen
+            evals = evaluate_batch(study, c, gains, scen, bounds, govs, clock)
             conn.send(("ok", evals, clock.seconds, clock.cpu_seconds))
         except Exception as err:
             conn.send(("error", f"{type(err).__name__}: {err}", {}, {}))
@@ -160,6 +161,7 @@ class EvaluationPool:
         clock: Clock | None = None,
     ) -> None:
         self.clock = clock
+        self._scenarios = scenarios
         ctx = mp.get_context("spawn")
         payload = {
             "config": study.model_dump(mode="json", by_alias=True),
@@ -196,11 +198,19 @@ class EvaluationPool:
     def pids(self) -> list[int]:
         return [p.pid for p in self._procs]
 
-    def __call__(self, c: str, gains: list[Gains], govs: Sequence[Governor]) -> list[Evaluation]:
+    def __call__(
+        self,
+        c: str,
+        gains: list[Gains],
+        govs: Sequence[Governor],
+        scenarios: ScenarioSet | None = None,
+    ) -> list[Evaluation]:
+        """Evaluate on ``scenarios`` (None: the pool's set)."""
         parts = shares(len(gains), len(self._conns))
+        scen = None if scenarios is self._scenarios else scenarios
         for conn, part in zip(self._conns, parts, strict=False):
             rows = [(g.free(), g.options()) for g in gains[part]]  # gain models do not pickle
-            conn.send((c, rows, list(govs[part])))
+            conn.send((c, rows, list(govs[part]), scen))
         out: list[Evaluation] = []
         for i, (conn, _) in enumerate(zip(self._conns, parts, strict=False)):
             try:
