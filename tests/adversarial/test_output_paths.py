@@ -41,7 +41,7 @@ NOT_OUTPUTS: set[tuple[str, str]] = {
     ("bench", "storage"),
     *{("bounds", d) for d in ("study", "gains", "controller", "json")},
     *{("report", d) for d in ("format", "no_worst")},
-    *{("tune", d) for d in ("study", "trials", "workers", "seed", "quiet")},
+    *{("tune", d) for d in ("study", "trials", "workers", "seed", "quiet", "replicates")},
     *{("export", d) for d in ("results", "controller", "pick", "gains", "study", "option",
                               "force", "key_file")},
     *{("verify", d) for d in ("dir", "samples", "key_file")},
