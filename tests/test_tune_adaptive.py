@@ -105,7 +105,7 @@ def test_the_samplers_copy_is_on_the_current_set(tmp_path: Path) -> None:
         res.study, "bsmc", 0, base, storage, mirror.study_id,
         local_evaluate(res.study, _bounds(res)),  # type: ignore[arg-type]
     )  # fmt: skip
-    tset.step(mirror)
+    tset.step(mirror, 8)
     assert len(tset.scenarios) == 3 and tset.scenarios.digest() == res.scenarios.digest()
     after = mirror.study.get_trials(deepcopy=False)
     changed = [t.number for t in after if t.values != before[t.number]]

@@ -262,10 +262,11 @@ class TuningSet:
         self.entries: list[dict[str, Any]] = []
         self.scenarios = base
 
-    def step(self, mirror: Mirror) -> None:
+    def step(self, mirror: Mirror, target: int) -> None:
         """Rebuild the set from the recorded searches, re-evaluate the trials of ``mirror``
         (the in-memory copy) that are on fewer scenarios and run the searches that are due,
-        recording each before it is used. Call under the claim lock, after a sync."""
+        recording each before it is used (none once ``target`` trials are evaluated: no trial
+        would be asked on its result). Call under the claim lock, after a sync."""
         from .frame import trials_frame
         from .records import EVALUATED
 
@@ -281,7 +282,7 @@ class TuningSet:
             k = len(self.entries) + 1
             n = k * cfg.worst_every * pop
             done = mirror.study.get_trials(deepcopy=False, states=EVALUATED)
-            if len(added_rows(self.entries)) >= cfg.worst_max or len(done) < n:
+            if len(added_rows(self.entries)) >= cfg.worst_max or len(done) < n or n >= target:
                 return
             first = sorted(done, key=lambda t: t.number)[:n]
             frame = trials_frame({self.c: mirror.study}, {self.c: first})

@@ -60,6 +60,14 @@ def sampler_seed(seed: int, controller: str, worker: int, n_before: int, replica
     return int(ss.generate_state(1)[0])
 
 
+def replicate_seeds(study: Study) -> dict[str, list[int]]:
+    """Controller → the sampler seed of each replicate's fresh single-worker run
+    (:func:`sampler_seed` of worker 0 before any trial; a resumed or parallel run derives its
+    own by the same rule): ``study.json``'s ``replicate_seeds``."""
+    seed, reps = study.study.seed, range(study.study.replicates)
+    return {c: [sampler_seed(seed, c, 0, 0, r) for r in reps] for c in study.study.controllers}
+
+
 class _NSGAIISampler(optuna.samplers.NSGAIISampler):
     """optuna's NSGA-II, with each generation's parent population looked up once.
 
@@ -206,7 +214,7 @@ def run_worker(
                     mirror.sync()
                     if tset is not None:
                         with clock("adaptive"):
-                            tset.step(mirror)
+                            tset.step(mirror, target)
                     done, running, feas = counts(mirror.study)
                     k = min(study.study.population, target - done - running)
                     asked = _ask(mirror, k, stop, owner, clock) if k > 0 and done < target else []

@@ -145,16 +145,6 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def replicate_seeds(study: Study) -> dict[str, list[int]]:
-    """Controller → the sampler seed of each replicate's fresh single-worker run
-    (:func:`ehstune.tune.loop.sampler_seed` of worker 0 before any trial; a resumed or
-    parallel run derives its own from the same rule)."""
-    from .loop import sampler_seed
-
-    seed, reps = study.study.seed, range(study.study.replicates)
-    return {c: [sampler_seed(seed, c, 0, 0, r) for r in reps] for c in study.study.controllers}
-
-
 def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) -> dict[str, Any]:
     """The ``study.json`` content (see the module docstring)."""
     from datetime import UTC, datetime
@@ -169,7 +159,6 @@ def build_meta(study: Study, storage: str, scenarios: ScenarioSet, bounds: Any) 
         "storage": redact_url(storage),  # never the password (ehstune.credentials)
         "controllers": list(study.study.controllers),
         "replicates": study.study.replicates,
-        "replicate_seeds": replicate_seeds(study),
         "versions": package_versions(),
         "git_commit": _git_commit(),
         "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),

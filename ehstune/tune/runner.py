@@ -42,7 +42,7 @@ from .clock import Clock
 from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
-from .loop import make_sampler, run_worker, sampler_seed
+from .loop import make_sampler, replicate_seeds, run_worker, sampler_seed
 from .mirror import Mirror
 from .progress import TuneProgress
 from .records import counts, study_name
@@ -198,6 +198,7 @@ def _write(
     if study.adaptive.on:
         frame = fill_first_scenarios(frame, extra["adaptive"]["base_scenarios"])
     meta = build_meta(study, url, scenarios, bounds) | extra
+    meta["replicate_seeds"] = replicate_seeds(study)
     return write_results(out, study, frame, scenarios, meta)
 
 
