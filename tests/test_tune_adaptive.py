@@ -190,3 +190,15 @@ def test_workers_and_replicates_store_the_same(tmp_path: Path) -> None:
     assert meta["n_scenarios"] == len(a.scenarios)
     assert np.isfinite(a.trials["rms_error_deg"].to_numpy(float)).any()
     assert not math.isnan(a.trials["first_scenarios"].astype(float).sum())
+
+
+@pytest.mark.slow
+def test_journal_storage_stores_what_sqlite_stores(tmp_path: Path) -> None:
+    path = _study(tmp_path, every=1, most=1)
+    study = load_study(path)
+    tune(study, TuneOptions(results_root=str(tmp_path / "a"), trials=8), quiet=True)
+    url = f"journal:///{tmp_path}/s.log"
+    tune(study, TuneOptions(results_root=str(tmp_path / "b"), trials=8, storage=url), quiet=True)
+    a, b = (load_results(tmp_path / d / "tiny") for d in "ab")
+    pd.testing.assert_frame_equal(a.trials.drop(columns=TIMING), b.trials.drop(columns=TIMING))
+    assert a.scenarios.digest() == b.scenarios.digest() and len(a.scenarios) == 3
