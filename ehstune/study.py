@@ -44,6 +44,9 @@ NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 #: Suffix of the name of a study's ideal twin (:meth:`Study.without_effects`).
 IDEAL_SUFFIX = "-ideal"
 
+#: Largest ``[study] replicates``.
+MAX_REPLICATES = 16
+
 Sampler = Literal["nsga2", "tpe", "random", "gp"]
 
 
@@ -57,6 +60,8 @@ class StudyMeta(BaseModel):
     trials: int = Field(64, ge=1, le=1_000_000)  # total target per controller
     sampler: Sampler = "nsga2"
     population: int = Field(32, ge=2, le=4096)  # trials asked and evaluated per kernel call
+    # independent sampler seeds on the same scenario set and budget (replicate 0: the run)
+    replicates: int = Field(1, ge=1, le=MAX_REPLICATES)
     controllers: list[str] = Field(default_factory=lambda: list(names()), min_length=1)
     storage: str | None = None  # optuna storage URL (RDB, journal:///, redis://); default SQLite
     description: str = ""
@@ -75,6 +80,37 @@ class StudyMeta(BaseModel):
         for c in self.controllers:
             if c not in REGISTRY:
                 raise ValueError(f"unknown controller {c!r} (registered: {', '.join(names())})")
+        return self
+
+
+WorstPoint = Literal["best", "knee"]
+
+
+def _best_only() -> list[WorstPoint]:
+    return ["best"]
+
+
+class Adaptive(BaseModel):
+    """The ``[adaptive]`` section: worst cases of the box added to the tuning set while tuning
+    (:mod:`ehstune.tune.adaptive`)."""
+
+    model_config = _FROZEN
+
+    worst_every: int = Field(0, ge=0, le=10_000)  # generations between searches; 0: off
+    worst_max: int = Field(4, ge=1, le=64)  # scenarios added at most, per optuna study
+    # front points whose worst case is searched each time
+    worst_points: list[WorstPoint] = Field(default_factory=_best_only, min_length=1, max_length=2)
+    worst_popsize: int = Field(4, ge=1, le=100)  # differential evolution, per free factor
+    worst_maxiter: int = Field(6, ge=1, le=1000)  # differential evolution generations
+
+    @property
+    def on(self) -> bool:
+        return self.worst_every > 0
+
+    @model_validator(mode="after")
+    def _check(self) -> Adaptive:
+        if len(set(self.worst_points)) != len(self.worst_points):
+            raise ValueError("worst_points must not repeat")
         return self
 
 
@@ -175,6 +211,7 @@ class Study(BaseModel):
     objectives: Objectives = Field(default_factory=Objectives)
     stability: StabilityConfig = Field(default_factory=StabilityConfig)
     governor: Governor = Field(default_factory=Governor)
+    adaptive: Adaptive = Field(default_factory=Adaptive)
     search: Search = Field(default_factory=dict)
     report: ReportConfig = Field(default_factory=ReportConfig)
     requirements: Requirements = Field(default_factory=Requirements)
@@ -341,6 +378,7 @@ class Study(BaseModel):
         d["study"]["name"] = self.name + IDEAL_SUFFIX
         d["simulation"]["effects"] = False
         d["report"]["transfer"] = False
+        d["adaptive"]["worst_every"] = 0  # its box search would simulate the effects it drops
         return parse_study(d)
 
     def with_meta(self, **update: Any) -> Study:

@@ -35,6 +35,7 @@ from ..errors import ConfigError, EhstuneError, Interrupted
 from ..sim.governor import Governor
 from ..sim.scenarios import ScenarioSet
 from ..study import Study
+from .adaptive import TuningSet
 from .clock import Clock
 from .dashboard import record_constraints
 from .evaluation import Evaluation, evaluate_batch
@@ -47,14 +48,24 @@ from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
 
 
-def sampler_seed(seed: int, controller: str, worker: int, n_before: int) -> int:
-    """Sampler seed of one worker: distinct per controller, worker and resume point.
+def sampler_seed(seed: int, controller: str, worker: int, n_before: int, replicate: int = 0) -> int:
+    """Sampler seed of one worker: distinct per controller, worker, resume point and replicate.
 
     A fresh single-worker run (worker 0, no trials yet) is reproducible from ``seed``; parallel
-    workers and resumed runs do not repeat each other's proposals.
+    workers and resumed runs do not repeat each other's proposals. Replicate 0 has the seeds
+    of a study without replicates; replicate r ≥ 1 appends r to the entropy.
     """
-    ss = np.random.SeedSequence([seed, REGISTRY.index(controller), worker, n_before])
+    key = [seed, REGISTRY.index(controller), worker, n_before]
+    ss = np.random.SeedSequence([*key, replicate] if replicate else key)
     return int(ss.generate_state(1)[0])
+
+
+def replicate_seeds(study: Study) -> dict[str, list[int]]:
+    """Controller → the sampler seed of each replicate's fresh single-worker run
+    (:func:`sampler_seed` of worker 0 before any trial; a resumed or parallel run derives its
+    own by the same rule): ``study.json``'s ``replicate_seeds``."""
+    seed, reps = study.study.seed, range(study.study.replicates)
+    return {c: [sampler_seed(seed, c, 0, 0, r) for r in reps] for c in study.study.controllers}
 
 
 class _NSGAIISampler(optuna.samplers.NSGAIISampler):
@@ -137,7 +148,8 @@ def _quiet_optuna() -> Iterator[None]:
         yield
 
 
-Evaluate = Callable[[str, list[Gains], list[Governor]], list[Evaluation]]
+#: Evaluate one batch of gain sets (and their governors) of a controller on a scenario set.
+Evaluate = Callable[[str, list[Gains], list[Governor], ScenarioSet], list[Evaluation]]
 
 
 def run_worker(
@@ -154,6 +166,7 @@ def run_worker(
     evaluate: Evaluate | None = None,
     clock: Clock | None = None,
     storage: Storage | None = None,
+    replicate: int = 0,
 ) -> dict[str, Mirror]:
     """Work on every controller's study until each has ``target`` evaluated trials; returns
     each controller's in-memory copy (:class:`.Mirror`), from which the results are built.
@@ -163,14 +176,16 @@ def run_worker(
     ``worker`` is this worker's index, which enters its sampler seed; ``note`` receives what
     the worker waits for when it has nothing to ask and trials are silent, and trials found
     finished elsewhere; ``clock`` accumulates where the time went; ``storage``: ``url``
-    already open.
+    already open; ``replicate``: which replicate's studies (:func:`.records.study_name`).
     """
     clock = clock if clock is not None else Clock()
     log = note or _stderr_note
     if evaluate is None:
 
-        def evaluate(c: str, gains: list[Gains], govs: list[Governor]) -> list[Evaluation]:
-            return evaluate_batch(study, c, gains, scenarios, bounds, govs, clock)
+        def evaluate(
+            c: str, gains: list[Gains], govs: list[Governor], scen: ScenarioSet
+        ) -> list[Evaluation]:
+            return evaluate_batch(study, c, gains, scen, bounds, govs, clock)
 
     if storage is None:
         with clock("storage"):
@@ -178,19 +193,28 @@ def run_worker(
     owner = owner_attrs()
     mirrors: dict[str, Mirror] = {}
     for c in study.study.controllers:
-        name = study_name(study, c)
+        name = study_name(study, c, replicate)
         with clock("storage"):
             s = optuna.load_study(
                 study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
             )
             mirror = mirrors[c] = Mirror(storage, name)
-        mirror.use_sampler(make_sampler(study, c, sampler_seed(seed, c, worker, mirror.n_trials)))
+        ss = sampler_seed(seed, c, worker, mirror.n_trials, replicate)
+        mirror.use_sampler(make_sampler(study, c, ss))
+        tset = (
+            TuningSet(study, c, replicate, scenarios, storage, mirror.study_id, evaluate)
+            if study.adaptive.on
+            else None
+        )
         while True:
             stop.check()
             with clock("storage"):
                 fail_stale_trials(s, storage, GRACE_S)
                 with claim_lock(storage, name):
                     mirror.sync()
+                    if tset is not None:
+                        with clock("adaptive"):
+                            tset.step(mirror, target)
                     done, running, feas = counts(mirror.study)
                     k = min(study.study.population, target - done - running)
                     asked = _ask(mirror, k, stop, owner, clock) if k > 0 and done < target else []
@@ -204,8 +228,10 @@ def run_worker(
                     log(f"{c}: {msg}")
                 stop.sleep(HEARTBEAT_S)
                 continue
+            scen = tset.scenarios if tset is not None else scenarios
+            extra = {"scenarios": len(scen)} if tset is not None else {}
             with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-                _round(s, mirror, study, c, asked, evaluate, stop, log, clock)
+                _round(s, mirror, study, c, asked, evaluate, stop, log, clock, scen, extra)
     return mirrors
 
 
@@ -265,14 +291,19 @@ def fail_unfinished_ids(storage: BaseStorage, trial_ids: list[int], reason: str)
 
 
 def _tell(
-    s: optuna.Study, trial: Trial, ev: Evaluation, gains: Gains, gov: Governor | None = None
+    s: optuna.Study,
+    trial: Trial,
+    ev: Evaluation,
+    gains: Gains,
+    gov: Governor | None = None,
+    extra: dict[str, int] | None = None,
 ) -> None:
     """Store constraints (by name and as the dashboard's list), one info record, the values.
 
     ``Study.tell`` less its deep copy of the told trial (a third of the tell's time), which
     is only looked at for its state here."""
     record_constraints(trial, ev.constraints)
-    trial.set_user_attr(INFO, info_record(ev, gains, gov))
+    trial.set_user_attr(INFO, info_record(ev, gains, gov) | (extra or {}))
     state = told_state(ev.diverged)
     values = ev.values if state == TrialState.COMPLETE else None
     told, _, _ = _tell_with_warning(study=s, trial=trial, value_or_values=values, state=state)
@@ -290,9 +321,12 @@ def _round(
     stop: StopSignals,
     log: Callable[[str], None],
     clock: Clock,
+    scenarios: ScenarioSet,
+    extra: dict[str, int],
 ) -> None:
     """Suggest the ``asked`` trials' parameters, store them, evaluate the trials in one call
-    and store their results, in the order they were asked.
+    on ``scenarios`` and store their results (info records with ``extra``), in the order
+    they were asked.
 
     A stop signal during the batch is honoured after the results are stored; on an error
     the trials of this round that are not stored yet are failed, so that a later run asks
@@ -320,10 +354,10 @@ def _round(
             gains = [g for g, k in zip(gains, keep, strict=True) if k]
             govs = [g for g, k in zip(govs, keep, strict=True) if k]
             bad = [(t, why) for t, why in bad if t._trial_id not in gone]
-        evals = evaluate(c, gains, govs) if gains else []
+        evals = evaluate(c, gains, govs, scenarios) if gains else []
         with clock("sampler"):
             for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
-                _tell(m, t, ev, g, gv)
+                _tell(m, t, ev, g, gv, extra)
             for t, why in bad:  # recorded as infeasible, so a bad range cannot loop forever
                 record_constraints(t, {"invalid_gains": 1.0})
                 info = {"feasible": False, "diverged": False, "reason": f"invalid gains: {why}"}
