@@ -1,0 +1,270 @@
+"""Grey-box estimation of the plant parameters from rig logs (SPEC §12).
+
+Method: segment-wise output error ("multiple shooting" without continuity constraints),
+solved with scipy's ``least_squares`` (trust-region reflective) over the compiled simulator of
+:mod:`ehstune.identify.model`. Each log is cut into 0.1 s segments; every segment starts from
+its own free initial state, so a parameter error cannot make a run drift for seconds (the
+plant integrates), and the fit stays close to convex from the study's values. The measured
+state is only the first guess of that state: re-starting from the noisy measurement itself
+would put the sensor noise into the model's input (errors in variables), bias the estimate
+and make the intervals too narrow. The decision variables are the parameters divided by
+their start values (the study's) and the scaled segment states; the Jacobian is by finite
+differences with its sparsity given (a segment's residuals depend on the parameters and its
+own state only), so one Jacobian costs about (parameters + states per segment) simulations.
+
+Residuals are weighted per channel by the sensor noise of the study's ``[sensors]`` (the
+encoder's quantisation q as σ² = q²/12 plus ``theta_noise``; ``pressure_noise``;
+``omega_noise`` when ω is logged and the speed is "exact"); the covariance in
+:mod:`ehstune.identify.intervals` then uses each channel's residual variance.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .logs import RigLog
+from .model import CHANNELS, PlantModel
+from .segments import (
+    StateScale,
+    fill_mid_pressure,
+    guess_states,
+    measured,
+    segment_starts,
+    used_channels,
+)
+
+#: Residual of a sample whose prediction is not finite (diverged segment), in noise units.
+DIVERGED_RESIDUAL = 1e6
+#: Relative forward-difference step of the Jacobian (variables are scaled to about 1).
+FD_STEP = 1e-7
+#: Smallest noise level per channel used as a weight when the study's sensors are exact.
+SIGMA_FLOOR: dict[str, float] = {"theta": 1e-6, "omega": 1e-3, "p1": 1e3, "p2": 1e3}
+
+
+def channel_sigma(
+    encoder_resolution: float, theta_noise: float, omega_noise: float, pressure_noise: float
+) -> dict[str, float]:
+    """Noise level [SI] of each channel (see the module docstring), floored."""
+    s = {
+        "theta": math.sqrt(encoder_resolution**2 / 12.0 + theta_noise**2),
+        "omega": omega_noise,
+        "p1": pressure_noise,
+        "p2": pressure_noise,
+    }
+    return {k: max(v, SIGMA_FLOOR[k]) for k, v in s.items()}
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One least-squares problem: the model, the logs, which parameters are free."""
+
+    model: PlantModel
+    logs: tuple[RigLog, ...]
+    free: tuple[str, ...]  # estimated parameters (may be empty: states only)
+    values: dict[str, float]  # every parameter's value (the free ones: the start)
+    scale: dict[str, float]  # divisor of each free parameter
+    sigma: dict[str, float]  # weight of each channel [SI]
+    segment_s: float
+    use_omega: bool
+
+    def starts(self) -> list[np.ndarray]:
+        return [segment_starts(g.n, g.ts, self.segment_s) for g in self.logs]
+
+    def state_scale(self) -> StateScale:
+        return StateScale.of(self.model, 2.0 * math.pi * self.values["valve_bandwidth"])
+
+    def channels(self) -> list[tuple[int, ...]]:
+        return [used_channels(g, self.use_omega) for g in self.logs]
+
+
+@dataclass(frozen=True)
+class Fit:
+    """Solution of a :class:`Problem`: the parameters, the segment states, the Jacobian."""
+
+    values: dict[str, float]  # every parameter, the free ones estimated
+    states: list[np.ndarray]  # per log, (S, 6) physical initial states
+    predictions: list[np.ndarray]  # per log, (n, 4) θ, ω, P1, P2
+    jac: sp.csr_matrix  # (m, n_z) whitened Jacobian at the solution (sparse)
+    residual: np.ndarray  # (m,) whitened residuals
+    rows: dict[str, np.ndarray]  # channel → row indices of ``residual``
+    n_free: int
+    nfev: int
+    status: str
+    elapsed_s: float
+
+
+def _layout(pb: Problem) -> tuple[list[np.ndarray], list[int], int]:
+    starts = pb.starts()
+    offs, n = [], len(pb.free)
+    for s in starts:
+        offs.append(n)
+        n += (s.size - 1) * pb.model.n_state
+    return starts, offs, n
+
+
+def _unpack(pb: Problem, z: np.ndarray, starts: list[np.ndarray], offs: list[int]):  # type: ignore[no-untyped-def]
+    vals = dict(pb.values)
+    for j, name in enumerate(pb.free):
+        vals[name] = float(z[j]) * pb.scale[name]
+    sc = pb.state_scale()
+    xs = [
+        sc.to_physical(z[off : off + (s.size - 1) * sc.n_state].reshape(-1, sc.n_state))
+        for s, off in zip(starts, offs, strict=True)
+    ]
+    return vals, xs
+
+
+def _predict(pb: Problem, vals: dict[str, float], xs: list[np.ndarray], starts: list[np.ndarray]) -> list[np.ndarray]:
+    return [pb.model.simulate(vals, g.u, s, x) for g, s, x in zip(pb.logs, starts, xs, strict=True)]
+
+
+def _residual(pb: Problem, preds: list[np.ndarray]) -> np.ndarray:
+    out = []
+    for g, yhat, chs in zip(pb.logs, preds, pb.channels(), strict=True):
+        for ch in chs:
+            r = (measured(g, ch) - yhat[:, ch]) / pb.sigma[CHANNELS[ch]]
+            out.append(np.where(np.isfinite(r), r, DIVERGED_RESIDUAL))
+    return np.concatenate(out)
+
+
+def _rows(pb: Problem) -> dict[str, np.ndarray]:
+    rows: dict[str, list[np.ndarray]] = {}
+    r0 = 0
+    for g, chs in zip(pb.logs, pb.channels(), strict=True):
+        for ch in chs:
+            rows.setdefault(CHANNELS[ch], []).append(np.arange(r0, r0 + g.n))
+            r0 += g.n
+    return {k: np.concatenate(v) for k, v in rows.items()}
+
+
+def _jacobian(
+    pb: Problem, z: np.ndarray, r0: np.ndarray, starts: list[np.ndarray], offs: list[int],
+    fun: Callable[[np.ndarray], np.ndarray],
+) -> sp.csr_matrix:  # fmt: skip
+    """Forward-difference Jacobian (m, n_z): one simulation per free parameter and one per
+    state component (that component of every segment perturbed at once; a segment's
+    residuals see only its own state)."""
+    n_z, npar, ns = z.size, len(pb.free), pb.model.n_state
+    seg_of_row = []
+    for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
+        seg = off + (np.searchsorted(s, np.arange(g.n), side="right") - 1) * ns
+        seg_of_row += [seg] * len(chs)
+    base = np.concatenate(seg_of_row)
+    m = r0.size
+    rows, cols, data = [], [], []
+    ar = np.arange(m)
+    for j in range(npar):
+        h = FD_STEP * max(abs(z[j]), 1.0)
+        zz = z.copy()
+        zz[j] += h
+        rows.append(ar)
+        cols.append(np.full(m, j))
+        data.append((fun(zz) - r0) / h)
+    for i in range(ns):
+        idx = np.arange(npar + i, n_z, ns)
+        hs = FD_STEP * np.maximum(np.abs(z[idx]), 1.0)
+        zz = z.copy()
+        zz[idx] += hs
+        col = base + i
+        rows.append(ar)
+        cols.append(col)
+        data.append((fun(zz) - r0) / hs[(col - npar - i) // ns])
+    return sp.csr_matrix(
+        (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(m, n_z)
+    )
+
+
+def _levenberg_marquardt(
+    fun: Callable[[np.ndarray], np.ndarray],
+    jac: Callable[[np.ndarray, np.ndarray], sp.csr_matrix],
+    z: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int,
+) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix, int, str]:  # fmt: skip
+    """Levenberg–Marquardt on the normal equations (dense: n_z is a few hundred), steps
+    projected onto the bounds; returns z, residual, Jacobian, evaluations, status."""
+    r = fun(z)
+    cost, lam, nfev = float(r @ r), 1e-4, 1
+    J = jac(z, r)
+    status = "maximum number of iterations reached"
+    for _ in range(max_iter):
+        g = J.T @ r
+        H = (J.T @ J).toarray()
+        d = np.maximum(np.diag(H), 1e-12)
+        accepted = False
+        while lam < 1e12:
+            try:
+                step = np.linalg.solve(H + lam * np.diag(d), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            zn = np.clip(z + step, lo, hi)
+            rn = fun(zn)
+            nfev += 1
+            cn = float(rn @ rn)
+            if cn < cost:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            status = "converged (no decrease along the damped step)"
+            break
+        rel = (cost - cn) / max(cost, 1e-300)
+        z, r, cost = zn, rn, cn
+        lam = max(lam / 10.0, 1e-9)
+        J = jac(z, r)
+        if rel < 1e-10:
+            status = "converged (relative cost decrease below 1e-10)"
+            break
+    return z, r, J, nfev, status
+
+
+def solve(
+    pb: Problem, x0: list[np.ndarray] | None = None, max_iter: int = 50,
+    lower: dict[str, float] | None = None,
+) -> Fit:  # fmt: skip
+    """Solve ``pb`` from the parameters' start values and the segment states ``x0`` (per
+    log (S, 6); None: guessed from the measurements). ``lower``: lower bounds of the free
+    parameters [SI] (default 0)."""
+    t0 = time.perf_counter()
+    starts, offs, n_z = _layout(pb)
+    sc = pb.state_scale()
+    if x0 is None:
+        x0 = [fill_mid_pressure(guess_states(g, s), sc, g) for g, s in zip(pb.logs, starts, strict=True)]
+    z0 = np.concatenate(
+        [np.array([pb.values[n] / pb.scale[n] for n in pb.free])]
+        + [sc.to_scaled(x).ravel() for x in x0]
+    )
+    lo_p = np.array([(lower or {}).get(n, 0.0) / pb.scale[n] for n in pb.free])
+    hi_p = np.full(len(pb.free), np.inf)
+    st_b = [sc.bounds(s.size - 1) for s in starts]
+    lo = np.concatenate([lo_p] + [b[0] for b in st_b])
+    hi = np.concatenate([hi_p] + [b[1] for b in st_b])
+    z0 = np.clip(z0, lo, hi)
+
+    def fun(z: np.ndarray) -> np.ndarray:
+        vals, xs = _unpack(pb, z, starts, offs)
+        return _residual(pb, _predict(pb, vals, xs, starts))
+
+    def jac(z: np.ndarray, r: np.ndarray) -> sp.csr_matrix:
+        return _jacobian(pb, z, r, starts, offs, fun)
+
+    z, r, J, nfev, status = _levenberg_marquardt(fun, jac, z0, lo, hi, max_iter)
+    vals, xs = _unpack(pb, z, starts, offs)
+    preds = _predict(pb, vals, xs, starts)
+    return Fit(
+        values=vals,
+        states=xs,
+        predictions=preds,
+        jac=J,
+        residual=r,
+        rows=_rows(pb),
+        n_free=len(pb.free),
+        nfev=nfev,
+        status=status,
+        elapsed_s=time.perf_counter() - t0,
+    )
