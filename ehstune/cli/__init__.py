@@ -71,6 +71,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "worst",
         "search the uncertainty box for the worst scenario of the recommended gains",
     ),
+    "identify": (
+        "identify",
+        "estimate the plant from rig logs, with 95 % intervals, into a study to tune on",
+    ),
+    "excite": (
+        "excite",
+        "write an excitation experiment (reference and command dither) for a rig to log",
+    ),
     "dashboard": (
         "dashboard",
         "serve optuna-dashboard on a study's storage (RESULTS_DIR or --storage URL)",

@@ -1,0 +1,55 @@
+"""``ehstune identify``: estimate the plant from rig logs (SPEC §12) into a study to tune on."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..identify.identification import IdentifyOptions, identify
+from ..identify.logs import read_logs
+from ..identify.study_out import identification_record
+from ..identify.write import check_out_dir, write_identification
+from ..study import load_study
+from ._args import Output, checked
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("study", help="study TOML file (the known geometry, sensors, start values)")
+    p.add_argument("logs", nargs="+", metavar="LOG", help="rig logs (.csv or .parquet)")
+    p.add_argument("--validate", nargs="+", metavar="LOG", default=[], help="logs for the fit only")
+    p.add_argument(
+        "--estimate",
+        metavar="NAMES",
+        help="comma-separated subset of beta,kt,B,friction,leakage_scale,valve_bandwidth,"
+        "valve_damping (default: every parameter the study's model has)",
+    )
+    p.add_argument("--segment", type=float, default=0.1, help="segment length [s] (default 0.1)")
+    p.add_argument(
+        "--out", type=Output("dir"), required=True, metavar="DIR",
+        help="directory for identification.json, identified.toml, identification.html/.md",
+    )  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    checked("out", lambda: check_out_dir(args.out))
+    names = [n.strip() for n in args.estimate.split(",") if n.strip()] if args.estimate else None
+    opts = IdentifyOptions(estimate=names, segment_s=args.segment)
+    kw = dict(
+        sample_time=study.simulation.sample_time,
+        theta_limit=study.plant.theta_limit,
+        supply_pressure=study.plant.Ps,
+    )
+    logs = read_logs(args.logs, **kw)  # type: ignore[arg-type]
+    val = read_logs(args.validate, **kw) if args.validate else None  # type: ignore[arg-type]
+    res = identify(study, logs, val, opts)
+    rec = identification_record(res)
+    for n, e in rec["parameters"].items():
+        ci = f"[{e['ci95'][0]:.5g}, {e['ci95'][1]:.5g}]" if e["ci95"] else "held"
+        print(f"{n:16s} {e['estimate']:.5g} {ci} {e['unit']}")
+    print("fit_percent " + json.dumps(rec["fit_percent"]))
+    for w in res.warnings:
+        print(f"warning: {w}")
+    paths = write_identification(res, args.out)
+    print(f"written to {paths[0].parent} ({', '.join(p.name for p in paths)}) in {res.elapsed_s:.1f} s")
+    return 0
