@@ -86,6 +86,18 @@ _LAZY: dict[str, tuple[str, str]] = {
     "write_report": ("report.render", "write_report"),
     "build_report": ("report.build", "build_report"),
     "Controller": ("deploy.runtime", "Controller"),
+    "Identification": ("identify.identification", "Identification"),
+    "IdentifyOptions": ("identify.identification", "IdentifyOptions"),
+    "identify": ("identify.identification", "identify"),
+    "LogError": ("identify.logs", "LogError"),
+    "RigLog": ("identify.logs", "RigLog"),
+    "read_log": ("identify.logs", "read_log"),
+    "simulate_log": ("identify.simlogs", "simulate_log"),
+    "write_identification": ("identify.write", "write_identification"),
+    "ExciteOptions": ("identify.excite", "ExciteOptions"),
+    "Experiment": ("identify.excite", "Experiment"),
+    "excite": ("identify.excite", "excite"),
+    "write_experiment": ("identify.excite", "write_experiment"),
 }
 
 if TYPE_CHECKING:
@@ -121,6 +133,11 @@ if TYPE_CHECKING:
     from .deploy.verify import VerifyReport, verify_export
     from .errors import ConfigError, EhstuneError, Interrupted
     from .gainsio import resolve_gains
+    from .identify.excite import ExciteOptions, Experiment, excite, write_experiment
+    from .identify.identification import Identification, IdentifyOptions, identify
+    from .identify.logs import LogError, RigLog, read_log
+    from .identify.simlogs import simulate_log
+    from .identify.write import write_identification
     from .report.build import build_report
     from .report.render import write_report
     from .sim.metrics import METRIC_NAMES, aggregate
@@ -178,22 +195,28 @@ __all__ = [
     "Controller",
     "ControllerSpec",
     "EhstuneError",
+    "ExciteOptions",
+    "Experiment",
     "ExportSummary",
     "FixedScenario",
     "Gain",
     "Gains",
     "GainsFile",
     "GainsFileError",
+    "Identification",
+    "IdentifyOptions",
     "Interrupted",
     "LimitGrid",
     "LimitResult",
     "LmiResult",
+    "LogError",
     "MultisineReference",
     "PerturbationBounds",
     "PhaseMetrics",
     "PlantParams",
     "Reference",
     "Results",
+    "RigLog",
     "ScenarioSet",
     "SensitivityResult",
     "Simulation",
@@ -217,21 +240,25 @@ __all__ = [
     "controller_style",
     "estimate_bounds",
     "estimate_study_bounds",
+    "excite",
     "export_from_gains",
     "export_from_results",
     "find_worst",
     "get_controller",
+    "identify",
     "load_gains_file",
     "load_results",
     "load_study",
     "make_gains",
     "paper_gains",
     "parse_study",
+    "read_log",
     "register_controller",
     "registered",
     "resolve_gains",
     "run_batch",
     "sample_scenarios",
+    "simulate_log",
     "simulate_study",
     "sobol_sensitivity",
     "solve_limit",
@@ -239,6 +266,8 @@ __all__ = [
     "tune",
     "unregister_controller",
     "verify_export",
+    "write_experiment",
+    "write_identification",
     "write_limit",
     "write_report",
     "write_sensitivity",

@@ -19,6 +19,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("analysis",),
     ("tune",),
     ("report",),
+    ("identify",),
     ("deploy",),
     ("cli", "__init__", "__main__", "entry"),
 )

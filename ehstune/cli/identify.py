@@ -25,9 +25,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--segment", type=float, default=0.1, help="segment length [s] (default 0.1)")
     p.add_argument(
-        "--out", type=Output("dir"), required=True, metavar="DIR",
+        "--out",
+        type=Output("dir"),
+        required=True,
+        metavar="DIR",
         help="directory for identification.json, identified.toml, identification.html/.md",
-    )  # fmt: skip
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
         theta_limit=study.plant.theta_limit,
         supply_pressure=study.plant.Ps,
     )
-    logs = read_logs(args.logs, **kw)  # type: ignore[arg-type]
-    val = read_logs(args.validate, **kw) if args.validate else None  # type: ignore[arg-type]
+    logs = read_logs(args.logs, **kw)
+    val = read_logs(args.validate, **kw) if args.validate else None
     res = identify(study, logs, val, opts)
     rec = identification_record(res)
     for n, e in rec["parameters"].items():
@@ -51,5 +54,8 @@ def run(args: argparse.Namespace) -> int:
     for w in res.warnings:
         print(f"warning: {w}")
     paths = write_identification(res, args.out)
-    print(f"written to {paths[0].parent} ({', '.join(p.name for p in paths)}) in {res.elapsed_s:.1f} s")
+    print(
+        f"written to {paths[0].parent} ({', '.join(p.name for p in paths)}) "
+        f"in {res.elapsed_s:.1f} s"
+    )
     return 0

@@ -120,7 +120,9 @@ def _unpack(pb: Problem, z: np.ndarray, starts: list[np.ndarray], offs: list[int
     return vals, xs
 
 
-def _predict(pb: Problem, vals: dict[str, float], xs: list[np.ndarray], starts: list[np.ndarray]) -> list[np.ndarray]:
+def _predict(
+    pb: Problem, vals: dict[str, float], xs: list[np.ndarray], starts: list[np.ndarray]
+) -> list[np.ndarray]:
     return [pb.model.simulate(vals, g.u, s, x) for g, s, x in zip(pb.logs, starts, xs, strict=True)]
 
 
@@ -144,9 +146,13 @@ def _rows(pb: Problem) -> dict[str, np.ndarray]:
 
 
 def _jacobian(
-    pb: Problem, z: np.ndarray, r0: np.ndarray, starts: list[np.ndarray], offs: list[int],
+    pb: Problem,
+    z: np.ndarray,
+    r0: np.ndarray,
+    starts: list[np.ndarray],
+    offs: list[int],
     fun: Callable[[np.ndarray], np.ndarray],
-) -> sp.csr_matrix:  # fmt: skip
+) -> sp.csr_matrix:
     """Forward-difference Jacobian (m, n_z): one simulation per free parameter and one per
     state component (that component of every segment perturbed at once; a segment's
     residuals see only its own state)."""
@@ -183,8 +189,11 @@ def _jacobian(
 def _levenberg_marquardt(
     fun: Callable[[np.ndarray], np.ndarray],
     jac: Callable[[np.ndarray, np.ndarray], sp.csr_matrix],
-    z: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int,
-) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix, int, str]:  # fmt: skip
+    z: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    max_iter: int,
+) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix, int, str]:
     """Levenberg–Marquardt on the normal equations (dense: n_z is a few hundred), steps
     projected onto the bounds; returns z, residual, Jacobian, evaluations, status."""
     r = fun(z)
@@ -224,17 +233,22 @@ def _levenberg_marquardt(
 
 
 def solve(
-    pb: Problem, x0: list[np.ndarray] | None = None, max_iter: int = 50,
+    pb: Problem,
+    x0: list[np.ndarray] | None = None,
+    max_iter: int = 50,
     lower: dict[str, float] | None = None,
-) -> Fit:  # fmt: skip
+) -> Fit:
     """Solve ``pb`` from the parameters' start values and the segment states ``x0`` (per
     log (S, 6); None: guessed from the measurements). ``lower``: lower bounds of the free
     parameters [SI] (default 0)."""
     t0 = time.perf_counter()
-    starts, offs, n_z = _layout(pb)
+    starts, offs, _n_z = _layout(pb)
     sc = pb.state_scale()
     if x0 is None:
-        x0 = [fill_mid_pressure(guess_states(g, s), sc, g) for g, s in zip(pb.logs, starts, strict=True)]
+        x0 = [
+            fill_mid_pressure(guess_states(g, s), sc, g)
+            for g, s in zip(pb.logs, starts, strict=True)
+        ]
     z0 = np.concatenate(
         [np.array([pb.values[n] / pb.scale[n] for n in pb.free])]
         + [sc.to_scaled(x).ravel() for x in x0]

@@ -78,7 +78,9 @@ def chosen(study: Study, names: list[str] | None) -> tuple[str, ...]:
         return have
     for n in names:
         if n not in PARAMETERS:
-            raise ConfigError("estimate", f"unknown parameter {n!r} (one of {', '.join(PARAMETERS)})")
+            raise ConfigError(
+                "estimate", f"unknown parameter {n!r} (one of {', '.join(PARAMETERS)})"
+            )
         if n not in have:
             raise ConfigError(
                 "estimate", f"{n} is not in the model of valve_order = {study.plant.valve_order}"
@@ -122,16 +124,27 @@ class Identification:
         out: dict[str, float] = {}
         for ch in ("theta", "p1", "p2"):
             j = CHANNELS.index(ch)
-            ys = [(measured(v.log, j), v.predicted[:, j]) for v in self.validation if v.log.channel(ch) is not None]
+            ys = [
+                (measured(v.log, j), v.predicted[:, j])
+                for v in self.validation
+                if v.log.channel(ch) is not None
+            ]
             if ys:
-                out[ch] = fit_percent(np.concatenate([a for a, _ in ys]), np.concatenate([b for _, b in ys]))
+                out[ch] = fit_percent(
+                    np.concatenate([a for a, _ in ys]), np.concatenate([b for _, b in ys])
+                )
         return out
 
 
 def _problem(
-    study: Study, logs: list[RigLog], free: tuple[str, ...], values: dict[str, float],
-    scale: dict[str, float], sigma: dict[str, float], opts: IdentifyOptions,
-) -> Problem:  # fmt: skip
+    study: Study,
+    logs: list[RigLog],
+    free: tuple[str, ...],
+    values: dict[str, float],
+    scale: dict[str, float],
+    sigma: dict[str, float],
+    opts: IdentifyOptions,
+) -> Problem:
     sub = opts.substeps or study.simulation.substeps
     model = PlantModel.of(study.plant, logs[0].ts, sub)
     use_omega = study.sensors.speed == "exact"
@@ -139,7 +152,11 @@ def _problem(
 
 
 def validate_fit(
-    study: Study, values: dict[str, float], logs: list[RigLog], sigma: dict[str, float], opts: IdentifyOptions
+    study: Study,
+    values: dict[str, float],
+    logs: list[RigLog],
+    sigma: dict[str, float],
+    opts: IdentifyOptions,
 ) -> tuple[ChannelFit, ...]:
     """Fit per channel of ``logs`` with the parameters ``values`` held (states free)."""
     out = []
@@ -178,15 +195,21 @@ def identify(
     sn = study.sensors
     sigma = channel_sigma(sn.encoder_resolution, sn.theta_noise, sn.omega_noise, sn.pressure_noise)
     values = {n: start[n] for n in PARAMETER_NAMES}
-    lower = {"valve_bandwidth": 1e-3 * scale["valve_bandwidth"], "valve_damping": 1e-3 * scale["valve_damping"],
-             "beta": 1e-3 * scale["beta"], "kt": 1e-3 * scale["kt"]}  # fmt: skip
+    lower = {
+        "valve_bandwidth": 1e-3 * scale["valve_bandwidth"],
+        "valve_damping": 1e-3 * scale["valve_damping"],
+        "beta": 1e-3 * scale["beta"],
+        "kt": 1e-3 * scale["kt"],
+    }
     states = None
     while True:
         pb = _problem(study, logs, free, values, scale, sigma, opts)
         fit = solve(pb, states, opts.max_iter, lower)
         iv = gauss_newton(fit, free, scale, sigma)
         rel = iv.relative_halfwidth(scale)
-        bad = {n: r for n, r in rel.items() if not (math.isfinite(r) and r <= opts.max_rel_halfwidth)}
+        bad = {
+            n: r for n, r in rel.items() if not (math.isfinite(r) and r <= opts.max_rel_halfwidth)
+        }
         if not bad:
             break
         worst = max(bad, key=lambda n: bad[n] if math.isfinite(bad[n]) else math.inf)
@@ -201,21 +224,41 @@ def identify(
     val_logs = list(validation) if validation else list(logs)
     vfit = validate_fit(study, fit.values, val_logs, sigma, opts)
     ident = Identification(
-        study=study, logs=tuple(logs), validation=vfit, validated_on_estimation_logs=not validation,
-        start=start, scale=scale, values={n: fit.values[n] for n in have}, intervals=iv, held=held,
-        weak=weak, warnings=(), sigma=sigma, fit=fit, elapsed_s=0.0, options=opts,
-    )  # fmt: skip
+        study=study,
+        logs=tuple(logs),
+        validation=vfit,
+        validated_on_estimation_logs=not validation,
+        start=start,
+        scale=scale,
+        values={n: fit.values[n] for n in have},
+        intervals=iv,
+        held=held,
+        weak=weak,
+        warnings=(),
+        sigma=sigma,
+        fit=fit,
+        elapsed_s=0.0,
+        options=opts,
+    )
     warns = _warnings(ident)
-    return Identification(**{**ident.__dict__, "warnings": warns, "elapsed_s": time.perf_counter() - t0})
+    return Identification(
+        **{**ident.__dict__, "warnings": warns, "elapsed_s": time.perf_counter() - t0}
+    )
 
 
 def _warnings(d: Identification) -> tuple[str, ...]:
     out = []
     fp = d.fit_percent()
     if fp.get("theta", 100.0) < d.options.min_fit_percent:
-        out.append(f"the θ fit is {fp['theta']:.1f} %, below {d.options.min_fit_percent:g} %: the model does not describe these logs well")
+        out.append(
+            f"the θ fit is {fp['theta']:.1f} %, below {d.options.min_fit_percent:g} %: "
+            "the model does not describe these logs well"
+        )
     for n in d.weak:
-        out.append(f"{n} is poorly excited: its 95 % interval is wider than ±{d.options.weak_rel_halfwidth:.0%} of the study's value")
+        out.append(
+            f"{n} is poorly excited: its 95 % interval is wider than "
+            f"±{d.options.weak_rel_halfwidth:.0%} of the study's value"
+        )
     for n, why in d.held.items():
         if why.startswith("not identifiable"):
             out.append(f"{n} is {why}")

@@ -91,7 +91,9 @@ def _frame(path: Path) -> pd.DataFrame:
             return pd.read_csv(path)
     except Exception as err:  # any reader failure is a damaged file: one line, no traceback
         raise LogError("", f"cannot read the log ({type(err).__name__}: {err})", src) from None
-    raise LogError("", f"unsupported log format {suffix or path.name!r} (use .csv or .parquet)", src)
+    raise LogError(
+        "", f"unsupported log format {suffix or path.name!r} (use .csv or .parquet)", src
+    )
 
 
 def _column(df: pd.DataFrame, name: str, src: str) -> np.ndarray:
@@ -112,22 +114,29 @@ def _check_time(t: np.ndarray, src: str, sample_time: float | None) -> float:
     dt = np.diff(t)
     if (dt <= 0.0).any():
         k = int(np.argmax(dt <= 0.0))
-        raise LogError("t", f"does not increase at row {k + 1} ({t[k]:.9g} → {t[k + 1]:.9g} s)", src)
+        raise LogError(
+            "t", f"does not increase at row {k + 1} ({t[k]:.9g} → {t[k + 1]:.9g} s)", src
+        )
     ts = float((t[-1] - t[0]) / (t.size - 1))
     dev = np.abs(dt - ts) / ts
     if (dev > UNIFORM_TOLERANCE).any():
         k = int(np.argmax(dev > UNIFORM_TOLERANCE))
         raise LogError(
-            "t", f"is not uniformly sampled (interval {dt[k]:.6g} s at row {k + 1}, mean {ts:.6g} s)",
+            "t",
+            f"is not uniformly sampled (interval {dt[k]:.6g} s at row {k + 1}, mean {ts:.6g} s)",
             src,
-        )  # fmt: skip
+        )
     if t[-1] - t[0] < MIN_DURATION_S:
-        raise LogError("t", f"spans {t[-1] - t[0]:.4g} s; a log needs at least {MIN_DURATION_S} s", src)
+        raise LogError(
+            "t", f"spans {t[-1] - t[0]:.4g} s; a log needs at least {MIN_DURATION_S} s", src
+        )
     if sample_time is not None and abs(ts - sample_time) > UNIFORM_TOLERANCE * sample_time:
         raise LogError(
-            "t", f"sample time {ts:.6g} s differs from the study's simulation.sample_time "
-            f"{sample_time:.6g} s (resample the log or set the study's sample time)", src,
-        )  # fmt: skip
+            "t",
+            f"sample time {ts:.6g} s differs from the study's simulation.sample_time "
+            f"{sample_time:.6g} s (resample the log or set the study's sample time)",
+            src,
+        )
     return ts
 
 
@@ -137,14 +146,18 @@ def _check_units(
     """Units evidently off: θ beyond the stroke (degrees?), pressures far below supply (bar?)."""
     if name == "theta" and theta_limit is not None and np.abs(a).max() > theta_limit:
         raise LogError(
-            name, f"reaches {np.abs(a).max():.4g}, beyond the stroke ±{theta_limit:.4g} rad "
-            "(theta is in radians; degrees?)", src,
-        )  # fmt: skip
+            name,
+            f"reaches {np.abs(a).max():.4g}, beyond the stroke ±{theta_limit:.4g} rad "
+            "(theta is in radians; degrees?)",
+            src,
+        )
     if name in ("p1", "p2") and ps is not None and np.abs(a).max() < 1e-3 * ps:
         raise LogError(
-            name, f"peaks at {np.abs(a).max():.4g}, below 1/1000 of the supply pressure "
-            f"{ps:.4g} Pa (pressures are in Pa; bar or MPa?)", src,
-        )  # fmt: skip
+            name,
+            f"peaks at {np.abs(a).max():.4g}, below 1/1000 of the supply pressure "
+            f"{ps:.4g} Pa (pressures are in Pa; bar or MPa?)",
+            src,
+        )
 
 
 def read_log(

@@ -52,7 +52,9 @@ class PlantModel:
 
     @classmethod
     def of(cls, plant: PlantParams, ts: float, substeps: int = 1) -> PlantModel:
-        c = np.array([getattr(plant, n) for n in ("A", "I", "V01", "V02", "Ps", "Pr", "c1", "c2", "c3")])
+        c = np.array(
+            [getattr(plant, n) for n in ("A", "I", "V01", "V02", "Ps", "Pr", "c1", "c2", "c3")]
+        )
         return cls(c, int(plant.valve_order), float(ts), int(substeps))
 
     @property
@@ -75,10 +77,16 @@ class PlantModel:
         non-finite state."""
         out = np.empty((u.size, 4))
         simulate_segments(
-            self.consts, self.kernel_params(values), np.ascontiguousarray(u, dtype=np.float64),
-            self.ts, self.substeps, self.valve_order, starts.astype(np.int64),
-            np.ascontiguousarray(x0, dtype=np.float64), out,
-        )  # fmt: skip
+            self.consts,
+            self.kernel_params(values),
+            np.ascontiguousarray(u, dtype=np.float64),
+            self.ts,
+            self.substeps,
+            self.valve_order,
+            starts.astype(np.int64),
+            np.ascontiguousarray(x0, dtype=np.float64),
+            out,
+        )
         return out
 
 
@@ -87,9 +95,33 @@ def _rhs(
     order: int, x: np.ndarray, u: float, c: np.ndarray, p: np.ndarray
 ) -> tuple[float, float, float, float, float, float]:
     return rhs_effects(
-        order, x[0], x[1], x[2], x[3], x[4], x[5], u, 1.0, p[4], p[3], 0.0, p[5], p[6],
-        c[0], c[1], p[2], c[2], c[3], c[4], c[5], p[1], p[0], c[6], c[7], c[8],
-    )  # fmt: skip
+        order,
+        x[0],
+        x[1],
+        x[2],
+        x[3],
+        x[4],
+        x[5],
+        u,
+        1.0,
+        p[4],
+        p[3],
+        0.0,
+        p[5],
+        p[6],
+        c[0],
+        c[1],
+        p[2],
+        c[2],
+        c[3],
+        c[4],
+        c[5],
+        p[1],
+        p[0],
+        c[6],
+        c[7],
+        c[8],
+    )
 
 
 @nb.njit(cache=True)
@@ -114,9 +146,16 @@ def _rk4(order: int, x: np.ndarray, u: float, h: float, c: np.ndarray, p: np.nda
 
 @nb.njit(cache=True)
 def simulate_segments(
-    c: np.ndarray, p: np.ndarray, u: np.ndarray, ts: float, substeps: int, order: int,
-    starts: np.ndarray, x0: np.ndarray, out: np.ndarray,
-) -> None:  # fmt: skip
+    c: np.ndarray,
+    p: np.ndarray,
+    u: np.ndarray,
+    ts: float,
+    substeps: int,
+    order: int,
+    starts: np.ndarray,
+    x0: np.ndarray,
+    out: np.ndarray,
+) -> None:
     """Fill ``out`` (n, 4) with θ, ω, P1, P2 at each sample of every segment.
 
     ``c`` (9,) the known constants, ``p`` (7,) β, kt, B, F_c, κ_L, ω_v, ζ; ``u`` (n,) [V] held

@@ -63,22 +63,74 @@ def blocks(d: IdentReportData, figs: dict[str, Path]) -> list[Block]:
     rows = []
     for _, r in d.parameters.iterrows():
         ci = f"[{fmt(r.ci95_low)}, {fmt(r.ci95_high)}]" if r.estimated else "held"
-        rows.append((f"<code>{r['name']}</code>", fmt(r.estimate), ci, fmt(r.start), html.escape(r.unit), html.escape(r.note)))
-    out.append(Block("table", header=("parameter", "estimate", "95 % interval", "study value", "unit", "note"), rows=tuple(rows)))
-    out.append(Block("p", f"The identified study's uncertainty box is each 95 % interval widened {d.widening:g}x about its estimate."))
+        rows.append(
+            (
+                f"<code>{r['name']}</code>",
+                fmt(r.estimate),
+                ci,
+                fmt(r.start),
+                html.escape(r.unit),
+                html.escape(r.note),
+            )
+        )
+    out.append(
+        Block(
+            "table",
+            header=("parameter", "estimate", "95 % interval", "study value", "unit", "note"),
+            rows=tuple(rows),
+        )
+    )
+    out.append(
+        Block(
+            "p",
+            "The identified study's uncertainty box is each 95 % interval widened "
+            f"{d.widening:g}x about its estimate.",
+        )
+    )
     if len(d.correlation):
         out.append(Block("h2", "Correlations of the estimates"))
         names = list(d.correlation.columns)
-        out.append(Block("table", header=("", *names), rows=tuple(
-            (f"<code>{n}</code>", *(f"{d.correlation.loc[n, m]:+.2f}" for m in names)) for n in names
-        )))  # fmt: skip
+        out.append(
+            Block(
+                "table",
+                header=("", *names),
+                rows=tuple(
+                    (
+                        f"<code>{n}</code>",
+                        *(f"{c:+.2f}" for c in row),
+                    )
+                    for n, row in zip(names, d.correlation.to_numpy(), strict=True)
+                ),
+            )
+        )
     out.append(Block("h2", "Fit per channel"))
-    out.append(Block("p", f"100·(1 − ‖y − ŷ‖/‖y − mean y‖) on {html.escape(d.fit_on)}; ŷ is the identified model driven by the logged u, re-started every segment."))
-    out.append(Block("table", header=("log", "channel", "fit [%]"), rows=tuple(
-        (html.escape(str(r.log)), r.channel, fmt(r.fit_percent)) for r in d.fits.itertuples()
-    )))  # fmt: skip
+    out.append(
+        Block(
+            "p",
+            f"100·(1 − ‖y − ŷ‖/‖y − mean y‖) on {html.escape(d.fit_on)}; ŷ is the identified model "
+            "driven by the logged u, re-started every segment.",
+        )
+    )
+    out.append(
+        Block(
+            "table",
+            header=("log", "channel", "fit [%]"),
+            rows=tuple(
+                (html.escape(str(lg)), str(ch), fmt(float(f)))
+                for lg, ch, f in zip(
+                    d.fits["log"], d.fits["channel"], d.fits["fit_percent"], strict=True
+                )
+            ),
+        )
+    )
     for key, _ in figs.items():
-        out.append(Block("img", text=f"traces and residuals of {html.escape(key.removesuffix('.png'))}", key=key))
+        out.append(
+            Block(
+                "img",
+                text=f"traces and residuals of {html.escape(key.removesuffix('.png'))}",
+                key=key,
+            )
+        )
     out.append(Block("p", f"identify took {d.elapsed_s:.1f} s."))
     return out
 
@@ -100,10 +152,15 @@ def to_html(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> str:
             parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
         elif b.kind == "img" and b.key in figs:
             data = base64.b64encode(figs[b.key].read_bytes()).decode("ascii")
-            parts.append(f'<figure><img alt="{b.text}" src="data:image/png;base64,{data}"><figcaption>{b.text}</figcaption></figure>')
+            parts.append(
+                f'<figure><img alt="{b.text}" src="data:image/png;base64,{data}">'
+                f"<figcaption>{b.text}</figcaption></figure>"
+            )
     return (
         f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
-        f"<style>{CSS}</style><script>{CHECK_JS}</script></head><body>\n" + "\n".join(parts) + "\n</body></html>\n"
+        f"<style>{CSS}</style><script>{CHECK_JS}</script></head><body>\n"
+        + "\n".join(parts)
+        + "\n</body></html>\n"
     )
 
 
@@ -120,7 +177,9 @@ def to_markdown(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> s
         elif b.kind == "table":
             out.append("| " + " | ".join(b.header) + " |")
             out.append("|" + "---|" * len(b.header))
-            out += ["| " + " | ".join(_md_text(c).replace("|", "\\|") for c in r) + " |" for r in b.rows]
+            out += [
+                "| " + " | ".join(_md_text(c).replace("|", "\\|") for c in r) + " |" for r in b.rows
+            ]
             out.append("")
         elif b.kind == "img" and b.key in figs:
             out += [f"![{_md_text(b.text)}]({figs[b.key].name})", ""]

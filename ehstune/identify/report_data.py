@@ -57,12 +57,18 @@ def _trace(d: Identification, i: int) -> pd.DataFrame:
 def report_data(d: Identification) -> IdentReportData:
     """The report's tables of ``d``."""
     rows = [
-        {"name": n, "estimate": e["estimate"],
-         "ci95_low": e["ci95"][0] if e["ci95"] else math.nan,
-         "ci95_high": e["ci95"][1] if e["ci95"] else math.nan,
-         "start": e["start"], "unit": e["unit"], "estimated": e["estimated"], "note": e.get("note", "")}
+        {
+            "name": n,
+            "estimate": e["estimate"],
+            "ci95_low": e["ci95"][0] if e["ci95"] else math.nan,
+            "ci95_high": e["ci95"][1] if e["ci95"] else math.nan,
+            "start": e["start"],
+            "unit": e["unit"],
+            "estimated": e["estimated"],
+            "note": e.get("note", ""),
+        }
         for n, e in parameter_table(d).items()
-    ]  # fmt: skip
+    ]
     iv = d.intervals
     corr = pd.DataFrame(iv.correlation, index=list(iv.names), columns=list(iv.names))
     fits = pd.DataFrame(
@@ -73,9 +79,19 @@ def report_data(d: Identification) -> IdentReportData:
         ]
     )
     traces = tuple((Path(v.log.source).name, _trace(d, i)) for i, v in enumerate(d.validation))
-    fit_on = "the estimation logs (no --validate logs given)" if d.validated_on_estimation_logs else "the validation logs"
+    fit_on = (
+        "the estimation logs (no --validate logs given)"
+        if d.validated_on_estimation_logs
+        else "the validation logs"
+    )
     return IdentReportData(
-        name=d.study.name, parameters=pd.DataFrame(rows), correlation=corr, fits=fits,
-        traces=traces, warnings=d.warnings, fit_on=fit_on, elapsed_s=d.elapsed_s,
+        name=d.study.name,
+        parameters=pd.DataFrame(rows),
+        correlation=corr,
+        fits=fits,
+        traces=traces,
+        warnings=d.warnings,
+        fit_on=fit_on,
+        elapsed_s=d.elapsed_s,
         widening=UNCERTAINTY_WIDENING,
-    )  # fmt: skip
+    )

@@ -24,7 +24,7 @@ SLOPE_WINDOW_S = 5e-3
 
 def segment_starts(n: int, ts: float, segment_s: float) -> np.ndarray:
     """Boundaries (S+1,) of the segments of ``n`` samples; a short tail joins the last one."""
-    m = max(int(round(segment_s / ts)), 2)
+    m = max(round(segment_s / ts), 2)
     starts = list(range(0, n, m))
     if len(starts) > 1 and n - starts[-1] < m // 2:
         starts.pop()
@@ -74,7 +74,7 @@ def guess_states(log: RigLog, starts: np.ndarray) -> np.ndarray:
     """First guess (S, 6) of each segment's physical initial state from the measurements."""
     n_seg = starts.size - 1
     x = np.zeros((n_seg, 6))
-    w = max(int(round(SLOPE_WINDOW_S / log.ts)), 2)
+    w = max(round(SLOPE_WINDOW_S / log.ts), 2)
     for s in range(n_seg):
         k0, k1 = int(starts[s]), int(starts[s + 1])
         x[s, 0] = log.theta[k0]

@@ -22,9 +22,12 @@ from .model import PARAMETER_NAMES
 
 
 def truth_study(
-    study: Study, truth: dict[str, float], seed: int = 0, duration: float | None = None,
+    study: Study,
+    truth: dict[str, float],
+    seed: int = 0,
+    duration: float | None = None,
     reference: Reference | None = None,
-) -> Study:  # fmt: skip
+) -> Study:
     """``study`` with the plant ``truth`` (parameters of :data:`PARAMETER_NAMES` by name;
     missing ones keep the study's start values) as its only scenario, seeded ``seed``."""
     from .identification import start_values
@@ -43,9 +46,11 @@ def truth_study(
         fixed["valve_damping"] = v["valve_damping"]
     unc = d["uncertainty"]
     d["uncertainty"] = {
-        "scenarios": 0, "fixed": [fixed], "valve_bandwidth": unc["valve_bandwidth"],
+        "scenarios": 0,
+        "fixed": [fixed],
+        "valve_bandwidth": unc["valve_bandwidth"],
         "valve_damping": unc["valve_damping"],
-    }  # fmt: skip
+    }
     if duration is not None:
         d["simulation"]["duration"] = float(duration)
         d["simulation"]["t_skip"] = min(d["simulation"]["t_skip"], 0.5 * float(duration))

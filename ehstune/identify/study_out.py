@@ -92,7 +92,8 @@ def identification_record(d: Identification) -> dict[str, Any]:
             "estimator": "segment-wise output error, Levenberg-Marquardt, forward-difference "
             "Jacobian over the compiled RK4 plant (ehstune.identify)",
             "segment_s": d.options.segment_s,
-            "interval": f"Gauss-Newton sandwich covariance, per-channel residual variance, z = {Z95:.4f}",
+            "interval": "Gauss-Newton sandwich covariance, per-channel residual variance, "
+            f"z = {Z95:.4f}",
             "iterations_status": d.fit.status,
             "evaluations": d.fit.nfev,
         },
@@ -106,7 +107,10 @@ def identified_name(name: str) -> str:
 
 def _description(d: Identification) -> str:
     iv = d.intervals
-    parts = [f"{n} = {iv.estimate[i]:.4g} [{lo:.4g}, {hi:.4g}]" for i, (n, (lo, hi)) in enumerate(zip(iv.names, iv.ci95, strict=True))]
+    parts = [
+        f"{n} = {iv.estimate[i]:.4g} [{lo:.4g}, {hi:.4g}]"
+        for i, (n, (lo, hi)) in enumerate(zip(iv.names, iv.ci95, strict=True))
+    ]
     logs = ", ".join(Path(g.source).name for g in d.logs)
     held = f"; held at the study's values: {', '.join(d.held)}" if d.held else ""
     return (
