@@ -29,6 +29,9 @@ from .logs import RigLog
 from .model import CHANNELS, PARAMETER_NAMES, PARAMETERS, PlantModel
 from .segments import fit_percent, measured
 
+#: Autocorrelation window [s] of θ's residuals in the covariance (encoder quantisation,
+#: see :mod:`ehstune.identify.intervals`); the pressures' residuals are taken as white.
+THETA_WINDOW_S = 0.01
 #: Fallback scale of a parameter whose study value is 0.
 _FALLBACK_SCALE = {"B": 40.0, "friction": 50.0, "leakage_scale": 1.0}
 
@@ -205,7 +208,8 @@ def identify(
     while True:
         pb = _problem(study, logs, free, values, scale, sigma, opts)
         fit = solve(pb, states, opts.max_iter, lower)
-        iv = gauss_newton(fit, free, scale, sigma)
+        lags = {"theta": round(THETA_WINDOW_S / logs[0].ts)}
+        iv = gauss_newton(fit, free, scale, sigma, lags)
         rel = iv.relative_halfwidth(scale)
         bad = {
             n: r for n, r in rel.items() if not (math.isfinite(r) and r <= opts.max_rel_halfwidth)

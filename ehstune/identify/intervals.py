@@ -1,14 +1,19 @@
 """95 % intervals of the estimated parameters from the Gauss–Newton covariance (SPEC §12).
 
-With J the Jacobian of the weighted residuals at the solution (parameters and segment
-states), H = JᵀJ and φ_c the residual variance of channel c in its weight's units
-(RSS_c / (N_c − n·N_c/N): the degrees of freedom shared out by sample count), the covariance
-of all decision variables is the sandwich H⁻¹·(Σ_c φ_c·J_cᵀJ_c)·H⁻¹. It reduces to
-φ·H⁻¹ when every channel's weight matches its noise, and stays right when a weight was off
-(an exact sensor floored, a noisier rig than the study says). The parameters' block, scaled
-back to SI, gives the standard errors, the intervals estimate ± 1.96·σ and the correlation
-matrix; the segment states are nuisance variables and are marginalised out by taking the
-block. The eigenvalues of the scaled parameters' information (the inverse of that block,
+With J the Jacobian of the weighted residuals r at the solution (parameters and segment
+states) and H = JᵀJ, the covariance of all decision variables is the sandwich H⁻¹·S·H⁻¹,
+S the covariance of the score Jᵀr estimated from the residuals themselves: per channel
+and log, the Newey–West (Bartlett window) long-run covariance of the score series
+g_k = J_kᵀ·r_k. With white residuals (window 0) it is the Gauss–Newton φ·H⁻¹ when every
+channel's weight matches its noise, and it stays right when a weight was off (an exact
+sensor floored, a noisier rig than the study says). The encoder's quantisation error is
+not white: where θ turns round it stays within one count for many samples, so θ's
+residuals get a window (:data:`~ehstune.identify.identification.THETA_WINDOW_S`); without
+it the intervals of the friction were too narrow on quantised logs (70 % coverage where
+95 % was due, 10 seeds). Only the parameters' rows of H⁻¹ are needed (p × n), so S is
+formed for the parameters alone. That block, scaled back to SI, gives the standard
+errors, the intervals estimate ± 1.96·σ and the correlation matrix; the segment states are
+nuisance variables, marginalised out by taking the block. The eigenvalues of the scaled parameters' information (the inverse of that block,
 each parameter divided by its start value) show flat directions.
 """
 
@@ -64,28 +69,50 @@ def _inverse(h: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(h)
 
 
+def _blocks(rows: np.ndarray) -> list[np.ndarray]:
+    """``rows`` split where they stop being consecutive (one block per log)."""
+    cut = np.flatnonzero(np.diff(rows) != 1) + 1
+    return np.split(rows, cut)
+
+
+def _long_run(g: np.ndarray, lags: int) -> np.ndarray:
+    """Σ_k g_k g_kᵀ + Σ_{l=1..L} (1 − l/(L+1))·Σ_k (g_k g_{k−l}ᵀ + g_{k−l} g_kᵀ) of the
+    score series ``g`` (n, p): the Newey–West (Bartlett) long-run covariance."""
+    s = g.T @ g
+    for lag in range(1, min(lags, g.shape[0] - 1) + 1):
+        c = g[lag:].T @ g[:-lag]
+        s += (1.0 - lag / (lags + 1.0)) * (c + c.T)
+    return s
+
+
 def gauss_newton(
-    fit: Fit, names: tuple[str, ...], scale: dict[str, float], sigma: dict[str, float]
+    fit: Fit,
+    names: tuple[str, ...],
+    scale: dict[str, float],
+    sigma: dict[str, float],
+    lags: dict[str, int] | None = None,
 ) -> Intervals:
     """Intervals of the free parameters ``names`` of ``fit`` (scales and channel weights
-    ``sigma`` [SI] as in its problem)."""
+    ``sigma`` [SI] as in its problem). ``lags``: channel → Bartlett window [samples] of its
+    residuals' autocorrelation (default 0: white)."""
     J = fit.jac
     m, n_z = J.shape
+    p = len(names)
     h = (J.T @ J).toarray()
-    meat = np.zeros_like(h)
+    hi = _inverse(h)
+    a = np.asarray(J @ hi[:p, :].T)  # (m, p): each row's weight in the parameters' step
+    cov_scaled = np.zeros((p, p))
     res_std: dict[str, float] = {}
     for ch, rows in fit.rows.items():
-        jc = J[rows]
         rc = fit.residual[rows]
-        dof = max(rows.size - n_z * rows.size / m, 1.0)
-        phi = float(rc @ rc) / dof
-        res_std[ch] = float(np.sqrt(phi) * sigma[ch])
-        meat += phi * (jc.T @ jc).toarray()
-    hi = _inverse(h)
-    cov_z = hi @ meat @ hi
-    p = len(names)
+        res_std[ch] = float(
+            np.sqrt(float(rc @ rc) / max(rows.size - n_z * rows.size / m, 1.0)) * sigma[ch]
+        )
+        for blk in _blocks(rows):
+            g = a[blk] * fit.residual[blk][:, None]
+            cov_scaled += _long_run(g, (lags or {}).get(ch, 0))
+    cov_scaled *= m / max(m - n_z, 1)
     s = np.array([scale[n] for n in names])
-    cov_scaled = cov_z[:p, :p]
     ev, evec = np.linalg.eigh(_inverse(cov_scaled)) if p else (np.zeros(0), np.zeros((0, 0)))
     return Intervals(
         names=names,

@@ -4,18 +4,21 @@
 the true parameters put in (β, kt, B into ``[plant]``; friction, leakage scale, valve bandwidth
 and damping as the one fixed scenario, δ_f = 0), under a controller of the study with its
 gains, and keeps what a rig logs: ``t``, the applied command ``u`` and the *measured* θ
-(encoder quantisation, θ noise), P1, P2 (pressure noise) of the study's ``[sensors]``. The
-noise stream is the scenario's, keyed by ``seed`` (the study seed of the copy).
+(encoder quantisation, θ noise: :func:`encoder`), P1, P2 (pressure noise) of the study's
+``[sensors]``. The pressure noise is the scenario's stream, keyed by ``seed`` (the study
+seed of the copy).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from ..controllers import Gains, paper_gains
 from ..sim.reference import Reference
+from ..sim.sensors import Sensors
 from ..sim.trace import study_trace
 from ..study import Study, parse_study
 from .model import PARAMETER_NAMES
@@ -76,7 +79,33 @@ def simulate_log(
     f = tr.frame
     if tr.diverged:
         raise ValueError("the closed loop diverged; pick other gains or a gentler reference")
-    m = "_m" if "theta_m" in f.columns else ""
+    m = "_m" if "p1_m" in f.columns else ""
     return pd.DataFrame(
-        {"t": f["t"], "u": f["u"], "theta": f["theta" + m], "p1": f["p1" + m], "p2": f["p2" + m]}
+        {
+            "t": f["t"],
+            "u": f["u"],
+            "theta": encoder(f["theta"].to_numpy(), st.sensors, seed),
+            "p1": f["p1" + m],
+            "p2": f["p2" + m],
+        }
     )
+
+
+def encoder(theta: np.ndarray, sensors: Sensors, seed: int) -> np.ndarray:
+    """The logged angle [rad]: θ quantised by the encoder of ``sensors`` with its zero at a
+    random fraction of a count, plus ``theta_noise``; both drawn from ``seed``.
+
+    The kernel's encoder has its zero on a count; a rig's zero is anywhere within one, and
+    the quantisation error of a run depends on it. Drawing it per seed makes the
+    quantisation error differ between simulated runs as it does between rig runs (with a
+    fixed zero, every seed has nearly the same quantisation error, which then looks like a
+    bias to a coverage test). The law in the loop still reads the kernel's measurement."""
+    rng = np.random.default_rng([seed, 0x5E7])
+    q = sensors.encoder_resolution
+    out = theta.copy()
+    if q > 0.0:
+        phase = rng.uniform(-0.5, 0.5) * q
+        out = q * np.floor((theta + phase) / q + 0.5) - phase
+    if sensors.theta_noise > 0.0:
+        out = out + sensors.theta_noise * rng.standard_normal(theta.size)
+    return out
