@@ -217,10 +217,12 @@ def identify(
         if not bad:
             break
         worst = max(bad, key=lambda n: bad[n] if math.isfinite(bad[n]) else math.inf)
-        held[worst] = (
-            f"not identifiable from these logs (95 % half-width {rel[worst]:.3g}× the study's "
-            "value): held at the study's value"
+        why = (
+            "the residuals do not depend on it"
+            if not math.isfinite(rel[worst])
+            else f"95 % half-width {rel[worst]:.3g}x the study's value"
         )
+        held[worst] = f"not identifiable from these logs ({why}): held at the study's value"
         free = tuple(n for n in free if n != worst)
         values = {**fit.values, worst: start[worst]}
         states = fit.states

@@ -13,18 +13,23 @@ it the intervals of the friction were too narrow on quantised logs (70 % coverag
 95 % was due, 10 seeds). Only the parameters' rows of H⁻¹ are needed (p × n), so S is
 formed for the parameters alone. That block, scaled back to SI, gives the standard
 errors, the intervals estimate ± 1.96·σ and the correlation matrix; the segment states are
-nuisance variables, marginalised out by taking the block. The eigenvalues of the scaled parameters' information (the inverse of that block,
-each parameter divided by its start value) show flat directions.
+nuisance variables, marginalised out by taking the block. The eigenvalues of the scaled
+parameters' information (the inverse of that block, each parameter divided by its start
+value) show flat directions.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .estimate import Fit
 
+#: A parameter whose Jacobian column (weighted residuals per unit of the scaled parameter,
+#: i.e. per 100 % change) has a norm below this is flat: the logs do not depend on it.
+FLAT_COLUMN = 1e-3
 #: Two-sided 95 % quantile of the normal distribution.
 Z95 = 1.959963984540054
 
@@ -57,9 +62,16 @@ class Intervals:
             c = self.cov / np.outer(s, s)
         return np.clip(np.nan_to_num(c), -1.0, 1.0)
 
+    flat: tuple[str, ...] = ()  # parameters the residuals do not depend on at all
+
     def relative_halfwidth(self, scale: dict[str, float]) -> dict[str, float]:
-        """Half-width of each 95 % interval over the parameter's scale (its start value)."""
-        return {n: float(Z95 * s / scale[n]) for n, s in zip(self.names, self.std, strict=True)}
+        """Half-width of each 95 % interval over the parameter's scale (its start value);
+        inf for a flat parameter or a non-positive variance."""
+        var = np.diag(self.cov)
+        return {
+            n: float(Z95 * math.sqrt(v) / scale[n]) if v > 0 and n not in self.flat else math.inf
+            for n, v in zip(self.names, var, strict=True)
+        }
 
 
 def _inverse(h: np.ndarray) -> np.ndarray:
@@ -99,6 +111,8 @@ def gauss_newton(
     m, n_z = J.shape
     p = len(names)
     h = (J.T @ J).toarray()
+    col = np.sqrt(np.diag(h)[:p])
+    flat = tuple(n for n, c in zip(names, col, strict=True) if not c > FLAT_COLUMN)
     hi = _inverse(h)
     a = np.asarray(J @ hi[:p, :].T)  # (m, p): each row's weight in the parameters' step
     cov_scaled = np.zeros((p, p))
@@ -121,4 +135,5 @@ def gauss_newton(
         residual_std=res_std,
         info_eigenvalues=ev,
         info_eigenvectors=evec,
+        flat=flat,
     )

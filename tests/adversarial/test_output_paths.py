@@ -50,6 +50,8 @@ NOT_OUTPUTS: set[tuple[str, str]] = {
     *{("sensitivity", d) for d in ("controller", "trial", "n", "seed")},
     *{("worst", d) for d in ("controller", "objective", "trial", "seed", "popsize", "maxiter",
                              "json")},
+    *{("identify", d) for d in ("study", "logs", "validate", "estimate", "segment")},
+    *{("excite", d) for d in ("study", "kind", "duration", "seed")},
     # only reads the storage (that it never creates one is the storage's own test)
     *{("dashboard", d) for d in ("results", "storage", "host", "port")},
 }  # fmt: skip
@@ -91,11 +93,14 @@ ARGV: dict[tuple[str, str], tuple[str, ...]] = {
     ("worst", "append"): ("worst", "{R}", "--controller", "stabc", "--popsize", "1",
                           "--maxiter", "1", "--append", "{T}"),
     ("sensitivity", "results_dir"): ("sensitivity", "{T}", "--controller", "stabc", "-n", "2"),
+    ("identify", "out"): ("identify", "{S}", "{S}", "--out", "{T}"),
+    ("excite", "out"): ("excite", "{S}", "--duration", "0.2", "--out", "{T}"),
 }  # fmt: skip
 
 #: Suffix of a file output (the command refuses other suffixes for its own reasons).
 SUFFIX = {("simulate", "trace"): ".csv", ("simulate", "plot"): ".png", ("limit", "out"): ".json",
-          ("worst", "append"): ".toml", ("tune", "storage"): ".db"}  # fmt: skip
+          ("worst", "append"): ".toml", ("tune", "storage"): ".db",
+          ("excite", "out"): ".csv"}  # fmt: skip
 
 #: The file a "results" output writes into RESULTS_DIR, and a root output under <root>/adv/.
 OWN_FILE = {("report", "results"): "report.md", ("worst", "results_dir"): "worst_stabc.json",
@@ -330,7 +335,7 @@ def test_outputs_cover_every_writing_command() -> None:
     """Each command that writes a file has at least one output argument found here."""
     writers = {cmd for cmd, _ in outputs()}
     assert writers == {"simulate", "limit", "tune", "export", "verify", "report", "worst",
-                       "sensitivity"}  # fmt: skip
+                       "sensitivity", "identify", "excite"}  # fmt: skip
 
 
 @pytest.mark.parametrize(
