@@ -44,7 +44,7 @@ run: $(STAMP)
 	$(BIN)/ehstune report $(RUN_ROOT)/quickstart
 
 # Regenerate the committed example results and reports (results/quickstart, results/paper,
-# results/paper_governor):
+# results/paper_governor, and results/rig_example-identified from the rig example's logs):
 # tune, limit, sensitivity, the worst case of each recommended point, report; then
 # docs/findings.md from those results (tests/test_findings.py checks it against them).
 examples: $(STAMP)
@@ -59,6 +59,14 @@ examples: $(STAMP)
 	$(BIN)/python -m ehstune.report.findings results/quickstart results/paper results/paper_governor \
 	  > docs/findings.md.tmp
 	mv docs/findings.md.tmp docs/findings.md
+	# identification from the (simulated) rig logs, then tuning and a report on the identified study
+	rm -f results/rig_example-identified/study.db results/rig_example-identified/study.db-* \
+	  results/rig_example-identified/study.db.lock
+	$(BIN)/ehstune identify studies/rig_example/rig.toml studies/rig_example/logs/run1.parquet \
+	  studies/rig_example/logs/run2.parquet --validate studies/rig_example/logs/run3.parquet \
+	  --out results/rig_example-identification
+	$(BIN)/ehstune tune results/rig_example-identification/identified.toml --quiet
+	$(BIN)/ehstune report results/rig_example-identified
 
 lint: $(STAMP)
 	$(BIN)/ruff check ehstune tests
