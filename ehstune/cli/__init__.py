@@ -73,7 +73,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "identify": (
         "identify",
-        "estimate the plant from rig logs, with 95 % intervals, into a study to tune on",
+        "estimate the plant from rig logs, with 95 %% intervals, into a study to tune on",
     ),
     "excite": (
         "excite",
