@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -283,3 +285,25 @@ def test_intervals_cover_the_truth() -> None:
         assert 0.85 <= h[:, j].mean() <= 1.0, (n, h[:, j].mean())
         se = e[:, j].std(ddof=1) / math.sqrt(len(e))
         assert abs(e[:, j].mean() - TRUTH[n]) < 3.0 * se, n
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="needs headless chromium")
+def test_identification_html_renders_in_chromium(rig: Path, tmp_path: Path) -> None:
+    """The page loads without script errors and its figure decodes (CHECK_JS marks both)."""
+    r = subprocess.run(
+        [
+            str(shutil.which("chromium")), "--headless", "--no-sandbox", "--disable-gpu",
+            f"--user-data-dir={tmp_path / 'profile'}", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", "--no-first-run",
+            "--virtual-time-budget=5000", "--dump-dom",
+            (rig / "id" / "identification.html").as_uri(),
+        ],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    body = re.search(r"<body([^>]*)>", r.stdout)
+    assert body, r.stdout[:500]
+    attrs = body.group(1)
+    assert 'data-images="1"' in attrs and 'data-images-ok="true"' in attrs, attrs
+    assert 'data-errors="0"' in attrs, attrs
+    assert "Parameters" in r.stdout and "Correlations of the estimates" in r.stdout

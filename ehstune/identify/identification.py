@@ -189,6 +189,11 @@ def identify(
     opts = options or IdentifyOptions()
     if not logs:
         raise ConfigError("logs", "give at least one log")
+    for g in [*logs, *(validation or [])]:
+        if abs(g.ts - logs[0].ts) > 1e-3 * logs[0].ts:
+            raise ConfigError(
+                "logs", f"{g.source}: sample time {g.ts:.6g} s differs from {logs[0].ts:.6g} s"
+            )
     t0 = time.perf_counter()
     free = chosen(study, opts.estimate)
     start = start_values(study)
