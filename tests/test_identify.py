@@ -307,3 +307,20 @@ def test_identification_html_renders_in_chromium(rig: Path, tmp_path: Path) -> N
     assert 'data-images="1"' in attrs and 'data-images-ok="true"' in attrs, attrs
     assert 'data-errors="0"' in attrs, attrs
     assert "Parameters" in r.stdout and "Correlations of the estimates" in r.stdout
+
+
+def test_rig_example_logs_give_back_their_plant() -> None:
+    """The committed example's simulated logs (valve_order 1) identify the plant they were
+    made from (studies/rig_example/make_logs.py), the valve's bandwidth included."""
+    d = ROOT / "studies" / "rig_example"
+    st = load_study(d / "rig.toml")
+    ts, lim, ps = st.simulation.sample_time, st.plant.theta_limit, st.plant.Ps
+    logs = [read_log(d / "logs" / "run1.parquet", ts, lim, ps)]
+    res = identify(st, logs, [read_log(d / "logs" / "run3.parquet", ts, lim, ps)])
+    truth = {"beta": 0.9e9, "kt": 2.5e-8, "B": 60.0, "friction": 35.0, "leakage_scale": 1.4,
+             "valve_bandwidth": 120.0}  # fmt: skip
+    assert res.intervals.names == tuple(truth) and not res.held
+    for n, (lo, hi) in zip(res.intervals.names, res.intervals.ci95, strict=True):
+        assert res.values[n] == pytest.approx(truth[n], rel=0.01), n
+        assert hi - lo < 0.05 * truth[n], n
+    assert res.fit_percent()["theta"] > 99.0
