@@ -62,11 +62,16 @@ def blocks(d: IdentReportData, figs: dict[str, Path]) -> list[Block]:
     out.append(Block("h2", "Parameters"))
     rows = []
     for _, r in d.parameters.iterrows():
-        ci = f"[{fmt(r.ci95_low)}, {fmt(r.ci95_high)}]" if r.estimated else "held"
+        half = 0.5 * (r.ci95_high - r.ci95_low) / abs(r.estimate) if r.estimate else float("nan")
+        ci = (
+            f"[{r.ci95_low:.5g}, {r.ci95_high:.5g}] (±{100 * half:.2g} %)"
+            if r.estimated
+            else "held"
+        )
         rows.append(
             (
                 f"<code>{r['name']}</code>",
-                fmt(r.estimate),
+                f"{r.estimate:.5g}",
                 ci,
                 fmt(r.start),
                 html.escape(r.unit),
