@@ -108,7 +108,7 @@ def identified_name(name: str) -> str:
 def _description(d: Identification) -> str:
     iv = d.intervals
     parts = [
-        f"{n} = {iv.estimate[i]:.4g} [{lo:.4g}, {hi:.4g}]"
+        f"{n} = {iv.estimate[i]:.5g} [{lo:.5g}, {hi:.5g}]"
         for i, (n, (lo, hi)) in enumerate(zip(iv.names, iv.ci95, strict=True))
     ]
     logs = ", ".join(Path(g.source).name for g in d.logs)
