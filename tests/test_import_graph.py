@@ -20,6 +20,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("tune",),
     ("decide",),  # candidates, validation and the decision: after tuning, before the report
     ("report",),
+    ("identify",),
     ("deploy",),
     ("cli", "__init__", "__main__", "entry"),
 )
