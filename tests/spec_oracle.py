@@ -190,3 +190,103 @@ def closed_loop(
         float(np.sum(np.abs(dus))) / (len(errs) * ts),  # travel: x_v = u, ideal valve
     )
     return LoopResult(np.array(rows), metrics, False)
+
+
+def limited_valve_ivp(
+    order: int,
+    f_v: float,
+    zeta: float,
+    spool_limit: float,
+    rate_limit: float,
+    u_hold: np.ndarray,
+    t_hold: float,
+    leak: float = 1.0,
+    p: PlantParams = NOM,
+) -> np.ndarray:
+    """SPEC §10's servo valve with spool stops ±S and a rate limit R as the hybrid system it
+    describes, integrated by scipy's DOP853 (rtol 1e-11) from mode switch to mode switch,
+    found as events; the plant of :func:`spec_rhs` at nominal values, no friction, no Δf.
+
+    Modes: free (the linear valve), rate-limited (ẋ_v = ±R; order 2: the velocity state
+    held at ±R while the free ẍ_v would push it further), at a stop (x_v = ±S, ẋ_v = 0
+    while the free derivative pushes outward). Order 2: reaching a stop sets ẋ_v = 0
+    (an inelastic stop). ``u_hold[i]`` is held for ``t_hold`` s; returns (θ, ω, P1, P2, x_v,
+    ẋ_v) at the end of every hold, shape (len(u_hold), 6)."""
+    from scipy.integrate import solve_ivp
+
+    true = nominal_true(p)
+    wv, big_s, big_r = 2.0 * math.pi * f_v, spool_limit, rate_limit
+
+    def free(x: float, v: float, u: float) -> float:
+        """The free valve's derivative of its outermost state (order 1 ẋ_v, order 2 ẍ_v)."""
+        return wv * (u - x) if order == 1 else wv * wv * (u - x) - 2.0 * zeta * wv * v
+
+    def rhs(_t: float, y: np.ndarray, u: float, mode: int) -> list[float]:
+        d = spec_rhs(y[:4], y[4], true, leak, 0.0, 0.0, p)
+        if abs(mode) == 2:
+            return [*d, 0.0, 0.0]
+        if abs(mode) == 1:
+            return [*d, mode * big_r, 0.0]
+        return [*d, *([free(y[4], 0.0, u), 0.0] if order == 1 else [y[5], free(y[4], y[5], u)])]
+
+    def event(fn: object, direction: float) -> object:
+        fn.terminal = True  # type: ignore[attr-defined]
+        fn.direction = direction  # type: ignore[attr-defined]
+        return fn
+
+    pm = 0.5 * (p.Ps + p.Pr)
+    y = np.array([0.0, 0.0, pm, pm, 0.0, 0.0])
+    mode = 0
+    out = []
+    for u in (float(v) for v in u_hold):
+        x, v = y[4], y[5]
+        if abs(mode) == 2 and free(x, 0.0, u) * np.sign(mode) <= 0.0:
+            mode = 0  # the command pulls the spool off its stop
+        if order == 1 and abs(mode) != 2:
+            r = free(x, 0.0, u)
+            mode = 1 if r > big_r else (-1 if r < -big_r else 0)
+        if order == 2 and abs(mode) == 1 and free(x, mode * big_r, u) * mode <= 0.0:
+            mode = 0
+        t = 0.0
+        while t < t_hold:
+            evs: list[tuple[object, str]] = [
+                (event(lambda _t, yy, *_a: yy[4] - big_s, 1.0), "stop+"),
+                (event(lambda _t, yy, *_a: yy[4] + big_s, -1.0), "stop-"),
+            ]
+            if mode == 0 and order == 2:
+                evs += [
+                    (event(lambda _t, yy, *_a: yy[5] - big_r, 1.0), "rate+"),
+                    (event(lambda _t, yy, *_a: yy[5] + big_r, -1.0), "rate-"),
+                ]
+            if abs(mode) == 1:
+                s = float(mode)
+                vs = s * big_r
+                evs.append((event(lambda _t, yy, uu, *_a, vs=vs, s=s: free(yy[4], vs, uu) - s * big_r
+                                  if order == 1 else free(yy[4], vs, uu), -s), "free"))  # fmt: skip
+            if abs(mode) == 2:
+                evs = []
+            sol = solve_ivp(
+                rhs, (t, t_hold), y, args=(u, mode), method="DOP853", rtol=1e-11, atol=1e-12,
+                events=[e for e, _ in evs] or None,
+            )  # fmt: skip
+            hit = [j for j, te in enumerate(sol.t_events or []) if te.size]
+            if not hit:
+                y, t = sol.y[:, -1], t_hold
+                continue
+            j = min(hit, key=lambda i: sol.t_events[i][0])
+            t, y = float(sol.t_events[j][0]), sol.y_events[j][0].copy()
+            name = evs[j][1]
+            if name.startswith("stop"):
+                s = 1.0 if name == "stop+" else -1.0
+                y[4], y[5] = s * big_s, 0.0
+                mode = int(2 * s) if free(y[4], 0.0, u) * s > 0.0 else 0
+            elif name.startswith("rate"):
+                s = 1.0 if name == "rate+" else -1.0
+                y[5] = s * big_r
+                mode = int(s)
+            else:
+                mode = 0
+                if order == 1:
+                    y[5] = 0.0
+        out.append(y.copy())
+    return np.array(out)

@@ -296,7 +296,7 @@ def replay_rms_deg(
         )  # fmt: skip
     else:
         ms = replay_command_fx(
-            plant.to_array(), tp[0], scenario_array(scen)[0], effect_array(scen)[0],
+            plant.to_array(), tp[0], scenario_array(scen)[0], effect_array(scen, plant)[0],
             plant.valve_order, u, hc, ref.params(), sim.sample_time,
             sim.substeps, n_steps, k_skip,
         )  # fmt: skip

@@ -64,7 +64,7 @@ def record_closed_loop(
         law_plant(plant, sim.sample_time),
         np.ascontiguousarray(tp[0]),
         np.ascontiguousarray(scenario_array(one)[0]),
-        np.ascontiguousarray(effect_array(one)[0]),
+        np.ascontiguousarray(effect_array(one, plant)[0]),
         one.keys[0],
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         np.ascontiguousarray(gains.row(), dtype=np.float64),

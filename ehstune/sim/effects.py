@@ -24,8 +24,11 @@ from .sensors import MAX_DELAY, measure_with
 
 __all__ = ["EFFECT_COLUMNS", "MAX_DELAY", "SENSOR_COLUMNS"]
 
-#: Per-scenario effect columns: ω_v = 2π·f_v [rad/s], ζ, T_L [N·m], t_L [s], d [samples].
-EFFECT_COLUMNS: tuple[str, ...] = ("omega_v", "zeta", "load_torque", "load_time", "delay")
+#: Per-scenario effect columns: ω_v = 2π·f_v [rad/s], ζ, T_L [N·m], t_L [s], d [samples],
+#: then the plant's spool limit [V] and valve rate limit [V/s] (+inf when not set).
+EFFECT_COLUMNS: tuple[str, ...] = (
+    "omega_v", "zeta", "load_torque", "load_time", "delay", "spool_limit", "rate_limit",
+)  # fmt: skip
 
 #: The batch's sensor row: q [rad], σ_θ [rad], σ_ω [rad/s], σ_P [Pa], noisy (0/1), speed by
 #: difference (0/1), α of the speed filter, Ts [s], a of the hf_power high-pass (SPEC §11).
@@ -44,6 +47,38 @@ def init_effects(w: np.ndarray, l: int, L: int, fx: np.ndarray, inertia: float) 
     w[K._LACC * L + l] = fx[2] / inertia
     w[K._LTIME * L + l] = fx[3]
     w[K._DELAY * L + l] = fx[4]
+    w[K._XVMAX * L + l] = fx[5]
+    w[K._VVMAX * L + l] = fx[6]
+
+
+# Spool stops and rate limit (SPEC §10) in RK4. The valve's right-hand side is projected in
+# every stage: |ẋ_v| is clipped to the rate limit (order 1: ω_v(u − x_v); order 2: the
+# velocity state as x_v's derivative), a derivative that pushes x_v further out at or past a
+# stop is 0, and so is ẍ_v when it pushes ẋ_v past the rate limit or x_v into a stop. After
+# each RK4 step the state is projected: x_v into [−S, S], ẋ_v into [−R, R], and ẋ_v = 0 when
+# it points out of a stop that x_v is at (an inelastic stop). All selects, no branches, so the
+# lane loops stay vectorised; with S = R = +inf every operation returns its input bits.
+
+
+@nb.njit(cache=True, inline="always")
+def _outward(x: float, d: float, lim: float) -> bool:
+    """Whether the derivative ``d`` pushes ``x`` further out of [−lim, lim] at or past it."""
+    return ((x >= lim) & (d > 0.0)) | ((x <= -lim) & (d < 0.0))
+
+
+@nb.njit(cache=True, inline="always")
+def _clip(x: float, lim: float) -> float:
+    """``x`` clipped to [−lim, lim] by selects."""
+    x = x if x < lim else lim
+    return x if x > -lim else -lim
+
+
+@nb.njit(cache=True, inline="always")
+def project_valve(xv: float, vv: float, xmax: float, vmax: float) -> tuple[float, float]:
+    """The valve state after an RK4 step, projected onto the stops and the rate limit."""
+    xv = _clip(xv, xmax)
+    vv = _clip(vv, vmax)
+    return xv, 0.0 if _outward(xv, vv, xmax) else vv
 
 
 @nb.njit(cache=True, inline="always")
@@ -68,6 +103,9 @@ def rhs_effects(
     load: float,
     wv: float,
     zeta: float,
+    xmax: float,
+    vmax: float,
+    lim: bool,
     A: float,
     I: float,
     B: float,
@@ -83,14 +121,22 @@ def rhs_effects(
 ) -> tuple[float, float, float, float, float, float]:
     """Derivative of (θ, ω, P1, P2, x_v, ẋ_v): the orifice flows use x_v (u when ``order`` is
     0), ω̇ gets −T_L/I (``load``), and the valve is ẋ_v = ω_v(u − x_v) (order 1) or
-    ẍ_v = ω_v²(u − x_v) − 2ζω_v·ẋ_v (order 2)."""
+    ẍ_v = ω_v²(u − x_v) − 2ζω_v·ẋ_v (order 2); with ``lim`` (a compile-time constant) the
+    stops ±``xmax`` [V] and rate limit ``vmax`` [V/s] project it (see above)."""
     spool = u if order == 0 else xv
     a, b, c, d = plant_rhs(th, om, p1, p2, spool, opdf, leak, fric, A, I, B, V01, V02, Ps, Pr,
                            kt, beta, c1, c2, c3)  # fmt: skip
     if order == 1:
         dx, dv = wv * (u - xv), 0.0
+        if lim:
+            dx = _clip(dx, vmax)
+            dx = 0.0 if _outward(xv, dx, xmax) else dx
     elif order == 2:
         dx, dv = vv, wv * wv * (u - xv) - 2.0 * zeta * wv * vv
+        if lim:
+            dx = _clip(dx, vmax)
+            dx = 0.0 if _outward(xv, dx, xmax) else dx
+            dv = 0.0 if _outward(vv, dv, vmax) | _outward(xv, dv, xmax) else dv
     else:
         dx, dv = 0.0, 0.0
     return a, b - load, c, d, dx, dv
@@ -99,10 +145,11 @@ def rhs_effects(
 @nb.njit(cache=True, inline="always")
 def plant_lane_effects(
     w: np.ndarray, l: int, L: int, h: float, order: int,
-    pc: tuple[float, float, float, float, float, float],
+    pc: tuple[float, float, float, float, float, float], lim: bool = False,
 ) -> tuple[float, float, float, float, float, float]:  # fmt: skip
     """One RK4 step of length ``h`` [s] of a lane's plant with its valve, u held; returns the
-    new (θ, ω, P1, P2, x_v, ẋ_v), pressures clamped to [Pr, Ps] (SPEC §1)."""
+    new (θ, ω, P1, P2, x_v, ẋ_v), pressures clamped to [Pr, Ps] (SPEC §1); ``lim``: with the
+    valve's stops and rate limit (rows ``_XVMAX``, ``_VVMAX``)."""
     A, Ps, Pr, c1, c2, c3 = pc
     u = w[K._U * L + l]
     opdf, leak = w[K._OPDF * L + l], w[(K._SC + K._SLEAK) * L + l]
@@ -113,25 +160,26 @@ def plant_lane_effects(
     kt, beta = w[(K._TP + K._TKT) * L + l], w[(K._TP + K._TBETA) * L + l]
     th0, om0, p10, p20 = w[K._TH * L + l], w[K._OM * L + l], w[K._P1 * L + l], w[K._P2 * L + l]
     xv0, vv0 = w[K._XV * L + l], w[K._VV * L + l]
+    xm, vm = (w[K._XVMAX * L + l], w[K._VVMAX * L + l]) if lim else (0.0, 0.0)
     a1, b1, c1_, d1, e1, f1 = rhs_effects(
-        order, th0, om0, p10, p20, xv0, vv0, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01,
-        V02, Ps, Pr, kt, beta, c1, c2, c3,
+        order, th0, om0, p10, p20, xv0, vv0, u, opdf, leak, fric, load, wv, zeta, xm, vm, lim,
+        A, I, B, V01, V02, Ps, Pr, kt, beta, c1, c2, c3,
     )  # fmt: skip
     hh = 0.5 * h
     a2, b2, c2_, d2, e2, f2 = rhs_effects(
         order, th0 + hh * a1, om0 + hh * b1, p10 + hh * c1_, p20 + hh * d1, xv0 + hh * e1,
-        vv0 + hh * f1, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
-        c1, c2, c3,
+        vv0 + hh * f1, u, opdf, leak, fric, load, wv, zeta, xm, vm, lim, A, I, B, V01, V02, Ps,
+        Pr, kt, beta, c1, c2, c3,
     )  # fmt: skip
     a3, b3, c3_, d3, e3, f3 = rhs_effects(
         order, th0 + hh * a2, om0 + hh * b2, p10 + hh * c2_, p20 + hh * d2, xv0 + hh * e2,
-        vv0 + hh * f2, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
-        c1, c2, c3,
+        vv0 + hh * f2, u, opdf, leak, fric, load, wv, zeta, xm, vm, lim, A, I, B, V01, V02, Ps,
+        Pr, kt, beta, c1, c2, c3,
     )  # fmt: skip
     a4, b4, c4_, d4, e4, f4 = rhs_effects(
         order, th0 + h * a3, om0 + h * b3, p10 + h * c3_, p20 + h * d3, xv0 + h * e3,
-        vv0 + h * f3, u, opdf, leak, fric, load, wv, zeta, A, I, B, V01, V02, Ps, Pr, kt, beta,
-        c1, c2, c3,
+        vv0 + h * f3, u, opdf, leak, fric, load, wv, zeta, xm, vm, lim, A, I, B, V01, V02, Ps,
+        Pr, kt, beta, c1, c2, c3,
     )  # fmt: skip
     s = h / 6.0
     th = th0 + s * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
@@ -140,6 +188,8 @@ def plant_lane_effects(
     p2 = min(max(p20 + s * (d1 + 2.0 * d2 + 2.0 * d3 + d4), Pr), Ps)
     xv = xv0 + s * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
     vv = vv0 + s * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
+    if lim:
+        xv, vv = project_valve(xv, vv, xm, vm)
     return th, om, p1, p2, xv, vv
 
 
@@ -218,7 +268,7 @@ def integrate_held(
         w[K._U] = u_hold[i]
         for _ in range(steps_per_hold):
             set_load(w, 0, 1, 0.0)
-            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc))
+            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc, True))
         out[i] = (w[K._TH], w[K._OM], w[K._P1], w[K._P2], w[K._XV], w[K._VV])
     return out
 
@@ -248,5 +298,5 @@ def replay_command_fx(
         K.set_interval(w, 0, 1, t)
         set_load(w, 0, 1, t)
         for _ in range(substeps):
-            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc))
+            set_plant_effects(w, 0, 1, plant_lane_effects(w, 0, 1, h, order, pc, True))
     return se2 / max(n_steps - k_skip, 1)

@@ -200,7 +200,7 @@ LANE_ROWS: tuple[str, ...] = (
     "theta", "omega", "p1", "p2", "u", "u_cmd", "one_plus_df", "s1", "s2",
     "se2", "emax", "sdu2", "nsat", "peak", "dead", "hf_y", "hf_sum", "travel", "xv_prev",
     "xv", "vv", "omega_v", "zeta", "load", "load_acc", "load_time", "delay",
-    "theta_m", "omega_m", "p1_m", "p2_m",
+    "theta_m", "omega_m", "p1_m", "p2_m", "xv_max", "vv_max",
 )  # fmt: skip
 _TH, _OM, _P1, _P2, _U, _UC, _OPDF, _S1, _S2 = (LANE_ROWS.index(n) for n in LANE_ROWS[:9])
 _SE2, _EMAX, _SDU2, _NSAT, _PEAK, _DEAD = (LANE_ROWS.index(n) for n in LANE_ROWS[9:15])
@@ -209,6 +209,8 @@ _HFY, _HFS, _TRAV, _XVP = (LANE_ROWS.index(n) for n in LANE_ROWS[15:19])
 # [rad/s], ζ; T_L/I of the current interval, T_L/I, t_L [s], delay d; the measurements.
 _XV, _VV, _WV, _ZETA, _LOAD, _LACC, _LTIME, _DELAY = (LANE_ROWS.index(n) for n in LANE_ROWS[19:27])
 _THM = LANE_ROWS.index("theta_m")  # θm, ωm, P1m, P2m follow in the order of the state rows
+# the valve's stops |x_v| ≤ xv_max [V] and rate limit |ẋ_v| ≤ vv_max [V/s] (+inf: none)
+_XVMAX, _VVMAX = LANE_ROWS.index("xv_max"), LANE_ROWS.index("vv_max")
 assert LANE_ROWS[:4] == RECORD_BASE[R_X : R_X + 4]  # the recorder copies them as a block
 _TP = len(LANE_ROWS)  # TRUE_COLUMNS rows
 _SC = _TP + len(TRUE_COLUMNS)  # SCEN_COLUMNS rows

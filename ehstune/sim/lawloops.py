@@ -58,6 +58,7 @@ NDEL = {ndel}  # rows of the delay buffer (the batch's largest delay_samples)
 LOAD = {load}  # load torque step
 PHASES = {phases}  # per-phase accumulators (ehstune.sim.phases), for simulate and the report
 GOV = {gov}  # reference governor in front of the law (ehstune.sim.governor)
+VLIM = {vlim}  # the valve's spool stops and rate limit (SPEC §10), with ORDER > 0
 PLANT_FX = ORDER > 0 or LOAD
 MX = K._THM if SENSE else K._TH  # first of the four rows the law reads
 Z0 = K.CTRL_ROW
@@ -136,7 +137,7 @@ def plant_lanes_fx(w, h, substeps, nom):
     pc = K.plant_consts(nom)
     for _ in range(substeps):
         for l in range(L):
-            E.set_plant_effects(w, l, L, E.plant_lane_effects(w, l, L, h, ORDER, pc))
+            E.set_plant_effects(w, l, L, E.plant_lane_effects(w, l, L, h, ORDER, pc, VLIM))
 
 
 @nb.njit(cache={cache}, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
@@ -250,7 +251,7 @@ def record(nom, p, tp, sc, fx, key, sens, g, gv, events, refp, ts, n_steps, subs
         store_state(w, 0, 1, zn)
         for _ in range(substeps):
             if PLANT_FX:
-                E.set_plant_effects(w, 0, 1, E.plant_lane_effects(w, 0, 1, h, ORDER, pc))
+                E.set_plant_effects(w, 0, 1, E.plant_lane_effects(w, 0, 1, h, ORDER, pc, VLIM))
             else:
                 K.set_plant(w, 0, 1, K.plant_lane(w, 0, 1, h, pc))
         if K.lane_bad(w, 0, 1):
@@ -280,6 +281,7 @@ class LoopFlags(NamedTuple):
     load: bool = False  # a load-torque step in some scenario
     phases: bool = False  # per-phase metrics as well (ehstune.sim.phases; not for tuning)
     governor: bool = False  # a reference governor in front of the law (ehstune.sim.governor)
+    valve_limits: bool = False  # spool stops and rate limit of the dynamic valve (SPEC §10)
 
 
 IDEAL = LoopFlags()  # every effect off: the loop of SPEC §1-§4
@@ -310,6 +312,7 @@ def source(spec: ControllerSpec, cache: bool = True, flags: LoopFlags = IDEAL) -
         load=bool(flags.load),
         phases=bool(flags.phases),
         gov=bool(flags.governor),
+        vlim=bool(flags.valve_limits) and int(flags.valve_order) > 0,
         gov_state=rows("V0", NGS),
         gov_params=rows("GP0", NGP),
         gov_store="\n".join(f"    w[(V0 + {j}) * L + l] = gn[{j}]" for j in range(NGS)),

@@ -70,6 +70,9 @@ class PlantParams(BaseModel):
     u_max: float = Field(10.0, gt=0.0, allow_inf_nan=False)  # V, valve command limit
     # servo-valve dynamics (SPEC §10), 0 = ideal; an integer, never true/false or 1.0
     valve_order: Annotated[Literal[0, 1, 2], BeforeValidator(_strict_int)] = 0
+    # spool stops and slew-rate limit of a dynamic valve (SPEC §10); None = unbounded
+    spool_limit: float | None = Field(None, gt=0.0, allow_inf_nan=False)  # V, |x_v| ≤ it
+    valve_rate_limit: float | None = Field(None, gt=0.0, allow_inf_nan=False)  # V/s, |ẋ_v|
 
     @model_validator(mode="after")
     def _check_pressures(self) -> PlantParams:
@@ -78,15 +81,40 @@ class PlantParams(BaseModel):
                 raise ValueError(f"{name} must be in the physical range [{lo:g}, {hi:g}]")
         if not self.Pr < self.Ps:
             raise ValueError("Pr must be below Ps")
+        for name in ("spool_limit", "valve_rate_limit"):
+            if getattr(self, name) is not None and self.valve_order == 0:
+                raise ValueError(f"{name} needs a dynamic valve (valve_order = 1 or 2)")
+        # A stroke shorter than the command range would make the law's clip at u_max a lie
+        # (the flow saturates earlier, and the law's ĝ does not know it): refused, not
+        # warned about. A rig whose spool stops below u_max has that stop as its u_max.
+        if self.spool_limit is not None and self.spool_limit < self.u_max:
+            raise ValueError(
+                f"spool_limit ({self.spool_limit:g} V) must be at least u_max "
+                f"({self.u_max:g} V); a valve that stops earlier has u_max = spool_limit"
+            )
         return self
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, object]:
-        """The ideal valve is not written out, so files of ideal plants keep their bytes."""
+        """The ideal valve and unset valve limits are not written out, so files of earlier
+        plants keep their bytes."""
         d: dict[str, object] = handler(self)
         if d.get("valve_order") == 0:
             del d["valve_order"]
+        for name in ("spool_limit", "valve_rate_limit"):
+            if d.get(name, 0.0) is None:
+                del d[name]
         return d
+
+    @property
+    def valve_limits(self) -> tuple[float, float] | None:
+        """(spool limit [V], rate limit [V/s]) of a dynamic valve with either set, +inf for
+        the one not set; None without any (the loops then compile without them)."""
+        if self.valve_order == 0 or (self.spool_limit is None and self.valve_rate_limit is None):
+            return None
+        inf = math.inf
+        xs, vs = self.spool_limit, self.valve_rate_limit
+        return (inf if xs is None else xs, inf if vs is None else vs)
 
     @property
     def theta_limit(self) -> float:

@@ -125,12 +125,16 @@ def scenario_array(scenarios: ScenarioSet) -> np.ndarray:
     ).astype(np.float64)
 
 
-def effect_array(scenarios: ScenarioSet) -> np.ndarray:
-    """Deployment columns (``effects.EFFECT_COLUMNS``: ω_v = 2π·f_v, ζ, T_L, t_L, d), (S, 5)."""
+def effect_array(scenarios: ScenarioSet, plant: PlantParams | None = None) -> np.ndarray:
+    """Deployment columns (``effects.EFFECT_COLUMNS``: ω_v = 2π·f_v, ζ, T_L, t_L, d, then
+    ``plant``'s spool and rate limits, +inf when not set or without ``plant``), (S, 7)."""
     fx = scenarios.fx
-    # EFFECT_NAMES and EFFECT_COLUMNS are in the same order; only f_v becomes ω_v
-    out = np.array(fx, dtype=np.float64, order="C")
+    lims = (plant.valve_limits if plant is not None else None) or (math.inf, math.inf)
+    # EFFECT_NAMES and EFFECT_COLUMNS start in the same order; only f_v becomes ω_v
+    out = np.empty((fx.shape[0], fx.shape[1] + 2), dtype=np.float64, order="C")
+    out[:, : fx.shape[1]] = fx
     out[:, 0] *= 2.0 * math.pi
+    out[:, fx.shape[1] :] = lims
     return out
 
 
@@ -146,6 +150,7 @@ def loop_flags(
         delay_rows=int(np.max(scenarios.effect("delay_samples"), initial=0.0)),
         load=bool(np.any(scenarios.effect("load_torque") != 0.0)),
         governor=governor,
+        valve_limits=plant.valve_limits is not None,
     )
 
 
@@ -221,7 +226,7 @@ def run_batch(
         law_plant(plant, sim.sample_time),
         true_p,
         scenario_array(scenarios),
-        effect_array(scenarios),
+        effect_array(scenarios, plant),
         np.ascontiguousarray(scenarios.keys),
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         rows,
