@@ -233,7 +233,8 @@ class Study(BaseModel):
             return data
         plant = data.get("plant", {})
         if isinstance(plant, dict):
-            plant = {k: v for k, v in plant.items() if k != "valve_order"}
+            valve = ("valve_order", "spool_limit", "valve_rate_limit")
+            plant = {k: v for k, v in plant.items() if k not in valve}
         return {**data, "plant": plant, "sensors": {}}
 
     @model_validator(mode="after")

@@ -209,7 +209,7 @@ def limited_valve_ivp(
 
     Modes: free (the linear valve), rate-limited (ẋ_v = ±R; order 2: the velocity state
     held at ±R while the free ẍ_v would push it further), at a stop (x_v = ±S, ẋ_v = 0
-    while the free derivative pushes outward). Order 2: reaching a stop sets ẋ_v = 0
+    while the free derivative does not pull it inward). Order 2: reaching a stop sets ẋ_v = 0
     (an inelastic stop). ``u_hold[i]`` is held for ``t_hold`` s; returns (θ, ω, P1, P2, x_v,
     ẋ_v) at the end of every hold, shape (len(u_hold), 6)."""
     from scipy.integrate import solve_ivp
@@ -240,23 +240,27 @@ def limited_valve_ivp(
     out = []
     for u in (float(v) for v in u_hold):
         x, v = y[4], y[5]
-        if abs(mode) == 2 and free(x, 0.0, u) * np.sign(mode) <= 0.0:
+        if abs(mode) == 2 and free(x, 0.0, u) * np.sign(mode) < 0.0:
             mode = 0  # the command pulls the spool off its stop
         if order == 1 and abs(mode) != 2:
             r = free(x, 0.0, u)
             mode = 1 if r > big_r else (-1 if r < -big_r else 0)
         if order == 2 and abs(mode) == 1 and free(x, mode * big_r, u) * mode <= 0.0:
             mode = 0
-        t = 0.0
+        t, n_events = 0.0, 0
         while t < t_hold:
+            n_events += 1
+            if n_events > 1000:
+                raise RuntimeError("more than 1000 mode switches in one hold")
             evs: list[tuple[object, str]] = [
                 (event(lambda _t, yy, *_a: yy[4] - big_s, 1.0), "stop+"),
                 (event(lambda _t, yy, *_a: yy[4] + big_s, -1.0), "stop-"),
             ]
             if mode == 0 and order == 2:
+                tol = 1e-9 * big_r  # just left the limit: it is not reached again at once
                 evs += [
-                    (event(lambda _t, yy, *_a: yy[5] - big_r, 1.0), "rate+"),
-                    (event(lambda _t, yy, *_a: yy[5] + big_r, -1.0), "rate-"),
+                    (event(lambda _t, yy, *_a, e=tol: yy[5] - big_r - e, 1.0), "rate+"),
+                    (event(lambda _t, yy, *_a, e=tol: yy[5] + big_r + e, -1.0), "rate-"),
                 ]
             if abs(mode) == 1:
                 s = float(mode)
@@ -279,7 +283,7 @@ def limited_valve_ivp(
             if name.startswith("stop"):
                 s = 1.0 if name == "stop+" else -1.0
                 y[4], y[5] = s * big_s, 0.0
-                mode = int(2 * s) if free(y[4], 0.0, u) * s > 0.0 else 0
+                mode = int(2 * s) if free(y[4], 0.0, u) * s >= 0.0 else 0
             elif name.startswith("rate"):
                 s = 1.0 if name == "rate+" else -1.0
                 y[5] = s * big_r

@@ -228,3 +228,36 @@ def test_report_text_of_older_and_ideal_limits() -> None:
     assert valve_text({"plant_model": pm}) == (
         "servo valve included: order 1, 150 Hz; load step 20 N·m included"
     )
+
+
+def _limited(order: int, **plant: float) -> Study:
+    d = valve_study(order, 150.0, 0.3).model_dump(mode="json", by_alias=True)
+    d["plant"].update(plant)
+    return parse_study(d)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_limit_honours_spool_stops_and_rate_limit(
+    order: int, first_order: LimitResult
+) -> None:
+    """[plant] spool_limit and valve_rate_limit (SPEC §10) bound x_v and ẋ_v in the OCP: the
+    optimal spool stays within ±10 V at every node, its rate within 2000 V/s (order 1:
+    ω_v(u − x_v) at each interval's start, its largest on the interval; order 2: the rate
+    state), where the unbounded optimum moves several times faster; the bound is not lower."""
+    rate = 2000.0
+    free = compute_limit(valve_study(order, 150.0, 0.3), "0") if order == 2 else first_order
+    res = compute_limit(_limited(order, spool_limit=10.0, valve_rate_limit=rate), "0")
+    assert res.success and free.success, res.status
+    assert res.spool is not None and free.spool is not None
+    wv = 2.0 * math.pi * 150.0
+    if order == 1:
+        got, was = wv * (res.u - res.spool[:-1]), wv * (free.u - free.spool[:-1])
+    else:
+        assert res.spool_rate is not None and free.spool_rate is not None
+        got, was = res.spool_rate, free.spool_rate
+    assert np.abs(was).max() > 2.0 * rate  # the bound is active
+    assert np.abs(got).max() <= rate * (1.0 + 1e-6)
+    assert np.abs(res.spool).max() <= 10.0 + 1e-6
+    assert res.rms_error_deg >= free.rms_error_deg * (1.0 - 1e-6)
+    assert res.plant_model["spool_limit_V"] == 10.0
+    assert res.plant_model["valve_rate_limit_V_s"] == rate

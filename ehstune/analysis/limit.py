@@ -8,7 +8,10 @@ controller on the same plant and valve, causal or not, does better.
 - Plant effects (SPEC §10, :mod:`ehstune.analysis.ocpmodel`): with ``valve_order`` 1 or 2 the
   spool x_v (and ẋ_v) are states of the problem with the kernel's valve dynamics, u is the
   bounded command and x_v drives the flows; a load-torque step is part of the plant. Each
-  scenario uses its own valve bandwidth, damping and load. The measurement effects (encoder,
+  scenario uses its own valve bandwidth, damping and load. The valve's spool stops
+  (``spool_limit``) bound x_v at every node, its rate limit bounds ẋ_v (order 2: the rate
+  state at every node; order 1: ω_v·(u − x_v) at each interval's start, its largest value on
+  the held interval). The measurement effects (encoder,
   noise, speed by difference, delay) do not enter: whatever a controller measures and however
   late it acts, what reaches the valve is some command sequence within ±u_max, and the bound
   is the minimum over all of them (a delayed law's commands are such a sequence too, and the
@@ -83,7 +86,8 @@ MAX_SUBSTEPS = 64  # RK4 substeps per control interval that a fast valve may ask
 @dataclass(frozen=True)
 class LimitResult:
     """A solved limit problem. Arrays: ``t`` (N+1,) s, ``theta`` (N+1,) rad, ``u`` (N,) V,
-    ``spool`` (N+1,) V (x_v at the nodes; None with the ideal valve). ``plant_model`` says
+    ``spool`` (N+1,) V (x_v at the nodes; None with the ideal valve), ``spool_rate`` (N+1,)
+    V/s (ẋ_v at the nodes, order 2 only). ``plant_model`` says
     which plant effects of SPEC §10 the problem includes (``OcpPlant.describe``)."""
 
     rms_error_deg: float
@@ -102,6 +106,7 @@ class LimitResult:
     u: np.ndarray = field(repr=False)
     extra: dict[str, Any] = field(default_factory=dict)
     spool: np.ndarray | None = field(default=None, repr=False)
+    spool_rate: np.ndarray | None = field(default=None, repr=False)  # ẋ_v [V/s], order 2
     plant_model: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
@@ -229,14 +234,27 @@ def solve_limit(
     zs, us, ks = ca.MX.sym("Z", nx, n + 1), ca.MX.sym("U", 1, n), ca.MX.sym("k")
     z_next, cost = fmap(zs[:, :-1], us, tk[None, :], opdf, load, weight[None, :])
     nlp: dict[str, Any] = {"x": ca.veccat(zs, us), "f": ks * ca.sum2(cost), "p": ks}
-    nlp["g"] = ca.vec(zs[:, 1:] - z_next)  # multiple-shooting continuity
+    cons = [ca.vec(zs[:, 1:] - z_next)]  # multiple-shooting continuity
+    lbg, ubg = [np.zeros(nx * n)], [np.zeros(nx * n)]
+    if m.valve_order == 1 and math.isfinite(m.rate_limit):
+        # ẋ_v = ω_v(u − x_v) shrinks on a held interval: bounded at its start, bounded on it
+        cons.append(ca.vec(m.omega_v * (us * m.c["u_max"] - zs[4, :-1] * scale[4])))
+        lbg.append(np.full(n, -m.rate_limit))
+        ubg.append(np.full(n, m.rate_limit))
+    nlp["g"] = ca.vertcat(*cons)
     ipopt: dict[str, Any] = {"print_level": 0, "sb": "yes", "max_iter": g.max_iter, "tol": g.tol}
     solver = ca.nlpsol("limit", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
     lbz, ubz = np.full((nx, n + 1), -np.inf), np.full((nx, n + 1), np.inf)
-    lbz[2:4], ubz[2:4] = -1.0, 1.0  # Pr ≤ P ≤ Ps; the spool is free, as in the kernel
+    lbz[2:4], ubz[2:4] = -1.0, 1.0  # Pr ≤ P ≤ Ps
+    # the valve's stops bound x_v and its rate limit ẋ_v (order 2: a state) at every node;
+    # the kernel's projection at the stops gives trajectories the optimiser may also choose
+    if m.valve_order > 0:
+        lbz[4], ubz[4] = -m.spool_limit / scale[4], m.spool_limit / scale[4]
+    if m.valve_order == 2:
+        lbz[5], ubz[5] = -m.rate_limit / scale[5], m.rate_limit / scale[5]
     lbz[:, 0] = ubz[:, 0] = 0.0  # θ = ω = 0, P1 = P2 = (Ps + Pr)/2, the valve at rest
     z0, u0 = guess(m, ref, hc * np.arange(n + 1), opdf[0], scale)
-    bounds: dict[str, Any] = {"lbg": 0.0, "ubg": 0.0}
+    bounds: dict[str, Any] = {"lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg)}
     bounds["lbx"] = np.concatenate([lbz.ravel(order="F"), -np.ones(n)])
     bounds["ubx"] = np.concatenate([ubz.ravel(order="F"), np.ones(n)])
     build_s = time.perf_counter() - t_build
@@ -271,6 +289,7 @@ def solve_limit(
         theta=z[0] * scale[0],
         u=xopt[nx * (n + 1) :] * plant.u_max,
         spool=z[4] * scale[4] if m.valve_order > 0 else None,
+        spool_rate=z[5] * scale[5] if m.valve_order == 2 else None,
         plant_model=m.describe(),
     )
 

@@ -3,7 +3,9 @@
 The state is (θ, ω, P1, P2) of SPEC §1, plus the spool position x_v [V] with a dynamic valve
 (``valve_order`` 1) and its rate ẋ_v [V/s] (order 2), exactly the valve of SPEC §10 and of
 :func:`ehstune.sim.effects.rhs_effects`: ẋ_v = ω_v·(u − x_v) or ẍ_v = ω_v²·(u − x_v) −
-2ζω_v·ẋ_v, starting at rest, not clamped (the kernel does not clamp x_v either). The orifice
+2ζω_v·ẋ_v, starting at rest. The spool stops and the rate limit (``[plant] spool_limit``,
+``valve_rate_limit``) are bounds of the problem (see :func:`ehstune.analysis.limit.solve_limit`),
+not the kernel's projection: the optimiser keeps the spool inside them. The orifice
 flows then use x_v; the command u stays the bounded decision variable. A load-torque step
 adds −T_L/I to ω̇ on every RK4 substep that starts at or after t_L (the δ_f switch's rule).
 With the ideal valve and no load the expressions are those of the plant without effects.
@@ -83,6 +85,8 @@ class OcpPlant:
     zeta: float  # 1
     load_acc: float  # rad/s², T_L/I of the true inertia
     load_time: float  # s, t_L
+    spool_limit: float = math.inf  # V, stops |x_v| ≤ it (SPEC §10): a bound on the x_v state
+    rate_limit: float = math.inf  # V/s, |ẋ_v| ≤ it: a bound on ẋ_v (order 1: on ω_v(u − x_v))
 
     @property
     def nx(self) -> int:
@@ -121,6 +125,10 @@ class OcpPlant:
             d["valve_bandwidth_hz"] = self.omega_v / (2.0 * math.pi)
         if self.valve_order == 2:
             d["valve_damping"] = self.zeta
+        if self.valve_order > 0 and math.isfinite(self.spool_limit):
+            d["spool_limit_V"] = self.spool_limit
+        if self.valve_order > 0 and math.isfinite(self.rate_limit):
+            d["valve_rate_limit_V_s"] = self.rate_limit
         d["load_included"] = self.has_load
         if self.has_load:
             d["load_torque_Nm"] = self.load_acc * self.c["I"]
@@ -137,6 +145,7 @@ def ocp_plant(plant: PlantParams, scen: ScenarioSet) -> OcpPlant:
     c.update(leak=float(scen.leakage_scale[0]), friction=float(scen.friction[0]))
     c["u_max"] = plant.u_max
     fx = {n: float(scen.effect(n)[0]) for n in EFFECT_NAMES}
+    lims = plant.valve_limits or (math.inf, math.inf)
     return OcpPlant(
         c=c,
         valve_order=int(plant.valve_order),
@@ -144,6 +153,8 @@ def ocp_plant(plant: PlantParams, scen: ScenarioSet) -> OcpPlant:
         zeta=fx["valve_damping"],
         load_acc=fx["load_torque"] / c["I"],
         load_time=fx["load_time"],
+        spool_limit=lims[0],
+        rate_limit=lims[1],
     )
 
 

@@ -258,6 +258,8 @@ class PlantModel(_Record):
     valve_included: bool = False
     valve_bandwidth_hz: Pos = 150.0
     valve_damping: Pos = 0.7
+    spool_limit_V: Pos | None = None
+    valve_rate_limit_V_s: Pos | None = None
     load_included: bool = False
     load_torque_Nm: Num = 0.0
     load_time_s: NonNeg = 0.0
