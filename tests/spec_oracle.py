@@ -239,7 +239,7 @@ def limited_valve_ivp(
     mode = 0
     out = []
     for u in (float(v) for v in u_hold):
-        x, v = y[4], y[5]
+        x = y[4]
         if abs(mode) == 2 and free(x, 0.0, u) * np.sign(mode) < 0.0:
             mode = 0  # the command pulls the spool off its stop
         if order == 1 and abs(mode) != 2:
@@ -265,8 +265,13 @@ def limited_valve_ivp(
             if abs(mode) == 1:
                 s = float(mode)
                 vs = s * big_r
-                evs.append((event(lambda _t, yy, uu, *_a, vs=vs, s=s: free(yy[4], vs, uu) - s * big_r
-                                  if order == 1 else free(yy[4], vs, uu), -s), "free"))  # fmt: skip
+                off = s * big_r if order == 1 else 0.0  # order 1: ω_v(u − x_v) back at ±R
+
+                def leave(_t: float, yy: np.ndarray, uu: float, *_a: object,
+                          vs: float = vs, off: float = off) -> float:  # fmt: skip
+                    return free(yy[4], vs, uu) - off
+
+                evs.append((event(leave, -s), "free"))
             if abs(mode) == 2:
                 evs = []
             sol = solve_ivp(

@@ -237,9 +237,7 @@ def _limited(order: int, **plant: float) -> Study:
 
 
 @pytest.mark.parametrize("order", [1, 2])
-def test_the_limit_honours_spool_stops_and_rate_limit(
-    order: int, first_order: LimitResult
-) -> None:
+def test_the_limit_honours_spool_stops_and_rate_limit(order: int, first_order: LimitResult) -> None:
     """[plant] spool_limit and valve_rate_limit (SPEC §10) bound x_v and ẋ_v in the OCP: the
     optimal spool stays within ±10 V at every node, its rate within 2000 V/s (order 1:
     ω_v(u − x_v) at each interval's start, its largest on the interval; order 2: the rate

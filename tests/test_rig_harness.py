@@ -279,3 +279,26 @@ def test_a_broken_c_harness_is_detected(
     truth = rig_inputs(replay.trace, "stabc")
     out = broken.run_rig(truth, replay.rig)
     assert compare_replay("C code", replay.trace, out, "x", "stabc").status == "FAIL"
+
+
+#: A second-order valve with spool stops and a rate limit (SPEC §10) and every sensor effect.
+VALVE_LIMITS = ALL_ON.replace(
+    "[sensors]",
+    "[plant]\nvalve_order = 2\nspool_limit = 10.0\nvalve_rate_limit = 5000.0\n[sensors]",
+)
+
+
+@pytest.mark.slow
+def test_verify_passes_with_spool_stops_and_rate_limit(tmp_path: Path) -> None:
+    """The exported controller against the simulator whose plant has the valve's stops and
+    rate limit: the export carries the limits in its evaluation plant, the re-simulated
+    objectives match, and the C harness and the Python runtime reproduce the recorded loop
+    bit for bit (the harness replays the simulator's true plant signals, limits included)."""
+    out = _export(tmp_path, VALVE_LIMITS)
+    gf = load_gains_file(out)
+    assert gf.plant.valve_limits == (10.0, 5000.0)
+    report = verify_export(out, N)
+    st = {c.name: c for c in report.checks}
+    assert report.ok and {c.status for c in report.checks} == {"PASS"}, report.to_text()
+    for name in ("C code", "Python runtime"):
+        assert _numbers(st[name].detail) == [0.0] * 5
