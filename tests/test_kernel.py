@@ -271,10 +271,21 @@ from ehstune.sim.bench import EFFECT_SENSORS as E, benchmark
 benchmark(16, 0.01, "stabc", repeats=1, effects=True)
 loops = lawloops.loops(get("stabc"))
 fx = lawloops.loops(get("stabc"), lawloops.LoopFlags(2, True, E.noise_mask, E.delay_samples, True))
+from ehstune.sim.plant import PlantParams
+from ehstune.sim.reference import SineReference
+from ehstune.sim.scenarios import Uncertainty, sample_scenarios
+from ehstune.sim.simulation import Simulation, loop_flags, run_batch
+plant = PlantParams(valve_order=2, spool_limit=10.0, valve_rate_limit=5000.0)
+scen = sample_scenarios(Uncertainty(scenarios=1, valve_bandwidth=[150.0, 250.0]), 1, 1)
+spec = get("stabc")
+run_batch(plant, [spec.make_gains(spec.example)], scen, Simulation(duration=0.01, t_skip=0.0),
+          SineReference(), sensors=E)
+lim = lawloops.loops(spec, loop_flags(plant, E, scen))
+assert lim.VLIM and not fx.VLIM
 mods = {"control_lanes": loops, "_plant_lanes": kernel, "_check_lanes": kernel,
-        "sense_lanes": fx, "plant_lanes_fx": fx}
+        "sense_lanes": fx, "plant_lanes_fx": fx, "plant_lanes_lim": lim}
 for name, mod in mods.items():
-    f = getattr(mod, name)
+    f = getattr(mod, name.replace("_lim", "_fx"))
     asm = f.inspect_asm(f.signatures[0])
     n = [len(re.findall(p, asm)) for p in (r"\\bv?sqrtpd\\b", r"\\bv?divpd\\b",
          r"\\bv?(add|mul)pd\\b", r"\\bvfn?madd\\d+pd\\b")]  # fused multiply-adds last
@@ -307,3 +318,6 @@ def test_lane_loops_are_vectorised(tmp_path: Path) -> None:
     assert sqrt_s >= 2 and div_s >= 2 and fma_s >= 40
     sqrt_v, div_v, arith_v, _ = counts["plant_lanes_fx"]
     assert sqrt_v >= 8 and div_v >= 4 and arith_v > 50
+    # the valve's spool stops and rate limit (selects) keep it packed
+    sqrt_l, div_l, arith_l, _ = counts["plant_lanes_lim"]
+    assert sqrt_l >= 8 and div_l >= 4 and arith_l > 50
