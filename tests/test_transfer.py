@@ -11,7 +11,15 @@ import pytest
 
 from ehstune.errors import ConfigError
 from ehstune.report.data import load_report_data
-from ehstune.report.transfer import LoopMetrics, TransferGap, TransferPoint, TransferRow
+from ehstune.report.transfer import (
+    LOOPS,
+    FrontOnLoops,
+    TransferGap,
+    TransferRow,
+    budgets,
+    match,
+    simulate_front,
+)
 from ehstune.report.transfer_blocks import transfer_blocks
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.scenarios import EFFECT_FACTORS, EFFECT_NAMES
@@ -146,29 +154,67 @@ def test_diverged_ceilings_cover_every_metric_and_bound_hf_power() -> None:
         assert peak <= 2.0 * u_max and peak**2 <= ceil["hf_power"]
 
 
-def _point(rms_i: float, rms_h: float, div: int = 0) -> TransferPoint:
-    def m(r: float) -> dict[str, float]:
-        return {k: (r if k == "rms_error_deg" else 0.0) for k in METRIC_NAMES}
+def _front(
+    trials: list[int], hw: list[tuple[float, float]], ideal: list[tuple[float, float]]
+) -> FrontOnLoops:
+    """A made-up front: per point (rms, hf_power) on the hardware model and the ideal loop."""
 
-    return TransferPoint(3, {}, LoopMetrics(m(rms_i), 0), LoopMetrics(m(rms_h), div))
+    def m(pts: list[tuple[float, float]]) -> np.ndarray:
+        out = np.zeros((len(pts), len(METRIC_NAMES)))
+        out[:, METRIC_NAMES.index("rms_error_deg")] = [p[0] for p in pts]
+        out[:, METRIC_NAMES.index("hf_power")] = [p[1] for p in pts]
+        out[:, METRIC_NAMES.index("saturation")] = 0.1
+        return out
+
+    n = np.zeros(len(trials), dtype=int)
+    return FrontOnLoops(
+        tuple(trials), {"hardware": m(hw), "ideal": m(ideal)}, {"hardware": n, "ideal": n}
+    )
 
 
-def test_statement_states_the_loss_and_the_ratio() -> None:
+def test_fronts_are_compared_at_a_common_hf_power_budget() -> None:
+    # hardware-tuned: low RMS only at high hf_power; ideal-tuned: low hf_power, poor RMS on hw
+    hw = _front(
+        [1, 2, 3], [(0.1, 4.0), (0.3, 1.0), (0.9, 0.25)], [(0.05, 4.0), (0.2, 1.0), (0.6, 0.2)]
+    )
+    ideal = _front([7, 8], [(0.5, 2.0), (math.inf, math.inf)], [(0.02, 0.5), (0.01, 8.0)])
+    # top = min(4, 2) = 2 = the tightest: no middle budget on the hardware model
+    assert budgets(hw, ideal, "hardware") == [("tightest common", 2.0), ("no budget", math.inf)]
+    got = {(m.loop, m.kind): m for m in match(hw, ideal)}
+    tight = got[("hardware", "tightest common")]
+    assert tight.budget == 2.0  # the ideal front's only finite point on the hardware model
+    assert (tight.hardware_tuned.trial, tight.ideal_tuned.trial) == (2, 7)  # type: ignore[union-attr]
+    assert tight.ratio == pytest.approx(0.5 / 0.3)
+    free = got[("hardware", "no budget")]
+    assert (free.hardware_tuned.trial, free.ideal_tuned.trial) == (1, 7)  # type: ignore[union-attr]
+    # ideal loop: ranges [0.2, 4] and [0.5, 8]: tightest 0.5, middle sqrt(0.5 * 4)
+    mid = got[("ideal", "middle")]
+    assert mid.budget == pytest.approx(math.sqrt(2.0))
+    assert (mid.hardware_tuned.trial, mid.ideal_tuned.trial) == (2, 7)  # type: ignore[union-attr]
+    assert mid.ratio == pytest.approx(0.02 / 0.2)
+    assert got[("ideal", "tightest common")].hardware_tuned.trial == 3  # type: ignore[union-attr]
+    assert got[("ideal", "no budget")].ideal_tuned.trial == 8  # type: ignore[union-attr]
     rows = {
-        "stabc": TransferRow("stabc", _point(0.05, 0.31), _point(0.02, 0.46)),
-        "bsmc": TransferRow("bsmc", _point(0.1, 0.2), None, "no ideal twin"),
-        "pidf": TransferRow("pidf", _point(0.1, 0.2), _point(0.1, math.inf, div=2)),
+        "stabc": TransferRow("stabc", hw, ideal, match(hw, ideal)),
+        "bsmc": TransferRow("bsmc", hw, None, (), "no ideal twin"),
     }
     gap = TransferGap("cvar:0.9", 16, rows, Path("x"), ())
-    assert rows["stabc"].loss == pytest.approx(23.0)
-    assert rows["stabc"].gap_to_hardware_tuned == pytest.approx(0.46 / 0.31)
     assert gap.statement("stabc") == (
-        "STABC tuned on the ideal loop loses 23× on the hardware model (0.02° → 0.46° RMS, "
-        "cvar:0.9); gains tuned on the hardware model reach 0.31° (1.5× better)."
+        "STABC at hf_power ≤ 2 V² (tightest common budget) on the hardware model: the "
+        "hardware-tuned front tracks 1.7× better (0.3° against the ideal twin's 0.5° RMS, "
+        "cvar:0.9); on the ideal loop at hf_power ≤ 0.5 V²: 0.6° against 0.02°."
     )
-    assert "no ideal-tuned gains to compare (no ideal twin)" in gap.statement("bsmc")
-    assert "0.2° RMS on the hardware model and 0.1° on the ideal loop" in gap.statement("bsmc")
-    assert "diverges in 2 of 16 scenarios on the hardware model" in gap.statement("pidf")
+    assert "no ideal-tuned front to compare (no ideal twin)" in gap.statement("bsmc")
+    assert "0.1° RMS at best on the hardware model and 0.05° on the ideal loop" in gap.statement(
+        "bsmc"
+    )
+
+
+def test_no_budget_when_a_front_has_no_finite_point() -> None:
+    hw = _front([1], [(0.1, 1.0)], [(0.1, 1.0)])
+    dead = _front([2], [(math.inf, math.inf)], [(0.2, 3.0)])
+    assert budgets(hw, dead, "hardware") == []
+    assert [m.loop for m in match(hw, dead)] == ["ideal", "ideal"]  # tightest 3 = top: no middle
 
 
 # ---- end to end: tune with the twin, resume, report ----------------------------------------
@@ -229,30 +275,35 @@ def test_report_transfer_table_matches_direct_simulations(tuned: tuple[Path, str
         return {m: float(agg[k]) for k, m in enumerate(METRIC_NAMES)}
 
     row = gap.rows["stabc"]
-    assert row.tuned_hardware is not None and row.tuned_ideal is not None
-    n_hw, g_hw = trial_gains(main, "stabc")
-    n_id, g_id = trial_gains(twin, "stabc")
-    assert (row.tuned_hardware.trial, row.tuned_ideal.trial) == (n_hw, n_id)
-    for p, g in ((row.tuned_hardware, g_hw), (row.tuned_ideal, g_id)):
-        for loop, ideal in ((p.ideal, True), (p.hardware, False)):
+    assert row.hardware_front is not None and row.ideal_front is not None
+    for res, front in ((main, row.hardware_front), (twin, row.ideal_front)):
+        k = len(front.trials) // 2  # a point of the front, checked against its own simulation
+        n = front.trials[k]
+        _, g = trial_gains(res, "stabc", n)
+        for loop, ideal in (("ideal", True), ("hardware", False)):
             want = direct(g, ideal)
-            for m in METRIC_NAMES:
-                assert loop.metrics[m] == pytest.approx(want[m], rel=1e-12), (p.trial, ideal, m)
-        assert p.ideal.metrics["rms_error_deg"] != p.hardware.metrics["rms_error_deg"]
-    # the stored aggregates of each study are those of its own loop
-    for res, p, n in (
-        (main, row.tuned_hardware.hardware, n_hw),
-        (twin, row.tuned_ideal.ideal, n_id),
-    ):
+            for j, m in enumerate(METRIC_NAMES):
+                assert front.metrics[loop][k, j] == pytest.approx(want[m], rel=1e-12), (n, loop, m)
+        # the stored aggregates of each study are those of its own loop
+        own = "hardware" if res is main else "ideal"
         stored = res.trials[(res.trials["trial"] == n) & (res.trials["state"] == "COMPLETE")]
+        j = METRIC_NAMES.index("rms_error_deg")
         assert float(stored["rms_error_deg"].iloc[0]) == pytest.approx(
-            p.metrics["rms_error_deg"], rel=1e-9
+            front.metrics[own][k, j], rel=1e-9
         )
-    x = (
-        row.tuned_ideal.hardware.metrics["rms_error_deg"]
-        / row.tuned_ideal.ideal.metrics["rms_error_deg"]
-    )
-    assert row.loss == pytest.approx(x, rel=1e-12)
+    # the batch of a front is the same as one simulation per point
+    m_all, _ = simulate_front(main, "stabc", list(row.hardware_front.trials), st, scen_hw)
+    np.testing.assert_allclose(m_all, row.hardware_front.metrics["hardware"], rtol=1e-12)
+    assert {m.loop for m in row.matched} == set(LOOPS)
+    for m in row.matched:  # every selected point is within its budget and the best there
+        for front, p in ((row.hardware_front, m.hardware_tuned), (row.ideal_front, m.ideal_tuned)):
+            hf = front.metrics[m.loop][:, METRIC_NAMES.index("hf_power")]
+            rms = front.metrics[m.loop][:, METRIC_NAMES.index("rms_error_deg")]
+            within = rms[np.isfinite(rms) & (hf <= m.budget)]
+            if p is None:
+                assert within.size == 0
+            else:
+                assert p.hf_power <= m.budget and p.rms_error_deg == within.min()
     text = " ".join(b.text + " ".join(b.items) for b in transfer_blocks(d))
     assert "Transfer gap" in text and gap.statement("stabc").split(" (")[0] in text
 
@@ -264,7 +315,7 @@ def test_written_report_has_the_section_and_the_twin_has_none(tuned: tuple[Path,
     out, _ = tuned
     write_report(out, formats=("md",))
     md = (out / "report.md").read_text(encoding="utf-8")
-    assert "## Transfer gap" in md and "tuned on the ideal loop" in md
+    assert "## Transfer gap" in md and "hf_power budget" in md and "ideal twin's front" in md
     assert md.count("Transfer gap (section below): STABC") == 1  # the decision section's line
     twin = load_report_data(out / IDEAL_DIR)
     assert twin.transfer is None
@@ -280,5 +331,5 @@ def test_no_twin_when_transfer_is_off(tmp_path: Path) -> None:
     gap = load_report_data(tmp_path / "r" / "tfx").transfer
     assert gap is not None and gap.twin is None and "transfer = true" in gap.notes[0]
     row = gap.rows["stabc"]
-    assert row.tuned_ideal is None and row.tuned_hardware is not None
-    assert "no ideal-tuned gains to compare" in gap.statement("stabc")
+    assert row.ideal_front is None and row.hardware_front is not None and row.matched == ()
+    assert "no ideal-tuned front to compare" in gap.statement("stabc")

@@ -281,11 +281,7 @@ def load_report_data(path: str | Path, resimulate: bool = True) -> ReportData:
         if recs
         else None
     )
-    gap = (
-        transfer_gap(res, recs, {c: int(rows[c]["trial"]) for c in recs}, resim)
-        if recs and st.has_effects
-        else None
-    )
+    gap = transfer_gap(res, list(recs)) if recs and st.has_effects else None
     limit, sens, unreadable = _read_extras(res.path)
     return ReportData(
         name=st.name,

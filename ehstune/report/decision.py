@@ -30,6 +30,7 @@ from ..sim.metrics import METRICS
 from ..study import ReportConfig
 from ..tune.pareto import PairedTest
 from .fmt import fmt, fmt_p, pct
+from .statistics import MIN_PAIRED_SCENARIOS, paired_unavailable
 from .style import label
 
 #: Significance level of the paired test in the decision.
@@ -163,7 +164,7 @@ def tradeoff(a: Candidate, b: Candidate, objectives: Sequence[str], tol: float) 
 
 def _paired_favours(t: PairedTest | None, a_first: bool) -> int:
     """+1 if the test favours a significantly, −1 if it favours b, 0 otherwise."""
-    if t is None or t.n == 0 or not t.p_value < ALPHA:
+    if t is None or t.n < MIN_PAIRED_SCENARIOS or not t.p_value < ALPHA:
         return 0
     a_lower = t.median_diff < 0 if a_first else t.median_diff > 0
     return 1 if a_lower else -1
@@ -172,13 +173,13 @@ def _paired_favours(t: PairedTest | None, a_first: bool) -> int:
 def _paired_text(t: PairedTest | None, pair: tuple[str, str]) -> str:
     if t is None:
         return "no paired test (not re-simulated)"
+    if t.n < MIN_PAIRED_SCENARIOS:
+        return paired_unavailable(t.n + t.n_excluded, t.n)
     x = label(pair[0])
     s = (
         f"paired {t.metric} over {t.n} scenarios: {x} lower in {t.wins}, higher in {t.losses} "
         f"(Wilcoxon {fmt_p(t.p_value)}"
     )
-    if t.n < 6:
-        s += f"; {t.n} scenarios cannot reach p < {ALPHA}"
     return s + ")"
 
 

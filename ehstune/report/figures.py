@@ -16,14 +16,15 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from ..sim.metrics import METRICS
 from ..tune import pareto
 from ..tune.results import EVALUATED_STATES
 from .data import ReportData
+from .fmt import fmt
+from .layout import Margins, grid, legend_below, title_top
 from .limits import limit_comparison, limit_value, valve_included
-from .plotting import draw_channel
+from .plotting import draw_channel, fonts
 from .resim import TraceCase
-from .style import colour, label
+from .style import FONT_PT, axis_label, colour, label
 
 DPI = 90
 #: Sizes of the paper-gains stars by controller position: each visible where they coincide.
@@ -31,12 +32,13 @@ STAR_SIZES = (380, 170, 80, 36)
 
 
 def _label(metric: str) -> str:
-    unit = METRICS[metric][0] if metric in METRICS else ""
-    return f"{metric} [{unit}]" if unit and unit != "1" else metric
+    return axis_label(metric)
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
+    """Write ``fig`` as PNG at :data:`DPI` (one draw: its layout is fixed) and close it."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    fonts(fig)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
@@ -154,9 +156,7 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
     n = len(pairs)
     cols = min(n, 3)
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(4.6 * cols, 4.0 * rows + 1.2), squeeze=False, constrained_layout=True
-    )
+    fig, axes = grid(rows, cols, (3.6, 3.3), Margins(top=0.45, bottom=0.55, hspace=0.7))
     for ax, (x, y) in zip(axes.flat, pairs, strict=False):
         _panel(ax, data, x, y, logs)
     for ax in list(axes.flat)[n:]:
@@ -165,18 +165,11 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
     if not labels:
         axes.flat[0].text(0.5, 0.5, "no completed trial yet", ha="center", va="center",
                           transform=axes.flat[0].transAxes)  # fmt: skip
-    fig.legend(
-        handles,
-        labels,
-        loc="outside lower center",
-        ncol=max(1, min(3, len(labels))),
-        fontsize=8,
-        frameon=False,
-    )
-    fig.suptitle(
+    legend_below(fig, handles, labels, ncol=3)
+    title_top(
+        fig,
         f"{data.name}: trials and feasible Pareto fronts ({data.aggregate} over "
         f"{len(data.scenarios)} scenario{'' if len(data.scenarios) == 1 else 's'})",
-        fontsize=11,
     )
     return _save(fig, path)
 
@@ -194,7 +187,8 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
         )
 
     got = [tf(f) for f in fronts.values() if len(f)]
-    fig, ax = plt.subplots(figsize=(8.5, 4.2), constrained_layout=True)
+    fig, axes = grid(1, 1, (0.0, 3.4), Margins(top=0.4, bottom=0.55, right=0.75), width=8.5)
+    ax = axes[0, 0]
     if got:
         norm = pareto.Normalisation.of(*got)
         xs = np.arange(len(objs))
@@ -232,7 +226,7 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
                 (k, 0),
                 xytext=(4, -2),
                 textcoords="offset points",
-                fontsize=7,
+                fontsize=FONT_PT["tick"],
                 va="top",
             )
             ax.annotate(
@@ -240,31 +234,28 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
                 (k, 1),
                 xytext=(4, 2),
                 textcoords="offset points",
-                fontsize=7,
+                fontsize=FONT_PT["tick"],
                 va="bottom",
             )
             ax.axvline(k, color="0.5", lw=0.6)
-        ax.set_xticks(xs, [_label(m) + (" (log)" if logs[m] else "") for m in objs], fontsize=8)
-        ax.legend(fontsize=8, loc="upper right", frameon=False)
+        ax.set_xticks(xs, [_label(m) + (" (log)" if logs[m] else "") for m in objs])
+        handles, labels = ax.get_legend_handles_labels()
+        legend_below(fig, handles, labels, ncol=4)
     else:
         ax.text(0.5, 0.5, "no feasible front", ha="center", va="center", transform=ax.transAxes)
     ax.set_ylim(-0.08, 1.08)
-    ax.set_ylabel("normalised (0 = best, 1 = worst on the fronts)")
-    ax.set_title("Pareto fronts in parallel coordinates", fontsize=10)
+    ax.set_ylabel("normalised (0 = best, 1 = worst)")
+    ax.set_title("Pareto fronts in parallel coordinates", fontsize=FONT_PT["suptitle"])
     return _save(fig, path)
 
 
 def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
     """The paper's Figs. 3–5 for one scenario: θ with θd (and each controller's θr when a
-    governor ran), error, torque, each command."""
+    governor ran), error, torque, each command; the legend below the panels."""
     ctrls = list(case.traces)
-    fig, ax = plt.subplots(
-        3 + len(ctrls),
-        1,
-        figsize=(8.5, 2.0 * (3 + len(ctrls))),
-        sharex=True,
-        constrained_layout=True,
-    )
+    n = 3 + len(ctrls)
+    fig, axes = grid(n, 1, (0.0, 1.45), Margins(top=0.7, bottom=0.5, hspace=0.42), True, 8.5)
+    ax = list(axes[:, 0])
     first = case.traces[ctrls[0]]
     deg = 180.0 / math.pi
     draw_channel(ax[0], first, "theta_d", deg, "θd", color="k", ls="--", lw=1.0)
@@ -272,8 +263,8 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
         z = len(ctrls) - k  # the first controller on top, the rest beneath it
         tr, m = case.traces[c], case.metrics[c]
         lab = (
-            f"{label(c)}  RMS {m['rms_error_deg']:.3g}°, max {m['max_error_deg']:.3g}°, "
-            f"chattering {m['chattering']:.3g} V²"
+            f"{label(c)}: RMS {fmt(m['rms_error_deg'], 'deg')}, max "
+            f"{fmt(m['max_error_deg'], 'deg')}, chattering {fmt(m['chattering'], 'V^2')}"
         )
         if "theta_r" in tr.channels:  # the governed reference this controller's law tracked
             draw_channel(
@@ -282,29 +273,30 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
         draw_channel(ax[0], tr, "theta", deg, lab, color=colour(c), lw=0.8, zorder=z)
         draw_channel(ax[1], tr, "e", deg, color=colour(c), lw=0.6, alpha=0.85, zorder=z)
         draw_channel(ax[2], tr, "tau_L", color=colour(c), lw=0.5, alpha=0.7, zorder=z)
-    ax[0].set_ylabel("θ, θd [deg]")
-    ax[0].legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, frameon=False)
-    ax[1].set_ylabel("error e [deg]")
-    ax[2].set_ylabel("torque τL [N·m]")
+    ax[0].set_ylabel(axis_label("θ, θd", "deg"))
+    ax[1].set_ylabel(axis_label("error e", "deg"))
+    ax[2].set_ylabel(axis_label("torque τL", "N·m"))
     for k, c in enumerate(ctrls):
         tr, a = case.traces[c], ax[3 + k]
         draw_channel(a, tr, "u", color=colour(c), lw=0.4)
         a.axhline(u_max, color="0.4", lw=0.6, ls=":")
         a.axhline(-u_max, color="0.4", lw=0.6, ls=":")
-        a.set_ylabel(f"u {label(c)} [V]")
+        a.set_ylabel(axis_label(f"u {label(c)}", "V"))
         peak = tr.peak_abs("u_cmd") if len(tr) else math.nan
         sat = case.metrics[c]["saturation"]
-        how = "" if tr.full_rate else f"; min/max band of {len(tr)} bins of {tr.n_samples} samples"
+        how = "" if tr.full_rate else f"; min/max of {len(tr)} bins of {tr.n_samples} samples"
         a.set_title(
-            f"peak |u_cmd| {peak:.3g} V before clipping, saturated {100 * sat:.1f} % of samples"
-            + how,
-            fontsize=8,
-            loc="right",
+            f"{label(c)}: peak |u_cmd| {fmt(peak, 'V')} before clipping, saturated "
+            f"{100 * sat:.1f} % of samples{how}",
+            fontsize=FONT_PT["title"],
+            loc="left",
         )
-    ax[-1].set_xlabel("time [s]")
+    ax[-1].set_xlabel(axis_label("time", "s"))
     for a in ax:
         a.grid(True, alpha=0.3, lw=0.4)
-    fig.suptitle(f"{case.label}\n{_scenario_title(case.scenario)}", fontsize=10)
+    handles, labels = ax[0].get_legend_handles_labels()
+    legend_below(fig, handles, labels, ncol=2)
+    title_top(fig, f"{case.label}\n{_scenario_title(case.scenario)}")
     return _save(fig, path)
 
 
@@ -319,9 +311,7 @@ def _scenario_title(rec: dict[str, object]) -> str:
 def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
     """Sobol indices (S1 hatched, ST solid) per factor, one panel per objective."""
     objs = list(dict.fromkeys(df["objective"]))
-    fig, axes = plt.subplots(
-        1, len(objs), figsize=(4.2 * len(objs), 3.4), squeeze=False, constrained_layout=True
-    )
+    fig, axes = grid(1, len(objs), (2.9, 2.6), Margins(left=1.2, wspace=1.25, top=0.55))
     for ax, o in zip(axes[0], objs, strict=True):
         sub = df[df["objective"] == o]
         y = np.arange(len(sub))
@@ -335,13 +325,14 @@ def draw_sensitivity(controller: str, df: pd.DataFrame, path: Path) -> Path:
             hatch="///",
             label="S1",
         )
-        ax.set_yticks(y, list(sub["factor"]), fontsize=8)
-        ax.set_title(o, fontsize=9)
+        ax.set_yticks(y, list(sub["factor"]))
+        ax.set_title(o, fontsize=FONT_PT["title"])
         vals = sub[["S1", "ST"]].to_numpy(float)  # all NaN for a constant objective
         ax.set_xlim(left=min(0.0, float(np.nanmin(vals))) if np.isfinite(vals).any() else 0.0)
         ax.grid(True, axis="x", alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.suptitle(f"{label(controller)}: Sobol sensitivity of the objectives", fontsize=10)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    legend_below(fig, handles, labels, ncol=2)
+    title_top(fig, f"{label(controller)}: Sobol sensitivity of the objectives")
     return _save(fig, path)
 
 

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import math
 
+from .style import unit_text
+
 
 def fmt(x: float, unit: str = "") -> str:
-    """Three significant digits; "—" for NaN, "∞" for +inf; unit appended when given."""
+    """Three significant digits; "—" for NaN, "∞" for +inf; unit appended when given, typeset
+    as in the figures (:func:`~ehstune.report.style.unit_text`: "V^2" → "V²", "deg" → "°")."""
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "—"
     if math.isinf(x):
         return "∞" if x > 0 else "−∞"
     s = f"{x:.3g}"
-    if unit in ("deg", "°"):
+    u = unit_text(unit)
+    if u == "°":
         return f"{s}°"
-    return f"{s} {unit}" if unit and unit != "1" else s
+    return f"{s} {u}" if u else s
 
 
 def times(k: float) -> str:

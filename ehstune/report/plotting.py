@@ -16,6 +16,18 @@ import numpy as np
 import pandas as pd
 
 from .envelope import Envelope, response_view
+from .style import FONT_PT
+
+
+def fonts(fig: plt.Figure) -> None:
+    """At least the report's font sizes (:data:`~ehstune.report.style.FONT_PT`) for the
+    tick labels, axis labels and axes titles of ``fig``."""
+    for ax in fig.axes:
+        ax.tick_params(which="both", labelsize=FONT_PT["tick"])
+        for lab in (ax.xaxis.label, ax.yaxis.label):
+            lab.set_fontsize(max(FONT_PT["label"], lab.get_fontsize()))
+        for t in (ax.title, ax._left_title, ax._right_title):  # type: ignore[attr-defined]
+            t.set_fontsize(max(FONT_PT["title"], t.get_fontsize()))
 
 
 def draw_channel(

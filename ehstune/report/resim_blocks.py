@@ -11,12 +11,12 @@ from .blocks import Block, _h, _p, _table
 from .build import Report
 from .data import ReportData
 from .fmt import fmt, fmt_p
-from .statistics import Pair
+from .statistics import MIN_PAIRED_SCENARIOS, Pair
 from .style import label
 
 
 def _unit(metric: str) -> str:
-    return METRICS[metric][0] if METRICS[metric][0] != "1" else ""
+    return METRICS[metric][0]
 
 
 def _paired_table(pair: Pair, tests: tuple[PairedTest, ...]) -> Block:
@@ -30,7 +30,7 @@ def _paired_table(pair: Pair, tests: tuple[PairedTest, ...]) -> Block:
             str(t.ties),
             fmt(t.median_diff, _unit(t.metric)),
             fmt(t.median_ratio),
-            fmt_p(t.p_value),
+            fmt_p(t.p_value) if t.n >= MIN_PAIRED_SCENARIOS else "not shown (n < 6)",
         )
         for t in tests
     ]
@@ -41,6 +41,8 @@ def _paired_table(pair: Pair, tests: tuple[PairedTest, ...]) -> Block:
 def paired_blocks(rep: Report) -> list[Block]:
     d, s = rep.data, rep.stats
     out = [_h("Paired comparison of the recommended points")]
+    if s.paired_note and s.pairs:
+        return [*out, _p(f"Not shown: {html.escape(s.paired_note)}.")]
     if not s.paired:
         need = "both controllers" if len(d.controllers) <= 2 else "at least two controllers"
         return [*out, _p(f"Not available: it needs a recommended point of {need}.")]

@@ -13,7 +13,9 @@
   each pair written (x, y) with x before y in the report's order, so that two controllers give
   the single pair of the earlier report; for the pairs of re-simulated controllers, one
   Wilcoxon signed-rank test per metric over the scenarios
-  (:func:`~ehstune.tune.pareto.paired_test`, counts of x < y);
+  (:func:`~ehstune.tune.pareto.paired_test`, counts of x < y) when the set has at least
+  :data:`MIN_PAIRED_SCENARIOS` scenarios (with fewer, the smallest two-sided p the exact test
+  can give is 2/2^n ≥ 0.0625: no test is shown, :func:`paired_unavailable` says why);
 - per pair, the chattering ratio y/x at equal RMS error (when both are objectives).
 """
 
@@ -31,6 +33,10 @@ from ..tune import pareto
 from .data import ReportData
 
 Pair = tuple[str, str]
+
+#: Fewest scenarios a paired test is computed and shown over: with n ≤ 5 the exact two-sided
+#: Wilcoxon signed-rank test cannot reach p < 0.05 (its smallest p is 2/2^n).
+MIN_PAIRED_SCENARIOS = 6
 
 #: The decision rule of :func:`best_controller`, as the report states it.
 BEST_RULE = "lowest {objective} at its recommended point"
@@ -55,6 +61,8 @@ class Comparison:
     pairs: tuple[Pair, ...]
     paired: Mapping[Pair, tuple[pareto.PairedTest, ...]]
     chatter_ratio: Mapping[Pair, float]
+    #: why no paired test is shown ("" when the set is large enough), :func:`paired_unavailable`
+    paired_note: str = ""
 
     def share(self, by: str, of: str) -> float:
         """Share of ``of``'s front dominated by ``by``'s front."""
@@ -111,6 +119,16 @@ def comparison_pairs(order: Sequence[str], best: str | None) -> tuple[Pair, ...]
     return tuple((c, best) if k < ib else (best, c) for k, c in enumerate(order) if c != best)
 
 
+def paired_unavailable(n_scenarios: int, n_finite: int | None = None) -> str:
+    """Why no paired test is shown over ``n_scenarios`` (``n_finite`` of them finite for both
+    points), or "" when there are enough (:data:`MIN_PAIRED_SCENARIOS`)."""
+    n = n_scenarios if n_finite is None else min(n_finite, n_scenarios)
+    if n >= MIN_PAIRED_SCENARIOS:
+        return ""
+    out = f"paired test needs ≥ {MIN_PAIRED_SCENARIOS} scenarios; this set has {n_scenarios}"
+    return out if n == n_scenarios else f"{out} ({n} finite for both points)"
+
+
 def paired_tests(
     metrics: Mapping[str, np.ndarray], pairs: Sequence[Pair]
 ) -> dict[Pair, tuple[pareto.PairedTest, ...]]:
@@ -137,7 +155,9 @@ def compare(d: ReportData) -> Comparison:
     best = best_controller(rec)
     pairs = comparison_pairs(list(rec), best)
     sim = d.resim.metrics if d.resim is not None else {}
-    paired = paired_tests(sim, [(x, y) for x, y in pairs if x in sim and y in sim])
+    note = paired_unavailable(len(d.scenarios))
+    simulated = [(x, y) for x, y in pairs if x in sim and y in sim] if not note else []
+    paired = paired_tests(sim, simulated)
     ratio: dict[Pair, float] = {}
     if {"rms_error_deg", "chattering"} <= set(objs):
         cols = ["rms_error_deg", "chattering"]
@@ -154,4 +174,5 @@ def compare(d: ReportData) -> Comparison:
         pairs=pairs,
         paired=paired,
         chatter_ratio=ratio,
+        paired_note=note,
     )

@@ -1,35 +1,49 @@
-"""Report blocks of the transfer gap: ideal loop against the study's deployment effects."""
+"""Report blocks of the transfer gap: both fronts on both loops, at matched hf_power."""
 
 from __future__ import annotations
 
 import html
+import math
 
-from ..sim.metrics import METRICS
 from .blocks import Block, _h, _p, _table
 from .data import ReportData
-from .fmt import fmt
+from .fmt import fmt, times
 from .style import label
-from .transfer import LOSS_METRIC, LoopMetrics, TransferGap, TransferPoint
+from .transfer import LOOP_TEXT, BestPoint, Matched, TransferGap, TransferRow
 
-#: Metrics shown besides the study's objectives.
-EXTRA_METRICS: tuple[str, ...] = (LOSS_METRIC, "hf_power", "saturation")
+HEADER = (
+    "simulated on",
+    "hf_power budget",
+    "hardware-tuned front: lowest RMS",
+    "ideal-tuned front: lowest RMS",
+    "ideal-tuned / hardware-tuned",
+)
 
 
-def _cells(m: LoopMetrics, metrics: list[str]) -> tuple[str, ...]:
-    unit = {k: (METRICS[k][0] if METRICS[k][0] != "1" else "") for k in metrics}
-    return (*(fmt(m.metrics[k], unit[k]) for k in metrics), str(m.diverged))
-
-
-def _point_rows(
-    what: str, p: TransferPoint | None, metrics: list[str], why: str
-) -> list[tuple[str, ...]]:
+def _best(p: BestPoint | None) -> str:
     if p is None:
-        return [(what, "—", html.escape(why), *("" for _ in metrics))]
-    name = f"{what}, trial {p.trial}"
-    return [
-        (name, "ideal loop", *_cells(p.ideal, metrics)),
-        (name, "hardware model", *_cells(p.hardware, metrics)),
-    ]
+        return "no point within the budget"
+    return (
+        f"{fmt(p.rms_error_deg, 'deg')} (trial {p.trial}; hf_power {fmt(p.hf_power, 'V^2')}, "
+        f"saturation {fmt(p.saturation)})"
+    )
+
+
+def _ratio(m: Matched) -> str:
+    k = m.ratio
+    if not (math.isfinite(k) and k > 0.0):
+        return fmt(k)
+    return f"{fmt(k)} ({times(max(k, 1.0 / k))} {'hardware' if k >= 1 else 'ideal'}-tuned better)"
+
+
+def _rows(r: TransferRow) -> list[tuple[str, ...]]:
+    out = []
+    for m in r.matched:
+        budget = "none" if m.kind == "no budget" else f"≤ {fmt(m.budget, 'V^2')} ({m.kind})"
+        out.append(
+            (LOOP_TEXT[m.loop], budget, _best(m.hardware_tuned), _best(m.ideal_tuned), _ratio(m))
+        )
+    return out
 
 
 def transfer_blocks(d: ReportData) -> list[Block]:
@@ -45,34 +59,29 @@ def transfer_blocks(d: ReportData) -> list[Block]:
     out = [_h("Transfer gap")]
     out.append(_p(_intro(gap)))
     out.append(Block("ul", items=tuple(html.escape(gap.statement(c)) for c in gap.rows)))
-    metrics = list(dict.fromkeys([*d.objectives, *EXTRA_METRICS]))
-    head = ("gains", "simulated on", *metrics, "diverged")
     for c, r in gap.rows.items():
-        rows = _point_rows(
-            "recommended (tuned on the hardware model)", r.tuned_hardware, metrics, ""
-        )
-        rows += _point_rows(
-            "ideal twin's recommended (tuned ideal)", r.tuned_ideal, metrics, r.note
-        )
-        out += [_p(f"{label(c)}:"), _table(head, rows)]
+        rows = _rows(r)
+        if rows:
+            out += [_p(f"{label(c)}:"), _table(HEADER, rows)]
     return out
 
 
 def _intro(gap: TransferGap) -> str:
     twin = (
-        "the ideal twin's recommended point (the same study tuned with every effect off, same "
-        "seed, objectives, budget and decision rule)"
+        "the ideal twin's front (the same study tuned with every effect off, same seed, "
+        "objectives and budget)"
         if gap.twin is not None
-        else "no ideal-tuned point (" + html.escape("; ".join(gap.notes)) + ")"
+        else "no ideal-tuned front (" + html.escape("; ".join(gap.notes)) + ")"
     )
     return (
-        "Each controller's recommended point, tuned on the hardware model (the study's "
-        "deployment effects), and "
-        f"{twin}, both re-simulated on the ideal loop (ideal valve, exact sensors, no delay, "
-        f"no load torque) and on the hardware model, over the same {gap.n_scenarios} "
-        "scenarios (same leakage, friction and Δf; aggregated as "
-        f"<code>{html.escape(gap.aggregate)}</code>). The transfer loss is X = aggregate RMS "
-        "error of the ideal-tuned gains on the hardware model / the same on the ideal loop; "
-        "the ratio to the hardware-tuned gains on the hardware model is what tuning on the "
-        "hardware model buys back."
+        "Each controller's feasible Pareto front tuned on the hardware model (the study's "
+        f"deployment effects) and {twin}, every point re-simulated on the hardware model and "
+        "on the ideal loop (ideal valve, exact sensors, no delay, no load torque), over the "
+        f"same {gap.n_scenarios} scenarios (same leakage, friction and Δf; aggregated as "
+        f"<code>{html.escape(gap.aggregate)}</code>). The fronts are compared at matched "
+        "high-frequency power: on each loop, the lowest aggregate RMS error each front reaches "
+        "among its points with hf_power at or below a common budget: the tightest budget both "
+        "fronts meet, the geometric middle between it and the smaller of their largest "
+        "hf_power, and no budget. A ratio above 1 means the hardware-tuned front tracks "
+        "better at that budget."
     )

@@ -14,7 +14,7 @@ from .data import ReportData
 from .fmt import fmt, fmt_p, pct, times
 from .limits import limit_comparison, limit_value, limit_valve
 from .phases import TRACKING_TOL_DEG, claim_sentence, phase_report
-from .statistics import Comparison, Pair
+from .statistics import MIN_PAIRED_SCENARIOS, Comparison, Pair, paired_unavailable
 from .style import label as _name
 
 __all__ = [
@@ -22,7 +22,7 @@ __all__ = [
 ]  # fmt: skip
 
 #: Smallest number of paired scenarios for which a two-sided signed-rank p can fall below 0.05.
-MIN_WILCOXON_N = 6
+MIN_WILCOXON_N = MIN_PAIRED_SCENARIOS
 
 
 def _join(names: list[str]) -> str:
@@ -129,10 +129,11 @@ def paired_sentence(t: PairedTest, pair: Pair) -> str:
     )
     if not math.isnan(t.median_ratio):
         s += f", median ratio {t.median_ratio:.3g}"
-    s += f"; Wilcoxon {fmt_p(t.p_value)}"
     if t.n < MIN_WILCOXON_N:
-        s += f"; with {t.n} scenarios the test cannot reach p < 0.05"
-    elif not t.p_value < 0.05:
+        s += f"; {paired_unavailable(t.n + t.n_excluded, t.n)}"
+    else:
+        s += f"; Wilcoxon {fmt_p(t.p_value)}"
+    if t.n >= MIN_WILCOXON_N and not t.p_value < 0.05:
         s += "; not significant at the 5 % level"
     if t.n_excluded:
         s += f"; {t.n_excluded} scenarios excluded as non-finite"
@@ -146,6 +147,8 @@ def _paired(d: ReportData, s: Comparison) -> list[str]:
             f"Best recommended point: {_name(s.best)} ({s.best_rule}); each other controller "
             "is compared with it on every scenario."
         )
+    if s.paired_note and s.pairs:
+        out.append(f"No paired comparison of the recommended points: {s.paired_note}.")
     for pair, tests in s.paired.items():
         by = {t.metric: t for t in tests}
         out += [paired_sentence(by[m], pair) for m in d.objectives if m in by]

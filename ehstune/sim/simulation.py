@@ -222,7 +222,9 @@ def run_batch(
         true_p,
         scenario_array(scenarios),
         effect_array(scenarios),
-        np.ascontiguousarray(scenarios.keys),
+        # a writable copy: numba types a read-only array apart, and a read-only one (a frozen
+        # set's) beside a writable one (a subset's) compiled the whole batch loop twice
+        np.array(scenarios.keys, dtype=np.uint64, order="C"),
         sensors.to_array(sim.sample_time, hf_cutoff_hz),
         rows,
         gov_rows,
