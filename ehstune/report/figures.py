@@ -19,12 +19,12 @@ import pandas as pd
 from ..tune import pareto
 from ..tune.results import EVALUATED_STATES
 from .data import ReportData
-from .fmt import fmt
+from .fmt import axis_label, fmt
 from .layout import Margins, grid, legend_below, title_top
 from .limits import limit_comparison, limit_value, valve_included
 from .plotting import draw_channel, fonts
 from .resim import TraceCase
-from .style import FONT_PT, axis_label, colour, label
+from .style import FONT_PT, colour, label
 
 DPI = 90
 #: Sizes of the paper-gains stars by controller position: each visible where they coincide.
@@ -148,6 +148,11 @@ def _panel(ax: plt.Axes, data: ReportData, x: str, y: str, logs: dict[str, bool]
 
 
 def draw_fronts(data: ReportData, path: Path) -> Path:
+    """:func:`fronts_figure` of ``data`` written to ``path``."""
+    return _save(fronts_figure(data), path)
+
+
+def fronts_figure(data: ReportData) -> plt.Figure:
     """Every 2-D projection of the objectives with every controller's trials and fronts."""
     logs = log_axes(data)
     objs = data.objectives
@@ -171,7 +176,8 @@ def draw_fronts(data: ReportData, path: Path) -> Path:
         f"{data.name}: trials and feasible Pareto fronts ({data.aggregate} over "
         f"{len(data.scenarios)} scenario{'' if len(data.scenarios) == 1 else 's'})",
     )
-    return _save(fig, path)
+    fonts(fig)
+    return fig
 
 
 def draw_parallel(data: ReportData, path: Path) -> Path:
@@ -250,8 +256,14 @@ def draw_parallel(data: ReportData, path: Path) -> Path:
 
 
 def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
+    """:func:`case_figure` of ``case`` written to ``path``."""
+    return _save(case_figure(case, u_max), path)
+
+
+def case_figure(case: TraceCase, u_max: float) -> plt.Figure:
     """The paper's Figs. 3–5 for one scenario: θ with θd (and each controller's θr when a
-    governor ran), error, torque, each command; the legend below the panels."""
+    governor ran), error, torque, each command [V] against ``u_max`` [V]; the legend below
+    the panels."""
     ctrls = list(case.traces)
     n = 3 + len(ctrls)
     fig, axes = grid(n, 1, (0.0, 1.45), Margins(top=0.7, bottom=0.5, hspace=0.42), True, 8.5)
@@ -297,7 +309,8 @@ def draw_case(case: TraceCase, path: Path, u_max: float) -> Path:
     handles, labels = ax[0].get_legend_handles_labels()
     legend_below(fig, handles, labels, ncol=2)
     title_top(fig, f"{case.label}\n{_scenario_title(case.scenario)}")
-    return _save(fig, path)
+    fonts(fig)
+    return fig
 
 
 def _scenario_title(rec: dict[str, object]) -> str:

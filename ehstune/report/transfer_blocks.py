@@ -37,7 +37,7 @@ def _ratio(m: Matched) -> str:
 
 
 def _rows(r: TransferRow) -> list[tuple[str, ...]]:
-    out = []
+    out: list[tuple[str, ...]] = []
     for m in r.matched:
         budget = "none" if m.kind == "no budget" else f"≤ {fmt(m.budget, 'V^2')} ({m.kind})"
         out.append(
