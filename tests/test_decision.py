@@ -61,8 +61,8 @@ def test_clear_winner_needs_dominance_and_a_significant_test_or_better_front() -
     assert decide([a1, b1], OBJS, THR, t1, {("stabc", "bsmc"): True}).clear  # type: ignore[arg-type]
     none = decide([a1, b1], OBJS, THR, t1, {})  # type: ignore[arg-type]
     assert not none.clear and none.chosen is a1
-    assert "the paired test is not significant" in none.reasons[0]
-    assert "1 scenarios cannot reach p < 0.05" in none.reasons[0]
+    assert "no paired test: paired test needs ≥ 6 scenarios; this set has 1" in none.reasons[0]
+    assert "Wilcoxon" not in none.reasons[0]
     assert "neither front is better on both indicators" in none.reasons[0]
 
 
@@ -73,7 +73,7 @@ def test_no_clear_winner_names_the_tradeoff() -> None:
     assert ch.chosen is b and not ch.clear  # lowest first objective, but not clearly better
     assert ch.tradeoffs == (
         "BSMC is lower on rms_error_deg 0.0921° vs 0.213°; STABC is lower on chattering "
-        "1.8 V^2 vs 15.5 V^2, saturation 0.287 vs 0.459",
+        "1.8 V² vs 15.5 V², saturation 0.287 vs 0.459",
     )
     assert "the points trade objectives" in ch.reasons[0]
     assert "STABC's front is better on both indicators" in ch.reasons[0]

@@ -240,6 +240,8 @@ def decide(
             )
         if fav < 0:
             why.append(f"the paired test favours {lb}: {ptxt}")
+        elif t is not None and t.n < MIN_PAIRED_SCENARIOS:
+            why.append(f"no paired test: {ptxt}")
         elif fav == 0:
             why.append(f"the paired test is not significant: {ptxt}")
         if not fronts:
