@@ -161,3 +161,15 @@ def test_no_paired_test_over_fewer_than_six_scenarios(tiny: Path) -> None:
     assert (
         "paired test needs ≥ 6 scenarios; this set has 3" in verdict and "Wilcoxon" not in verdict
     )
+
+
+def test_simulate_response_figure_has_the_same_layout() -> None:
+    from ehstune.report.plotting import response_figure
+
+    fig = response_figure(next(iter(_case(1).traces.values())), "STABC on scenario 0")
+    assert fig.get_size_inches()[0] == pytest.approx(8.0)
+    _check_layout(fig, 0.8)
+    assert [ax.get_ylabel() for ax in fig.axes] == [
+        "angle [°]", "error [°]", "torque τL [N·m]", "command [V]"
+    ]  # fmt: skip
+    plt.close(fig)

@@ -225,7 +225,7 @@ def tuned(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     """The tiny effects study tuned with its twin: the twin first interrupted at 5 trials (a
     run of the twin alone in the same storage), then the study run to 8, then resumed to 11."""
     tmp = tmp_path_factory.mktemp("transfer")
-    path = _write(tmp)
+    path = _write(tmp, report="transfer = true")
     study = load_study(path)
     url = f"sqlite:///{tmp}/shared.db"
     part = tune(study.without_effects(), TuneOptions(trials=5, storage=url,

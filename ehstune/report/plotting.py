@@ -51,32 +51,42 @@ def response_figure(view: Envelope, title: str = "") -> plt.Figure:
     ``view`` is :func:`response_view` of a trace (SI units); angles are shown in degrees. A
     long trace is drawn as min/max bands per bin with the bin means as lines.
     """
+    from .fmt import axis_label
+    from .layout import Margins, grid, legend_below, title_top
+
     deg = 180.0 / np.pi
-    fig, ax = plt.subplots(4, 1, figsize=(8.0, 8.5), sharex=True, constrained_layout=True)
+    fig, axes = grid(4, 1, (0.0, 1.7), Margins(top=0.55 if title else 0.3), True, 8.0)
+    ax = list(axes[:, 0])
     draw_channel(ax[0], view, "theta_d", deg, "θd", color="k", ls="--", lw=1.0)
     if "theta_r" in view.channels:  # the governed reference the law tracked
         draw_channel(ax[0], view, "theta_r", deg, "θr (governor)", color="C4", ls=":", lw=1.0)
     draw_channel(ax[0], view, "theta", deg, "θ", color="C0", lw=0.8)
-    ax[0].set_ylabel("angle [deg]")
-    ax[0].legend(loc="upper right", fontsize=8)
+    ax[0].set_ylabel(axis_label("angle", "deg"))
     draw_channel(ax[1], view, "e", deg, color="C3", lw=0.7)
-    ax[1].set_ylabel("error [deg]")
+    ax[1].set_ylabel(axis_label("error", "deg"))
     draw_channel(ax[2], view, "tau_L", color="C2", lw=0.5)
-    ax[2].set_ylabel("torque τL [N·m]")
+    ax[2].set_ylabel(axis_label("torque τL", "N·m"))
     draw_channel(ax[3], view, "u", 1.0, "u (applied)", color="C1", lw=0.5)
-    ax[3].set_ylabel("command [V]")
-    ax[3].set_xlabel("time [s]")
+    ax[3].set_ylabel(axis_label("command", "V"))
+    ax[3].set_xlabel(axis_label("time", "s"))
     peak = view.peak_abs("u_cmd") if len(view) else 0.0
     how = "every sample" if view.full_rate else f"min/max of {len(view)} bins"
     ax[3].set_title(
         f"peak |u_cmd| = {peak:.3g} V before clipping; {view.n_samples} samples, {how}",
-        fontsize=8,
-        loc="right",
+        fontsize=FONT_PT["title"],
+        loc="left",
     )
     for a in ax:
         a.grid(True, alpha=0.3)
+    handles, labels = [], []
+    for a in ax:
+        h, lab = a.get_legend_handles_labels()
+        handles += h
+        labels += lab
+    legend_below(fig, handles, labels, ncol=4)
     if title:
-        fig.suptitle(title)
+        title_top(fig, title)
+    fonts(fig)
     return fig
 
 
