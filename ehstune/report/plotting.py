@@ -20,10 +20,10 @@ from .style import FONT_PT
 
 
 def fonts(fig: plt.Figure) -> None:
-    """At least the report's font sizes (:data:`~ehstune.report.style.FONT_PT`) for the
-    tick labels, axis labels and axes titles of ``fig``."""
+    """At least the report's font sizes (:data:`~ehstune.report.style.FONT_PT`) for the axis
+    labels and axes titles of ``fig``. Tick labels keep matplotlib's default (10 pt, above
+    ``FONT_PT["tick"]``): ``tick_params`` would rebuild every tick before the draw."""
     for ax in fig.axes:
-        ax.tick_params(which="both", labelsize=FONT_PT["tick"])
         for lab in (ax.xaxis.label, ax.yaxis.label):
             lab.set_fontsize(max(FONT_PT["label"], lab.get_fontsize()))
         for t in (ax.title, ax._left_title, ax._right_title):  # type: ignore[attr-defined]

@@ -139,7 +139,7 @@ def plant_lanes_fx(w, h, substeps, nom):
             E.set_plant_effects(w, l, L, E.plant_lane_effects(w, l, L, h, ORDER, pc))
 
 
-@nb.njit(cache={cache}, parallel=True, nogil=True, error_model="numpy", boundscheck=False)
+@nb.njit(cache={cache}, parallel={parallel}, nogil=True, error_model="numpy", boundscheck=False)
 def batch(nom, p, true_p, scen, fxs, keys, sens, gains, govs, events, refp, ts, n_steps,
           substeps, k_skip, theta_lim, rec, decim, trace, out):
     """S scenarios x G gain rows (run r = gain r // S, scenario r % S), blocks of L lanes;
@@ -309,6 +309,10 @@ def source(spec: ControllerSpec, cache: bool = True, flags: LoopFlags = IDEAL) -
         ndel=int(flags.delay_rows),
         load=bool(flags.load),
         phases=bool(flags.phases),
+        # the per-phase loops (a report's or simulate's few runs, rarely more than one block
+        # of lanes) compile without numba's parallel lowering: about 40 % less compile time;
+        # the tuning loops keep prange over blocks
+        parallel="False" if flags.phases else "True",
         gov=bool(flags.governor),
         gov_state=rows("V0", NGS),
         gov_params=rows("GP0", NGP),
