@@ -31,8 +31,8 @@ from ehstune.tune.pareto import paired_test
 CONTROLLERS = ("stabc", "bsmc", "stabc_aw", "pidf")
 
 
-def _case(n: int = 4) -> TraceCase:
-    t = np.arange(3000) * 1e-4
+def _case(n: int = 4, samples: int = 3000) -> TraceCase:
+    t = np.arange(samples) * 1e-4
     theta_d = np.radians(17.0) * np.sin(10.0 * t)
     frame = pd.DataFrame(
         {"t": t, "theta": theta_d + 1e-3, "theta_d": theta_d, "e": 1e-3 + 0 * t,
@@ -92,6 +92,7 @@ def _check_layout(fig: Figure, min_axes_share: float) -> None:
 @pytest.mark.parametrize("n", [1, 4])
 def test_response_figure_fills_its_width_with_legible_legend_and_titles(n: int) -> None:
     fig = case_figure(_case(n), 10.0)
+    assert "min/max" not in fig.axes[-1].get_xlabel()  # every sample drawn
     assert fig.get_size_inches()[0] * DPI == pytest.approx(765)
     for ax in fig.axes:  # every panel spans the figure's width but its margins
         assert ax.get_position().width * 8.5 >= 7.0
@@ -100,6 +101,16 @@ def test_response_figure_fills_its_width_with_legible_legend_and_titles(n: int) 
     assert titles[0].startswith("STABC: peak |u_cmd| 12 V before clipping, saturated 7.6 %")
     texts = [t.get_text() for t in fig.legends[0].get_texts()]
     assert "STABC: RMS 0.237°, max 1.31°, chattering 0.122 V²" in texts
+    plt.close(fig)
+
+
+def test_long_response_names_its_bins_once_and_keeps_every_title_inside() -> None:
+    fig = case_figure(_case(4, 100_000), 10.0)  # 10 s: drawn as 2 000 min/max bins
+    _check_layout(fig, 0.8)
+    assert (
+        fig.axes[-1].get_xlabel() == "time [s]; u drawn as min/max of 2000 bins of 100000 samples"
+    )
+    assert all("bins" not in ax._left_title.get_text() for ax in fig.axes)  # type: ignore[attr-defined]
     plt.close(fig)
 
 

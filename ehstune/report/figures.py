@@ -288,6 +288,14 @@ def case_figure(case: TraceCase, u_max: float) -> plt.Figure:
     ax[0].set_ylabel(axis_label("θ, θd", "deg"))
     ax[1].set_ylabel(axis_label("error e", "deg"))
     ax[2].set_ylabel(axis_label("torque τL", "N·m"))
+    bands = {(len(t), t.n_samples) for t in case.traces.values() if not t.full_rate}
+    # the binning every trace shares goes under the time axis, once (a panel title that held
+    # it would not fit the width)
+    shared = (
+        f"min/max of {len(first)} bins of {first.n_samples} samples"
+        if len(bands) == 1 and not any(t.full_rate for t in case.traces.values())
+        else None
+    )
     for k, c in enumerate(ctrls):
         tr, a = case.traces[c], ax[3 + k]
         draw_channel(a, tr, "u", color=colour(c), lw=0.4)
@@ -296,14 +304,15 @@ def case_figure(case: TraceCase, u_max: float) -> plt.Figure:
         a.set_ylabel(axis_label(f"u {label(c)}", "V"))
         peak = tr.peak_abs("u_cmd") if len(tr) else math.nan
         sat = case.metrics[c]["saturation"]
-        how = "" if tr.full_rate else f"; min/max of {len(tr)} bins of {tr.n_samples} samples"
+        band = "" if tr.full_rate else f"min/max of {len(tr)} bins of {tr.n_samples} samples"
+        how = f"; {band}" if band and band != shared else ""
         a.set_title(
             f"{label(c)}: peak |u_cmd| {fmt(peak, 'V')} before clipping, saturated "
             f"{100 * sat:.1f} % of samples{how}",
             fontsize=FONT_PT["title"],
             loc="left",
         )
-    ax[-1].set_xlabel(axis_label("time", "s"))
+    ax[-1].set_xlabel(axis_label("time", "s") + (f"; u drawn as {shared}" if shared else ""))
     for a in ax:
         a.grid(True, alpha=0.3, lw=0.4)
     handles, labels = ax[0].get_legend_handles_labels()
