@@ -108,7 +108,8 @@ def test_long_response_names_its_bins_once_and_keeps_every_title_inside() -> Non
     fig = case_figure(_case(4, 100_000), 10.0)  # 10 s: drawn as 2 000 min/max bins
     _check_layout(fig, 0.8)
     assert (
-        fig.axes[-1].get_xlabel() == "time [s]; u drawn as min/max of 2000 bins of 100000 samples"
+        fig.axes[-1].get_xlabel()
+        == "time [s]; every trace drawn as min/max of 2000 bins of 100000 samples"
     )
     assert all("bins" not in ax._left_title.get_text() for ax in fig.axes)  # type: ignore[attr-defined]
     plt.close(fig)

@@ -312,7 +312,9 @@ def case_figure(case: TraceCase, u_max: float) -> plt.Figure:
             fontsize=FONT_PT["title"],
             loc="left",
         )
-    ax[-1].set_xlabel(axis_label("time", "s") + (f"; u drawn as {shared}" if shared else ""))
+    ax[-1].set_xlabel(
+        axis_label("time", "s") + (f"; every trace drawn as {shared}" if shared else "")
+    )
     for a in ax:
         a.grid(True, alpha=0.3, lw=0.4)
     handles, labels = ax[0].get_legend_handles_labels()
