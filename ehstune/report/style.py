@@ -1,4 +1,5 @@
-"""How a controller is shown in a report: its label and colour, and the order of controllers.
+"""How a report shows things: controllers (label, colour, order) and figure fonts (units:
+:func:`ehstune.report.fmt.unit_text`).
 
 Every label and colour in ``ehstune.report`` comes from :func:`controller_style`, and every
 ordering of controllers from :func:`report_order`. A registered controller has its spec's label
@@ -14,6 +15,9 @@ from collections.abc import Iterable
 
 from ..controllers import REGISTRY, report_rank
 from ..controllers import controller_style as _registered_style
+
+#: Font sizes of the report's figures [pt] (at the saved DPI, 9 pt is 11 px at 90 dpi).
+FONT_PT: dict[str, float] = {"legend": 9, "tick": 9, "label": 10, "title": 9.5, "suptitle": 11}
 
 #: Colours for controllers this installation does not know (matplotlib's tab10).
 PALETTE: tuple[str, ...] = (
