@@ -229,6 +229,7 @@ REJECTIONS = [
     ("infinity", _set(["plant", "beta"], math.inf), r"plant\.beta: Input should be a finite"),
     ("out of range", _set(["gains", "k1"], -5.0), r"gains\.k1: Input should be greater than 0"),
     ("schema version", _set(["schema_version"], 1), r"unsupported schema version 1"),
+    ("float schema version", _set(["schema_version"], 2.0), r"unsupported schema version 2\.0 "),
     ("unknown option", _set(["options", "cross_term"], "x"), r"options\.cross_term: must be one"),
     ("derived eps", _set(["gains", "eps"], 0.3), r"gains\.eps: derived value"),
 ]  # fmt: skip

@@ -62,3 +62,33 @@ def test_missing_analysis_files_say_not_computed(
         "rms_error_deg / limit" in page
         and "×" not in page.split("### Physical")[0].split("### Recommended")[1]
     )
+
+
+@pytest.mark.parametrize(
+    ("name", "damage", "why"),
+    [
+        ("fronts.csv", b"controller,trial\nstabc,3\n", "header: missing column recommended"),
+        ("fronts.csv", b"\xff\xfe", "not valid UTF-8"),
+        ("dominance.csv", b'controller,hypervolume\n"stabc,1\n', "line 2: 1 fields, expected 2"),
+        ("dominance.csv", b"controller,hypervolume\nstabc,inf\n", "hypervolume: not a finite"),
+    ],
+)
+def test_a_damaged_table_is_an_unreadable_note(
+    tmp_path: Path, name: str, damage: bytes, why: str
+) -> None:
+    """fronts.csv and dominance.csv go through validated readers: a damaged one gives a
+    one-line "unreadable" note in its section and the rest of the page, no traceback."""
+    from ehstune.tune import resultstables
+    from ehstune.tune.resultsfiles import UnreadableFile
+
+    copy = tmp_path / "r"
+    shutil.copytree(ROOT / DIRS[0], copy)
+    good = findings_markdown([copy])
+    assert resultstables.read_fronts(copy) is not None
+    (copy / name).write_bytes(damage)
+    with pytest.raises(UnreadableFile, match=why):
+        (resultstables.read_fronts if name == "fronts.csv" else resultstables.read_dominance)(copy)
+    page = findings_markdown([copy])
+    note = [line for line in page.splitlines() if f"unreadable: {name}:" in line]
+    assert len(note) == 1 and why in note[0]
+    assert page.count("\n## ") == good.count("\n## ") and "### Sensitivity" in page

@@ -187,3 +187,17 @@ def test_relative_errors_reach_the_optimal_control_problem() -> None:
     res = compute_limit(study, "1", t_end=0.2)
     assert res.scenario["relative"] == {"beta": 0.2, "kt": -0.1}
     assert res.extra["replay_rms_error_deg"] == pytest.approx(res.rms_error_deg, rel=0.02)
+
+
+@pytest.mark.parametrize(("extra", "count"), [([], "1e+301"), (["--t-end", "0.2"], "2e+299")])
+def test_cli_names_the_control_interval_when_it_is_too_short(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], count: str
+) -> None:
+    """Too many intervals over the horizon is the interval's doing whether or not --t-end was
+    given: the message names --control-interval (it named --t-end)."""
+    study_file = tmp_path / "s.toml"
+    study_file.write_text('[study]\nname = "lim"\n[uncertainty]\nscenarios = 2\n', encoding="utf-8")
+    assert main(["limit", str(study_file), "--control-interval", "1e-300", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ehstune limit: error: --control-interval: 1e-300 s gives ")
+    assert f"{count} intervals" in err and "max 200000" in err and "\n" not in err

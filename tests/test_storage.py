@@ -237,3 +237,24 @@ def test_tune_waits_for_a_held_lock_and_says_who_holds_it(tmp_path: Path) -> Non
             tune.wait()
     assert f"held by pid {holder.pid} on " in line and "holding it for the test" in line, line
     assert count_complete(db, "rel/bsmc") == 2
+
+
+def test_one_line_is_one_function() -> None:
+    """``errors.one_line`` escapes line breaks in a text; the database-error helper of
+    ``tune.schema`` (an exception → its driver's message on one line) had the same name."""
+    import ast
+
+    import sqlalchemy.exc
+
+    from ehstune.tune import schema
+
+    root = Path(schema.__file__).parents[1]
+    defs = [
+        str(p.relative_to(root))
+        for p in sorted(root.rglob("*.py"))
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8")))
+        if isinstance(node, ast.FunctionDef) and node.name == "one_line"
+    ]
+    assert defs == ["errors.py"]
+    err = sqlalchemy.exc.OperationalError("SELECT 1", {}, Exception("disk I/O\nerror"))
+    assert schema.error_line(err) == "disk I/O error"

@@ -196,10 +196,12 @@ def solve_limit(
     hc = g.control_interval
     if not (math.isfinite(t_end) and t_end > 0.0):
         raise ConfigError("t_end", f"must be a finite number > 0 s (got {t_end!r})")
-    if t_end / hc > 200_000:
+    if t_end / hc > 200_000:  # the interval is too short for the horizon (default or given)
         n_max = 200_000
         raise ConfigError(
-            "t_end", f"{t_end:g} s is {t_end / hc:.4g} intervals of {hc:g} s (max {n_max})"
+            "control_interval",
+            f"{hc:g} s gives {t_end / hc:.4g} intervals over the {t_end:g} s horizon "
+            f"(max {n_max}): use a longer control interval or a shorter t_end",
         )
     n = round(t_end / hc)
     if n < 1 or abs(n * hc - t_end) > 1e-9 * max(1.0, t_end):

@@ -325,7 +325,7 @@ def parse_gains_file(text: str, source: str | None = None) -> GainsFile:
             "schema_version", "required key is missing (not an exported gains file?)", source
         )
     version = data["schema_version"]
-    if isinstance(version, bool) or version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:  # not 2.0, nor True
         raise _err(
             "schema_version",
             f"unsupported schema version {version!r} (this ehstune reads version {SCHEMA_VERSION})",

@@ -20,7 +20,7 @@ import pandas as pd
 
 from ..sim.metrics import METRICS
 from ..study import Study
-from ..tune import resultsfiles
+from ..tune import resultsfiles, resultstables
 from ..tune.results import EVALUATED_STATES, load_results
 from .fmt import fmt, pct, times
 from .limits import valve_text
@@ -147,10 +147,15 @@ def _trial_lines(
 
 
 def _recommended_lines(
-    fronts: pd.DataFrame | None, limit: dict[str, Any] | None, objectives: Sequence[str]
+    fronts: pd.DataFrame | None,
+    limit: dict[str, Any] | None,
+    objectives: Sequence[str],
+    bad: str = "",
 ) -> list[str]:
     out = ["### Recommended points (`fronts.csv`)", ""]
     if fronts is None:
+        if bad:
+            return [*out, f"`fronts.csv`: {bad}.", ""]
         return [*out, "No `fronts.csv`: the report has not been written.", ""]
     rec = fronts[fronts["recommended"]]
     cols = _metric_columns(rec, objectives)
@@ -267,10 +272,13 @@ def _worst_lines(directory: Path, controllers: list[str]) -> list[str]:
 
 def _dominance_lines(directory: Path, controllers: list[str]) -> list[str]:
     out = ["### Fronts (`dominance.csv`)", ""]
-    path = directory / "dominance.csv"
-    if not path.is_file():
-        return [*out, "No `dominance.csv`: not computed.", ""]
-    dom = pd.read_csv(path)
+    dom, bad = _optional(resultstables.read_dominance, directory)
+    if dom is None:
+        return [
+            *out,
+            f"`dominance.csv`: {bad}." if bad else "No `dominance.csv`: not computed.",
+            "",
+        ]
     others = [c for c in controllers if c in dom.columns]
     rows = []
     for rec in dom.to_dict("records"):
@@ -314,7 +322,7 @@ def study_findings(directory: str | Path) -> list[str]:
     controllers = [str(c) for c in meta.get("controllers") or res.study.study.controllers]
     objectives = list(res.study.objectives.names)
     trials = res.trials
-    fronts = pd.read_csv(d / "fronts.csv") if (d / "fronts.csv").is_file() else None
+    fronts, fronts_bad = _optional(resultstables.read_fronts, d)
     limit, limit_bad = _optional(resultsfiles.read_limit, d)
     shown = d.as_posix()
     out = [f"## `{shown}`", ""]
@@ -323,7 +331,7 @@ def study_findings(directory: str | Path) -> list[str]:
     out += _study_lines(res.study, len(res.scenarios), controllers)
     out += _decision_lines(d)
     out += _trial_lines(trials, controllers, fronts, objectives)
-    out += _recommended_lines(fronts, limit, objectives)
+    out += _recommended_lines(fronts, limit, objectives, fronts_bad)
     out += _limit_lines(limit, limit_bad)
     out += _worst_lines(d, controllers)
     out += _dominance_lines(d, controllers)

@@ -20,7 +20,7 @@ from ..credentials import hide_secrets, is_redacted, redact_url
 from ..errors import ConfigError, StorageError
 
 
-def one_line(err: BaseException, limit: int = 200) -> str:
+def error_line(err: BaseException, limit: int = 200) -> str:
     """``err`` as one short line: the database's own message where optuna or SQLAlchemy
     wrapped it (their messages span several lines)."""
     inner: BaseException = err
@@ -32,9 +32,9 @@ def one_line(err: BaseException, limit: int = 200) -> str:
 
 
 def db_message(err: BaseException, url: str) -> str:
-    """:func:`one_line` of ``err`` with the passwords of ``url`` masked, and where the
+    """:func:`error_line` of ``err`` with the passwords of ``url`` masked, and where the
     password was masked in ``url`` itself, where the real one is read from."""
-    text = hide_secrets(one_line(err), url)
+    text = hide_secrets(error_line(err), url)
     if is_redacted(url):
         text += (
             " (the URL's password is not stored: it is read from PGPASSWORD or ~/.pgpass, "
