@@ -136,3 +136,18 @@ def test_noise_channels_and_exact_speed() -> None:
     assert thm == 0.1 + 1e-4 * n[0]
     assert omm == 2.0 + 1e-2 * n[1]
     assert (p1m, p2m) == (5e6 + 1e5 * n[2], 4e6 + 1e5 * n[3])
+
+
+def test_noise_key_in_python_is_the_compiled_one() -> None:
+    """``noise_key`` is computed in Python (no compiled code to load for a scenario set): the
+    same bits as the compiled SplitMix64 key, over the edges and random seeds and indexes."""
+    from ehstune.sim.noise import _noise_key
+
+    rng = np.random.default_rng(20)
+    edges = [0, 1, 2**32 - 1, 2**63 - 1, 2**63, 2**64 - 1]
+    pairs = [(s, i) for s in edges for i in edges]
+    pairs += [(int(s), int(i)) for s, i in rng.integers(0, 2**64, (200, 2), dtype=np.uint64)]
+    for s, i in pairs:
+        key = noise_key(s, i)
+        assert isinstance(key, np.uint64)
+        assert key == _noise_key(np.uint64(s), np.uint64(i)), (s, i)

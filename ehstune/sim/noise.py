@@ -50,15 +50,28 @@ def _noise_key(seed: np.uint64, index: np.uint64) -> np.uint64:
     return mix64(k ^ (index * _GAMMA + np.uint64(1)))
 
 
+_MASK = (1 << 64) - 1
+
+
+def _mix64_int(z: int) -> int:
+    """:func:`mix64` on a Python int in [0, 2^64) (the same wrap-around arithmetic)."""
+    z = ((z ^ (z >> 30)) * int(_M1)) & _MASK
+    z = ((z ^ (z >> 27)) * int(_M2)) & _MASK
+    return z ^ (z >> 31)
+
+
 def noise_key(seed: int, index: int) -> np.uint64:
     """Key of the noise stream of scenario ``index`` of a study seeded with ``seed``.
 
     Keys are ``numpy.uint64``: pass them on as such (numba boxes a returned uint64 as a Python
-    int, which a later call could type as int64).
+    int, which a later call could type as int64). Computed in Python, bit for bit what the
+    compiled :func:`_noise_key` gives (``tests/test_sensors.py``): a scenario set is built
+    without loading any compiled code.
     """
     if not (0 <= seed < 2**64 and 0 <= index < 2**64):
         raise ValueError("seed and index must be in [0, 2**64)")
-    return np.uint64(_noise_key(np.uint64(seed), np.uint64(index)))
+    k = _mix64_int((seed * int(_GAMMA) + 0x2545F4914F6CDD1D) & _MASK)
+    return np.uint64(_mix64_int(k ^ ((index * int(_GAMMA) + 1) & _MASK)))
 
 
 @nb.njit(cache=True, inline="always")

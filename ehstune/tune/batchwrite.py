@@ -116,7 +116,9 @@ def _claim_rdb(
             )
             out += [(int(tid), first + i) for i, tid in enumerate(ids)]
         ids = [tid for tid, _ in out]
-        _upsert(session, models.TrialSystemAttributeModel, {t: dict(attrs) for t in ids})
+        # new trials have no attributes yet; queued ones may (a retried trial's)
+        have = None if waiting else set[tuple[int, str]]()
+        _upsert(session, models.TrialSystemAttributeModel, {t: dict(attrs) for t in ids}, have)
         hb = models.TrialHeartbeatModel.__table__
         beats = [{"trial_id": t, "heartbeat": sqlalchemy.func.now()} for t in ids]
         session.execute(sqlalchemy.insert(hb).values(beats))
@@ -200,6 +202,10 @@ def _publish_rdb(
         now = dt.datetime.now()
         sys_attrs: dict[int, dict[str, Any]] = {}
         user_attrs: dict[int, dict[str, Any]] = {}
+        # the rows the storage holds: ``old`` is the trial as stored, and a RUNNING trial
+        # (locked above) is written by its owner only
+        have_sys: set[tuple[int, str]] = set()
+        have_user: set[tuple[int, str]] = set()
         params: list[dict[str, Any]] = []
         values: list[dict[str, Any]] = []
         finished: list[dict[str, Any]] = []
@@ -217,6 +223,8 @@ def _publish_rdb(
                 })  # fmt: skip
             sys_attrs[tid] = _diff(old.system_attrs, new.system_attrs)
             user_attrs[tid] = _diff(old.user_attrs, new.user_attrs)
+            have_sys.update((tid, k) for k in old.system_attrs)
+            have_user.update((tid, k) for k in old.user_attrs)
             if new.state.is_finished():
                 for objective, v in enumerate(new.values or []):
                     stored, kind = models.TrialValueModel.value_to_stored_repr(v)
@@ -232,18 +240,10 @@ def _publish_rdb(
             session.execute(sqlalchemy.insert(models.TrialParamModel.__table__), params)
         if values:
             session.execute(sqlalchemy.insert(models.TrialValueModel.__table__), values)
-        _upsert(session, models.TrialSystemAttributeModel, sys_attrs)
-        _upsert(session, models.TrialUserAttributeModel, user_attrs)
+        _upsert(session, models.TrialSystemAttributeModel, sys_attrs, have_sys)
+        _upsert(session, models.TrialUserAttributeModel, user_attrs, have_user)
         if finished:
-            session.execute(
-                sqlalchemy.update(T)
-                .where(T.c.trial_id == sqlalchemy.bindparam("b_id"))
-                .values(
-                    state=sqlalchemy.bindparam("b_state"),
-                    datetime_complete=sqlalchemy.bindparam("b_done"),
-                ),
-                finished,
-            )
+            _finish(session, finished)
         if study_attrs:
             m = models.StudySystemAttributeModel.__table__
             have = set(
@@ -269,24 +269,47 @@ def _publish_rdb(
     return skipped
 
 
+def _finish(session: Any, finished: Sequence[Mapping[str, Any]]) -> None:
+    """Set the state and completion time of many trials with one UPDATE statement per state
+    (the times a CASE on the trial id): an executemany UPDATE is one round trip per row on
+    some drivers (psycopg2), which on a busy server cost more than the rest of the write."""
+    T = models.TrialModel.__table__
+    by_state: dict[TrialState, list[Mapping[str, Any]]] = {}
+    for f in finished:
+        by_state.setdefault(f["b_state"], []).append(f)
+    for state, rows in by_state.items():
+        done = {
+            f["b_id"]: sqlalchemy.literal(f["b_done"], T.c.datetime_complete.type) for f in rows
+        }
+        session.execute(
+            sqlalchemy.update(T)
+            .where(T.c.trial_id.in_([f["b_id"] for f in rows]))
+            .values(state=state, datetime_complete=sqlalchemy.case(done, value=T.c.trial_id))
+        )
+
+
 def _upsert(
     session: Any,
     model: type[models.TrialSystemAttributeModel] | type[models.TrialUserAttributeModel],
     attrs: Mapping[int, Mapping[str, Any]],
+    have: set[tuple[int, str]] | None = None,
 ) -> None:
     """Set the attributes ``attrs`` (trial id → key → value) of ``model``'s table: existing
-    rows are updated, missing ones inserted (two statements, each for many rows)."""
+    rows are updated, missing ones inserted (two statements, each for many rows). ``have``:
+    the (trial id, key) rows the table holds for these trials, when the caller knows them;
+    else they are read."""
     attrs = {t: a for t, a in attrs.items() if a}
     if not attrs:
         return
     table = model.__table__
-    have = set(
-        session.execute(
-            sqlalchemy.select(table.c.trial_id, table.c.key).where(
-                table.c.trial_id.in_(list(attrs))
-            )
-        ).all()
-    )
+    if have is None:
+        have = set(
+            session.execute(
+                sqlalchemy.select(table.c.trial_id, table.c.key).where(
+                    table.c.trial_id.in_(list(attrs))
+                )
+            ).all()
+        )
     ins, upd = [], []
     for tid, kv in attrs.items():
         for k, v in kv.items():

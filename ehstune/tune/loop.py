@@ -188,7 +188,8 @@ def run_worker(
         while True:
             stop.check()
             with clock("storage"):
-                fail_stale_trials(s, storage, GRACE_S)
+                if mirror.running():  # as of the last sync: a new one is seen a round later
+                    fail_stale_trials(s, storage, GRACE_S)
                 with claim_lock(storage, name):
                     mirror.sync()
                     done, running, feas = counts(mirror.study)

@@ -106,6 +106,12 @@ class Mirror:
     def n_trials(self) -> int:
         return len(self._mem.get_all_trials(self._sid, deepcopy=False))
 
+    def running(self) -> int:
+        """How many trials the copy holds RUNNING (as of the last :meth:`sync`)."""
+        return len(
+            self._mem.get_all_trials(self._sid, deepcopy=False, states=(TrialState.RUNNING,))
+        )
+
     def sync(self) -> None:
         """Read the trials created in the storage since the last sync and the current state
         of those the copy holds unfinished; the study's system attributes too."""

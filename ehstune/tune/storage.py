@@ -145,7 +145,7 @@ def open_storage(url: str, *, create: bool = True) -> Storage:
                 heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(
                     max_retry=MAX_RETRY
                 ),
-                skip_table_creation=not create,
+                skip_table_creation=True,  # complete_schema made (or checked) every table
             )
             if database is not None and create:
                 _fast_sqlite(storage)  # under the lock: see _fast_sqlite
@@ -236,10 +236,9 @@ class BatchHeartbeat:
     def _beat(self) -> None:
         from .batchwrite import beat
 
-        while True:
+        # the claim wrote the first heartbeat: the next one is due an interval later
+        while not self._stop.wait(HEARTBEAT_S):
             beat(self._storage, self._ids)  # one transaction for the whole batch
-            if self._stop.wait(HEARTBEAT_S):
-                return
 
     def __enter__(self) -> BatchHeartbeat:
         self._thread.start()
