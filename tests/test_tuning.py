@@ -302,3 +302,48 @@ def test_four_workers_on_postgresql(tmp_path: Path) -> None:
                 optuna.delete_study(study_name=f"{name}/{c}", storage=url)
             except KeyError:
                 pass
+
+
+def test_study_attributes_are_written_once_and_checked(tmp_path: Path) -> None:
+    """Each study holds its objective, gain and constraint names, optuna's metric names and the
+    evaluation digest after a run (written in one transaction per study); a resume writes
+    none of them again, and a refused resume (another digest) writes nothing."""
+    import sqlalchemy
+    from sqlalchemy.engine import Engine
+
+    from ehstune.controllers import get
+    from ehstune.tune.evaluation import constraint_keys
+
+    path = write_tiny(tmp_path, trials=3, controllers='["bsmc", "stabc"]')
+    root = str(tmp_path / "res")
+    study = load_study(path)
+    tune(study, TuneOptions(results_root=root), quiet=True)
+    url = f"sqlite:///{tmp_path / 'res' / 'tiny' / 'study.db'}"
+    before: dict[str, dict[str, object]] = {}
+    for c in ("bsmc", "stabc"):
+        s = optuna.load_study(study_name=f"tiny/{c}", storage=url)
+        assert s.metric_names == list(study.objectives.names)
+        assert s.user_attrs["objectives"] == list(study.objectives.names)
+        assert s.user_attrs["gain_names"] == list(get(c).gain_names)
+        assert s.user_attrs["constraint_names"] == constraint_keys(study, c)
+        assert len(s.user_attrs["evaluation_digest"]) == 64
+        before[c] = s.user_attrs
+    writes: list[str] = []
+
+    def _count(conn: object, cur: object, stmt: str, *args: object) -> None:
+        if stmt.lstrip().upper().startswith(("INSERT INTO STUDY", "UPDATE STUDY")):
+            writes.append(stmt)
+
+    sqlalchemy.event.listen(Engine, "before_cursor_execute", _count)
+    try:
+        tune(study, TuneOptions(results_root=root), quiet=True)  # target reached: a resume
+        assert writes == []
+        path.write_text(path.read_text() + '\n[objectives]\nnames = ["rms_error_deg"]\n')
+        with pytest.raises(ConfigError, match="'tiny/bsmc' evaluated differently"):
+            tune(load_study(path), TuneOptions(results_root=root), quiet=True)
+        assert writes == []
+    finally:
+        sqlalchemy.event.remove(Engine, "before_cursor_execute", _count)
+    for c in ("bsmc", "stabc"):
+        s = optuna.load_study(study_name=f"tiny/{c}", storage=url)
+        assert s.user_attrs == before[c]

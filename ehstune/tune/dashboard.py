@@ -13,14 +13,12 @@ from __future__ import annotations
 
 import logging
 import threading
-import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from socketserver import BaseServer
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, make_server
 
-import optuna
 from optuna.trial import Trial
 
 from ..credentials import redact_url
@@ -44,16 +42,6 @@ def record_constraints(trial: Trial, constraints: Mapping[str, float]) -> None:
         trial.set_constraint(name, value)
     values = [float(v) for v in constraints.values()]
     trial.storage.set_trial_system_attr(trial._trial_id, DASHBOARD_CONSTRAINTS_KEY, values)
-
-
-def describe_study(s: optuna.Study, objectives: Sequence[str], constraints: Sequence[str]) -> None:
-    """Name the objectives (``set_metric_names``) and record the order of the constraint list."""
-    if s.metric_names != list(objectives):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            s.set_metric_names(list(objectives))
-    if s.user_attrs.get("constraint_names") != list(constraints):
-        s.set_user_attr("constraint_names", list(constraints))
 
 
 def dashboard_storage(results: str | Path | None = None, storage: str | None = None) -> str:

@@ -35,7 +35,6 @@ from ..study import Study
 from .baseline import ensure_baselines
 from .capacity import check_workers
 from .clock import Clock
-from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
 from .loop import make_sampler, run_worker, sampler_seed
@@ -45,6 +44,7 @@ from .records import counts, study_name
 from .results import IDEAL_DIR, build_meta, write_results
 from .signals import StopSignals
 from .storage import open_storage, storage_errors, storage_url
+from .studyattrs import describe, expected_attrs
 from .workers import EvaluationPool
 
 __all__ = [
@@ -78,10 +78,14 @@ class TuneOptions:
             raise ConfigError("seed", "must be in [0, 2^32)")
 
 
-def create_studies(study: Study, storage: BaseStorage) -> dict[str, optuna.Study]:
-    """Create (or load) one optuna study per controller."""
+def create_studies(study: Study, storage: BaseStorage, digest: str) -> dict[str, optuna.Study]:
+    """Create (or load) one optuna study per controller, with its attributes
+    (:mod:`.studyattrs`: objective, gain and constraint names, ``digest``, the
+    :func:`evaluation_digest`). Raises ``ConfigError`` when a stored study was evaluated
+    otherwise (another digest); nothing is written then."""
     out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
+    plan = {}
     for c in study.study.controllers:
         s = optuna.create_study(
             storage=storage,
@@ -89,10 +93,11 @@ def create_studies(study: Study, storage: BaseStorage) -> dict[str, optuna.Study
             directions=directions,
             load_if_exists=True,
         )
-        if "gain_names" not in s.user_attrs:
-            s.set_user_attr("objectives", list(study.objectives.names))
-            s.set_user_attr("gain_names", list(get(c).gain_names))
         out[c] = s
+        names = study.objectives.names
+        expected = expected_attrs(names, get(c).gain_names, constraint_keys(study, c))
+        plan[c] = (s._study_id, s.study_name, expected)
+    describe(storage, plan, digest)
     return out
 
 
@@ -136,20 +141,6 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
     cfg.pop("report")
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
-
-
-def _check_same_evaluation(studies: dict[str, optuna.Study], digest: str) -> None:
-    for s in studies.values():
-        old = s.user_attrs.get("evaluation_digest")
-        if old is None:
-            s.set_user_attr("evaluation_digest", digest)
-        elif old != digest:
-            raise ConfigError(
-                "study",
-                f"storage already holds {s.study_name!r} evaluated differently (changed seed, "
-                "[uncertainty], [plant], [simulation], [reference], [objectives], [stability] "
-                "or [search]); use a new study name or storage",
-            )
 
 
 def _write(
@@ -228,10 +219,7 @@ def _tune_one(
         storage = open_storage(url)
         scenarios = study.scenario_set()
         bounds = estimate_study_bounds(study)
-        studies = create_studies(study, storage)
-        _check_same_evaluation(studies, evaluation_digest(study, scenarios))
-        for c, s in studies.items():  # after the check: names must match the stored trials
-            describe_study(s, study.objectives.names, constraint_keys(study, c))
+        studies = create_studies(study, storage, evaluation_digest(study, scenarios))
         try:
             with TuneProgress(study, target, quiet, tag) as bar:
                 ensure_baselines(study, studies, scenarios, bounds, clock)
