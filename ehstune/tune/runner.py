@@ -39,7 +39,6 @@ from .adaptivefinal import fill_first_scenarios, on_final_set
 from .baseline import ensure_baselines
 from .capacity import check_workers
 from .clock import Clock
-from .dashboard import describe_study
 from .evaluation import constraint_keys
 from .frame import trials_frame
 from .loop import make_sampler, replicate_seeds, run_worker, sampler_seed
@@ -49,6 +48,7 @@ from .records import counts, study_name
 from .results import IDEAL_DIR, build_meta, write_results
 from .signals import StopSignals
 from .storage import open_storage, storage_errors, storage_url
+from .studyattrs import describe, expected_attrs
 from .workers import EvaluationPool
 
 __all__ = [
@@ -86,11 +86,15 @@ class TuneOptions:
 
 
 def create_studies(
-    study: Study, storage: BaseStorage, replicate: int = 0
+    study: Study, storage: BaseStorage, digest: str, replicate: int = 0
 ) -> dict[str, optuna.Study]:
-    """Create (or load) one optuna study per controller (of replicate ``replicate``)."""
+    """Create (or load) one optuna study per controller (of replicate ``replicate``), with its
+    attributes (:mod:`.studyattrs`: objective, gain and constraint names, ``digest``, the
+    :func:`evaluation_digest`). Raises ``ConfigError`` when a stored study was evaluated
+    otherwise (another digest); nothing is written then."""
     out: dict[str, optuna.Study] = {}
     directions: list[StudyDirection] = [StudyDirection.MINIMIZE] * len(study.objectives.names)
+    plan = {}
     for c in study.study.controllers:
         s = optuna.create_study(
             storage=storage,
@@ -98,10 +102,11 @@ def create_studies(
             directions=directions,
             load_if_exists=True,
         )
-        if "gain_names" not in s.user_attrs:
-            s.set_user_attr("objectives", list(study.objectives.names))
-            s.set_user_attr("gain_names", list(get(c).gain_names))
         out[c] = s
+        names = study.objectives.names
+        expected = expected_attrs(names, get(c).gain_names, constraint_keys(study, c))
+        plan[c] = (s._study_id, s.study_name, expected)
+    describe(storage, plan, digest)
     return out
 
 
@@ -148,20 +153,6 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
         cfg.pop("adaptive", None)
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
-
-
-def _check_same_evaluation(studies: dict[str, optuna.Study], digest: str) -> None:
-    for s in studies.values():
-        old = s.user_attrs.get("evaluation_digest")
-        if old is None:
-            s.set_user_attr("evaluation_digest", digest)
-        elif old != digest:
-            raise ConfigError(
-                "study",
-                f"storage already holds {s.study_name!r} evaluated differently (changed seed, "
-                "[uncertainty], [plant], [simulation], [reference], [objectives], [stability] "
-                "or [search]); use a new study name or storage",
-            )
 
 
 def _write(
@@ -261,12 +252,8 @@ def _tune_one(
         storage = open_storage(url)
         scenarios = study.scenario_set()
         bounds = estimate_study_bounds(study)
-        studies = [create_studies(study, storage, r) for r in range(n_rep)]
         digest = evaluation_digest(study, scenarios)
-        for reps in studies:
-            _check_same_evaluation(reps, digest)
-            for c, s in reps.items():  # after the check: names must match the stored trials
-                describe_study(s, study.objectives.names, constraint_keys(study, c))
+        studies = [create_studies(study, storage, digest, r) for r in range(n_rep)]
         mirrors: list[dict[str, Mirror]] = []
         try:
             ensure_baselines(study, studies[0], scenarios, bounds, clock)
