@@ -109,6 +109,9 @@ def _rhs(
         0.0,
         p[5],
         p[6],
+        np.inf,  # no spool stops or rate limit: identify does not estimate them yet
+        np.inf,
+        False,
         c[0],
         c[1],
         p[2],
