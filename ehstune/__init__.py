@@ -83,6 +83,9 @@ _LAZY: dict[str, tuple[str, str]] = {
     "tune": ("tune.runner", "tune"),
     "Results": ("tune.results", "Results"),
     "load_results": ("tune.results", "load_results"),
+    "Decision": ("decide.choose", "Decision"),
+    "decide": ("decide.run", "decide"),
+    "read_decision": ("decide.decisionfile", "read_decision"),
     "write_report": ("report.render", "write_report"),
     "build_report": ("report.build", "build_report"),
     "Controller": ("deploy.runtime", "Controller"),
@@ -115,6 +118,9 @@ if TYPE_CHECKING:
     from .controllers import names as controller_names
     from .controllers import register as register_controller
     from .controllers import unregister as unregister_controller
+    from .decide.choose import Decision
+    from .decide.decisionfile import read_decision
+    from .decide.run import decide
     from .deploy.exportdir import ExportSummary, export_from_gains, export_from_results
     from .deploy.gainsfile import GainsFile, GainsFileError, load_gains_file
     from .deploy.runtime import Controller
@@ -177,6 +183,7 @@ __all__ = [
     "ConfigError",
     "Controller",
     "ControllerSpec",
+    "Decision",
     "EhstuneError",
     "ExportSummary",
     "FixedScenario",
@@ -215,6 +222,7 @@ __all__ = [
     "constraint_values",
     "controller_names",
     "controller_style",
+    "decide",
     "estimate_bounds",
     "estimate_study_bounds",
     "export_from_gains",
@@ -227,6 +235,7 @@ __all__ = [
     "make_gains",
     "paper_gains",
     "parse_study",
+    "read_decision",
     "register_controller",
     "registered",
     "resolve_gains",

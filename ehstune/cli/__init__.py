@@ -51,6 +51,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "tune",
         "run or resume a tuning study; --trials is the total target per controller",
     ),
+    "decide": (
+        "decide",
+        "decide what to deploy: every front point re-simulated on a validation set",
+    ),
     "export": (
         "export",
         "export tuned gains: gains.json (SHA-256 sealed) and C99 controller code",
