@@ -1,7 +1,14 @@
 """The numbers behind a report's decision, measured on the results directory.
 
-For each controller with a recommended point: that point as a
-:class:`~ehstune.report.decision.Candidate`, its first objective on every scenario of the
+**The decision** is the validated one of :mod:`ehstune.decide` (every front point of every
+controller re-simulated on a validation set the tuner never saw; the rule of
+:mod:`ehstune.decide.choose`): read from ``decision.json`` when it is current, else computed
+through :func:`ehstune.decide.run.decide` and written there (with ``validation.parquet``), as
+``ehstune decide`` would. A report without re-simulation only reads it.
+
+**The recommended point of each front** (the ``[report]`` rule, ``knee`` by default) stays as
+a description of each front, not the decision. For each controller with a recommended
+point: that point as a :class:`~ehstune.report.decision.Candidate`, its first objective on every scenario of the
 study's set (from the report's re-simulation) and its rail-to-rail reversal rate, from one
 full-rate run on the scenario of the set where it saturates most. A recommended point that is
 not deployable gets a deployable alternative when its front has one: the front points below
@@ -20,6 +27,8 @@ import numpy as np
 import pandas as pd
 
 from ..controllers import Gains
+from ..decide.choose import Decision as DeployDecision
+from ..fileio import FileWriteError
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.simulation import run_batch, trace_frame
@@ -62,6 +71,36 @@ class Decision:
     gains: dict[str, Gains]  # controller → gains of its final candidate
     #: controller → the reference governor of its final candidate's trial (off: none runs)
     governors: dict[str, Governor] = field(default_factory=dict)
+    #: the validated decision (:mod:`ehstune.decide`), None when not available (``note``)
+    validated: DeployDecision | None = None
+    #: where ``validated`` comes from ("decision.json" | "computed") or why there is none
+    validated_note: str = ""
+
+
+def validated_decision(
+    d: ReportData, compute: bool, worst: bool
+) -> tuple[DeployDecision | None, str]:
+    """The validated decision of ``d``'s directory and where it comes from (module docstring);
+    (None, why) when it is not available."""
+    from ..decide.run import NoCandidates, current_decision, decide
+    from ..tune.resultsfiles import UnreadableFile
+
+    bad = ""
+    try:
+        dec = current_decision(d.path)
+    except UnreadableFile as err:
+        dec, bad = None, f"unreadable: {err}"
+    if dec is not None:
+        return dec, "decision.json"
+    if not compute:
+        return None, bad or "no current decision.json (run `ehstune decide`)"
+    try:
+        try:
+            return decide(d.path, worst=worst, write=True), "computed"
+        except FileWriteError:  # a results directory the report may not write into
+            return decide(d.path, worst=worst, write=False), "computed (not written)"
+    except NoCandidates as err:
+        return None, str(err)
 
 
 def _worst_of(v: np.ndarray) -> float:
@@ -139,8 +178,30 @@ def _paired(d: ReportData, cands: list[Candidate]) -> dict[tuple[str, str], Pair
     return out
 
 
+def _deployed_gains(d: ReportData, dec: DeployDecision) -> tuple[Gains, Governor] | None:
+    """The gains and governor of the validated decision's point (None: nothing deployed or
+    no such controller here)."""
+    from ..controllers import REGISTRY, get
+
+    if dec.controller is None or dec.controller not in REGISTRY or not dec.gains:
+        return None
+    try:
+        g = get(dec.controller).make_gains(dec.gains, d.study.options(dec.controller))
+        gov = d.study.governor
+        if gov.on and dec.governor:
+            gov = gov.with_params(dec.governor)
+    except (ValueError, TypeError):
+        return None
+    return g, gov
+
+
 def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> Decision:
-    """Measure every candidate, apply the rules and assess the chosen point."""
+    """The validated decision (computed when missing and ``d`` was re-simulated), then every
+    front's recommended point measured under the ``[report]`` rules as a description; the
+    box search of the old rule's choice runs only when there is no validated decision."""
+    validated, vnote = validated_decision(d, d.resim is not None, compute_worst)
+    if validated is not None:
+        compute_worst = False  # the validated numbers hold the box's worst cases
     thr = Thresholds.of(d.study.report)
     sim = d.resim.metrics if d.resim is not None else {}
     recs, finals, gains, alts = [], [], {}, {}
@@ -185,9 +246,13 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
                 else read_worst(d, c, cand.trial, gains[c], govs[c])
             )
     target = None
-    if choice.chosen is not None and choice.chosen.controller in gains and d.resim is not None:
+    deployed = _deployed_gains(d, validated) if validated is not None else None
+    if deployed is not None and d.resim is not None:
+        target = target_share(d, *deployed)
+    elif validated is None and choice.chosen is not None and d.resim is not None:
         c = choice.chosen.controller
-        target = target_share(d, gains[c], govs[c])
+        if c in gains:
+            target = target_share(d, gains[c], govs[c])
     return Decision(
         thresholds=thr,
         candidates=tuple(recs),
@@ -199,4 +264,6 @@ def make_decision(d: ReportData, s: Comparison, compute_worst: bool = True) -> D
         certificates=certificate_counts(d),
         gains=gains,
         governors=govs,
+        validated=validated,
+        validated_note=vnote,
     )
