@@ -5,6 +5,10 @@ never deployed)."""
 from __future__ import annotations
 
 import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -13,8 +17,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as hst
 
 from ehstune.decide.candidates import NEAR_FRONT_MAX, candidate_frame
-from ehstune.decide.choose import choose
-from ehstune.requirements import Requirements
+from ehstune.decide.choose import Decision, choose
+from ehstune.decide.decisionfile import read_decision
+from ehstune.decide.run import decide
+from ehstune.requirements import Requirements, ValidationConfig
 
 OBJS = ["rms_error_deg", "chattering", "saturation"]
 ORDER = ("bsmc", "stabc", "stabc_aw", "pidf")  # the registry's order
@@ -271,3 +277,124 @@ def test_no_feasible_trial_gives_no_candidates() -> None:
     c = candidate_frame(t, OBJS)
     assert c.empty and {"controller", "trial", "replicate"} <= set(c.columns)
     assert math.isnan(float("nan"))
+
+
+# ---- end to end ---------------------------------------------------------------------------
+
+TINY_DECIDE = """
+[study]
+name = "tinydec"
+seed = 3
+trials = 6
+population = 3
+controllers = ["bsmc", "pidf"]
+
+[simulation]
+duration = 0.2
+t_skip = 0.05
+
+[uncertainty]
+scenarios = 2
+delta_f = [-0.3, 0.3]
+
+[stability]
+constraint = "off"
+
+[validation]
+scenarios = 8
+corners = false
+top = 1
+worst_popsize = 1
+worst_maxiter = 1
+"""
+
+
+@pytest.mark.slow
+def test_cli_tune_decide_report(tmp_path: Path) -> None:
+    study = tmp_path / "tinydec.toml"
+    study.write_text(TINY_DECIDE)
+    root = tmp_path / "res"
+    run = [sys.executable, "-m", "ehstune"]
+    p = subprocess.run([*run, "tune", str(study), "--results", str(root), "--quiet"],
+                       capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    res = root / "tinydec"
+    p = subprocess.run([*run, "decide", str(res), "--no-worst"], capture_output=True, text=True,
+                       timeout=600)  # fmt: skip
+    dec = read_decision(res)
+    assert dec is not None and (res / "validation.parquet").is_file()
+    lines = p.stdout.splitlines()
+    if dec.controller is None:
+        assert p.returncode == 1 and lines[0] == "deploy: nothing (verdict none)"
+    else:
+        assert p.returncode == 0, p.stderr
+        assert lines[0] == f"deploy: {dec.controller} trial {dec.trial} (verdict {dec.verdict})"
+        assert lines[1].startswith("validated (max over the validation set): rms_error_deg ")
+        chosen = dec.candidate((dec.controller, int(dec.trial or 0), 0))
+        assert chosen is not None and chosen.deployable and chosen.dominated_by is None
+        assert dec.validation["total"] >= 8 and dec.margins is None  # --no-worst
+    assert lines[-1] == f"decision: {res / 'decision.json'}"
+    stamp = (res / "decision.json").stat().st_mtime_ns
+    p = subprocess.run([*run, "report", str(res), "--format", "md", "--no-worst"],
+                       capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    md = (res / "report.md").read_text()
+    assert (res / "decision.json").stat().st_mtime_ns == stamp  # current: read, not recomputed
+    head = md.split("## Decision", 1)[1]
+    want = "**No deployable point.**" if dec.controller is None else "**Deploy "
+    assert head.lstrip().startswith(want)
+    assert (
+        "(tuning / validated)" in head and "a description of the fronts, not the decision" in head
+    )
+
+
+def test_cli_decide_without_candidates(tmp_path: Path) -> None:
+    from synthetic_results import make_results_dir
+
+    config = {
+        "study": {"name": "nocand", "seed": 4, "trials": 2, "controllers": ["bsmc"]},
+        "simulation": {"duration": 0.2, "sample_time": 1e-4},
+        "uncertainty": {"scenarios": 2, "delta_f": [-0.2, 0.2]},
+        "stability": {"constraint": "off"},
+    }
+    path, _ = make_results_dir(tmp_path / "nocand", config)
+    t = pd.read_parquet(path / "trials.parquet")
+    t["feasible"] = False
+    t.to_parquet(path / "trials.parquet", index=False)
+    p = subprocess.run([sys.executable, "-m", "ehstune", "decide", str(path)],
+                       capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert p.returncode == 2 and p.stdout == ""
+    err = p.stderr.strip()
+    assert "\n" not in err and err.startswith("ehstune decide: error: ")
+    assert "no candidate: no controller has a feasible completed trial" in err
+    dec = read_decision(path)
+    assert dec is not None and dec.controller is None and dec.verdict == "none"
+
+
+@pytest.fixture(scope="module")
+def quickstart_decision(tmp_path_factory: pytest.TempPathFactory) -> Decision:
+    src = Path(__file__).resolve().parents[1] / "results" / "quickstart"
+    dst = tmp_path_factory.mktemp("qs") / "quickstart"
+    shutil.copytree(src, dst)
+    small = ValidationConfig(scenarios=16, corners=True, top=1, worst_popsize=2, worst_maxiter=2)
+    return decide(dst, worst=False, validation=small)
+
+
+@pytest.mark.slow
+def test_committed_quickstart_deploys_no_dominated_point(quickstart_decision: Decision) -> None:
+    d = quickstart_decision
+    assert d.controller is not None and d.verdict in ("clear", "equivalent")
+    ok = [c for c in d.candidates if c.deployable]
+    objs = ["rms_error_deg", "chattering", "saturation"]
+    F = {c.key: np.array([c.validated[m] for m in objs]) for c in ok}
+    mine = F[(d.controller, int(d.trial or 0), 0)]
+    assert not any(np.all(f <= mine) and np.any(f < mine) for f in F.values())
+    assert d.validated["saturation"] <= 0.5 and d.validated["rail_reversal_hz"] <= 100.0
+    # every feasible front point of every controller is a candidate: 14 + 10 + 9 + 56 front
+    # points, plus up to NEAR_FRONT_MAX second-layer points each
+    layers = [c.layer for c in d.candidates]
+    assert layers.count(1) == 89 and layers.count(2) == 4 * NEAR_FRONT_MAX
+    # the committed report deployed BSMC 156: a candidate, never the deployed point
+    bsmc = d.candidate(("bsmc", 156, 0))
+    assert bsmc is not None and (d.controller, d.trial) != ("bsmc", 156)
+    assert bsmc.tuning["chattering"] == pytest.approx(20.446, abs=1e-3)

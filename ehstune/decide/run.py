@@ -75,7 +75,10 @@ def candidates_of(res: Results) -> pd.DataFrame:
 
 def _margins(res: Results, d: Decision, row: pd.Series) -> dict[str, Any] | None:
     """The chosen point's margins on its worst validation scenario of the minimised metric."""
-    from .margins import margins as compute_margins
+    try:
+        from .margins import margins as compute_margins
+    except ImportError:  # margins not available in this installation
+        return None
     from .validation import candidate_gains
 
     rec_text = row.get(f"worst_{d.minimise}_scenario")

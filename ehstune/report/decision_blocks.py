@@ -1,9 +1,16 @@
-"""The decision section that opens a report: what to deploy, why, and how far to trust it."""
+"""The decision section that opens a report: what to deploy, why, and how far to trust it.
+
+The decision is the validated one (:mod:`ehstune.decide`, from ``decision.json``): headline,
+gains, replicate agreement, margins, and the candidates with their tuning-set and validated
+numbers side by side. The recommended point of each front under the ``[report]`` rule follows
+as a description of the fronts; it decides only when no validated decision is available.
+"""
 
 from __future__ import annotations
 
 import html
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +24,10 @@ from .evidence import Decision
 from .fmt import fmt, pct
 from .robustness import WorstCase
 from .style import label
+
+if TYPE_CHECKING:
+    from ..decide.choose import CandidateVerdict
+    from ..decide.choose import Decision as DeployDecision
 
 SIMULATION_ONLY = "no stability check: simulation only"
 
@@ -197,11 +208,216 @@ def _certificates(d: ReportData, dec: Decision) -> Block:
     return Block("ul", items=tuple(items))
 
 
+#: Candidates listed in the validated decision's table (all of them are in decision.json).
+MAX_CANDIDATE_ROWS = 12
+#: Margin names of :func:`ehstune.decide.margins.margins` → (what, unit).
+MARGINS = {
+    "delay_samples": ("extra loop delay", "samples"),
+    "flow_gain_scale": ("valve flow-gain scale", "×"),
+    "valve_bandwidth_hz": ("lowest valve bandwidth", "Hz"),
+    "valve_damping": ("lowest valve damping", ""),
+    "supply_drop_share": ("supply-pressure drop", "share"),
+}
+
+
+def _point(c: str | None, trial: int | None, rep: int | None, reps: int) -> str:
+    r = f", replicate {rep}" if reps > 1 else ""
+    return f"{label(c or '?')} trial {trial}{r}"
+
+
+def _v(x: float | None, m: str) -> str:
+    return fmt(math.nan if x is None else float(x), _unit(m))
+
+
+def _validated_headline(v: DeployDecision) -> str:
+    if v.controller is None:
+        return "<b>No deployable point.</b> " + html.escape(v.reason[:1].upper() + v.reason[1:])
+    what = f"<b>Deploy {_point(v.controller, v.trial, v.replicate, v.replicates.count)}</b>"
+    m = v.minimise
+    val = f"validated {v.statistic} {m} {_v(v.validated.get(m), m)}"
+    if v.verdict == "clear":
+        return f"{what}: the lowest {val} among the deployable, non-dominated candidates."
+    eq = ", ".join(_point(c, t, r, v.replicates.count) for c, t, r in v.equivalent)
+    by = f"lowest validated {v.decided_by}" if v.decided_by != "order" else "controller order"
+    return (
+        f"{what} ({val}): <b>equivalent</b> to {html.escape(eq)} (inside the tie band or the "
+        f"replicate spread); chosen among them by the {by}."
+    )
+
+
+def _replicates(v: DeployDecision) -> str:
+    r = v.replicates
+    m = v.minimise
+    if r.count <= 1:
+        return (
+            "One replicate (a single sampler seed): how much the choice depends on the seed is "
+            "not measured; tune with <code>--replicates R</code> to measure it."
+        )
+    wins = ", ".join(
+        f"{k}: {label(w) if w else 'nothing'}" for k, w in zip(r.replicates, r.winners, strict=True)
+    )
+    every = "wins every replicate" if r.wins_every else "<b>does not win every replicate</b>"
+    spread = (
+        f"; its best validated {m} over the replicates spans {_v(r.spread[0], m)} – "
+        f"{_v(r.spread[1], m)}"
+        if r.spread is not None
+        else ""
+    )
+    return (
+        f"{r.count} replicates (independent sampler seeds); each replicate's own decision "
+        f"deploys {wins}: {label(v.controller or '?')} {every}{spread}."
+    )
+
+
+def _margins_table(v: DeployDecision) -> list[Block]:
+    if v.controller is None:
+        return []
+    if not v.margins:
+        return [_p("Margins: not computed (<code>--no-worst</code>, or no worst scenario).")]
+    rows = []
+    for k, val in v.margins.items():
+        what, unit = MARGINS.get(k, (k, ""))
+        cell = "—" if val is None else f"{float(val):.3g}{' ' + unit if unit else ''}"
+        rows.append((html.escape(what), cell))
+    return [
+        _p(
+            "Simulated margins on the worst validation scenario of "
+            f"{html.escape(v.minimise)}: the largest change (bisection) before a requirement "
+            "fails:"
+        ),
+        _table(("perturbation", "tolerated"), rows),
+    ]
+
+
+def _shown(v: DeployDecision) -> list[CandidateVerdict]:
+    m = v.minimise
+    chosen = (v.controller, v.trial, v.replicate)
+    eq = set(v.equivalent)
+
+    def key(c: CandidateVerdict) -> tuple[int, int, int, float]:
+        val = c.validated.get(m, math.inf)
+        return (
+            c.key != chosen,
+            c.key not in eq,
+            (not c.deployable) * 2 + (c.dominated_by is not None),
+            val if math.isfinite(val) else math.inf,
+        )
+
+    return sorted(v.candidates, key=key)[:MAX_CANDIDATE_ROWS]
+
+
+def _status(c: CandidateVerdict, v: DeployDecision) -> str:
+    n = v.replicates.count
+    if c.key == (v.controller, v.trial, v.replicate):
+        return "<b>deployed</b>"
+    if c.violations:
+        return "not deployable: " + html.escape("; ".join(x.text() for x in c.violations))
+    if c.dominated_by is not None:
+        return "dominated by " + html.escape(_point(*c.dominated_by, n))
+    return "equivalent" if c.key in set(v.equivalent) else "deployable"
+
+
+def _validated_table(d: ReportData, v: DeployDecision) -> Block:
+    metrics = list(dict.fromkeys([*d.objectives, *(v.requirements.get("limits") or {})]))
+    reps = v.replicates.count > 1
+    rows = []
+    for c in _shown(v):
+        cells = [label(c.controller), str(c.trial), *((str(c.replicate),) if reps else ())]
+        cells.append("front" if c.layer == 1 else "near front")
+        for m in metrics:
+            tun = c.tuning.get(m)
+            cells.append(f"{_v(tun, m) if tun is not None else '—'} / {_v(c.validated.get(m), m)}")
+        cells.append(_status(c, v))
+        rows.append(tuple(cells))
+    head = ["controller", "trial", *(["replicate"] if reps else []), "point"]
+    head += [f"{m} (tuning / validated)" for m in metrics]
+    return _table((*head, "decision"), rows)
+
+
+def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
+    """The validated decision's part of the section (``dec.validated`` must be set)."""
+    v = dec.validated
+    assert v is not None
+    out = [_h("Decision"), _p(_validated_headline(v))]
+    if v.controller is not None and v.gains:
+        units = get(v.controller).units if v.controller in REGISTRY else {}
+        rows = [(n, f"{x:.6g}", html.escape(str(units.get(n, "?")))) for n, x in v.gains.items()]
+        out.append(_table(("gain", "value", "unit"), rows))
+        if v.governor:
+            gov = [(n, f"{float(x):.6g}") for n, x in v.governor.items()]
+            out += [_p("Reference governor parameters of this trial:"),
+                    _table(("governor parameter", "value"), gov)]  # fmt: skip
+        out.append(
+            _p(
+                f"Export it with <code>ehstune export {html.escape(str(d.path))} --out "
+                f"export/{v.controller}</code> (the decided point is the default)."
+            )
+        )
+    if v.controller is not None:
+        out.append(_p("Why: " + html.escape(v.reason) + "."))
+    lim = v.requirements.get("limits") or {}
+    val = v.validation
+    limits = ", ".join(f"{k} ≤ {x:g}" for k, x in lim.items())
+    out.append(
+        _p(
+            "Rule (<code>[requirements]</code>, docs/decision.md): every front point of every "
+            "controller (and a few near-front points) is re-simulated on a validation set the "
+            f"tuner never saw ({val.get('scenarios', '?')} box draws, {val.get('corners', 0)} "
+            f"corners, seed {val.get('seed', '?')}, plus worst-case searches for the top "
+            f"{val.get('top', '?')} per controller); a point is deployable when every limit "
+            "holds on its validated "
+            f"{html.escape(v.statistic)} ({html.escape(limits)}); "
+            "a point dominated on validated numbers by another deployable point is never "
+            f"deployed; the lowest validated {html.escape(v.minimise)} wins; points within "
+            f"{pct(float(v.requirements.get('tie_tolerance') or 0))} or the replicate spread of "
+            "it are equivalent, and then the next objective without a limit decides."
+        )
+    )
+    if val.get("untrackable"):
+        out.append(
+            _p(
+                f"{val['untrackable']} validation scenarios are untrackable (flow ratio above "
+                f"1: no admissible command tracks them) and are "
+                f"{'left out of' if v.requirements.get('untrackable') == 'exclude' else 'kept in'}"
+                " the validated numbers."
+            )
+        )
+    out.append(_p(_replicates(v)))
+    out += _margins_table(v)
+    n_ok = sum(c.deployable for c in v.candidates)
+    out.append(
+        _p(
+            f"Candidates ({len(v.candidates)}, {n_ok} deployable; the first "
+            f"{min(MAX_CANDIDATE_ROWS, len(v.candidates))} below, all in decision.json), "
+            "tuning-set aggregate / validated statistic side by side (the difference is the "
+            "optimiser's optimism):"
+        )
+    )
+    out.append(_validated_table(d, v))
+    return out
+
+
 def decision_blocks(d: ReportData, dec: Decision) -> list[Block]:
     """The decision section, first in the report."""
+    if dec.validated is not None:
+        out = validated_blocks(d, dec)
+        out.append(
+            _p(
+                f"Recommended point of each front (rule <code>{d.decision}</code> on the "
+                "tuning set's stored numbers, each front normalised over itself): a description "
+                "of the fronts, not the decision."
+            )
+        )
+        out.append(_candidates_table(d, dec))
+        return [*out, _p("What the stability certificates cover:"), _certificates(d, dec)]
     ch = dec.choice
     thr = dec.thresholds
     out = [_h("Decision"), _p(_headline(d, dec))]
+    if dec.validated_note:
+        out.append(
+            Block("note", items=(f"No validated decision: {html.escape(dec.validated_note)}; "
+                                 "the rule below is the [report] rule on the tuning set.",))
+        )  # fmt: skip
     a = ch.chosen
     if a is not None:
         out += [_gains_table(a), *_governor_table(dec, a.controller)]

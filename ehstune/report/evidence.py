@@ -6,12 +6,12 @@ controller re-simulated on a validation set the tuner never saw; the rule of
 through :func:`ehstune.decide.run.decide` and written there (with ``validation.parquet``), as
 ``ehstune decide`` would. A report without re-simulation only reads it.
 
-**The recommended point of each front** (the ``[report]`` rule, ``knee`` by default) stays as
-a description of each front, not the decision. For each controller with a recommended
-point: that point as a :class:`~ehstune.report.decision.Candidate`, its first objective on every scenario of the
-study's set (from the report's re-simulation) and its rail-to-rail reversal rate, from one
-full-rate run on the scenario of the set where it saturates most. A recommended point that is
-not deployable gets a deployable alternative when its front has one: the front points below
+**The recommended point of each front** (the ``[report]`` rule, ``knee`` by default) stays as a
+description of each front, not the decision. For each controller with a recommended point: that
+point as a :class:`~ehstune.report.decision.Candidate`, its first objective on every scenario
+of the study's set (from the report's re-simulation) and its rail-to-rail reversal rate, from
+one full-rate run on the scenario of the set where it saturates most. A recommended point that
+is not deployable gets a deployable alternative when its front has one: the front points below
 the saturation limit, by increasing first objective, up to :data:`MAX_ALTERNATIVES` of them
 (simulated in one call), the first that also passes the reversal limit. Then the rules of
 :mod:`~ehstune.report.decision` choose, and :mod:`~ehstune.report.robustness` adds the worst
