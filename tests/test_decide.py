@@ -8,6 +8,7 @@ import math
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -372,17 +373,19 @@ def test_cli_decide_without_candidates(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def quickstart_decision(tmp_path_factory: pytest.TempPathFactory) -> Decision:
+def quickstart_decision(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Decision]:
     src = Path(__file__).resolve().parents[1] / "results" / "quickstart"
     dst = tmp_path_factory.mktemp("qs") / "quickstart"
     shutil.copytree(src, dst)
     small = ValidationConfig(scenarios=16, corners=True, top=1, worst_popsize=2, worst_maxiter=2)
-    return decide(dst, worst=False, validation=small)
+    return dst, decide(dst, worst=False, validation=small)
 
 
 @pytest.mark.slow
-def test_committed_quickstart_deploys_no_dominated_point(quickstart_decision: Decision) -> None:
-    d = quickstart_decision
+def test_committed_quickstart_deploys_no_dominated_point(
+    quickstart_decision: tuple[Path, Decision],
+) -> None:
+    _, d = quickstart_decision
     assert d.controller is not None and d.verdict in ("clear", "equivalent")
     ok = [c for c in d.candidates if c.deployable]
     objs = ["rms_error_deg", "chattering", "saturation"]
@@ -398,3 +401,33 @@ def test_committed_quickstart_deploys_no_dominated_point(quickstart_decision: De
     bsmc = d.candidate(("bsmc", 156, 0))
     assert bsmc is not None and (d.controller, d.trial) != ("bsmc", 156)
     assert bsmc.tuning["chattering"] == pytest.approx(20.446, abs=1e-3)
+
+
+@pytest.mark.slow
+def test_export_defaults_to_the_decided_point(
+    quickstart_decision: tuple[Path, Decision], tmp_path: Path
+) -> None:
+    import json
+
+    from ehstune.deploy.exportdir import ExportError, export_from_results
+    from ehstune.errors import ConfigError
+
+    path, d = quickstart_decision
+    # the decision was made on a smaller validation set than the study's: not current
+    with pytest.raises(ExportError, match=r"decision\.json is missing or stale"):
+        export_from_results(path, None, tmp_path / "x")
+    s = export_from_results(path, "stabc", tmp_path / "rec")  # another controller: recommended
+    assert s.gains_file.controller == "stabc"
+    with pytest.raises(ConfigError, match="expected decided, recommended"):
+        export_from_results(path, None, tmp_path / "y", pick="knee")
+    # a current decision (its digest refreshed as `ehstune decide` would write it)
+    from ehstune.decide.decisionfile import write_decision
+    from ehstune.decide.run import candidates_of, decision_digest
+    from ehstune.tune.results import load_results
+
+    res = load_results(path)
+    cur = replace(d, digest=decision_digest(res, candidates_of(res), res.study.validation))
+    write_decision(path, cur)
+    s = export_from_results(path, None, tmp_path / "dec")
+    doc = json.loads((tmp_path / "dec" / "gains.json").read_text())
+    assert s.gains_file.controller == d.controller and doc["provenance"]["trial"] == d.trial

@@ -20,11 +20,16 @@ FLAG_NAMES = {"source": "--gains", "results_dir": "RESULTS_DIR"}
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("results", nargs="?", metavar="RESULTS_DIR", help="a tuning results directory")
-    p.add_argument("--controller", choices=names(), required=True)
+    p.add_argument(
+        "--controller",
+        choices=names(),
+        help="the controller to export (default with RESULTS_DIR: decision.json's)",
+    )
     p.add_argument(
         "--pick",
         default=None,
-        help="recommended (default), trial:N or best:<metric> (with RESULTS_DIR)",
+        help="decided (default: decision.json's point, else recommended), recommended, "
+        "trial:N or best:<metric> (with RESULTS_DIR)",
     )
     p.add_argument(
         "--gains",
@@ -67,11 +72,13 @@ def run(args: argparse.Namespace) -> int:
         if args.study or args.option:
             raise ConfigError("--study", "--study and --option apply to --gains only")
         summary = export_from_results(
-            args.results, args.controller, args.out, args.pick or "recommended", args.force, key
+            args.results, args.controller, args.out, args.pick or "decided", args.force, key
         )
     else:
         if args.pick:
             raise ConfigError("--pick", "--pick applies to RESULTS_DIR only")
+        if args.controller is None:
+            raise ConfigError("--controller", "required with --gains")
         study = load_study(args.study) if args.study else None
         summary = export_from_gains(
             args.gains,

@@ -10,9 +10,11 @@ recognised by its manifest, never anything else.
 
 Two sources:
 
-- a results directory (:mod:`ehstune.tune.results`) and one trial of a controller (``--pick``). The
-  objectives are re-simulated on the study's scenario set and must reproduce the trial's
-  stored metrics; the margins are recomputed with the study's stored bounds.
+- a results directory (:mod:`ehstune.tune.results`) and one trial of a controller (``--pick``;
+  by default ``decided``: the point of a current ``decision.json``, :mod:`ehstune.decide`,
+  and the ``[report]`` rule's recommended point when there is none or it is another
+  controller's). The objectives are re-simulated on the study's scenario set and must
+  reproduce the trial's stored metrics; the margins are recomputed with the study's stored bounds.
 - a gains file without a study: flat ``{name: value}`` JSON or ``paper`` (evaluated on the
   scenario set of ``study``, by default the default study: 16 Sobol scenarios, seed 0, 10 s),
   or an exported ``gains.json``, whose content is kept unchanged (re-export regenerates the
@@ -99,17 +101,38 @@ class ExportSummary:
 
 
 def parse_pick(pick: str) -> tuple[str, Any]:
-    """``recommended`` | ``trial:N`` | ``best:<metric>`` → (kind, argument)."""
-    if pick == "recommended":
-        return "recommended", None
+    """``decided`` | ``recommended`` | ``trial:N`` | ``best:<metric>`` → (kind, argument)."""
+    if pick in ("recommended", "decided"):
+        return pick, None
     kind, sep, arg = pick.partition(":")
     if sep and kind == "trial" and arg.isdigit():
         return "trial", int(arg)
     if sep and kind == "best" and arg in METRIC_NAMES:
         return "best", arg
     raise ConfigError(
-        "pick", f"expected recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}"
+        "pick",
+        f"expected decided, recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}",
     )
+
+
+def decided_point(results: Results, controller: str | None) -> tuple[str, str]:
+    """(controller, pick) of the ``decided`` pick: the current ``decision.json``'s point when
+    it deploys ``controller`` (or any, with ``controller`` None); else ``recommended``.
+    ExportError when ``controller`` is None and there is no deployed point to export."""
+    from ..decide.run import current_decision
+    from ..tune.resultsfiles import UnreadableFile
+
+    try:
+        dec = current_decision(results.path)
+    except UnreadableFile as err:
+        raise ExportError(f"{results.path}: {err}") from None
+    if dec is not None and dec.controller is not None:
+        if controller is None or controller == dec.controller:
+            return dec.controller, f"trial:{dec.trial}"
+    if controller is None:
+        why = "deploys nothing" if dec is not None else "is missing or stale (run `ehstune decide`)"
+        raise ExportError(f"{results.path}: decision.json {why}; give --controller")
+    return controller, "recommended"
 
 
 def pick_trial(results: Results, controller: str, pick: str) -> int:
@@ -313,9 +336,9 @@ def load_scenarios(path: str | Path, seed: int = 0) -> ScenarioSet:
 
 def export_from_results(
     results_dir: str | Path,
-    controller: str,
+    controller: str | None,
     out: str | Path,
-    pick: str = "recommended",
+    pick: str = "decided",
     force: bool = False,
     key: bytes | None = None,
 ) -> ExportSummary:
@@ -326,6 +349,11 @@ def export_from_results(
     inputs = (Path(results_dir),)
     _check_out(Path(out), force, inputs)
     res = load_results(results_dir)
+    parse_pick(pick)
+    if pick == "decided":
+        controller, pick = decided_point(res, controller)
+    if controller is None:
+        raise ExportError("--controller is required with --pick " + pick)
     if controller not in res.study.study.controllers:
         raise ExportError(f"{res.path}: the study did not tune {controller}")
     number = pick_trial(res, controller, pick)
