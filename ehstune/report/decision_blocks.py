@@ -384,6 +384,16 @@ def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
         )
     out.append(_p(_replicates(v)))
     out += _margins_table(v)
+    t = dec.target
+    if t is not None and v.controller is not None:
+        out.append(
+            _p(
+                f"Share of the box with rms_error_deg ≤ {t.target_deg:g}° for the deployed point: "
+                f"{pct(t.share)} of {t.n} scrambled-Sobol scenarios over {', '.join(t.factors)} "
+                f"(constant δ_f; 95 % Wilson interval {pct(t.low)}–{pct(t.high)}; "
+                f"{t.diverged} diverged)."
+            )
+        )
     n_ok = sum(c.deployable for c in v.candidates)
     out.append(
         _p(

@@ -41,6 +41,7 @@ NOT_OUTPUTS: set[tuple[str, str]] = {
     ("bench", "storage"),
     *{("bounds", d) for d in ("study", "gains", "controller", "json")},
     *{("report", d) for d in ("format", "no_worst")},
+    ("decide", "no_worst"),
     *{("tune", d) for d in ("study", "trials", "workers", "seed", "quiet")},
     *{("export", d) for d in ("results", "controller", "pick", "gains", "study", "option",
                               "force", "key_file")},
@@ -86,6 +87,7 @@ ARGV: dict[tuple[str, str], tuple[str, ...]] = {
     ("verify", "build_dir"): ("verify", "{E}", "--samples", "50", "--build-dir", "{T}"),
     ("report", "out"): ("report", "{R}", "--format", "md", "--out", "{T}"),
     ("report", "results"): ("report", "{T}", "--format", "md", "--no-worst"),
+    ("decide", "results"): ("decide", "{T}", "--no-worst"),
     ("worst", "results_dir"): ("worst", "{T}", "--controller", "stabc", "--popsize", "1",
                                "--maxiter", "1"),
     ("worst", "append"): ("worst", "{R}", "--controller", "stabc", "--popsize", "1",
@@ -99,6 +101,7 @@ SUFFIX = {("simulate", "trace"): ".csv", ("simulate", "plot"): ".png", ("limit",
 
 #: The file a "results" output writes into RESULTS_DIR, and a root output under <root>/adv/.
 OWN_FILE = {("report", "results"): "report.md", ("worst", "results_dir"): "worst_stabc.json",
+            ("decide", "results"): "decision.json",
             ("sensitivity", "results_dir"): "sensitivity_stabc.csv",
             ("limit", "results"): "limit.json", ("tune", "results"): "trials.parquet"}  # fmt: skip
 
@@ -330,7 +333,7 @@ def test_outputs_cover_every_writing_command() -> None:
     """Each command that writes a file has at least one output argument found here."""
     writers = {cmd for cmd, _ in outputs()}
     assert writers == {"simulate", "limit", "tune", "export", "verify", "report", "worst",
-                       "sensitivity"}  # fmt: skip
+                       "sensitivity", "decide"}  # fmt: skip
 
 
 @pytest.mark.parametrize(
