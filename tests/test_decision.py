@@ -1,4 +1,6 @@
-"""The report's decision rules on made-up numbers, and the decision of a small real study.
+"""The report's older decision rules (now a description of each front) on made-up numbers,
+and the decision section of a small real study (the validated decision of ehstune.decide is
+tested in test_decide.py).
 
 The unit tests build candidates by hand, so each rule (deployability, clear winner, trade-off)
 is checked against values whose answer is known; the last tests run the whole decision on a
@@ -18,7 +20,7 @@ from synthetic_results import make_results_dir
 from ehstune.report.build import build_report
 from ehstune.report.decision import Candidate, Thresholds, decide, rail_rates, tradeoff
 from ehstune.report.render import write_report
-from ehstune.report.robustness import wilson_interval
+from ehstune.report.robustness import wilson_interval, worst_case
 from ehstune.tune.pareto import paired_test
 
 OBJS = ("rms_error_deg", "chattering", "saturation")
@@ -137,22 +139,38 @@ def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_decision_of_a_small_real_study(small: Path) -> None:
     rep = build_report(small)
     dec = rep.decision
-    assert not list(small.glob("worst_*.json"))  # building computes; only writing writes
+    # the validated decision (ehstune.decide) was computed and written with its cache
+    v = dec.validated
+    assert v is not None and dec.validated_note == "computed"
+    assert (small / "decision.json").is_file() and (small / "validation.parquet").is_file()
+    assert not list(small.glob("worst_*.json"))  # the old rule's box search did not run
+    if v.controller is not None:
+        me = v.candidate((v.controller, int(v.trial or 0), int(v.replicate or 0)))
+        assert me is not None and me.deployable and me.dominated_by is None
+        # target share: 32 scenarios of the box in one batch, on the deployed point
+        t = dec.target
+        assert t is not None and t.n == 32
+        assert t.factors == ("leakage_scale", "friction", "delta_f")
+        assert t.low <= t.share <= t.high
+    again = build_report(small, worst=False).decision
+    assert again.validated_note == "decision.json" and again.validated is not None
+    assert (again.validated.controller, again.validated.trial) == (v.controller, v.trial)
     write_report(small, formats=("md",))
+    md = (small / "report.md").read_text(encoding="utf-8").split("## Decision", 1)[1]
+    assert "(tuning / validated)" in md and "a description of the fronts, not the decision" in md
+    # the knee of each front: still measured, as a description
     a = dec.choice.chosen
     assert a is not None and a.role == "recommended"
     assert a.trial == int(rep.data.controllers[a.controller].recommended["trial"])  # type: ignore[index]
-    # target share: 32 scenarios of the box in one batch, the share inside its interval
-    t = dec.target
-    assert t is not None and t.n == 32 and t.factors == ("leakage_scale", "friction", "delta_f")
-    assert t.low <= t.share <= t.high
-    # the box search was cached for the chosen trial and is at least the set's worst
-    w = dec.worst[a.controller]
+    # its box search, as the old rule ran it: computed, at least the set's worst, cached
+    w = worst_case(rep.data, a.controller, a.trial, dec.gains[a.controller], True,
+                   dec.governors[a.controller])  # fmt: skip
     assert w.status == "computed" and w.value >= dec.set_worst[a.controller]
-    doc = json.loads((small / f"worst_{a.controller}.json").read_text(encoding="utf-8"))
-    assert doc["trial"] == a.trial
-    again = build_report(small, worst=False).decision.worst[a.controller]
-    assert again.status == "ok" and again.value == w.value
+    assert w.record is not None and w.record["trial"] == a.trial
+    doc = dict(w.record)
+    (small / f"worst_{a.controller}.json").write_text(json.dumps(doc), encoding="utf-8")
+    again_w = build_report(small, worst=False).decision.worst[a.controller]
+    assert again_w.status == "ok" and again_w.value == w.value
     doc["trial"] = a.trial + 1  # another trial's file: stale, said so, not used
     (small / f"worst_{a.controller}.json").write_text(json.dumps(doc), encoding="utf-8")
     stale = build_report(small, worst=False).decision.worst[a.controller]

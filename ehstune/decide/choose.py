@@ -267,7 +267,7 @@ def _verdicts(
     frame: pd.DataFrame, objectives: Sequence[str], req: Requirements, order: Sequence[str]
 ) -> list[CandidateVerdict]:
     limits = dict(req.limits or {})
-    rows = frame.to_dict("records")
+    rows = [{str(k): v for k, v in r.items()} for r in frame.to_dict("records")]
     base = []
     for r in rows:
         viol = _violations(r, limits)

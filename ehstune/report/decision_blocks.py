@@ -353,6 +353,13 @@ def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
                 f"export/{v.controller}</code> (the decided point is the default)."
             )
         )
+        if d.transfer is not None and v.controller in d.transfer.rows:
+            out.append(
+                _p(
+                    "Transfer gap (section below): "
+                    + html.escape(d.transfer.statement(v.controller))
+                )
+            )
     if v.controller is not None:
         out.append(_p("Why: " + html.escape(v.reason) + "."))
     lim = v.requirements.get("limits") or {}
