@@ -87,7 +87,10 @@ def _margins(res: Results, d: Decision, row: pd.Series) -> dict[str, Any] | None
     gains, gov = candidate_gains(res.study, row)
     req = res.study.effective_requirements()
     out = compute_margins(res.study, str(row["controller"]), gains, gov, json.loads(rec_text), req)
-    return {k: (None if v is None else float(v)) for k, v in dict(out).items()}
+    names = ("delay_samples", "flow_gain_scale", "valve_bandwidth_hz", "valve_damping",
+             "supply_drop_share")  # fmt: skip
+    vals = {k: getattr(out, k) for k in names}
+    return {k: (None if v is None else float(v)) for k, v in vals.items()}
 
 
 def decide(
