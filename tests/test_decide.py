@@ -168,7 +168,9 @@ def test_requirement_violations_and_the_closest_candidate() -> None:
     assert vb is not None and not vb.deployable
     assert [v.name for v in vb.violations] == ["saturation", "rail_reversal_hz"]
     assert vb.violations[1].excess == pytest.approx(0.5)
-    assert not d.candidate(("stabc", 3, 0)).deployable  # type: ignore[union-attr]
+    vc = d.candidate(("stabc", 3, 0))
+    assert vc is not None and not vc.deployable
+    assert [v.text() for v in vc.violations] == ["diverged on a validation scenario"]
     # one deployable point among them: deployed, the lower-rms violators are not
     ok = row("stabc", 4, 0.3, 1.0, 0.1)
     d2 = choose(frame(a, b, c, ok), OBJS, REQ, ORDER)

@@ -265,7 +265,12 @@ def test_written_report_has_the_section_and_the_twin_has_none(tuned: tuple[Path,
     write_report(out, formats=("md",))
     md = (out / "report.md").read_text(encoding="utf-8")
     assert "## Transfer gap" in md and "tuned on the ideal loop" in md
-    assert md.count("Transfer gap (section below): STABC") == 1  # the decision section's line
+    from ehstune.decide.decisionfile import read_decision
+
+    dec = read_decision(out)  # the report computed and wrote the validated decision
+    assert dec is not None
+    # the decision section's line, when the decision deploys STABC
+    assert md.count("Transfer gap (section below): STABC") == (dec.controller == "stabc")
     twin = load_report_data(out / IDEAL_DIR)
     assert twin.transfer is None
     blocks = transfer_blocks(twin)

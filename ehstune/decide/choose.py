@@ -63,8 +63,10 @@ class Violation:
         return (self.value - self.limit) / self.limit if self.limit > 0 else self.value
 
     def text(self) -> str:
+        if self.name == "diverged":
+            return "diverged on a validation scenario"
         if not math.isfinite(self.value):
-            return f"{self.name} {'diverged' if math.isinf(self.value) else 'not measured'}"
+            return f"{self.name} {'infinite' if math.isinf(self.value) else 'not measured'}"
         by = f"+{100 * self.excess:.3g} %" if self.limit > 0 else f"+{self.value:.4g}"
         return f"{self.name} {self.value:.4g} > {self.limit:.4g} ({by})"
 
@@ -155,6 +157,8 @@ def _prefixed(row: Mapping[str, Any], prefix: str) -> dict[str, float]:
 
 def _violations(row: Mapping[str, Any], limits: Mapping[str, float]) -> tuple[Violation, ...]:
     diverged = bool(row.get("diverged", False))
+    if diverged:  # every limit fails; one entry says why
+        return (Violation("diverged", math.inf, 0.0),)
     out = []
     for name, lim in limits.items():
         v = math.inf if diverged else _num(row, f"val_{name}")

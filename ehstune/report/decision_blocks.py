@@ -231,7 +231,8 @@ def _v(x: float | None, m: str) -> str:
 
 def _validated_headline(v: DeployDecision) -> str:
     if v.controller is None:
-        return "<b>No deployable point.</b> " + html.escape(v.reason[:1].upper() + v.reason[1:])
+        why = v.reason.removeprefix("no deployable candidate: ").removeprefix("no candidate: ")
+        return "<b>No deployable point.</b> " + html.escape(why[:1].upper() + why[1:]) + "."
     what = f"<b>Deploy {_point(v.controller, v.trial, v.replicate, v.replicates.count)}</b>"
     m = v.minimise
     val = f"validated {v.statistic} {m} {_v(v.validated.get(m), m)}"
