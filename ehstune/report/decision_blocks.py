@@ -278,7 +278,12 @@ def _margins_table(v: DeployDecision) -> list[Block]:
     rows = []
     for k, val in v.margins.items():
         what, unit = MARGINS.get(k, (k, ""))
-        cell = "—" if val is None else f"{float(val):.3g}{' ' + unit if unit else ''}"
+        if val is None:
+            cell = "— (not modelled, or fails at once)"
+        elif unit == "share":
+            cell = pct(float(val))
+        else:
+            cell = f"{float(val):.3g}{' ' + unit if unit else ''}"
         rows.append((html.escape(what), cell))
     return [
         _p(
