@@ -279,7 +279,7 @@ def _margins_table(v: DeployDecision) -> list[Block]:
     for k, val in v.margins.items():
         what, unit = MARGINS.get(k, (k, ""))
         if val is None:
-            cell = "— (not modelled, or fails at once)"
+            cell = "— (no valve dynamics, or the point fails on the scenario already)"
         elif unit == "share":
             cell = pct(float(val))
         else:
