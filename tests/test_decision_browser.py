@@ -1,6 +1,6 @@
 """The decision section of the committed example reports, read from the DOM headless Chromium
-builds: present, first, naming a stored trial's gains, and its box worst case at least the
-worst case over the study's set."""
+builds: present, first, naming a stored trial's gains, the deployed point's validated numbers
+beside its tuning-set ones and no deployable candidate shown dominating it."""
 
 from __future__ import annotations
 
@@ -79,20 +79,36 @@ def test_committed_report_opens_with_a_decision(name: str, tmp_path: Path) -> No
     controller, trial = by_label[m.group(1)], int(m.group(2))
     row = trials[(trials["controller"] == controller) & (trials["trial"] == trial)]
     assert len(row) == 1 and row.iloc[0]["state"] == "COMPLETE"
-    gains_table, *_, robust = _tables(section)
+    gains_table = _tables(section)[0]
     assert gains_table[0] == ["gain", "value", "unit"]
     shown = {g: float(v) for g, v, _ in gains_table[1:]}
     assert shown and all(
         float(row.iloc[0][g]) == pytest.approx(v, rel=1e-5, abs=1e-12) for g, v in shown.items()
     )
-    assert f"--controller {controller} --pick trial:{trial}" in _text(section)
-    cells = {r[0]: r[1] for r in robust[1:]}
-    set_key = next(k for k in cells if "over the study's" in k)
-    box_key = next(k for k in cells if "in the uncertainty box" in k)
-    assert "missing" not in cells[box_key] and "stale" not in cells[box_key]
-    on_set, in_box = (DEG.match(cells[k]) for k in (set_key, box_key))
-    assert on_set is not None and in_box is not None, cells
-    assert float(in_box.group(1)) >= float(on_set.group(1))
+    assert f"ehstune export {results}" in _text(section)  # the decided point is the default
+    # the candidates table: tuning / validated side by side, the deployed row first
+    cands = next(t for t in _tables(section) if t[0][:2] == ["controller", "trial"]
+                 and any("(tuning / validated)" in h for h in t[0]))  # fmt: skip
+    head, first = cands[0], cands[1]
+    assert first[head.index("decision")] == "deployed"
+    assert (by_label[first[0]], int(first[1])) == (controller, trial)
+    # the committed decision.json says the same, and no deployable candidate dominates it
+    from ehstune.decide.decisionfile import read_decision
+
+    dec = read_decision(results)
+    assert dec is not None and (dec.controller, dec.trial) == (controller, trial)
+    from ehstune.tune.results import load_results
+
+    objs = list(load_results(results).study.objectives.names)
+    mine = [dec.validated[m] for m in objs]
+    for c in dec.candidates:
+        f = [c.validated[m] for m in objs]
+        dominated = all(a <= b for a, b in zip(f, mine, strict=True)) and f != mine
+        assert not (c.deployable and dominated), c.key
+    j = head.index(next(h for h in head if h.startswith("rms_error_deg")))
+    tuned, validated = (DEG.match(x.strip()) for x in first[j].split("/"))
+    assert tuned is not None and validated is not None, first[j]
+    assert float(tuned.group(1)) == pytest.approx(float(row.iloc[0]["rms_error_deg"]), rel=5e-3)
     if name == "paper":  # the paper study's recommended points sit at ±10 V: flagged
         text = _text(section)
         fronts = pd.read_csv(ROOT / "results" / name / "fronts.csv")

@@ -220,9 +220,9 @@ MARGINS = {
 }
 
 
-def _point(c: str | None, trial: int | None, rep: int | None, reps: int) -> str:
+def _point(c: str | None, trial: int | None, rep: int | None, reps: int, comma: str = "") -> str:
     r = f", replicate {rep}" if reps > 1 else ""
-    return f"{label(c or '?')} trial {trial}{r}"
+    return f"{label(c or '?')}{comma} trial {trial}{r}"
 
 
 def _v(x: float | None, m: str) -> str:
@@ -233,7 +233,7 @@ def _validated_headline(v: DeployDecision) -> str:
     if v.controller is None:
         why = v.reason.removeprefix("no deployable candidate: ").removeprefix("no candidate: ")
         return "<b>No deployable point.</b> " + html.escape(why[:1].upper() + why[1:]) + "."
-    what = f"<b>Deploy {_point(v.controller, v.trial, v.replicate, v.replicates.count)}</b>"
+    what = f"<b>Deploy {_point(v.controller, v.trial, v.replicate, v.replicates.count, ',')}</b>"
     m = v.minimise
     val = f"validated {v.statistic} {m} {_v(v.validated.get(m), m)}"
     if v.verdict == "clear":
