@@ -32,6 +32,13 @@ def _tables(section: str) -> list[list[list[str]]]:
     return out
 
 
+def d_path(section: str) -> str:
+    """The results directory the report names in its export command (as it was given)."""
+    m = re.search(r"ehstune export (\S+) --out", _text(section))
+    assert m is not None, "no export command without --pick (the decided point is the default)"
+    return m.group(1)
+
+
 def _dom(page: Path, profile: Path) -> str:
     r = subprocess.run(
         [
@@ -85,7 +92,7 @@ def test_committed_report_opens_with_a_decision(name: str, tmp_path: Path) -> No
     assert shown and all(
         float(row.iloc[0][g]) == pytest.approx(v, rel=1e-5, abs=1e-12) for g, v in shown.items()
     )
-    assert f"ehstune export {results}" in _text(section)  # the decided point is the default
+    assert f"ehstune export {d_path(section)} --out export/{controller}" in _text(section)
     # the candidates table: tuning / validated side by side, the deployed row first
     cands = next(t for t in _tables(section) if t[0][:2] == ["controller", "trial"]
                  and any("(tuning / validated)" in h for h in t[0]))  # fmt: skip
