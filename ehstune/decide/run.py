@@ -68,8 +68,11 @@ def decision_digest(res: Results, cands: pd.DataFrame, cfg: ValidationConfig) ->
 
 
 def candidates_of(res: Results) -> pd.DataFrame:
-    """The candidates of a loaded results directory (:func:`candidate_frame`)."""
+    """The candidates of a loaded results directory (:func:`candidate_frame`), of the
+    controllers this installation has: a stored controller without its plug-in cannot be
+    re-simulated, so it is left out of the decision (the report says it is not re-simulated)."""
     t = res.trials.assign(replicate=replicate_column(res.trials))
+    t = t[t["controller"].isin(list(REGISTRY))]
     return candidate_frame(t, list(res.study.objectives.names))
 
 

@@ -432,6 +432,15 @@ def decision_blocks(d: ReportData, dec: Decision) -> list[Block]:
             )
         )
         out.append(_candidates_table(d, dec))
+        for c in sorted(dec.governors, key=list(d.controllers).index):
+            gov = dec.governors[c]
+            if gov is None or not gov.on:
+                continue
+            rows = [(n, f"{float(getattr(gov, n)):.6g}") for n in GOV_SEARCHABLE]
+            out += [
+                _p(f"Reference governor parameters of {label(c)}'s recommended point:"),
+                _table(("governor parameter", "value"), rows),
+            ]
         return [*out, _p("What the stability certificates cover:"), _certificates(d, dec)]
     ch = dec.choice
     thr = dec.thresholds

@@ -145,7 +145,10 @@ def check_report_dest(results_dir: str | Path, out: str | Path | None = None) ->
         check_output_dir(dest, what="report --out")
     owned = (Owned(src, REPORT_FILES),)
     if dest.is_dir():
-        for name in ("report.html", "report.md", "fronts.csv", "dominance.csv"):
+        # every file the report may replace, checked before anything is computed: the
+        # decision (decision.json, validation.parquet) is written while the report is built
+        drawn = {p.name for pattern in ("*.png", "worst_*.json") for p in dest.glob(pattern)}
+        for name in ("report.html", "report.md", "fronts.csv", "dominance.csv", *sorted(drawn)):
             check_output(dest / name, owned, what="report")
     elif dest.exists():
         raise FileWriteError(f"{dest}: exists and is not a directory")

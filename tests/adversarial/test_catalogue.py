@@ -163,6 +163,12 @@ FLAG_CASES = [
             ("tune", "{S}", "--workers", "0", "--results", "tuned"),
             ("tune", "{S}", "--seed", "-1", "--results", "tuned"),
             ("bounds", "{S}", "--gains", "paper", "--controller", "pid"),
+            ("decide", "no-such-dir"),
+            ("decide", "study.toml"),  # a file, not a results dir
+            ("identify", "{S}", "no-such-log.csv", "--out", "idout"),
+            ("identify", "{S}", "study.toml", "--out", "idout"),  # not a log
+            ("excite", "{S}", "--kind", "chirp", "--duration", "-1", "--out", "ex.csv"),
+            ("excite", "{S}", "--kind", "prbs", "--duration", "nan", "--out", "ex.csv"),
         ]
     )
 ]
