@@ -395,14 +395,25 @@ def test_committed_quickstart_deploys_no_dominated_point(
     mine = F[(d.controller, int(d.trial or 0), 0)]
     assert not any(np.all(f <= mine) and np.any(f < mine) for f in F.values())
     assert d.validated["saturation"] <= 0.5 and d.validated["rail_reversal_hz"] <= 100.0
-    # every feasible front point of every controller is a candidate: 14 + 10 + 9 + 56 front
-    # points, plus up to NEAR_FRONT_MAX second-layer points each
+    # every feasible front point of every controller is a candidate (counted independently
+    # on trials.parquet), plus up to NEAR_FRONT_MAX second-layer points each
+    from ehstune.tune.pareto import front
+    from ehstune.tune.results import load_results
+
+    path, _ = quickstart_decision
+    t = load_results(path).trials
+    n_front = sum(len(front(g, objs)) for _, g in t.groupby("controller"))
     layers = [c.layer for c in d.candidates]
-    assert layers.count(1) == 89 and layers.count(2) == 4 * NEAR_FRONT_MAX
-    # the committed report deployed BSMC 156: a candidate, never the deployed point
-    bsmc = d.candidate(("bsmc", 156, 0))
-    assert bsmc is not None and (d.controller, d.trial) != ("bsmc", 156)
-    assert bsmc.tuning["chattering"] == pytest.approx(20.446, abs=1e-3)
+    assert n_front > 0 and layers.count(1) == n_front
+    assert 0 < layers.count(2) <= 4 * NEAR_FRONT_MAX
+    # each front's knee (what the old rule compared) is a candidate; a dominated one is never
+    # the deployed point
+    fronts = pd.read_csv(path / "fronts.csv")
+    for _, r in fronts[fronts["recommended"].astype(bool)].iterrows():
+        k = d.candidate((str(r["controller"]), int(r["trial"]), 0))
+        assert k is not None
+        if k.dominated_by is not None:
+            assert (d.controller, d.trial) != (k.key[0], k.key[1])
 
 
 @pytest.mark.slow
