@@ -8,7 +8,6 @@ the Markdown and embedded in the HTML. Long traces are drawn as min/max envelope
 
 from __future__ import annotations
 
-import base64
 import html
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from ..report.blocks import Block
 from ..report.envelope import trace_view
 from ..report.fmt import fmt
 from ..report.plotting import draw_channel
-from ..report.render import CHECK_JS, CSS, _md_text
+from ..report.render import _md_text, html_page
 from .report_data import REPORT_UNITS, IdentReportData
 
 HTML_FILE = "identification.html"
@@ -142,31 +141,7 @@ def blocks(d: IdentReportData, figs: dict[str, Path]) -> list[Block]:
 
 def to_html(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> str:
     title = f"ehstune identification: {html.escape(d.name)}"
-    parts = [f"<h1>{title}</h1>"]
-    for b in bl:
-        if b.kind == "h2":
-            parts.append(f"<h2>{html.escape(b.text)}</h2>")
-        elif b.kind == "p":
-            parts.append(f"<p>{b.text}</p>")
-        elif b.kind in ("ul", "note"):
-            cls = ' class="note"' if b.kind == "note" else ""
-            parts.append(f"<ul{cls}>" + "".join(f"<li>{i}</li>" for i in b.items) + "</ul>")
-        elif b.kind == "table":
-            head = "".join(f"<th>{html.escape(h)}</th>" for h in b.header)
-            body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in b.rows)
-            parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
-        elif b.kind == "img" and b.key in figs:
-            data = base64.b64encode(figs[b.key].read_bytes()).decode("ascii")
-            parts.append(
-                f'<figure><img alt="{b.text}" src="data:image/png;base64,{data}">'
-                f"<figcaption>{b.text}</figcaption></figure>"
-            )
-    return (
-        f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
-        f"<style>{CSS}</style><script>{CHECK_JS}</script></head><body>\n"
-        + "\n".join(parts)
-        + "\n</body></html>\n"
-    )
+    return html_page(title, bl, figs, file_names=False)
 
 
 def to_markdown(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> str:

@@ -73,7 +73,16 @@ b.dataset.errors=String(errs.length);b.dataset.errorText=errs.join(' | ');});})(
 
 def to_html(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
     """Self-contained HTML: inline CSS, figures as base64 data URIs."""
-    parts = [f"<h1>ehstune report: {html.escape(d.name)}</h1>"]
+    return html_page(f"ehstune report: {html.escape(d.name)}", blocks, figs)
+
+
+def html_page(
+    title: str, blocks: list[Block], figs: dict[str, Path], file_names: bool = True
+) -> str:
+    """A self-contained HTML page of ``blocks`` under ``title`` (HTML, escaped by the caller):
+    inline CSS and browser check, figures as base64 data URIs, captioned with their file
+    names when ``file_names``."""
+    parts = [f"<h1>{title}</h1>"]
     for b in blocks:
         if b.kind == "h2":
             parts.append(f"<h2>{html.escape(b.text)}</h2>")
@@ -88,13 +97,14 @@ def to_html(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
             parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
         elif b.kind == "img" and b.key in figs:
             data = base64.b64encode(figs[b.key].read_bytes()).decode("ascii")
+            caption = f"{b.text} ({figs[b.key].name})" if file_names else b.text
             parts.append(
                 f'<figure><img alt="{b.text}" src="data:image/png;base64,{data}">'
-                f"<figcaption>{b.text} ({figs[b.key].name})</figcaption></figure>"
+                f"<figcaption>{caption}</figcaption></figure>"
             )
     return (
         '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
-        f"<title>ehstune report: {html.escape(d.name)}</title><style>{CSS}</style>"
+        f"<title>{title}</title><style>{CSS}</style>"
         f"<script>{CHECK_JS}</script></head><body>\n" + "\n".join(parts) + "\n</body></html>\n"
     )
 

@@ -400,14 +400,10 @@ def _cell(text: str, col: str, line: int, path: Path) -> float:
     return x
 
 
-def read_sensitivity(results_dir: str | Path, controller: str) -> pd.DataFrame | None:
-    """``sensitivity_<controller>.csv``: the columns of ``analysis.sensitivity.COLUMNS`` (the
-    ``_conf`` ones may be absent: NaN), one row per (objective, factor) pair, numbers finite
-    or NaN; ``None`` when absent, :class:`UnreadableFile` when damaged."""
-    from ..analysis.sensitivity import COLUMNS as SENSITIVITY_COLUMNS
-    from ..analysis.sensitivity import sensitivity_file
-
-    path = Path(results_dir) / sensitivity_file(controller)
+def csv_rows(path: Path, empty: str) -> list[list[str]] | None:
+    """The rows of the CSV file at ``path`` (read under :data:`MAX_RESULTS_CSV_BYTES`), header
+    first; None when absent, :class:`UnreadableFile` when unreadable, not CSV or empty
+    (``empty`` says what was expected)."""
     if not path.exists() and not path.is_symlink():
         return None
     try:
@@ -419,7 +415,21 @@ def read_sensitivity(results_dir: str | Path, controller: str) -> pd.DataFrame |
     except csv.Error as err:
         raise UnreadableFile(path, f"not a CSV table ({err})") from None
     if not rows:
-        raise UnreadableFile(path, "empty (expected a header and one row per pair)")
+        raise UnreadableFile(path, empty)
+    return rows
+
+
+def read_sensitivity(results_dir: str | Path, controller: str) -> pd.DataFrame | None:
+    """``sensitivity_<controller>.csv``: the columns of ``analysis.sensitivity.COLUMNS`` (the
+    ``_conf`` ones may be absent: NaN), one row per (objective, factor) pair, numbers finite
+    or NaN; ``None`` when absent, :class:`UnreadableFile` when damaged."""
+    from ..analysis.sensitivity import COLUMNS as SENSITIVITY_COLUMNS
+    from ..analysis.sensitivity import sensitivity_file
+
+    path = Path(results_dir) / sensitivity_file(controller)
+    rows = csv_rows(path, "empty (expected a header and one row per pair)")
+    if rows is None:
+        return None
     header = rows[0]
     missing = [c for c in REQUIRED_SENSITIVITY if c not in header]
     if missing or len(set(header)) != len(header) or not set(header) <= set(SENSITIVITY_COLUMNS):

@@ -11,8 +11,6 @@ stability margin may also be ±inf.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -20,9 +18,7 @@ from typing import Any
 
 import pandas as pd
 
-from ..errors import ConfigError
-from ..inputfiles import read_text
-from .resultsfiles import MAX_RESULTS_CSV_BYTES, UnreadableFile
+from .resultsfiles import UnreadableFile, csv_rows
 
 FRONTS_FILE = "fronts.csv"
 DOMINANCE_FILE = "dominance.csv"
@@ -78,18 +74,9 @@ def _read_table(
 ) -> pd.DataFrame | None:
     """The CSV table at ``path``: a header holding ``required``, each cell parsed by the
     reader of its column in ``kinds`` (numbers for the others); None when absent."""
-    if not path.exists() and not path.is_symlink():
+    rows = csv_rows(path, "empty (expected a header row)")
+    if rows is None:
         return None
-    try:
-        text = read_text(path, path.name, MAX_RESULTS_CSV_BYTES)
-    except ConfigError as err:
-        raise UnreadableFile(path, err.message) from None
-    try:
-        rows = list(csv.reader(io.StringIO(text, newline="")))
-    except csv.Error as err:
-        raise UnreadableFile(path, f"not a CSV table ({err})") from None
-    if not rows:
-        raise UnreadableFile(path, "empty (expected a header row)")
     header = rows[0]
     missing = [c for c in required if c not in header]
     if missing:
