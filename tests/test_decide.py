@@ -349,6 +349,19 @@ def test_cli_tune_decide_report(tmp_path: Path) -> None:
     assert (
         "(tuning / validated)" in head and "a description of the fronts, not the decision" in head
     )
+    assert "without worst-case searches" in head
+    # --no-worst ran no search: that decision is current only for a caller without searches
+    from ehstune.decide.run import current_decision
+
+    assert dec.validation["searched"] is False
+    assert current_decision(res, searches=False) is not None
+    assert current_decision(res, searches=True) is None and current_decision(res) is not None
+    # with the searches (margins off): another digest; the other mode's file is not current
+    full = decide(res, margins=False)
+    assert full.validation["searched"] is True and full.margins is None
+    assert full.digest != dec.digest
+    assert current_decision(res, searches=False) is None
+    assert current_decision(res, searches=True) is not None
 
 
 def test_cli_decide_without_candidates(tmp_path: Path) -> None:

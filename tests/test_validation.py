@@ -235,6 +235,39 @@ def test_the_cache_is_reused_and_invalidated(tmp_path: Path) -> None:
     assert note is None and frame is not None and len(frame) >= 4 * len(scen)
 
 
+def test_without_searches_the_numbers_are_over_the_set_whatever_the_cache(
+    tmp_path: Path,
+) -> None:
+    study = make_study()
+    cfg, req = study.validation, study.requirements
+    scen = validation_scenarios(study, cfg)
+    cands = candidates(study)
+    n = len(scen)
+    plain = validate(study, cands, scen, cfg, req, None, searches=False)
+    assert not plain["searched"].any() and (plain["n_validation"] <= n).all()
+    # equal to the direct simulation's worst case over the set (no search ever ran)
+    sims = direct(study, scen)
+    j = METRIC_NAMES.index("rms_error_deg")
+    for i, r in plain.iterrows():
+        m, _ = sims[(str(r["controller"]), int(r["trial"]))]
+        inc = ~(flow_ratios(study, scen) > 1.0)
+        assert r["val_rms_error_deg"] == pytest.approx(float(np.max(m[inc, j])), rel=1e-12), i
+    # with searches into a cache, then without: the set rows are reused and the searched
+    # rows held by the cache are not counted
+    full = validate(study, cands, scen, cfg, req, tmp_path)
+    assert full["searched"].sum() == len(CONTROLLERS)  # top = 1 per controller
+    again = validate(study, cands, scen, cfg, req, tmp_path, searches=False)
+    assert again.attrs["simulated"] <= len(cands)  # at most a rail run each, no set, no search
+    pd.testing.assert_frame_equal(again, plain)
+    # and the other way: a cache written without searches gets them when they are asked for
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    validate(study, cands, scen, cfg, req, fresh, searches=False)
+    later = validate(study, cands, scen, cfg, req, fresh)
+    assert later.attrs["simulated"] > 0
+    pd.testing.assert_frame_equal(later, full)
+
+
 def test_search_seeds_depend_on_candidate_and_metric() -> None:
     k = ("bsmc", 0, 5, "0123456789abcdef")
     s = search_seed(11, k, "saturation")

@@ -22,7 +22,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-worst",
         action="store_true",
-        help="skip the margins of the chosen point (bisections on its worst scenario)",
+        help="no worst-case computation: skip the validation's worst-case searches (the "
+        "numbers are over the validation set alone) and the margins",
+    )
+    p.add_argument(
+        "--no-margins",
+        action="store_true",
+        help="keep the worst-case searches, skip only the margins of the chosen point "
+        "(bisections on its worst scenario)",
     )
 
 
@@ -56,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from ..fileio import check_output_dir
 
     checked("RESULTS_DIR", lambda: check_output_dir(args.results, own="results", what="decide"))
-    dec = decide(args.results, worst=not args.no_worst)
+    dec = decide(args.results, worst=not args.no_worst, margins=not args.no_margins)
     for line in summary_lines(dec):
         print(line)
     print(f"decision: {Path(args.results) / DECISION_FILE}")

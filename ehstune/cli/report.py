@@ -29,8 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-worst",
         action="store_true",
-        help="do not search the box when worst_<controller>.json is missing or stale "
-        "(the report then says so)",
+        help="no worst-case search: none of the box when worst_<controller>.json is missing "
+        "or stale (the report then says so), and a decision without the validation's "
+        "worst-case searches and margins (as `ehstune decide --no-worst`)",
     )
 
 

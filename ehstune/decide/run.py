@@ -53,17 +53,23 @@ def _key(row: pd.Series) -> Key:
     return (str(row["controller"]), int(row["trial"]), int(row.get("replicate", 0)))
 
 
-def decision_digest(res: Results, cands: pd.DataFrame, cfg: ValidationConfig) -> str:
+def decision_digest(
+    res: Results, cands: pd.DataFrame, cfg: ValidationConfig, searches: bool = True
+) -> str:
     """What a decision depends on: the candidates, the effective requirements, the validation
-    settings and the study's objectives; a ``decision.json`` with another digest is stale."""
+    settings, whether the validation's worst-case searches ran, and the study's objectives; a
+    ``decision.json`` with another digest is stale. (A decision with the searches has the
+    digest it had before the searches could be turned off.)"""
     req = res.study.effective_requirements()
-    d = {
+    d: dict[str, Any] = {
         "candidates": candidates_digest(cands),
         "requirements": req.model_dump(mode="json"),
         "validation": cfg.model_dump(mode="json"),
         "objectives": list(res.study.objectives.names),
         "scenarios": res.meta.get("scenario_digest"),
     }
+    if not searches:
+        d["searches"] = False
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
@@ -101,12 +107,16 @@ def decide(
     worst: bool = True,
     write: bool = True,
     validation: ValidationConfig | None = None,
+    margins: bool = True,
 ) -> Decision:
     """The decision of ``results_dir`` (module docstring); written to ``decision.json`` and
     the validation cached in ``validation.parquet`` when ``write``.
 
-    ``worst=False`` skips the margins (bisections on the worst scenario); ``validation``
-    replaces the study's ``[validation]`` (for example a smaller set in a test). Raises
+    ``worst=False`` skips every worst-case computation: the validation's worst-case searches
+    (the candidates' numbers are then over the validation set alone, and the digest says so)
+    and the margins; ``margins=False`` skips only the margins (bisections on the chosen
+    point's worst scenario); ``validation`` replaces the study's ``[validation]`` (for
+    example a smaller set in a test). Raises
     :class:`NoCandidates` when no controller has a feasible trial (after writing a
     ``decision.json`` that deploys nothing).
     """
@@ -122,7 +132,7 @@ def decide(
         check_output(res.path / DECISION_FILE, (Owned(res.path, (DECISION_FILE,)),),
                      what="decide")  # fmt: skip
     cands = candidates_of(res)
-    digest = decision_digest(res, cands, cfg)
+    digest = decision_digest(res, cands, cfg, searches=worst)
     order = REGISTRY.names()
     if cands.empty:
         dec = replace(choose(cands, objectives, req, order), digest=digest)
@@ -130,7 +140,7 @@ def decide(
             write_decision(res.path, dec)
         raise NoCandidates(f"{res.path}: {dec.reason}")
     scen = validation_scenarios(st, cfg)
-    val = validate(st, cands, scen, cfg, req, res.path if write else None)
+    val = validate(st, cands, scen, cfg, req, res.path if write else None, searches=worst)
     gains = {_key(r): _gains(r) for _, r in val.iterrows()}
     govs = {k: g for k, g in ((_key(r), _governor(r)) for _, r in val.iterrows()) if g}
     dec = choose(val, objectives, req, order, gains, govs)
@@ -141,33 +151,34 @@ def decide(
         "seed": validation_seed(st, cfg),
         "total": len(scen),
         "top": cfg.top,
+        "searched": bool(worst),
         "simulated": int(val.attrs.get("simulated", 0)),
     }
-    margins = None
+    found = None
     if dec.controller is not None:
         k = (dec.controller, int(dec.trial or 0), int(dec.replicate or 0))
         row = next(r for _, r in val.iterrows() if _key(r) == k)
         for col in ("n_validation", "n_untrackable"):
             if col in row.index:
                 info[col.removeprefix("n_")] = int(row[col])
-        if worst:
-            margins = _margins(res, dec, row)
-    dec = replace(dec, margins=margins, validation=info, digest=digest)
+        if worst and margins:
+            found = _margins(res, dec, row)
+    dec = replace(dec, margins=found, validation=info, digest=digest)
     if write:
         write_decision(res.path, dec)
     return dec
 
 
-def current_decision(results_dir: str | Path) -> Decision | None:
+def current_decision(results_dir: str | Path, searches: bool | None = None) -> Decision | None:
     """``decision.json`` of ``results_dir`` when it is still current (same candidates,
-    requirements and validation settings), else None; a damaged file raises
-    :class:`~ehstune.tune.resultsfiles.UnreadableFile`."""
+    requirements and validation settings; with ``searches`` True or False, also made with or
+    without the validation's worst-case searches; None: either), else None; a damaged file
+    raises :class:`~ehstune.tune.resultsfiles.UnreadableFile`."""
     dec = read_decision(results_dir)
     if dec is None:
         return None
     res = load_results(results_dir)
-    return (
-        dec
-        if dec.digest == decision_digest(res, candidates_of(res), res.study.validation)
-        else None
-    )
+    cands = candidates_of(res)
+    modes = (True, False) if searches is None else (searches,)
+    digests = {decision_digest(res, cands, res.study.validation, s) for s in modes}
+    return dec if dec.digest in digests else None

@@ -279,11 +279,13 @@ def validate(
     cfg: ValidationConfig,
     requirements: Requirements,
     cache: Path | None,
+    searches: bool = True,
 ) -> pd.DataFrame:
     """Validated numbers of every candidate (module docstring): one row per candidate, in
     order, its columns first. ``requirements`` may have unfilled defaults (they are filled
     from the study); ``cache`` is the results directory of ``validation.parquet`` (None: no
-    cache)."""
+    cache); ``searches=False`` runs no worst-case search: every candidate's numbers are over
+    the set alone (``searched`` False), whatever searched rows the cache holds."""
     r = study.report
     req = effective_requirements(
         requirements, list(study.objectives.names), r.max_saturation, r.max_rail_reversal_hz,
@@ -316,7 +318,7 @@ def validate(
     clock.lap("set")
     searched: set[Key] = set()
     j_min = METRIC_NAMES.index(req.minimise or study.objectives.names[0])
-    for c in controllers:  # 2. worst-case searches of the top candidates
+    for c in controllers if searches else ():  # 2. worst-case searches of the top candidates
         ranked = []
         for k in (k for k in first if k[0] == c):
             p = run.points(k)

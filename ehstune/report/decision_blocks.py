@@ -274,7 +274,12 @@ def _margins_table(v: DeployDecision) -> list[Block]:
     if v.controller is None:
         return []
     if not v.margins:
-        return [_p("Margins: not computed (<code>--no-worst</code>, or no worst scenario).")]
+        return [
+            _p(
+                "Margins: not computed (<code>--no-worst</code> or <code>--no-margins</code>, "
+                "or no worst scenario)."
+            )
+        ]
     rows = []
     for k, val in v.margins.items():
         what, unit = MARGINS.get(k, (k, ""))
@@ -371,13 +376,18 @@ def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
     lim = v.requirements.get("limits") or {}
     val = v.validation
     limits = ", ".join(f"{k} ≤ {x:g}" for k, x in lim.items())
+    searched = (
+        f"plus worst-case searches for the top {val.get('top', '?')} per controller"
+        if val.get("searched", True)
+        else "without worst-case searches: <code>--no-worst</code>"
+    )
     out.append(
         _p(
             "Rule (<code>[requirements]</code>, docs/decision.md): every front point of every "
             "controller (and a few near-front points) is re-simulated on a validation set the "
             f"tuner never saw ({val.get('scenarios', '?')} box draws, {val.get('corners', 0)} "
-            f"corners, seed {val.get('seed', '?')}, plus worst-case searches for the top "
-            f"{val.get('top', '?')} per controller); a point is deployable when every limit "
+            f"corners, seed {val.get('seed', '?')}, {searched}); a point is deployable when "
+            "every limit "
             "holds on its validated "
             f"{html.escape(v.statistic)} ({html.escape(limits)}); "
             "a point dominated on validated numbers by another deployable point is never "

@@ -87,7 +87,7 @@ def validated_decision(
 
     bad = ""
     try:
-        dec = current_decision(d.path)
+        dec = current_decision(d.path, searches=worst)
     except UnreadableFile as err:
         dec, bad = None, f"unreadable: {err}"
     if dec is not None:
