@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ from ehstune.deploy.gainsfile import (
     parse_gains_file,
     write_gains_file,
 )
+from ehstune.deploy.pick import split_replicate
 from ehstune.errors import ConfigError
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
@@ -108,9 +110,59 @@ def test_pick_parsing() -> None:
     assert parse_pick("recommended") == ("recommended", None)
     assert parse_pick("trial:12") == ("trial", 12)
     assert parse_pick("best:chattering") == ("best", "chattering")
-    for bad in ("trial:x", "best:speed", "first", "trial:-1"):
+    assert parse_pick("trial:12@r2") == ("trial", 12) and split_replicate("trial:12@r2")[1] == 2
+    assert parse_pick("best:saturation@r0") == ("best", "saturation")
+    assert split_replicate("trial:12") == ("trial:12", None)
+    bad_picks = ("trial:x", "best:speed", "first", "trial:-1", "trial:3@r", "trial:3@rx",
+                 "trial:3@1", "decided@r1", "trial:3@r1@r2")  # fmt: skip
+    for bad in bad_picks:
         with pytest.raises(ConfigError, match=r"^pick: expected"):
             parse_pick(bad)
+
+
+@pytest.fixture(scope="module")
+def replicated(results_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``results_dir`` with a second replicate: stabc trials 0..2 again, each with the gains
+    and stored metrics of trial (i + 1) % 3 of replicate 0 (real simulations, so an export
+    reproduces them)."""
+    out = tmp_path_factory.mktemp("rep") / "small"
+    shutil.copytree(results_dir, out)
+    t = pd.read_parquet(out / "trials.parquet").assign(replicate=0)
+    r1 = t[t["controller"] == "stabc"].copy()
+    r1["trial"] = (r1["trial"] - 1) % 3
+    r1["replicate"] = 1
+    pd.concat([t, r1], ignore_index=True).to_parquet(out / "trials.parquet", index=False)
+    return out
+
+
+def test_a_trial_number_names_its_replicate(replicated: Path, tmp_path: Path, capsys: Any) -> None:
+    t = pd.read_parquet(replicated / "trials.parquet")
+    assert sorted(set(t["replicate"])) == [0, 1]
+    # trial:1 is in both replicates: refused with one line naming them, nothing written
+    with pytest.raises(ExportError, match=r"--pick trial:1 is ambiguous: stabc has a trial 1 "
+                       r"in replicates 0, 1; name one, e\.g\. --pick trial:1@r0$"):  # fmt: skip
+        export_from_results(replicated, "stabc", tmp_path / "x", pick="trial:1")
+    assert not (tmp_path / "x").exists()
+    rc = main(["export", str(replicated), "--controller", "stabc", "--pick", "trial:1",
+               "--out", str(tmp_path / "y")])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "is ambiguous" in err
+    # @r1 takes replicate 1's trial 1: the gains of replicate 0's trial 2
+    s = export_from_results(replicated, "stabc", tmp_path / "r1", pick="trial:1@r1")
+    want = t[(t["controller"] == "stabc") & (t["replicate"] == 0) & (t["trial"] == 2)].iloc[0]
+    assert s.gains_file.provenance.trial == 1
+    assert s.gains_file.provenance.controller_study == "small/stabc/r1"
+    got = dict(s.gains_file.gains)
+    assert got["c"] == want["c"] and got["eta2"] == want["eta2"]
+    s0 = export_from_results(replicated, "stabc", tmp_path / "r0", pick="trial:1@r0")
+    assert s0.gains_file.provenance.controller_study == "small/stabc"
+    assert dict(s0.gains_file.gains)["c"] != got["c"]
+    # bsmc has one replicate: trial:1 is not ambiguous; a replicate it lacks is named
+    export_from_results(replicated, "bsmc", tmp_path / "b", pick="trial:1")
+    with pytest.raises(ExportError, match=r"bsmc has no replicate 1 \(r0\)$"):
+        export_from_results(replicated, "bsmc", tmp_path / "b1", pick="trial:1@r1")
+    with pytest.raises(ExportError, match=r"stabc has no trial 7 \(replicate 1\)$"):
+        export_from_results(replicated, "stabc", tmp_path / "s7", pick="trial:7@r1")
 
 
 def test_export_from_results_records_trial_and_objectives(

@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--pick",
         default=None,
         help="decided (default: decision.json's point, else recommended), recommended, "
-        "trial:N or best:<metric> (with RESULTS_DIR)",
+        "trial:N or best:<metric> (with RESULTS_DIR); with replicates add @rR to name one "
+        "(trial:7@r1; a trial:N in several replicates is refused)",
     )
     p.add_argument(
         "--gains",

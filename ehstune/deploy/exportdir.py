@@ -45,7 +45,7 @@ from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study, parse_study
 from ..tune.recommended import trial_governor
-from ..tune.results import Results, _git_commit, load_results
+from ..tune.results import _git_commit, load_results
 from ..tune.resultsfiles import ResultsError, read_scenarios
 from .codegen import C_FILES, write_sources
 from .gainsfile import (
@@ -60,6 +60,9 @@ from .gainsfile import (
     write_gains_file,
 )
 from .manifest import MANIFEST_FILE, ExportError, check_replaceable, manifest_text
+from .pick import decided_point as decided_point  # the picks live in .pick
+from .pick import parse_pick, pick_point
+from .pick import pick_trial as pick_trial
 
 SCENARIOS_FILE = "scenarios.parquet"
 #: The files of an export besides its manifest; EXPORT_FILES adds the manifest (written last).
@@ -98,68 +101,6 @@ class ExportSummary:
         )
         lines.append(f"check it with: ehstune verify {self.out}")
         return "\n".join(lines)
-
-
-def parse_pick(pick: str) -> tuple[str, Any]:
-    """``decided`` | ``recommended`` | ``trial:N`` | ``best:<metric>`` → (kind, argument)."""
-    if pick in ("recommended", "decided"):
-        return pick, None
-    kind, sep, arg = pick.partition(":")
-    if sep and kind == "trial" and arg.isdigit():
-        return "trial", int(arg)
-    if sep and kind == "best" and arg in METRIC_NAMES:
-        return "best", arg
-    raise ConfigError(
-        "pick",
-        f"expected decided, recommended, trial:N or best:<{'|'.join(METRIC_NAMES)}>, got {pick!r}",
-    )
-
-
-def decided_point(results: Results, controller: str | None) -> tuple[str, str]:
-    """(controller, pick) of the ``decided`` pick: the current ``decision.json``'s point when
-    it deploys ``controller`` (or any, with ``controller`` None); else ``recommended``.
-    ExportError when ``controller`` is None and there is no deployed point to export."""
-    from ..decide.run import current_decision
-    from ..tune.resultsfiles import UnreadableFile
-
-    try:
-        dec = current_decision(results.path)
-    except UnreadableFile as err:
-        raise ExportError(f"{results.path}: {err}") from None
-    if dec is not None and dec.controller is not None:
-        if controller is None or controller == dec.controller:
-            return dec.controller, f"trial:{dec.trial}"
-    if controller is None:
-        why = "deploys nothing" if dec is not None else "is missing or stale (run `ehstune decide`)"
-        raise ExportError(f"{results.path}: decision.json {why}; give --controller")
-    return controller, "recommended"
-
-
-def pick_trial(results: Results, controller: str, pick: str) -> int:
-    """Trial number of ``controller`` chosen by ``pick`` (see :func:`parse_pick`)."""
-    from ..tune.pareto import (  # pymoo: only --pick needs it
-        NoFeasibleTrial,
-        feasible_trials,
-        recommend,
-    )
-
-    kind, arg = parse_pick(pick)
-    trials = results.controller_trials(controller)
-    if trials.empty:
-        raise ExportError(f"{results.path}: no trials of {controller}")
-    objectives = list(results.study.objectives.names)
-    if kind == "trial":
-        return int(arg)
-    if kind == "best":
-        feas = feasible_trials(trials, [arg])
-        if feas.empty:
-            raise ExportError(f"{results.path}: no feasible {controller} trial to pick from")
-        best = feas.sort_values([arg, "trial"], kind="stable").iloc[0]
-        return int(best["trial"])
-    try:
-        return recommend(trials, objectives, results.study.report)
-    except NoFeasibleTrial as err:
-        raise ExportError(f"{results.path}: {controller}: {err}") from None
 
 
 def evaluate_gains(
@@ -356,15 +297,18 @@ def export_from_results(
         raise ExportError("--controller is required with --pick " + pick)
     if controller not in res.study.study.controllers:
         raise ExportError(f"{res.path}: the study did not tune {controller}")
-    number = pick_trial(res, controller, pick)
-    rows = res.controller_trials(controller)
+    number, rep = pick_point(res, controller, pick)
+    rows = res.controller_trials(controller, rep)
     rows = rows[rows["trial"] == number]
+    at = f" (replicate {rep})" if rep else ""
     if rows.empty:
-        raise ExportError(f"{res.path}: {controller} has no trial {number}")
+        raise ExportError(f"{res.path}: {controller} has no trial {number}{at}")
     row = rows.iloc[0]
     if row["state"] != "COMPLETE" or bool(row["diverged"]):
         why = "diverged" if bool(row["diverged"]) else f"is {row['state']}"
-        raise ExportError(f"{res.path}: {controller} trial {number} {why}; refusing to export it")
+        raise ExportError(
+            f"{res.path}: {controller} trial {number}{at} {why}; refusing to export it"
+        )
     spec = get(controller)
     gains = spec.make_gains(
         {n: float(row[n]) for n in spec.gain_names}, res.study.options(controller)
@@ -380,10 +324,11 @@ def export_from_results(
         )
         if not same:
             raise ExportError(
-                f"{res.path}: {controller} trial {number}: {name} re-simulates to {v!r}, "
+                f"{res.path}: {controller} trial {number}{at}: {name} re-simulates to {v!r}, "
                 f"stored {stored!r} (results from another code version or scenario set?)"
             )
-    study_name = f"{res.study.name}/{controller}"  # = tune.runner.study_name(study, controller)
+    # = tune.records.study_name(study, controller, rep): "/r<R>" for a replicate
+    study_name = f"{res.study.name}/{controller}" + (f"/r{rep}" if rep else "")
     prov = {"study": res.study.name, "controller_study": study_name, "trial": number}
     bounds = res.meta.get("bounds")
     stab = (

@@ -156,7 +156,7 @@ class Provenance(BaseModel):
     model_config = _FROZEN
 
     study: str | None
-    controller_study: str | None  # optuna study name, ``<study>/<controller>``
+    controller_study: str | None  # optuna study name, ``<study>/<controller>[/r<R>]``
     trial: int | None = Field(ge=0)
     seed: int  # seed of the scenario set (-1 when it was drawn from a Generator)
     scenario_digest: _Hex64  # ScenarioSet.digest() of scenarios.parquet
