@@ -36,9 +36,13 @@ class Requirements(BaseModel):
     study's first objective). ``statistic``: ``max``, ``mean`` or ``cvar:α`` over the
     validation scenarios, for the limits and the minimised metric. ``tie_tolerance``:
     relative band inside which two candidates are equivalent (default ``[report]``'s).
-    ``untrackable``: ``exclude`` leaves validation scenarios whose valve cannot pass the flow the
-    reference needs (flow ratio above 1, :mod:`ehstune.analysis.flowbudget`) out of the statistic
-    (they are counted and reported); ``include`` keeps them.
+    ``resolution``: absolute band, in the minimised metric's unit, inside which two candidates
+    are equivalent whatever their relative difference (default: one encoder count, in degrees,
+    when the metric is an angle and the study has an encoder, ``[sensors]
+    encoder_resolution``; else 0). ``untrackable``: ``exclude`` leaves validation scenarios
+    whose valve cannot pass the flow the reference needs (flow ratio above 1,
+    :mod:`ehstune.analysis.flowbudget`) out of the statistic (they are counted and reported);
+    ``include`` keeps them.
     """
 
     model_config = _FROZEN
@@ -47,6 +51,7 @@ class Requirements(BaseModel):
     minimise: str | None = None
     statistic: str = "max"
     tie_tolerance: float | None = Field(None, ge=0.0, lt=1.0, allow_inf_nan=False)
+    resolution: float | None = Field(None, ge=0.0, allow_inf_nan=False)
     untrackable: Literal["exclude", "include"] = "exclude"
 
     @model_validator(mode="after")
@@ -90,9 +95,16 @@ def effective_requirements(
     max_saturation: float,
     max_rail_reversal_hz: float,
     tie_tolerance: float,
+    encoder_resolution: float = 0.0,
 ) -> Requirements:
     """``req`` with every default filled: the limits from ``[report]`` when none are given,
-    ``minimise`` the first objective, ``tie_tolerance`` ``[report]``'s."""
+    ``minimise`` the first objective, ``tie_tolerance`` ``[report]``'s, ``resolution`` one
+    count of the encoder (``encoder_resolution`` [rad], 0: exact) in degrees when ``minimise``
+    is an angle (``*_deg``), else 0."""
+    minimise = req.minimise or objectives[0]
+    resolution = req.resolution
+    if resolution is None:
+        resolution = math.degrees(encoder_resolution) if minimise.endswith("_deg") else 0.0
     limits = (
         dict(req.limits)
         if req.limits is not None
@@ -101,7 +113,8 @@ def effective_requirements(
     return req.model_copy(
         update={
             "limits": limits,
-            "minimise": req.minimise or objectives[0],
+            "minimise": minimise,
             "tie_tolerance": tie_tolerance if req.tie_tolerance is None else req.tie_tolerance,
+            "resolution": float(resolution),
         }
     )

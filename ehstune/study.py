@@ -338,6 +338,7 @@ class Study(BaseModel):
             r.max_saturation,
             r.max_rail_reversal_hz,
             r.tie_tolerance,
+            self.sensors.encoder_resolution,
         )
 
     def scenario_set(self) -> ScenarioSet:

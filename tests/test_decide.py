@@ -139,6 +139,39 @@ def test_equivalence_inside_the_replicate_spread() -> None:
     assert d1.replicates.spread == (0.10, 0.10) and d1.replicates.wins_every
 
 
+def test_one_replicate_says_its_verdict_holds_on_this_run_only() -> None:
+    rows = [row("bsmc", 1, 0.10, 3.0, 0.2), row("stabc", 2, 0.30, 1.0, 0.2)]
+    d = choose(frame(*rows), OBJS, REQ, ORDER)
+    assert (d.controller, d.verdict) == ("bsmc", "clear")  # the machine-readable verdict
+    assert (
+        d.verdict_text == "clear on this run, seed spread not measured: tune with replicates >= 2"
+    )
+    assert d.reason.endswith(
+        "no other point is within the tie band (5 %) of it; clear on this run only: with one "
+        "replicate the seed spread is not measured (tune with replicates >= 2 to measure it)"
+    )
+    # the same candidates in two replicates: the spread is measured, the verdict says no more
+    two = [*rows, row("bsmc", 7, 0.11, 3.0, 0.2, rep=1), row("stabc", 8, 0.31, 1.0, 0.2, rep=1)]
+    d2 = choose(frame(*two), OBJS, REQ, ORDER)
+    assert (d2.controller, d2.trial, d2.verdict, d2.verdict_text) == ("bsmc", 1, "clear", "clear")
+    assert "or the replicate spread (0.01) of it" in d2.reason and "this run" not in d2.reason
+    assert choose(frame(), OBJS, REQ, ORDER).verdict_text == "none"
+
+
+def test_equivalence_inside_the_resolution() -> None:
+    # pidf 0.0010 and bsmc 0.0025 (150 % apart: far outside the 5 % band) differ by 0.0015,
+    # less than one count of a 10" encoder (0.00278 deg): equivalent; bsmc chatters less
+    a, b = row("pidf", 1, 0.0010, 0.5, 0.1), row("bsmc", 2, 0.0025, 0.1, 0.1)
+    assert choose(frame(a, b), OBJS, REQ, ORDER).controller == "pidf"  # no resolution: clear
+    enc = REQ.model_copy(update={"resolution": math.degrees(4.848e-5)})
+    d = choose(frame(a, b), OBJS, enc, ORDER)
+    assert (d.controller, d.verdict, d.decided_by) == ("bsmc", "equivalent", "chattering")
+    assert "within the tie band (5 %) or the resolution (0.00278) of it" in d.reason
+    # a difference larger than the resolution stays a difference
+    c = row("bsmc", 3, 0.0040, 0.1, 0.1)
+    assert choose(frame(a, c), OBJS, enc, ORDER).verdict == "clear"
+
+
 def test_replicates_that_disagree() -> None:
     tight = REQ.model_copy(update={"tie_tolerance": 0.0})
     rows = [
@@ -331,7 +364,10 @@ def test_cli_tune_decide_report(tmp_path: Path) -> None:
         assert p.returncode == 1 and lines[0] == "deploy: nothing (verdict none)"
     else:
         assert p.returncode == 0, p.stderr
-        assert lines[0] == f"deploy: {dec.controller} trial {dec.trial} (verdict {dec.verdict})"
+        assert (
+            lines[0] == f"deploy: {dec.controller} trial {dec.trial} (verdict {dec.verdict_text})"
+        )
+        assert "seed spread not measured" in lines[0]
         assert lines[1].startswith("validated (max over the validation set): rms_error_deg ")
         chosen = dec.candidate((dec.controller, int(dec.trial or 0), 0))
         assert chosen is not None and chosen.deployable and chosen.dominated_by is None

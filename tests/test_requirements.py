@@ -29,6 +29,20 @@ def test_given_limits_replace_the_defaults() -> None:
     assert r.limits == {"hf_power": 5.0, "max_error_deg": 2.0} and r.minimise == "hf_power"
 
 
+def test_the_resolution_is_one_encoder_count_of_an_angle() -> None:
+    import math
+
+    assert parse_study(_with()).effective_requirements().resolution == 0.0  # exact encoder
+    enc = parse_study(_with(sensors={"encoder_resolution": 4.848e-5})).effective_requirements()
+    assert enc.resolution == pytest.approx(math.degrees(4.848e-5)) and enc.minimise.endswith("_deg")
+    hf = _with(sensors={"encoder_resolution": 4.848e-5}, requirements={"minimise": "hf_power"})
+    assert parse_study(hf).effective_requirements().resolution == 0.0  # not an angle
+    given = _with(sensors={"encoder_resolution": 4.848e-5}, requirements={"resolution": 0.01})
+    assert parse_study(given).effective_requirements().resolution == 0.01
+    with pytest.raises(ConfigError):
+        parse_study(_with(requirements={"resolution": -1.0}))
+
+
 @pytest.mark.parametrize(
     ("section", "value", "key"),
     [

@@ -44,7 +44,7 @@ def summary_lines(dec: Decision) -> list[str]:
         v = ", ".join(f"{k} {dec.validated.get(k, float('nan')):.4g}"
                       for k in dict.fromkeys([m, *dec.requirements.get("limits", {})])
                       if k in dec.validated)  # fmt: skip
-        out.append(f"deploy: {dec.controller} trial {dec.trial}{rep} (verdict {dec.verdict})")
+        out.append(f"deploy: {dec.controller} trial {dec.trial}{rep} (verdict {dec.verdict_text})")
         out.append(f"validated ({dec.statistic} over the validation set): {v}")
         if dec.replicates.count > 1 and dec.replicates.spread is not None:
             lo, hi = dec.replicates.spread

@@ -30,8 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-worst",
         action="store_true",
         help="no worst-case search: none of the box when worst_<controller>.json is missing "
-        "or stale (the report then says so), and a decision without the validation's "
-        "worst-case searches and margins (as `ehstune decide --no-worst`)",
+        "or stale (the report then says so), and, when decision.json is missing or stale, a "
+        "decision without the validation's searches and margins (`ehstune decide --no-worst`)",
     )
 
 

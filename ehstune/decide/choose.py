@@ -11,9 +11,11 @@ Pure: a validated candidates frame (one row per candidate, the columns of
    objectives (their validated statistics, ``val_<objective>``) is never deployed.
 3. **Lowest** ``val_<minimise>`` among the remaining points: the leader.
 4. **Equivalent** to the leader: a remaining point whose ``val_<minimise>`` differs from the
-   leader's by at most ``tie_tolerance`` relative to the larger of the two, or by at most the
-   replicate spread (the larger of the two controllers' spreads; a controller's spread is
-   max − min over replicates of its best deployable ``val_<minimise>``; 0 with one replicate).
+   leader's by at most ``tie_tolerance`` relative to the larger of the two, by at most the
+   ``resolution`` (absolute, in the metric's unit: a difference the rig cannot resolve), or by
+   at most the replicate spread (the larger of the two controllers' spreads; a controller's
+   spread is max − min over replicates of its best deployable ``val_<minimise>``; not measured,
+   0, with one replicate).
 5. Among the leader and its equivalents, the **requirement-free objectives** decide, in the
    study's order (objectives that are neither limited nor the minimised one, lowest validated
    value first), then ``val_<minimise>``, then the controller's registry order, the
@@ -25,7 +27,9 @@ deployed one wins them all, and the spread (min, max) of its best ``val_<minimis
 
 Verdict: ``clear`` (the leader has no equivalent), ``equivalent`` (it has; the point chosen
 by rule 5 is deployed), ``none`` (no deployable candidate: nothing is deployed, and the reason
-names the limits the closest candidate fails and by how much).
+names the limits the closest candidate fails and by how much). With one replicate the seed
+spread is not measured, so a verdict holds for this run only: the reason and
+:attr:`Decision.verdict_text` say so ("clear on this run, seed spread not measured").
 """
 
 from __future__ import annotations
@@ -136,6 +140,18 @@ class Decision:
     def candidate(self, key: Key) -> CandidateVerdict | None:
         return next((c for c in self.candidates if c.key == key), None)
 
+    @property
+    def verdict_text(self) -> str:
+        """The verdict with how far it holds: with one replicate the seed spread is not
+        measured, so ``clear`` / ``equivalent`` hold on this run only."""
+        if self.verdict == "none" or self.replicates.count > 1:
+            return self.verdict
+        return f"{self.verdict} on this run, {UNMEASURED}"
+
+
+#: What a decision of one replicate says about the seed spread.
+UNMEASURED = "seed spread not measured: tune with replicates >= 2"
+
 
 def _num(row: Mapping[str, Any], col: str) -> float:
     v = row.get(col, math.nan)
@@ -180,11 +196,11 @@ def _order_key(order: Sequence[str]) -> Any:
     return key
 
 
-def _close(x: float, y: float, tol: float, spread: float) -> bool:
+def _close(x: float, y: float, tol: float, spread: float, floor: float = 0.0) -> bool:
     if not (math.isfinite(x) and math.isfinite(y)):
         return False
     d = abs(x - y)
-    return d <= tol * max(abs(x), abs(y)) or d <= spread
+    return d <= tol * max(abs(x), abs(y)) or d <= spread or d <= floor
 
 
 def _best_by_replicate(
@@ -236,6 +252,7 @@ def _pick(
     okey = _order_key(order)
     leader = min(pool, key=lambda c: (c.validated[minimise], okey(c)))
     tol = float(req.tie_tolerance or 0.0)
+    floor = float(req.resolution or 0.0)
     eq = [
         c
         for c in pool
@@ -245,6 +262,7 @@ def _pick(
             leader.validated[minimise],
             tol,
             max(widths.get(c.controller, 0.0), widths.get(leader.controller, 0.0)),
+            floor,
         )
     ]
     if not eq:
@@ -329,9 +347,20 @@ def _none_reason(cands: Sequence[CandidateVerdict]) -> str:
     )
 
 
+def _bands(req: Requirements, widths: Mapping[str, float], replicates: int) -> str:
+    """The equivalence bands of rule 4, as the reason names them."""
+    out = [f"the tie band ({100 * float(req.tie_tolerance or 0):.3g} %)"]
+    if float(req.resolution or 0) > 0:
+        out.append(f"the resolution ({float(req.resolution or 0):.3g})")
+    if replicates > 1:
+        out.append(f"the replicate spread ({max(widths.values(), default=0.0):.3g})")
+    return ", ".join(out[:-1]) + (" or " if len(out) > 1 else "") + out[-1]
+
+
 def _reason(
-    p: _Pick, req: Requirements, n_ok: int, n_dom: int, n: int, widths: Mapping[str, float]
-) -> str:
+    p: _Pick, req: Requirements, n_ok: int, n_dom: int, n: int, widths: Mapping[str, float],
+    replicates: int,
+) -> str:  # fmt: skip
     assert p.chosen is not None and p.leader is not None
     m = str(req.minimise)
     head = (
@@ -339,14 +368,19 @@ def _reason(
         f"dominated by another deployable point and left out"
     )
     lv = p.leader.validated[m]
+    bands = _bands(req, widths, replicates)
+    tail = (
+        ""
+        if replicates > 1
+        else f"; {'clear' if not p.equivalent else 'equivalent'} on this run only: with one "
+        "replicate the seed spread is not measured (tune with replicates >= 2 to measure it)"
+    )
     if not p.equivalent:
         return (
             f"{head}; {_name(p.chosen)} has the lowest validated {m} ({lv:.4g}), and no other "
-            f"point is within the tie band ({100 * float(req.tie_tolerance or 0):.3g} %) or "
-            "the replicate spread of it"
+            f"point is within {bands} of it{tail}"
         )
     eq = ", ".join(_name(c) for c in p.equivalent)
-    w = max(widths.values(), default=0.0)
     by = (
         f"the lowest validated {p.decided_by} among them"
         if p.decided_by != "order"
@@ -354,9 +388,8 @@ def _reason(
     )
     return (
         f"{head}; {_name(p.leader)} has the lowest validated {m} ({lv:.4g}), but "
-        f"{eq} {'is' if len(p.equivalent) == 1 else 'are'} within the tie band "
-        f"({100 * float(req.tie_tolerance or 0):.3g} %) or the replicate spread "
-        f"({w:.3g}) of it, so they are equivalent; {_name(p.chosen)} is deployed by {by}"
+        f"{eq} {'is' if len(p.equivalent) == 1 else 'are'} within {bands} of it, so they are "
+        f"equivalent; {_name(p.chosen)} is deployed by {by}{tail}"
     )
 
 
@@ -418,7 +451,7 @@ def choose(
         replicate=chosen.replicate,
         gains=dict((gains or {}).get(chosen.key, {})) or None,
         governor=(governors or {}).get(chosen.key),
-        reason=_reason(p, req, n_ok, n_dom, len(cands), widths),
+        reason=_reason(p, req, n_ok, n_dom, len(cands), widths, len(reps)),
         verdict="equivalent" if p.equivalent else "clear",
         validated=dict(chosen.validated),
         tuning=dict(chosen.tuning),

@@ -165,7 +165,7 @@ def margins(
     r = study.report
     req = effective_requirements(
         requirements, list(study.objectives.names), r.max_saturation, r.max_rail_reversal_hz,
-        r.tie_tolerance,
+        r.tie_tolerance, study.sensors.encoder_resolution,
     )  # fmt: skip
     chk = _Checker(study, gains, governor, req.limits or {})
     base = scenario_from_record(rec)

@@ -60,10 +60,12 @@ def decision_digest(
     settings, whether the validation's worst-case searches ran, and the study's objectives; a
     ``decision.json`` with another digest is stale. (A decision with the searches has the
     digest it had before the searches could be turned off.)"""
-    req = res.study.effective_requirements()
+    req = res.study.effective_requirements().model_dump(mode="json")
+    if not req.get("resolution"):  # no resolution band: the digest it had before there was one
+        req.pop("resolution", None)
     d: dict[str, Any] = {
         "candidates": candidates_digest(cands),
-        "requirements": req.model_dump(mode="json"),
+        "requirements": req,
         "validation": cfg.model_dump(mode="json"),
         "objectives": list(res.study.objectives.names),
         "scenarios": res.meta.get("scenario_digest"),

@@ -289,7 +289,7 @@ def validate(
     r = study.report
     req = effective_requirements(
         requirements, list(study.objectives.names), r.max_saturation, r.max_rail_reversal_hz,
-        r.tie_tolerance,
+        r.tie_tolerance, study.sensors.encoder_resolution,
     )  # fmt: skip
     cands = candidates.reset_index(drop=True)
     for col in ("controller", "trial"):

@@ -236,13 +236,24 @@ def _validated_headline(v: DeployDecision) -> str:
     what = f"<b>Deploy {_point(v.controller, v.trial, v.replicate, v.replicates.count, ',')}</b>"
     m = v.minimise
     val = f"validated {v.statistic} {m} {_v(v.validated.get(m), m)}"
+    once = (
+        " <b>On this run only</b>: one replicate, so the seed spread is not measured."
+        if v.replicates.count <= 1
+        else ""
+    )
     if v.verdict == "clear":
-        return f"{what}: the lowest {val} among the deployable, non-dominated candidates."
+        return f"{what}: the lowest {val} among the deployable, non-dominated candidates.{once}"
     eq = ", ".join(_point(c, t, r, v.replicates.count) for c, t, r in v.equivalent)
     by = f"lowest validated {v.decided_by}" if v.decided_by != "order" else "controller order"
+    bands = ["the tie band"]
+    if float(v.requirements.get("resolution") or 0) > 0:
+        bands.append("the resolution")
+    if v.replicates.count > 1:
+        bands.append("the replicate spread")
+    inside = ", ".join(bands[:-1]) + (" or " if len(bands) > 1 else "") + bands[-1]
     return (
-        f"{what} ({val}): <b>equivalent</b> to {html.escape(eq)} (inside the tie band or the "
-        f"replicate spread); chosen among them by the {by}."
+        f"{what} ({val}): <b>equivalent</b> to {html.escape(eq)} (inside {inside}); chosen "
+        f"among them by the {by}.{once}"
     )
 
 
@@ -376,6 +387,8 @@ def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
     lim = v.requirements.get("limits") or {}
     val = v.validation
     limits = ", ".join(f"{k} ≤ {x:g}" for k, x in lim.items())
+    r = float(v.requirements.get("resolution") or 0)
+    res = f", {fmt(r, _unit(v.minimise))} (the resolution)" if r > 0 else ""
     searched = (
         f"plus worst-case searches for the top {val.get('top', '?')} per controller"
         if val.get("searched", True)
@@ -392,8 +405,8 @@ def validated_blocks(d: ReportData, dec: Decision) -> list[Block]:
             f"{html.escape(v.statistic)} ({html.escape(limits)}); "
             "a point dominated on validated numbers by another deployable point is never "
             f"deployed; the lowest validated {html.escape(v.minimise)} wins; points within "
-            f"{pct(float(v.requirements.get('tie_tolerance') or 0))} or the replicate spread of "
-            "it are equivalent, and then the next objective without a limit decides."
+            f"{pct(float(v.requirements.get('tie_tolerance') or 0))}{res} or the replicate "
+            "spread of it are equivalent, and then the next objective without a limit decides."
         )
     )
     if val.get("untrackable"):

@@ -87,7 +87,9 @@ def validated_decision(
 
     bad = ""
     try:
-        dec = current_decision(d.path, searches=worst)
+        # with the worst cases: only a decision made with the searches; without them, any
+        # current one (the searches cost nothing once done), else one computed without
+        dec = current_decision(d.path, searches=True if worst else None)
     except UnreadableFile as err:
         dec, bad = None, f"unreadable: {err}"
     if dec is not None:
