@@ -130,6 +130,13 @@ def test_equivalence_inside_the_replicate_spread() -> None:
     )
     assert d.replicates.count == 2 and d.replicates.replicates == (0, 1)
     assert d.replicates.spread == pytest.approx((0.12, 0.121))
+    # the reason names the leader once, and what is equivalent to it with the band that applied
+    assert d.reason.endswith(
+        "bsmc trial 1 (replicate 0) has the lowest validated rms_error_deg (0.1), but stabc "
+        "trial 2 (replicate 0) is within the tie band (5 %) or the replicate spread (up to 0.03) "
+        "of it, so they are equivalent; stabc trial 2 (replicate 0) is deployed by the lowest "
+        "validated chattering among them"
+    )
     # replicate 0 alone (tie band only): bsmc 0.10 vs stabc 0.12 -> bsmc; replicate 1 alone:
     # stabc 0.121 < bsmc 0.13 -> stabc: the deployed controller does not win every replicate
     assert d.replicates.winners == ("bsmc", "stabc") and not d.replicates.wins_every
@@ -154,7 +161,10 @@ def test_one_replicate_says_its_verdict_holds_on_this_run_only() -> None:
     two = [*rows, row("bsmc", 7, 0.11, 3.0, 0.2, rep=1), row("stabc", 8, 0.31, 1.0, 0.2, rep=1)]
     d2 = choose(frame(*two), OBJS, REQ, ORDER)
     assert (d2.controller, d2.trial, d2.verdict, d2.verdict_text) == ("bsmc", 1, "clear", "clear")
-    assert "or the replicate spread (0.01) of it" in d2.reason and "this run" not in d2.reason
+    assert "or the replicate spread (bsmc's 0.01, or the other controller's when larger) of it" in (
+        d2.reason
+    )
+    assert "this run" not in d2.reason
     assert choose(frame(), OBJS, REQ, ORDER).verdict_text == "none"
 
 

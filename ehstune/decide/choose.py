@@ -331,9 +331,10 @@ def _replace_dom(c: CandidateVerdict, by: Key | None) -> CandidateVerdict:
     return replace(c, dominated_by=by)
 
 
-def _name(k: CandidateVerdict | Key) -> str:
+def _name(k: CandidateVerdict | Key, replicates: int = 1) -> str:
+    """``pidf trial 7``, with ``(replicate r)`` when r > 0 or the study has several."""
     c, t, r = k.key if isinstance(k, CandidateVerdict) else k
-    return f"{c} trial {t}" + (f" (replicate {r})" if r else "")
+    return f"{c} trial {t}" + (f" (replicate {r})" if r or replicates > 1 else "")
 
 
 def _none_reason(cands: Sequence[CandidateVerdict]) -> str:
@@ -347,13 +348,14 @@ def _none_reason(cands: Sequence[CandidateVerdict]) -> str:
     )
 
 
-def _bands(req: Requirements, widths: Mapping[str, float], replicates: int) -> str:
-    """The equivalence bands of rule 4, as the reason names them."""
+def _bands(req: Requirements, spread: str | None) -> str:
+    """The equivalence bands of rule 4, as the reason names them (``spread``: the replicate
+    spread's text, None with one replicate)."""
     out = [f"the tie band ({100 * float(req.tie_tolerance or 0):.3g} %)"]
     if float(req.resolution or 0) > 0:
         out.append(f"the resolution ({float(req.resolution or 0):.3g})")
-    if replicates > 1:
-        out.append(f"the replicate spread ({max(widths.values(), default=0.0):.3g})")
+    if spread is not None:
+        out.append(f"the replicate spread ({spread})")
     return ", ".join(out[:-1]) + (" or " if len(out) > 1 else "") + out[-1]
 
 
@@ -368,7 +370,18 @@ def _reason(
         f"dominated by another deployable point and left out"
     )
     lv = p.leader.validated[m]
-    bands = _bands(req, widths, replicates)
+    rn = replicates
+    # the points equivalent to the leader (p.equivalent: the group but the chosen one)
+    others = [c for c in (p.chosen, *p.equivalent) if c is not p.leader]
+    if rn <= 1:
+        spread = None
+    elif others:  # the widest spread of the controllers involved: the band that applied
+        w = max(widths.get(c.controller, 0.0) for c in (p.leader, *others))
+        spread = f"up to {w:.3g}"
+    else:  # each pair's band is the larger of the two controllers' spreads
+        w = widths.get(p.leader.controller, 0.0)
+        spread = f"{p.leader.controller}'s {w:.3g}, or the other controller's when larger"
+    bands = _bands(req, spread)
     tail = (
         ""
         if replicates > 1
@@ -377,19 +390,19 @@ def _reason(
     )
     if not p.equivalent:
         return (
-            f"{head}; {_name(p.chosen)} has the lowest validated {m} ({lv:.4g}), and no other "
-            f"point is within {bands} of it{tail}"
+            f"{head}; {_name(p.chosen, rn)} has the lowest validated {m} ({lv:.4g}), and no "
+            f"other point is within {bands} of it{tail}"
         )
-    eq = ", ".join(_name(c) for c in p.equivalent)
+    eq = ", ".join(_name(c, rn) for c in others)
     by = (
         f"the lowest validated {p.decided_by} among them"
         if p.decided_by != "order"
         else "the controller order, replicate and trial (every objective equal)"
     )
     return (
-        f"{head}; {_name(p.leader)} has the lowest validated {m} ({lv:.4g}), but "
-        f"{eq} {'is' if len(p.equivalent) == 1 else 'are'} within {bands} of it, so they are "
-        f"equivalent; {_name(p.chosen)} is deployed by {by}{tail}"
+        f"{head}; {_name(p.leader, rn)} has the lowest validated {m} ({lv:.4g}), but "
+        f"{eq} {'is' if len(others) == 1 else 'are'} within {bands} of it, so they are "
+        f"equivalent; {_name(p.chosen, rn)} is deployed by {by}{tail}"
     )
 
 
