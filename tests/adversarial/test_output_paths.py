@@ -41,7 +41,7 @@ NOT_OUTPUTS: set[tuple[str, str]] = {
     ("bench", "storage"),
     *{("bounds", d) for d in ("study", "gains", "controller", "json")},
     *{("report", d) for d in ("format", "no_worst")},
-    ("decide", "no_worst"),
+    *{("decide", d) for d in ("no_worst", "no_margins")},
     *{("tune", d) for d in ("study", "trials", "workers", "seed", "quiet", "replicates")},
     *{("export", d) for d in ("results", "controller", "pick", "gains", "study", "option",
                               "force", "key_file")},
