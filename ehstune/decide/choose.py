@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 from ..requirements import Requirements
+from .reasons import none_reason, reason
 
 #: The decision's verdicts.
 VERDICTS = ("clear", "equivalent", "none")
@@ -331,81 +332,6 @@ def _replace_dom(c: CandidateVerdict, by: Key | None) -> CandidateVerdict:
     return replace(c, dominated_by=by)
 
 
-def _name(k: CandidateVerdict | Key, replicates: int = 1) -> str:
-    """``pidf trial 7``, with ``(replicate r)`` when r > 0 or the study has several."""
-    c, t, r = k.key if isinstance(k, CandidateVerdict) else k
-    return f"{c} trial {t}" + (f" (replicate {r})" if r or replicates > 1 else "")
-
-
-def _none_reason(cands: Sequence[CandidateVerdict]) -> str:
-    if not cands:
-        return "no candidate: no controller has a feasible completed trial, nothing to deploy"
-    closest = min(cands, key=lambda c: (sum(min(v.excess, 1e300) for v in c.violations), c.key))
-    why = "; ".join(v.text() for v in closest.violations)
-    return (
-        f"no deployable candidate: none of the {len(cands)} candidates meets every limit on "
-        f"the validated numbers; the closest, {_name(closest)}, fails {why}"
-    )
-
-
-def _bands(req: Requirements, spread: str | None) -> str:
-    """The equivalence bands of rule 4, as the reason names them (``spread``: the replicate
-    spread's text, None with one replicate)."""
-    out = [f"the tie band ({100 * float(req.tie_tolerance or 0):.3g} %)"]
-    if float(req.resolution or 0) > 0:
-        out.append(f"the resolution ({float(req.resolution or 0):.3g})")
-    if spread is not None:
-        out.append(f"the replicate spread ({spread})")
-    return ", ".join(out[:-1]) + (" or " if len(out) > 1 else "") + out[-1]
-
-
-def _reason(
-    p: _Pick, req: Requirements, n_ok: int, n_dom: int, n: int, widths: Mapping[str, float],
-    replicates: int,
-) -> str:  # fmt: skip
-    assert p.chosen is not None and p.leader is not None
-    m = str(req.minimise)
-    head = (
-        f"{n_ok} of {n} candidates meet every limit on the validated numbers, {n_dom} of them "
-        f"dominated by another deployable point and left out"
-    )
-    lv = p.leader.validated[m]
-    rn = replicates
-    # the points equivalent to the leader (p.equivalent: the group but the chosen one)
-    others = [c for c in (p.chosen, *p.equivalent) if c is not p.leader]
-    if rn <= 1:
-        spread = None
-    elif others:  # the widest spread of the controllers involved: the band that applied
-        w = max(widths.get(c.controller, 0.0) for c in (p.leader, *others))
-        spread = f"up to {w:.3g}"
-    else:  # each pair's band is the larger of the two controllers' spreads
-        w = widths.get(p.leader.controller, 0.0)
-        spread = f"{p.leader.controller}'s {w:.3g}, or the other controller's when larger"
-    bands = _bands(req, spread)
-    tail = (
-        ""
-        if replicates > 1
-        else f"; {'clear' if not p.equivalent else 'equivalent'} on this run only: with one "
-        "replicate the seed spread is not measured (tune with replicates >= 2 to measure it)"
-    )
-    if not p.equivalent:
-        return (
-            f"{head}; {_name(p.chosen, rn)} has the lowest validated {m} ({lv:.4g}), and no "
-            f"other point is within {bands} of it{tail}"
-        )
-    eq = ", ".join(_name(c, rn) for c in others)
-    by = (
-        f"the lowest validated {p.decided_by} among them"
-        if p.decided_by != "order"
-        else "the controller order, replicate and trial (every objective equal)"
-    )
-    return (
-        f"{head}; {_name(p.leader, rn)} has the lowest validated {m} ({lv:.4g}), but "
-        f"{eq} {'is' if len(others) == 1 else 'are'} within {bands} of it, so they are "
-        f"equivalent; {_name(p.chosen, rn)} is deployed by {by}{tail}"
-    )
-
-
 def choose(
     frame: pd.DataFrame,
     objectives: Sequence[str],
@@ -454,17 +380,19 @@ def choose(
         candidates=tuple(cands),
     )
     if chosen is None:
-        return Decision(None, None, None, None, None, _none_reason(cands), "none",
+        return Decision(None, None, None, None, None, none_reason(cands), "none",
                         validated={}, tuning={}, equivalent=(), **common)  # fmt: skip
     n_ok = sum(c.deployable for c in cands)
     n_dom = sum(c.deployable and c.dominated_by is not None for c in cands)
+    counts = (n_ok, n_dom, len(cands))
+    why = reason(chosen, p.leader, p.equivalent, p.decided_by, req, counts, widths, len(reps))
     return Decision(
         controller=chosen.controller,
         trial=chosen.trial,
         replicate=chosen.replicate,
         gains=dict((gains or {}).get(chosen.key, {})) or None,
         governor=(governors or {}).get(chosen.key),
-        reason=_reason(p, req, n_ok, n_dom, len(cands), widths, len(reps)),
+        reason=why,
         verdict="equivalent" if p.equivalent else "clear",
         validated=dict(chosen.validated),
         tuning=dict(chosen.tuning),
