@@ -303,6 +303,16 @@ def checks_of(controller: str) -> tuple[str, ...]:
     return get(controller).checks
 
 
+def prepare_checks(controller: str) -> bool:
+    """Build what the checks of ``controller`` need once per process (the LMI's cvxpy problem,
+    which imports cvxpy); whether anything was built now. The checks build it themselves when
+    needed; this lets a caller time the one-time start-up apart from the checks."""
+    if "lmi" not in checks_of(controller) or _problem.cache_info().currsize:
+        return False
+    _problem()
+    return True
+
+
 def check_all(controller: str, gains: Gains, bounds: PerturbationBounds) -> dict[str, CheckResult]:
     """Every check that applies to ``controller`` (:func:`checks_of`), in that order."""
     if gains.kind != controller:

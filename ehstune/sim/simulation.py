@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -180,6 +181,7 @@ def run_batch(
     phases: bool = False,
     governor: Governor | Sequence[Governor] | None = None,
     law: PlantParams | None = None,
+    on_load: Callable[[float, float], None] | None = None,
 ) -> BatchResult:
     """Simulate every gain set against every scenario: G·S independent closed loops.
 
@@ -194,7 +196,12 @@ def run_batch(
     none or ``kind = "off"``: the law tracks θd.
     ``law``: the nominal plant the law and the governor are built from (default ``plant``); a
     different ``plant`` is then the true one, e.g. a lower supply pressure (decide.margins).
+    ``on_load`` receives the wall and CPU time [s] of loading the compiled loop for these
+    argument types (numba's cache load or compile, and numba's own start-up on its first
+    call in the process) when this call had to; the loop is loaded before it runs, so the
+    run itself is the rest of the call.
     """
+    t_load, c_load = time.perf_counter(), time.process_time()
     sensors = Sensors() if sensors is None else sensors
     law = plant if law is None else law
     spec = _spec_of(gains, controller)
@@ -225,7 +232,8 @@ def run_batch(
     out = np.empty((rows.shape[0] * n_s, kernel.N_METRIC_COLUMNS + (N_OUT if phases else 0)))
     gov_on, gov_rows = governor_rows(governor, rows.shape[0], law)
     flags = loop_flags(plant, sensors, scenarios, gov_on)._replace(phases=phases)
-    lawloops.loops(spec, flags).batch(
+    fn = lawloops.loops(spec, flags).batch
+    args = (
         plant.to_array(),
         law_plant(law, sim.sample_time),
         true_p,
@@ -249,6 +257,12 @@ def run_batch(
         trace,
         out,
     )
+    if on_load is not None:
+        n_loaded = len(fn.overloads)
+        fn.compile(tuple(fn.typeof_pyval(a) for a in args))
+        if len(fn.overloads) > n_loaded:
+            on_load(time.perf_counter() - t_load, time.process_time() - c_load)
+    fn(*args)
     out = out.reshape(rows.shape[0], n_s, -1)
     n_metrics = kernel.METRIC_COLUMNS.index("diverged")
     ph = None

@@ -7,8 +7,10 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-#: The kinds of work, in the order they are printed.
-KINDS = ("simulation", "checks", "sampler", "storage", "results")
+#: The kinds of work, in the order they are printed. ``startup``: one-time loads inside the
+#: run (numba's cache load or compile of each kernel loop, with numba's own start-up on the
+#: first; cvxpy's import and the LMI problem), not counted as simulation or checks.
+KINDS = ("simulation", "checks", "startup", "sampler", "storage", "results")
 
 
 class Clock:

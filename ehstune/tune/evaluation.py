@@ -20,6 +20,7 @@ from ..analysis.stability import (
     check_all,
     constraint_names,
     constraints_from_checks,
+    prepare_checks,
 )
 from ..controllers import Gains
 from ..sim.governor import Governor
@@ -111,13 +112,24 @@ def evaluate_batch(
     if not gains:
         return []
     mode = study.stability.constraint
+    load: list[float] = []  # wall, CPU [s] of loading the compiled loop
+
+    def loaded(wall: float, cpu: float) -> None:
+        load.extend((wall, cpu))
+
     t0, c0 = time.perf_counter(), time.process_time()
     res = run_batch(
         study.plant, gains, scenarios, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
-        governor=study.governor if governors is None else governors,
+        governor=study.governor if governors is None else governors, on_load=loaded,
     )  # fmt: skip
     t_sim, c_sim = time.perf_counter() - t0, time.process_time() - c0
+    if load:  # the run itself is the rest of the call
+        t_sim, c_sim = t_sim - load[0], c_sim - load[1]
+    t1, c1 = time.perf_counter(), time.process_time()
+    if prepare_checks(controller):  # built now, once per process: cvxpy and the LMI problem
+        loaded(time.perf_counter() - t1, time.process_time() - c1)
+    t1, c1 = time.perf_counter(), time.process_time()
     share = t_sim / len(gains)
     agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
     out = []
@@ -143,5 +155,6 @@ def evaluate_batch(
         )
     if clock is not None:
         clock.add("simulation", t_sim, c_sim)
-        clock.add("checks", time.perf_counter() - t0 - t_sim, time.process_time() - c0 - c_sim)
+        clock.add("checks", time.perf_counter() - t1, time.process_time() - c1)
+        clock.add("startup", sum(load[::2]), sum(load[1::2]))
     return out

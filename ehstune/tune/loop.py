@@ -19,6 +19,7 @@ import sys
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import Any, NamedTuple
 
 import numpy as np
 import optuna
@@ -41,9 +42,10 @@ from .dashboard import record_constraints
 from .evaluation import Evaluation, evaluate_batch
 from .mirror import Mirror
 from .records import INFO, counts, info_record, study_name, told_state
+from .roundtx import round_transaction
 from .signals import StopSignals
 from .stale import FAIL_REASON, fail_stale_trials, owner_attrs, running_trials, waiting_note
-from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, claim_lock, open_storage
+from .storage import GRACE_S, HEARTBEAT_S, BatchHeartbeat, Storage, open_storage
 
 Progress = Callable[[str, int, int, int, optuna.Study], None]
 
@@ -211,14 +213,21 @@ def run_worker(
             with clock("storage"):
                 if mirror.running():  # as of the last sync: a new one is seen a round later
                     fail_stale_trials(s, storage, GRACE_S)
-                with claim_lock(storage, name):
-                    mirror.sync()
+                # the sync, the claim and the parameters in one transaction (not around an
+                # adaptive step, which evaluates and writes through optuna's API meanwhile)
+                with round_transaction(storage, name, merged=tset is None) as session:
+                    mirror.sync(session)
                     if tset is not None:
                         with clock("adaptive"):
                             tset.step(mirror, target)
                     done, running, feas = counts(mirror.study)
                     k = min(study.study.population, target - done - running)
-                    asked = _ask(mirror, k, stop, owner, clock) if k > 0 and done < target else []
+                    asked = (
+                        _ask(mirror, k, stop, owner, clock, session)
+                        if k > 0 and done < target
+                        else []
+                    )
+                    proposal = _propose(mirror, study, c, asked, clock, session)
             if progress:
                 progress(c, done, target, feas, mirror.study)
             if done >= target:
@@ -232,7 +241,9 @@ def run_worker(
             scen = tset.scenarios if tset is not None else scenarios
             extra = {"scenarios": len(scen)} if tset is not None else {}
             with BatchHeartbeat(storage, [t._trial_id for t in asked]):
-                _round(s, mirror, study, c, asked, evaluate, stop, log, clock, scen, extra)
+                _round(
+                    s, mirror, study, c, asked, proposal, evaluate, stop, log, clock, scen, extra
+                )
     return mirrors
 
 
@@ -241,19 +252,79 @@ def _stderr_note(text: str) -> None:
 
 
 def _ask(
-    mirror: Mirror, k: int, stop: StopSignals, owner: dict[str, str | int], clock: Clock
+    mirror: Mirror,
+    k: int,
+    stop: StopSignals,
+    owner: dict[str, str | int],
+    clock: Clock,
+    session: Any = None,
 ) -> list[Trial]:
     """Claim and ask ``k`` trials, each with its first heartbeat and owner at once (stale
-    detection). A stop signal fails the trials asked so far, so none is left RUNNING."""
+    detection). A stop signal fails the trials asked so far, so none is left RUNNING (in
+    ``session``, the round's transaction, they are rolled back instead)."""
     asked: list[Trial] = []
     try:
         with clock("sampler"), _quiet_optuna():
-            asked = mirror.ask(k, owner)
+            asked = mirror.ask(k, owner, session)
         stop.check()
     except BaseException as err:
-        fail_unfinished_ids(mirror.storage, mirror.last_claimed, _why(err))
+        if session is None:
+            fail_unfinished_ids(mirror.storage, mirror.last_claimed, _why(err))
         raise
     return asked
+
+
+class Proposal(NamedTuple):
+    """The parameters of a round's trials: those with gains (``ok``, their ``gains`` and
+    ``govs``), those whose gains are invalid (``bad``, with why) and the ids of those found
+    finished in the storage before their parameters were stored (``gone``)."""
+
+    ok: list[Trial]
+    gains: list[Gains]
+    govs: list[Governor]
+    bad: list[tuple[Trial, str]]
+    gone: set[int]
+
+
+def _propose(
+    mirror: Mirror,
+    study: Study,
+    c: str,
+    asked: list[Trial],
+    clock: Clock,
+    session: Any = None,
+) -> Proposal:
+    """Suggest the ``asked`` trials' parameters and store them (in ``session``, the round's
+    transaction that claimed them, or one of their own). On an error outside a session the
+    trials are failed, so that a later run asks new ones at once."""
+    gains: list[Gains] = []
+    govs: list[Governor] = []
+    ok: list[Trial] = []
+    bad: list[tuple[Trial, str]] = []
+    if not asked:
+        return Proposal(ok, gains, govs, bad, set())
+    try:
+        with clock("sampler"):
+            for t in asked:
+                try:
+                    g = suggest_gains(t, study, c)
+                    govs.append(suggest_governor(t, study))
+                    gains.append(g)
+                    ok.append(t)
+                except ValueError as err:  # e.g. a non-positive cross-term denominator
+                    bad.append((t, str(err).splitlines()[-1]))
+        gone = mirror.publish(asked, session)
+    except BaseException as err:
+        if session is None:
+            fail_unfinished_ids(mirror.storage, [t._trial_id for t in asked], _why(err))
+        raise
+    if gone:  # failed elsewhere since they were claimed: not evaluated
+        keep = [t._trial_id not in gone for t in ok]
+        ok = [t for t, k in zip(ok, keep, strict=True) if k]
+        gains = [g for g, k in zip(gains, keep, strict=True) if k]
+        govs = [g for g, k in zip(govs, keep, strict=True) if k]
+        bad = [(t, why) for t, why in bad if t._trial_id not in gone]
+    return Proposal(ok, gains, govs, bad, gone)
 
 
 def _why(err: BaseException) -> str:
@@ -318,6 +389,7 @@ def _round(
     study: Study,
     c: str,
     asked: list[Trial],
+    proposal: Proposal,
     evaluate: Evaluate,
     stop: StopSignals,
     log: Callable[[str], None],
@@ -325,9 +397,9 @@ def _round(
     scenarios: ScenarioSet,
     extra: dict[str, int],
 ) -> None:
-    """Suggest the ``asked`` trials' parameters, store them, evaluate the trials in one call
-    on ``scenarios`` and store their results (info records with ``extra``), in the order
-    they were asked.
+    """Evaluate the ``asked`` trials (their parameters stored: ``proposal``) in one call on
+    ``scenarios`` and store their results (info records with ``extra``), in the order they
+    were asked.
 
     A stop signal during the batch is honoured after the results are stored; on an error
     the trials of this round that are not stored yet are failed, so that a later run asks
@@ -336,25 +408,8 @@ def _round(
     """
     told: set[int] = set()
     m = mirror.study
+    ok, gains, govs, bad, gone = proposal
     try:
-        gains, govs, ok, bad = [], [], [], []
-        with clock("sampler"):
-            for t in asked:
-                try:
-                    g = suggest_gains(t, study, c)
-                    govs.append(suggest_governor(t, study))
-                    gains.append(g)
-                    ok.append(t)
-                except ValueError as err:  # e.g. a non-positive cross-term denominator
-                    bad.append((t, str(err).splitlines()[-1]))
-        with clock("storage"):
-            gone = mirror.publish(asked)
-        if gone:  # failed elsewhere since they were claimed: not evaluated
-            keep = [t._trial_id not in gone for t in ok]
-            ok = [t for t, k in zip(ok, keep, strict=True) if k]
-            gains = [g for g, k in zip(gains, keep, strict=True) if k]
-            govs = [g for g, k in zip(govs, keep, strict=True) if k]
-            bad = [(t, why) for t, why in bad if t._trial_id not in gone]
         evals = evaluate(c, gains, govs, scenarios) if gains else []
         with clock("sampler"):
             for t, ev, g, gv in zip(ok, evals, gains, govs, strict=True):
@@ -365,7 +420,7 @@ def _round(
                 t.set_user_attr(INFO, info)
                 m.tell(t, state=told_state(True))
         with clock("storage"):
-            gone |= mirror.publish([t for t in asked if t._trial_id not in gone])
+            gone = gone | mirror.publish([t for t in asked if t._trial_id not in gone])
         told = {t._trial_id for t in asked}
         for t in asked:
             if t._trial_id in gone:

@@ -21,10 +21,11 @@ from typing import Any
 
 import optuna
 from optuna.samplers import BaseSampler
-from optuna.storages import BaseStorage, InMemoryStorage, RDBStorage
+from optuna.storages import BaseStorage, InMemoryStorage
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from .batchwrite import claim_trials, publish
+from .roundtx import read_since
 
 
 class _IdStorage(InMemoryStorage):
@@ -58,19 +59,6 @@ class _IdStorage(InMemoryStorage):
 
 def _empty_running(trial_id: int, number: int) -> FrozenTrial:
     return FrozenTrial(number, TrialState.RUNNING, None, None, None, {}, {}, {}, {}, {}, trial_id)
-
-
-def _read_trials(
-    storage: BaseStorage, study_id: int, ids: set[int], after_id: int
-) -> list[FrozenTrial]:
-    """The trials of ``ids`` and those with an id above ``after_id``, by id."""
-    if isinstance(storage, RDBStorage):
-        return storage._get_trials(study_id, None, ids, after_id)
-    return [
-        t
-        for t in storage.get_all_trials(study_id, deepcopy=True)
-        if t._trial_id in ids or t._trial_id > after_id
-    ]
 
 
 class Mirror:
@@ -112,21 +100,22 @@ class Mirror:
             self._mem.get_all_trials(self._sid, deepcopy=False, states=(TrialState.RUNNING,))
         )
 
-    def sync(self) -> None:
+    def sync(self, session: Any = None) -> None:
         """Read the trials created in the storage since the last sync and the current state
-        of those the copy holds unfinished; the study's system attributes too."""
+        of those the copy holds unfinished; the study's system attributes too (``session``:
+        in that open session of the storage, :func:`.roundtx.round_transaction`)."""
         open_ = {
             t._trial_id
             for t in self._mem.get_all_trials(self._sid, deepcopy=False)
             if not t.state.is_finished()
         }
-        for t in _read_trials(self.storage, self.study_id, open_, self._last_id):
+        trials, attrs = read_since(self.storage, self.study_id, open_, self._last_id, session)
+        for t in trials:
             if t._trial_id > self._last_id:
                 self._mem.add_copy(self._sid, t)
                 self._last_id = t._trial_id
             else:
                 self._mem.replace(t)
-        attrs = self.storage.get_study_system_attrs(self.study_id)
         for k, v in attrs.items():
             if self._study_attrs.get(k) != v:
                 self._mem.set_study_system_attr(self._sid, k, v)
@@ -144,15 +133,21 @@ class Mirror:
         larger tuning set, :mod:`.adaptive`); the storage keeps what it was told."""
         self._mem.replace(trial)
 
-    def ask(self, k: int, attrs: Mapping[str, Any]) -> list[Trial]:
-        """Claim ``k`` trials in the storage (one transaction: RUNNING, heartbeat, ``attrs``)
-        and ask them of the sampler in the same order as ``Study.ask`` on the storage would
-        (queued WAITING trials first). Call after :meth:`sync`, under the claim lock."""
+    def ask(self, k: int, attrs: Mapping[str, Any], session: Any = None) -> list[Trial]:
+        """Claim ``k`` trials in the storage (one transaction, or in ``session``: RUNNING,
+        heartbeat, ``attrs``) and ask them of the sampler in the same order as ``Study.ask``
+        on the storage would (queued WAITING trials first). Call after :meth:`sync`, under
+        the claim lock."""
         waiting = self._mem.get_all_trials(self._sid, deepcopy=False, states=(TrialState.WAITING,))
         waiting = waiting[:k]
         before = {t._trial_id: copy.deepcopy(t) for t in waiting}
         claimed = claim_trials(
-            self.storage, self.study_id, [t._trial_id for t in waiting], k - len(waiting), attrs
+            self.storage,
+            self.study_id,
+            [t._trial_id for t in waiting],
+            k - len(waiting),
+            attrs,
+            session,
         )
         self.last_claimed = [tid for tid, _ in claimed]  # to fail them if the ask breaks off
         self._mem.next_ids.extend(tid for tid, _ in claimed[len(waiting) :])
@@ -173,10 +168,11 @@ class Mirror:
         self._last_id = max(self._last_id, *(tid for tid, _ in claimed))
         return asked
 
-    def publish(self, trials: list[Trial]) -> set[int]:
+    def publish(self, trials: list[Trial], session: Any = None) -> set[int]:
         """Write what changed in ``trials`` (and the study's system attributes) to the storage
-        in one transaction; the ids of those the storage no longer had RUNNING, whose copies
-        are replaced by the storage's version."""
+        in one transaction (or in ``session``, the one that claimed them); the ids of those
+        the storage no longer had RUNNING, whose copies are replaced by the storage's
+        version."""
         changes = [
             (self._stored[t._trial_id], self._mem.get_trial(t._trial_id))
             for t in trials
@@ -184,7 +180,7 @@ class Mirror:
         ]
         mine = self._mem.get_study_system_attrs(self._sid)
         study_attrs = {k: v for k, v in mine.items() if self._study_attrs.get(k) != v}
-        skipped = publish(self.storage, self.study_id, changes, study_attrs)
+        skipped = publish(self.storage, self.study_id, changes, study_attrs, session)
         self._study_attrs.update(copy.deepcopy(study_attrs))
         for _, new in changes:
             tid = new._trial_id

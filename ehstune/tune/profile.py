@@ -1,6 +1,7 @@
 """Where a study's time goes: ``ehstune bench --study STUDY.toml`` tunes it afresh and prints
-the wall time of the simulations, the stability checks, the sampler, the storage and the
-result files, with the rest (start-up, scenarios, bounds, the paper baseline) as ``other``."""
+the wall time of the simulations, the stability checks, the one-time start-up inside the run
+(numba's kernel loads, cvxpy's import), the sampler, the storage and the result files, with
+the rest (opening the storage, scenarios, bounds, creating the studies) as ``other``."""
 
 from __future__ import annotations
 
@@ -65,9 +66,11 @@ class StudyProfile:
         sc = self.seconds.get("simulation", 0.0) + self.seconds.get("checks", 0.0)
         lines.append(f"{'total':12}{self.wall_s:9.2f}   (CPU {self.cpu_s:.2f} s)")
         cc = self.cpu_seconds.get("simulation", 0.0) + self.cpu_seconds.get("checks", 0.0)
+        start = self.seconds.get("startup", 0.0)
         lines.append(
             f"simulation + checks: {sc / self.wall_s:.1%} of the wall time, "
-            f"{cc / max(self.cpu_s, 1e-9):.1%} of the CPU time"
+            f"{cc / max(self.cpu_s, 1e-9):.1%} of the CPU time; "
+            f"{sc / max(self.wall_s - start, 1e-9):.1%} of the wall time but the start-up"
         )
         return "\n".join(lines)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import threading
+import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import optuna
+import sqlalchemy
 import sqlalchemy.exc
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
@@ -130,7 +132,7 @@ def open_storage(url: str, *, create: bool = True) -> Storage:
     database = sqlite_database(real)
     if database is not None:
         _check_sqlite_file(Path(database), create)
-    kwargs: dict[str, Any] = {"pool_pre_ping": True}
+    kwargs: dict[str, Any] = {}
     if database is not None:
         kwargs["connect_args"] = {"timeout": 120}
     try:
@@ -147,7 +149,9 @@ def open_storage(url: str, *, create: bool = True) -> Storage:
                 ),
                 skip_table_creation=True,  # complete_schema made (or checked) every table
             )
-            if database is not None and create:
+            if database is None:
+                _ping_idle_connections(storage.engine)
+            elif create:
                 _fast_sqlite(storage)  # under the lock: see _fast_sqlite
     except EhstuneError:
         raise  # already one line without the password (a lock held too long, a repair)
@@ -195,6 +199,40 @@ def _creation_lock(database: str | None) -> Iterator[None]:
         return
     with sqlite_lock(database, "opening the storage"):
         yield
+
+
+#: A pooled connection to a database server unused for this long is checked (a round trip)
+#: before it is handed out again [s]; one in steady use is not.
+IDLE_PING_S = 10.0
+
+
+def _ping_idle_connections(engine: sqlalchemy.Engine) -> None:
+    """Hand out no dead connection (a restarted server, a dropped idle connection): a pooled
+    connection idle for over :data:`IDLE_PING_S` is pinged first and replaced if dead.
+
+    ``pool_pre_ping`` pinged at every checkout, a round trip for each of the storage's
+    transactions (about a third of those a tuning run sends); a tuning loop uses its
+    connections every round, so they are pinged only after a pause."""
+    from sqlalchemy import event
+
+    def _checkin(_dbapi_conn: Any, record: Any) -> None:
+        record.info["ehstune_idle_since"] = time.monotonic()
+
+    def _checkout(dbapi_conn: Any, record: Any, _proxy: Any) -> None:
+        since = record.info.get("ehstune_idle_since")
+        if since is None or time.monotonic() - since <= IDLE_PING_S:
+            return
+        try:
+            cur = dbapi_conn.cursor()
+            try:
+                cur.execute("SELECT 1")
+            finally:
+                cur.close()
+        except Exception as err:  # the DB-API's own error: the pool reconnects
+            raise sqlalchemy.exc.DisconnectionError(str(err)) from err
+
+    event.listen(engine, "checkin", _checkin)
+    event.listen(engine, "checkout", _checkout)
 
 
 def _fast_sqlite(storage: RDBStorage) -> None:
@@ -249,6 +287,11 @@ class BatchHeartbeat:
         self._thread.join()
 
 
+def lock_key(name: str) -> int:
+    """The 64-bit key of the claim lock of study ``name`` (a PostgreSQL advisory lock)."""
+    return int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
+
+
 @contextmanager
 def claim_lock(storage: Storage, name: str) -> Iterator[None]:
     """A lock shared by every worker of one storage, held while trials are claimed.
@@ -267,7 +310,7 @@ def claim_lock(storage: Storage, name: str) -> Iterator[None]:
 
     engine = storage.engine
     dialect = engine.dialect.name
-    key = int.from_bytes(hashlib.sha256(name.encode()).digest()[:8], "big", signed=True)
+    key = lock_key(name)
     if dialect == "postgresql":
         with engine.connect() as conn:
             conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
