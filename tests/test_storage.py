@@ -258,3 +258,31 @@ def test_one_line_is_one_function() -> None:
     assert defs == ["errors.py"]
     err = sqlalchemy.exc.OperationalError("SELECT 1", {}, Exception("disk I/O\nerror"))
     assert schema.error_line(err) == "disk I/O error"
+
+
+def test_a_dropped_server_connection_is_replaced_after_a_pause(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without ``pool_pre_ping`` a pooled connection that sat idle is pinged before it is
+    used again: one the server dropped meanwhile (a restart, an idle timeout) is replaced
+    instead of failing the next statement."""
+    import sqlalchemy
+
+    from ehstune.tune import storage as st
+
+    url = os.environ.get("EHSTUNE_TEST_PG_URL")
+    if not url:
+        pytest.skip("EHSTUNE_TEST_PG_URL is not set (.ci/run sets it to the local PostgreSQL)")
+    storage = open_storage(url)
+    with storage.engine.connect() as conn:  # the pooled connection, then dropped by the server
+        pid = conn.execute(sqlalchemy.text("SELECT pg_backend_pid()")).scalar_one()
+    killer = sqlalchemy.create_engine(url, poolclass=sqlalchemy.pool.NullPool)
+    with killer.connect() as conn:
+        assert conn.execute(sqlalchemy.text(f"SELECT pg_terminate_backend({pid})")).scalar_one()
+    killer.dispose()
+    monkeypatch.setattr(st, "IDLE_PING_S", -1.0)  # every pooled connection counts as idle
+    with storage.engine.connect() as conn:
+        new = conn.execute(sqlalchemy.text("SELECT pg_backend_pid()")).scalar_one()
+    assert new != pid
+    storage.get_all_studies()  # optuna's own reads work on the replaced connection
+    storage.engine.dispose()

@@ -169,6 +169,7 @@ def run_worker(
     clock: Clock | None = None,
     storage: Storage | None = None,
     replicate: int = 0,
+    studies: dict[str, optuna.Study] | None = None,
 ) -> dict[str, Mirror]:
     """Work on every controller's study until each has ``target`` evaluated trials; returns
     each controller's in-memory copy (:class:`.Mirror`), from which the results are built.
@@ -178,7 +179,8 @@ def run_worker(
     ``worker`` is this worker's index, which enters its sampler seed; ``note`` receives what
     the worker waits for when it has nothing to ask and trials are silent, and trials found
     finished elsewhere; ``clock`` accumulates where the time went; ``storage``: ``url``
-    already open; ``replicate``: which replicate's studies (:func:`.records.study_name`).
+    already open; ``replicate``: which replicate's studies (:func:`.records.study_name`);
+    ``studies``: those studies of ``storage`` already loaded (controller → study).
     """
     clock = clock if clock is not None else Clock()
     log = note or _stderr_note
@@ -197,8 +199,12 @@ def run_worker(
     for c in study.study.controllers:
         name = study_name(study, c, replicate)
         with clock("storage"):
-            s = optuna.load_study(
-                study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
+            s = (
+                studies[c]
+                if studies is not None and c in studies
+                else optuna.load_study(
+                    study_name=name, storage=storage, sampler=optuna.samplers.RandomSampler(0)
+                )
             )
             mirror = mirrors[c] = Mirror(storage, name)
         ss = sampler_seed(seed, c, worker, mirror.n_trials, replicate)

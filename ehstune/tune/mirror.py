@@ -25,7 +25,7 @@ from optuna.storages import BaseStorage, InMemoryStorage
 from optuna.trial import FrozenTrial, Trial, TrialState
 
 from .batchwrite import claim_trials, publish
-from .roundtx import read_since
+from .roundtx import read_session, read_since, read_study
 
 
 class _IdStorage(InMemoryStorage):
@@ -66,26 +66,26 @@ class Mirror:
 
     def __init__(self, storage: BaseStorage, name: str) -> None:
         self.storage = storage
-        self.study_id = storage.get_study_id_from_name(name)
         self._mem = _IdStorage()
-        directions = storage.get_study_directions(self.study_id)
-        quiet = logging.getLogger(InMemoryStorage.__module__)  # no "new study created in memory"
-        level = quiet.level
-        quiet.setLevel(logging.WARNING)
-        try:
-            self._sid = self._mem.create_new_study(directions, name)
-        finally:
-            quiet.setLevel(level)
-        for k, v in storage.get_study_user_attrs(self.study_id).items():
-            self._mem.set_study_user_attr(self._sid, k, v)
         self._study_attrs: dict[str, Any] = {}
         self._last_id = -1
         self._stored: dict[int, FrozenTrial] = {}  # what the storage holds of our trials
         self.last_claimed: list[int] = []
-        self.study = optuna.load_study(
-            study_name=name, storage=self._mem, sampler=optuna.samplers.RandomSampler(0)
-        )
-        self.sync()
+        with read_session(storage) as session:  # one transaction on an RDB
+            self.study_id, directions, user_attrs = read_study(storage, name, session)
+            quiet = logging.getLogger(InMemoryStorage.__module__)  # no "new study in memory"
+            level = quiet.level
+            quiet.setLevel(logging.WARNING)
+            try:
+                self._sid = self._mem.create_new_study(directions, name)
+            finally:
+                quiet.setLevel(level)
+            for k, v in user_attrs.items():
+                self._mem.set_study_user_attr(self._sid, k, v)
+            self.study = optuna.load_study(
+                study_name=name, storage=self._mem, sampler=optuna.samplers.RandomSampler(0)
+            )
+            self.sync(session)
 
     def use_sampler(self, sampler: BaseSampler) -> None:
         self.study.sampler = sampler
@@ -125,7 +125,8 @@ class Mirror:
         """Every trial of the study as the storage holds it now, by number: the copy, brought
         up to date (:meth:`sync`: only the trials created since and those not finished are
         read, finished trials never change)."""
-        self.sync()
+        with read_session(self.storage) as session:
+            self.sync(session)
         return self._mem.get_all_trials(self._sid, deepcopy=False)
 
     def revise(self, trial: FrozenTrial) -> None:

@@ -26,7 +26,35 @@ from optuna.trial import FrozenTrial
 
 from .storage import Storage, claim_lock, lock_key
 
-__all__ = ["read_since", "round_transaction"]
+__all__ = ["read_session", "read_since", "read_study", "round_transaction"]
+
+
+@contextmanager
+def read_session(storage: BaseStorage) -> Iterator[Any]:
+    """One session (one transaction) of an RDB ``storage`` for several reads; None for any
+    other storage (read through its API)."""
+    if not isinstance(storage, RDBStorage):
+        yield None
+        return
+    with sqlalchemy.orm.Session(storage.engine) as session, session.begin():
+        yield session
+
+
+def read_study(
+    storage: BaseStorage, name: str, session: Any = None
+) -> tuple[int, list[Any], dict[str, Any]]:
+    """The id, directions and user attributes of study ``name`` (in ``session`` when given,
+    with optuna's own queries; raises ``KeyError`` when there is no such study)."""
+    if session is None:
+        sid = storage.get_study_id_from_name(name)
+        return sid, list(storage.get_study_directions(sid)), storage.get_study_user_attrs(sid)
+    study = models.StudyModel.find_or_raise_by_name(name, session)
+    sid = study.study_id
+    dirs = sorted(
+        models.StudyDirectionModel.where_study_id(sid, session), key=lambda d: d.objective
+    )
+    attrs = models.StudyUserAttributeModel.where_study_id(sid, session)
+    return sid, [d.direction for d in dirs], {a.key: json.loads(a.value_json) for a in attrs}
 
 
 @contextmanager

@@ -271,7 +271,7 @@ def _tune_one(
                             run_worker(
                                 study, url, target, seed, scenarios, bounds, stop,
                                 bar.update, 0, bar.note, evaluate=evaluate, clock=clock,
-                                storage=storage, replicate=r,
+                                storage=storage, replicate=r, studies=studies[r],
                             )
                         )  # fmt: skip
         except BaseException:

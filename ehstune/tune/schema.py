@@ -62,12 +62,16 @@ def missing_schema(conn: sqlalchemy.Connection) -> tuple[list[str], list[str]]:
 
     insp = sqlalchemy.inspect(conn)
     have = set(insp.get_table_names())
+    ours = [t for t in models.BaseModel.metadata.sorted_tables if t.name in have]
+    # every table's indexes in one catalogue query (a server database), not one per table
+    found = insp.get_multi_indexes(filter_names=[t.name for t in ours]) if ours else {}
+    names = {key[1]: {ix["name"] for ix in ixs} for key, ixs in found.items()}
     tables, indexes = [], []
     for table in models.BaseModel.metadata.sorted_tables:
         if table.name not in have:
             tables.append(table.name)
             continue
-        present = {ix["name"] for ix in insp.get_indexes(table.name)}
+        present = names.get(table.name, set())
         indexes += [str(ix.name) for ix in table.indexes if ix.name not in present]
     return tables, indexes
 
