@@ -25,6 +25,7 @@ import numpy as np
 import optuna
 import redis.exceptions
 import sqlalchemy.exc
+from optuna.distributions import BaseDistribution
 from optuna.samplers import BaseSampler
 from optuna.storages import BaseStorage
 from optuna.study._tell import _tell_with_warning
@@ -82,6 +83,23 @@ class _NSGAIISampler(optuna.samplers.NSGAIISampler):
     def __init__(self, population_size: int, seed: int) -> None:
         super().__init__(population_size=population_size, seed=seed)
         self._parents: dict[tuple[int, int, tuple[int, ...]], list[FrozenTrial]] = {}
+        self._space: dict[str, BaseDistribution] = {}
+        self._space_key: tuple[int, int, int] | None = None
+
+    def infer_relative_search_space(
+        self, study: optuna.Study, trial: FrozenTrial
+    ) -> dict[str, BaseDistribution]:
+        """optuna's intersection search space, computed again only when a trial was added or
+        completed since: it depends on the completed trials alone, so it is the same for
+        every trial of a generation's ask (optuna deep-copied it for each, a third of the
+        sampler's time per trial). The distributions are shared, never changed."""
+        trials = study._get_trials(deepcopy=False, use_cache=False)
+        done = sum(1 for t in trials if t.state == TrialState.COMPLETE)
+        key = (study._study_id, len(trials), done)
+        if key != self._space_key:
+            self._space = super().infer_relative_search_space(study, trial)
+            self._space_key = key
+        return dict(self._space)
 
     def get_parent_population(self, study: optuna.Study, generation: int) -> list[FrozenTrial]:
         if generation == 0:
