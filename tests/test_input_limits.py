@@ -28,7 +28,7 @@ from ehstune.errors import ConfigError, InputFileError
 from ehstune.gainsio import resolve_gains
 from ehstune.inputfiles import read_json, read_toml
 from ehstune.report.escape import user_html
-from ehstune.report.render import _md_text
+from ehstune.report.render import md_text
 from ehstune.sim.metrics import METRIC_NAMES
 from ehstune.sim.plant import PLANT_RANGES, PlantParams
 from ehstune.sim.reference import ChirpReference, ReferenceModel, TrapezoidReference
@@ -174,7 +174,7 @@ def test_description_is_escaped_for_markdown_and_html() -> None:
     desc = "ok <script>alert(1)</script>\n# Injected heading\n| a | b |\n[x](javascript:1) &amp;"
     frag = f"Study <b>s</b>: {user_html(desc)}. Objectives"
     assert "<script>" not in frag and "\n" not in frag
-    md = _md_text(frag)
+    md = md_text(frag)
     assert "\n" not in md and "<script>" not in md and "\\<script\\>" in md
     assert "\\[x\\](javascript:1)" in md and "\\|" in md and "\\&amp;" in md
     assert md.startswith("Study **s**: ok ")

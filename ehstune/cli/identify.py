@@ -21,7 +21,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--estimate",
         metavar="NAMES",
         help="comma-separated subset of beta,kt,B,friction,leakage_scale,valve_bandwidth,"
-        "valve_damping (default: every parameter the study's model has)",
+        "valve_damping,spool_limit,valve_rate_limit (default: every parameter the study's "
+        "model has; the valve's limits when its [plant] sets them)",
+    )
+    p.add_argument(
+        "--resample",
+        action="store_true",
+        help="decimate logs sampled faster than the study (integer ratio; anti-aliased FIR "
+        "for the measurements, interval mean for u) instead of refusing them",
     )
     p.add_argument("--segment", type=float, default=0.1, help="segment length [s] (default 0.1)")
     p.add_argument(
@@ -42,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
         sample_time=study.simulation.sample_time,
         theta_limit=study.plant.theta_limit,
         supply_pressure=study.plant.Ps,
+        resample=args.resample,
     )
     logs = read_logs(args.logs, **kw)
     val = read_logs(args.validate, **kw) if args.validate else None
@@ -49,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     rec = identification_record(res)
     for n, e in rec["parameters"].items():
         ci = f"[{e['ci95'][0]:.5g}, {e['ci95'][1]:.5g}]" if e["ci95"] else "held"
-        print(f"{n:16s} {e['estimate']:.5g} {ci} {e['unit']}")
+        x = "none" if e["estimate"] is None else f"{e['estimate']:.5g}"
+        print(f"{n:16s} {x} {ci} {e['unit']}")
     print("fit_percent " + json.dumps(rec["fit_percent"]))
     for w in res.warnings:
         print(f"warning: {w}")

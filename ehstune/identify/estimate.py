@@ -1,16 +1,26 @@
 """Grey-box estimation of the plant parameters from rig logs (SPEC §12).
 
 Method: segment-wise output error ("multiple shooting" without continuity constraints),
-solved with scipy's ``least_squares`` (trust-region reflective) over the compiled simulator of
-:mod:`ehstune.identify.model`. Each log is cut into 0.1 s segments; every segment starts from
-its own free initial state, so a parameter error cannot make a run drift for seconds (the
-plant integrates), and the fit stays close to convex from the study's values. The measured
-state is only the first guess of that state: re-starting from the noisy measurement itself
-would put the sensor noise into the model's input (errors in variables), bias the estimate
-and make the intervals too narrow. The decision variables are the parameters divided by
-their start values (the study's) and the scaled segment states; the Jacobian is by finite
-differences with its sparsity given (a segment's residuals depend on the parameters and its
-own state only), so one Jacobian costs about (parameters + states per segment) simulations.
+solved by Levenberg–Marquardt on the sparse normal equations (:func:`_levenberg_marquardt`)
+over the compiled simulator of :mod:`ehstune.identify.model`. Each log is cut into 0.1 s
+segments; every segment starts from its own free initial state, so a parameter error cannot
+make a run drift for seconds (the plant integrates), and the fit stays close to convex from
+the study's values. The measured state is only the first guess of that state: re-starting
+from the noisy measurement itself would put the sensor noise into the model's input (errors
+in variables), bias the estimate and make the intervals too narrow. The decision variables
+are the parameters divided by their start values (the study's) and the scaled segment
+states; the Jacobian is by finite differences with its sparsity given (a segment's residuals
+depend on the parameters and its own state only), so one Jacobian costs about (parameters +
+states per segment) simulations.
+
+The valve's state (x_v, ẋ_v) at each segment's start is not a decision variable: the valve
+is driven by the logged ``u`` alone and forgets its own start within milliseconds, so its
+run over the whole log from rest (:meth:`~ehstune.identify.model.PlantModel.valve_run`, at
+the current parameters) gives it. Free valve states let a wrong bandwidth or damping be
+absorbed segment by segment, and a second-order valve then stalled far from the truth
+(cost 8x the truth's from the default start); with the valve's run it converges, and a
+rate-limited spool, whose position lags a chattering command by milliseconds, starts right.
+``Problem.valve_free`` (``IdentifyOptions.free_valve_states``) restores the free states.
 
 Residuals are weighted per channel by the sensor noise of the study's ``[sensors]`` (the
 encoder's quantisation q as σ² = q²/12 plus ``theta_noise``; ``pressure_noise``;
@@ -23,10 +33,11 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .logs import RigLog
 from .model import CHANNELS, PlantModel
@@ -72,12 +83,19 @@ class Problem:
     sigma: dict[str, float]  # weight of each channel [SI]
     segment_s: float
     use_omega: bool
+    valve_free: bool = False  # the valve's segment states free (else the valve run's)
+
+    @property
+    def n_dec(self) -> int:
+        """Decision states per segment: θ, ω, P1, P2 (and x_v, ẋ_v with ``valve_free``)."""
+        return self.model.n_state if self.valve_free else 4
 
     def starts(self) -> list[np.ndarray]:
         return [segment_starts(g.n, g.ts, self.segment_s) for g in self.logs]
 
     def state_scale(self) -> StateScale:
-        return StateScale.of(self.model, 2.0 * math.pi * self.values["valve_bandwidth"])
+        wv = 2.0 * math.pi * self.values["valve_bandwidth"]
+        return StateScale.of(self.model, wv, self.n_dec)
 
     def channels(self) -> list[tuple[int, ...]]:
         return [used_channels(g, self.use_omega) for g in self.logs]
@@ -104,7 +122,7 @@ def _layout(pb: Problem) -> tuple[list[np.ndarray], list[int], int]:
     offs, n = [], len(pb.free)
     for s in starts:
         offs.append(n)
-        n += (s.size - 1) * pb.model.n_state
+        n += (s.size - 1) * pb.n_dec
     return starts, offs, n
 
 
@@ -117,6 +135,11 @@ def _unpack(pb: Problem, z: np.ndarray, starts: list[np.ndarray], offs: list[int
         sc.to_physical(z[off : off + (s.size - 1) * sc.n_state].reshape(-1, sc.n_state))
         for s, off in zip(starts, offs, strict=True)
     ]
+    if not pb.valve_free:
+        xs = [
+            valve_guess(x, replace(pb, values=vals), g, s)
+            for x, g, s in zip(xs, pb.logs, starts, strict=True)
+        ]
     return vals, xs
 
 
@@ -156,7 +179,7 @@ def _jacobian(
     """Forward-difference Jacobian (m, n_z): one simulation per free parameter and one per
     state component (that component of every segment perturbed at once; a segment's
     residuals see only its own state)."""
-    n_z, npar, ns = z.size, len(pb.free), pb.model.n_state
+    n_z, npar, ns = z.size, len(pb.free), pb.n_dec
     seg_of_row = []
     for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
         seg = off + (np.searchsorted(s, np.arange(g.n), side="right") - 1) * ns
@@ -194,21 +217,26 @@ def _levenberg_marquardt(
     hi: np.ndarray,
     max_iter: int,
 ) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix, int, str]:
-    """Levenberg–Marquardt on the normal equations (dense: n_z is a few hundred), steps
-    projected onto the bounds; returns z, residual, Jacobian, evaluations, status."""
+    """Levenberg–Marquardt on the normal equations, steps projected onto the bounds; returns
+    z, residual, Jacobian, evaluations, status. JᵀJ is sparse (arrow-shaped: the parameters
+    couple to everything, a segment's states only to themselves), so each damped step is a
+    sparse LU: linear in the number of segments, where a dense solve is cubic."""
     r = fun(z)
     cost, lam, nfev = float(r @ r), 1e-4, 1
     J = jac(z, r)
     status = "maximum number of iterations reached"
     for _ in range(max_iter):
         g = J.T @ r
-        H = (J.T @ J).toarray()
-        d = np.maximum(np.diag(H), 1e-12)
+        H = (J.T @ J).tocsc()
+        d = np.maximum(H.diagonal(), 1e-12)
         accepted = False
         while lam < 1e12:
             try:
-                step = np.linalg.solve(H + lam * np.diag(d), -g)
-            except np.linalg.LinAlgError:
+                step = spla.splu((H + sp.diags(lam * d)).tocsc()).solve(-g)
+            except RuntimeError:  # exactly singular: more damping
+                lam *= 10.0
+                continue
+            if not np.isfinite(step).all():
                 lam *= 10.0
                 continue
             zn = np.clip(z + step, lo, hi)
@@ -232,6 +260,35 @@ def _levenberg_marquardt(
     return z, r, J, nfev, status
 
 
+def cost(pb: Problem, states: list[np.ndarray]) -> float:
+    """Sum of the squared weighted residuals of ``pb`` with its parameters ``pb.values`` and
+    the segment states ``states`` (per log (S, 6), physical) held: one simulation."""
+    starts = pb.starts()
+    r = _residual(pb, _predict(pb, pb.values, states, starts))
+    return float(r @ r)
+
+
+def valve_guess(x: np.ndarray, pb: Problem, log: RigLog, starts: np.ndarray) -> np.ndarray:
+    """The first guess of each segment's valve state (x_v, ẋ_v) in ``x`` (S, 6): the valve
+    alone driven by the log's ``u`` from rest, at the start parameters (the valve does not
+    depend on the hydraulics). Far better than x_v = u when the command chatters: a slow or
+    rate-limited spool lags a ±u_max switching command by milliseconds."""
+    if pb.model.valve_order == 0:
+        return x
+    run = pb.model.valve_run(pb.values, log.u)
+    x[:, 4:6] = run[starts[:-1], :2]
+    return x
+
+
+def first_states(pb: Problem) -> list[np.ndarray]:
+    """The first guess of every segment's initial state, per log (S, 6) physical."""
+    sc = pb.state_scale()
+    return [
+        valve_guess(fill_mid_pressure(guess_states(g, s), sc, g), pb, g, s)
+        for g, s in zip(pb.logs, pb.starts(), strict=True)
+    ]
+
+
 def solve(
     pb: Problem,
     x0: list[np.ndarray] | None = None,
@@ -245,10 +302,7 @@ def solve(
     starts, offs, _n_z = _layout(pb)
     sc = pb.state_scale()
     if x0 is None:
-        x0 = [
-            fill_mid_pressure(guess_states(g, s), sc, g)
-            for g, s in zip(pb.logs, starts, strict=True)
-        ]
+        x0 = first_states(pb)
     z0 = np.concatenate(
         [np.array([pb.values[n] / pb.scale[n] for n in pb.free])]
         + [sc.to_scaled(x).ravel() for x in x0]

@@ -23,15 +23,18 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
 from ..study import Study
-from .estimate import Fit, Problem, channel_sigma, solve
+from .estimate import Fit, Problem, channel_sigma, first_states, solve
 from .intervals import Intervals, gauss_newton
 from .logs import RigLog
-from .model import CHANNELS, PARAMETER_NAMES, PARAMETERS, PlantModel
+from .model import CHANNELS, PARAMETER_NAMES, PARAMETERS, VALVE_LIMITS, PlantModel
 from .segments import fit_percent, measured
+from .valve_limits import scan_limits
 
 #: Autocorrelation window [s] of θ's residuals in the covariance (encoder quantisation,
 #: see :mod:`ehstune.identify.intervals`); the pressures' residuals are taken as white.
 THETA_WINDOW_S = 0.01
+#: Rounds of the valve limits' scan (:func:`_start_limits`).
+LIMIT_SCAN_ROUNDS = 3
 #: Fallback scale of a parameter whose study value is 0.
 _FALLBACK_SCALE = {"B": 40.0, "friction": 50.0, "leakage_scale": 1.0}
 
@@ -48,17 +51,28 @@ class IdentifyOptions(BaseModel):
     weak_rel_halfwidth: float = Field(0.25, gt=0.0, allow_inf_nan=False)  # "poorly excited"
     min_fit_percent: float = Field(80.0, le=100.0, allow_inf_nan=False)  # θ fit warning
     substeps: int | None = Field(None, ge=1, le=64)  # RK4 steps per sample; None: the study's
+    free_valve_states: bool = False  # each segment's x_v, ẋ_v free (else the valve's own run)
+
+
+def allowed(study: Study) -> tuple[str, ...]:
+    """Parameters the study's model has (SPEC §12): the valve's with ``valve_order`` ≥ 1
+    (its damping with order 2), its stops and rate limit with a dynamic valve."""
+    order = study.plant.valve_order
+    skip = {0: ("valve_bandwidth", "valve_damping", *VALVE_LIMITS), 1: ("valve_damping",), 2: ()}
+    return tuple(n for n in PARAMETER_NAMES if n not in skip[order])
 
 
 def applicable(study: Study) -> tuple[str, ...]:
-    """Parameters the study's model has (SPEC §12)."""
-    order = study.plant.valve_order
-    skip = {0: ("valve_bandwidth", "valve_damping"), 1: ("valve_damping",), 2: ()}[order]
-    return tuple(n for n in PARAMETER_NAMES if n not in skip)
+    """Parameters estimated by default: those :func:`allowed`, the valve's limits only when
+    the study's ``[plant]`` sets them."""
+    return tuple(
+        n for n in allowed(study) if n not in VALVE_LIMITS or getattr(study.plant, n) is not None
+    )
 
 
 def start_values(study: Study) -> dict[str, float]:
-    """The study's value of every parameter: ``[plant]``, else the middle of its range."""
+    """The study's value of every parameter: ``[plant]``, else the middle of its range;
+    a valve limit the plant does not set is +inf (none)."""
     u = study.uncertainty
     v = {n: float(getattr(study.plant, n)) for n in ("beta", "kt", "B")}
     v["friction"] = 0.5 * (u.friction[0] + u.friction[1])
@@ -66,6 +80,9 @@ def start_values(study: Study) -> dict[str, float]:
     for n in ("valve_bandwidth", "valve_damping"):
         lo, hi = u.effect_range(n)
         v[n] = 0.5 * (lo + hi)
+    for n in VALVE_LIMITS:
+        x = getattr(study.plant, n)
+        v[n] = math.inf if x is None else float(x)
     return v
 
 
@@ -76,9 +93,9 @@ def scales(start: dict[str, float]) -> dict[str, float]:
 def chosen(study: Study, names: list[str] | None) -> tuple[str, ...]:
     """The parameters to estimate; ConfigError (key ``estimate``) for an unknown name or one
     the study's model does not have."""
-    have = applicable(study)
     if names is None:
-        return have
+        return applicable(study)
+    have = allowed(study)
     for n in names:
         if n not in PARAMETERS:
             raise ConfigError(
@@ -151,7 +168,10 @@ def _problem(
     sub = opts.substeps or study.simulation.substeps
     model = PlantModel.of(study.plant, logs[0].ts, sub)
     use_omega = study.sensors.speed == "exact"
-    return Problem(model, tuple(logs), free, values, scale, sigma, opts.segment_s, use_omega)
+    return Problem(
+        model, tuple(logs), free, values, scale, sigma, opts.segment_s, use_omega,
+        opts.free_valve_states,
+    )  # fmt: skip
 
 
 def validate_fit(
@@ -198,7 +218,7 @@ def identify(
     free = chosen(study, opts.estimate)
     start = start_values(study)
     scale = scales(start)
-    have = applicable(study)
+    have = tuple(n for n in PARAMETER_NAMES if n in applicable(study) or n in free)
     held = {n: "not requested (--estimate)" for n in have if n not in free}
     sn = study.sensors
     sigma = channel_sigma(sn.encoder_resolution, sn.theta_noise, sn.omega_noise, sn.pressure_noise)
@@ -208,8 +228,19 @@ def identify(
         "valve_damping": 1e-3 * scale["valve_damping"],
         "beta": 1e-3 * scale["beta"],
         "kt": 1e-3 * scale["kt"],
+        "spool_limit": study.plant.u_max,  # SPEC §10: a stop below u_max is refused
+        "valve_rate_limit": 0.0,
     }
     states = None
+    if any(n in VALVE_LIMITS for n in free):
+        free, values, states = _start_limits(study, logs, free, values, scale, sigma, opts, lower)
+        for n in VALVE_LIMITS:
+            if n in have and n not in free and n not in held:
+                held[n] = (
+                    "not identifiable from these logs (the valve does not reach it, or the "
+                    "logs are explained as well without it): held at the study's value"
+                )
+                values[n] = start[n]
     while True:
         pb = _problem(study, logs, free, values, scale, sigma, opts)
         fit = solve(pb, states, opts.max_iter, lower)
@@ -255,6 +286,35 @@ def identify(
     return Identification(
         **{**ident.__dict__, "warnings": warns, "elapsed_s": time.perf_counter() - t0}
     )
+
+
+def _start_limits(
+    study: Study,
+    logs: list[RigLog],
+    free: tuple[str, ...],
+    values: dict[str, float],
+    scale: dict[str, float],
+    sigma: dict[str, float],
+    opts: IdentifyOptions,
+    lower: dict[str, float],
+) -> tuple[tuple[str, ...], dict[str, float], list[np.ndarray] | None]:
+    """Scan the free valve limits (:func:`~ehstune.identify.valve_limits.scan_limits`) at
+    the start values, first with the first-guess segment states, then (``LIMIT_SCAN_ROUNDS``
+    in all) with the states fitted at the last scan's limits: the free names left (a limit
+    the logs do not show is dropped), the start values (the scan's, in ``scale`` too) and
+    the segment states."""
+    lims = {n: lower[n] for n in free if n in VALVE_LIMITS}
+    values = dict(values)
+    states = None
+    for _ in range(LIMIT_SCAN_ROUNDS):
+        pb = _problem(study, logs, (), values, scale, sigma, opts)
+        found = scan_limits(pb, lims, first_states(pb) if states is None else states)
+        values.update({n: x for n, x in found.items() if x is not None})
+        states = solve(_problem(study, logs, (), values, scale, sigma, opts), states).states
+    for n, x in found.items():
+        if x is not None:
+            scale[n] = x
+    return tuple(n for n in free if found.get(n, 0.0) is not None), values, states
 
 
 def _warnings(d: Identification) -> tuple[str, ...]:

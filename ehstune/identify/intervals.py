@@ -24,6 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .estimate import Fit
 
@@ -74,6 +76,27 @@ class Intervals:
         }
 
 
+def _parameter_rows(h: sp.csr_matrix, p: int) -> np.ndarray:
+    """The first ``p`` rows (p, n) of H⁻¹, H (n, n) sparse symmetric: a sparse LU of the
+    Jacobi-scaled D⁻¹HD⁻¹ (D = √diag H) solved for p unit vectors. The scaling matters: a
+    parameter the logs pin very tightly (a valve limit the spool sits at) has a curvature
+    many decades above the others', and an unscaled inverse loses its variance to rounding.
+    A singular H (an exactly flat direction) falls back to the pseudo-inverse."""
+    n = h.shape[0]
+    d = np.sqrt(np.maximum(h.diagonal(), 1e-300))
+    dinv = sp.diags(1.0 / d)
+    hs = (dinv @ h @ dinv).tocsc()
+    e = np.zeros((n, p))
+    e[np.arange(p), np.arange(p)] = 1.0
+    try:
+        x = spla.splu(hs).solve(e)
+        if not np.isfinite(x).all():
+            raise RuntimeError("not finite")
+    except (RuntimeError, ValueError):
+        x = np.linalg.pinv(hs.toarray()) @ e
+    return (x / d[:, None]).T / d[None, :p].T
+
+
 def _inverse(h: np.ndarray) -> np.ndarray:
     try:
         return np.linalg.inv(h)
@@ -110,11 +133,11 @@ def gauss_newton(
     J = fit.jac
     m, n_z = J.shape
     p = len(names)
-    h = (J.T @ J).toarray()
-    col = np.sqrt(np.diag(h)[:p])
+    h = (J.T @ J).tocsr()
+    col = np.sqrt(h.diagonal()[:p])
     flat = tuple(n for n, c in zip(names, col, strict=True) if not c > FLAT_COLUMN)
-    hi = _inverse(h)
-    a = np.asarray(J @ hi[:p, :].T)  # (m, p): each row's weight in the parameters' step
+    hi_p = _parameter_rows(h, p) if p else np.zeros((0, n_z))
+    a = np.asarray(J @ hi_p.T)  # (m, p): each row's weight in the parameters' step
     cov_scaled = np.zeros((p, p))
     res_std: dict[str, float] = {}
     for ch, rows in fit.rows.items():

@@ -4,7 +4,8 @@ A log has ``t`` [s], ``u`` [V] (the command applied to the valve, after the clip
 ``theta`` [rad], optionally ``omega`` [rad/s], ``p1``, ``p2`` [Pa]; other columns are ignored.
 Every defect is a one-line :class:`LogError` naming the file and the column: a missing
 required column, a value that is not a finite number, a decreasing or non-uniform ``t``, a
-log shorter than :data:`MIN_DURATION_S`, a sample time other than the study's, and units
+log shorter than :data:`MIN_DURATION_S`, a sample time other than the study's (unless
+resampling is asked for, :mod:`ehstune.identify.resample`), and units
 that are evidently off (degrees for ``theta``, bar for ``p1``).
 """
 
@@ -48,6 +49,7 @@ class RigLog:
     p1: np.ndarray | None
     p2: np.ndarray | None
     ts: float
+    resampled_from: float | None = None  # s, the file's sample time when resampled
 
     @property
     def n(self) -> int:
@@ -74,6 +76,7 @@ class RigLog:
             "sample_time_s": self.ts,
             "columns": ["t", "u", "theta"]
             + [c for c in OPTIONAL_COLUMNS if self.channel(c) is not None],
+            **({"resampled_from_s": self.resampled_from} if self.resampled_from else {}),
         }
 
 
@@ -108,7 +111,9 @@ def _column(df: pd.DataFrame, name: str, src: str) -> np.ndarray:
     return a
 
 
-def _check_time(t: np.ndarray, src: str, sample_time: float | None) -> float:
+def _check_time(
+    t: np.ndarray, src: str, sample_time: float | None, resample: bool = False
+) -> float:
     if t.size < 3:
         raise LogError("t", f"has {t.size} samples; a log needs at least 3", src)
     dt = np.diff(t)
@@ -130,11 +135,12 @@ def _check_time(t: np.ndarray, src: str, sample_time: float | None) -> float:
         raise LogError(
             "t", f"spans {t[-1] - t[0]:.4g} s; a log needs at least {MIN_DURATION_S} s", src
         )
-    if sample_time is not None and abs(ts - sample_time) > UNIFORM_TOLERANCE * sample_time:
+    off = sample_time is not None and abs(ts - sample_time) > UNIFORM_TOLERANCE * sample_time
+    if off and not resample:
         raise LogError(
             "t",
             f"sample time {ts:.6g} s differs from the study's simulation.sample_time "
-            f"{sample_time:.6g} s (resample the log or set the study's sample time)",
+            f"{sample_time:.6g} s (pass --resample, or set the study's sample time)",
             src,
         )
     return ts
@@ -165,10 +171,12 @@ def read_log(
     sample_time: float | None = None,
     theta_limit: float | None = None,
     supply_pressure: float | None = None,
+    resample: bool = False,
 ) -> RigLog:
     """Read and validate the log ``path`` (.csv with a header row, or .parquet).
 
-    ``sample_time`` [s]: the study's, which the log must have (None: any);
+    ``sample_time`` [s]: the study's, which the log must have (None: any) unless
+    ``resample``: then a faster log is decimated to it (:mod:`ehstune.identify.resample`);
     ``theta_limit`` [rad] and ``supply_pressure`` [Pa]: for the units check (None: none).
     Raises :class:`LogError` naming the file and the column."""
     p = Path(path)
@@ -178,7 +186,7 @@ def read_log(
         if c not in df.columns:
             raise LogError(c, "required column is missing (a log needs t, u, theta)", src)
     t = _column(df, "t", src)
-    ts = _check_time(t, src, sample_time)
+    ts = _check_time(t, src, sample_time, resample)
     cols: dict[str, np.ndarray | None] = {}
     for c in ("u", "theta", *OPTIONAL_COLUMNS):
         cols[c] = _column(df, c, src) if c in df.columns else None
@@ -189,7 +197,12 @@ def read_log(
         raise LogError(missing, "is missing while the other pressure is logged (give both)", src)
     u, theta = cols["u"], cols["theta"]
     assert u is not None and theta is not None
-    return RigLog(src, t - t[0], u, theta, cols["omega"], cols["p1"], cols["p2"], ts)
+    log = RigLog(src, t - t[0], u, theta, cols["omega"], cols["p1"], cols["p2"], ts)
+    if resample and sample_time is not None:
+        from .resample import resample as to_study_rate
+
+        log = to_study_rate(log, sample_time)
+    return log
 
 
 def read_logs(
@@ -197,6 +210,7 @@ def read_logs(
     sample_time: float | None = None,
     theta_limit: float | None = None,
     supply_pressure: float | None = None,
+    resample: bool = False,
 ) -> list[RigLog]:
     """:func:`read_log` of every path, in order."""
-    return [read_log(p, sample_time, theta_limit, supply_pressure) for p in paths]
+    return [read_log(p, sample_time, theta_limit, supply_pressure, resample) for p in paths]

@@ -22,7 +22,7 @@ from ..report.blocks import Block
 from ..report.envelope import trace_view
 from ..report.fmt import fmt
 from ..report.plotting import draw_channel
-from ..report.render import _md_text, html_page
+from ..report.render import html_page, markdown_page
 from .report_data import REPORT_UNITS, IdentReportData
 
 HTML_FILE = "identification.html"
@@ -70,7 +70,7 @@ def blocks(d: IdentReportData, figs: dict[str, Path]) -> list[Block]:
         rows.append(
             (
                 f"<code>{r['name']}</code>",
-                f"{r.estimate:.5g}",
+                "none" if pd.isna(r.estimate) else f"{r.estimate:.5g}",
                 ci,
                 fmt(r.start),
                 html.escape(r.unit),
@@ -145,25 +145,7 @@ def to_html(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> str:
 
 
 def to_markdown(d: IdentReportData, bl: list[Block], figs: dict[str, Path]) -> str:
-    out = [f"# ehstune identification: {d.name}", ""]
-    for b in bl:
-        if b.kind == "h2":
-            out += [f"## {b.text}", ""]
-        elif b.kind == "p":
-            out += [_md_text(b.text), ""]
-        elif b.kind in ("ul", "note"):
-            pre = "> " if b.kind == "note" else ""
-            out += [f"{pre}- {_md_text(i)}" for i in b.items] + [""]
-        elif b.kind == "table":
-            out.append("| " + " | ".join(b.header) + " |")
-            out.append("|" + "---|" * len(b.header))
-            out += [
-                "| " + " | ".join(_md_text(c).replace("|", "\\|") for c in r) + " |" for r in b.rows
-            ]
-            out.append("")
-        elif b.kind == "img" and b.key in figs:
-            out += [f"![{_md_text(b.text)}]({figs[b.key].name})", ""]
-    return "\n".join(out)
+    return markdown_page(f"ehstune identification: {d.name}", bl, figs)
 
 
 def write_report(d: IdentReportData, stage: Staging) -> list[Path]:

@@ -3,7 +3,8 @@
 A log is cut into segments of ``segment_s`` seconds (the last one takes the remainder); each
 segment's initial state is a free variable of the fit, first guessed from the measurements:
 θ measured, ω logged or the slope of θ over the segment's first 5 ms, P1/P2 measured (the
-mid pressure when not logged), x_v = u, ẋ_v = 0. The states are scaled for the solver:
+mid pressure when not logged), x_v = u, ẋ_v = 0 (replaced by the valve run from rest in
+:func:`ehstune.identify.estimate.valve_guess`). The states are scaled for the solver:
 θ [rad] and ω [rad/s] as they are, pressures as (P − Pm)/Ph with Pm, Ph the mid pressure and
 half the supply span, x_v [V], ẋ_v/ω_v [V].
 """
@@ -41,9 +42,11 @@ class StateScale:
     n_state: int
 
     @classmethod
-    def of(cls, model: PlantModel, omega_v: float) -> StateScale:
+    def of(cls, model: PlantModel, omega_v: float, n_state: int | None = None) -> StateScale:
+        """``n_state``: decision states per segment (default the model's)."""
         ps, pr = float(model.consts[4]), float(model.consts[5])
-        return cls(0.5 * (ps + pr), 0.5 * (ps - pr), max(omega_v, 1.0), model.n_state)
+        n = model.n_state if n_state is None else n_state
+        return cls(0.5 * (ps + pr), 0.5 * (ps - pr), max(omega_v, 1.0), n)
 
     def to_scaled(self, x: np.ndarray) -> np.ndarray:
         """Physical states (S, 6) → scaled decision variables (S, n_state)."""

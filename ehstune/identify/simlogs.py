@@ -2,7 +2,8 @@
 
 :func:`simulate_log` runs the kernel's recorder (:mod:`ehstune.sim.trace`) on the study with
 the true parameters put in (β, kt, B into ``[plant]``; friction, leakage scale, valve bandwidth
-and damping as the one fixed scenario, δ_f = 0), under a controller of the study with its
+and damping as the one fixed scenario, the valve's stops and rate limit into ``[plant]``,
+δ_f = 0), under a controller of the study with its
 gains, and keeps what a rig logs: ``t``, the applied command ``u`` and the *measured* θ
 (encoder quantisation, θ noise: :func:`encoder`), P1, P2 (pressure noise) of the study's
 ``[sensors]``. The pressure noise is the scenario's stream, keyed by ``seed`` (the study
@@ -11,6 +12,7 @@ seed of the copy).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -21,7 +23,7 @@ from ..sim.reference import Reference
 from ..sim.sensors import Sensors
 from ..sim.trace import study_trace
 from ..study import Study, parse_study
-from .model import PARAMETER_NAMES
+from .model import PARAMETER_NAMES, VALVE_LIMITS
 
 
 def truth_study(
@@ -42,6 +44,9 @@ def truth_study(
     d: dict[str, Any] = study.model_dump(mode="json", by_alias=True)
     d["study"]["seed"] = int(seed)
     d["plant"].update(beta=v["beta"], kt=v["kt"], B=v["B"])
+    for n in VALVE_LIMITS:  # the valve's stops and rate limit; +inf: none
+        if n in truth:
+            d["plant"][n] = v[n] if math.isfinite(v[n]) else None
     fixed = {"leakage_scale": v["leakage_scale"], "friction": v["friction"]}
     if study.plant.valve_order >= 1:
         fixed["valve_bandwidth"] = v["valve_bandwidth"]

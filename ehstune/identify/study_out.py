@@ -1,7 +1,9 @@
 """What ``identify`` writes: identification.json and identified.toml (SPEC §12).
 
 identified.toml is the input study with
-- ``[plant]`` β, kt, B set to their estimates;
+- ``[plant]`` β, kt, B set to their estimates, and the valve's ``spool_limit`` and
+  ``valve_rate_limit`` when they were estimated (they are the plant's, not scenario factors:
+  no uncertainty range; their intervals are in identification.json and the description);
 - ``[uncertainty]`` from the 95 % intervals widened by :data:`UNCERTAINTY_WIDENING`: a
   parameter estimated as x with interval x ± h gets the box x ± W·h (W = 2), as a range for
   ``friction``, ``leakage_scale``, ``valve_bandwidth``, ``valve_damping`` (clipped to their
@@ -53,11 +55,11 @@ def parameter_table(d: Identification) -> dict[str, dict[str, Any]]:
     for n, v in d.values.items():
         est = n in ci
         e: dict[str, Any] = {
-            "estimate": float(v),
+            "estimate": _num(v),  # None: a valve limit held at "none"
             "ci95": [float(ci[n][0]), float(ci[n][1])] if est else None,
             "unit": PARAMETERS[n],
             "estimated": est,
-            "start": d.start[n],
+            "start": _num(d.start[n]),
         }
         if not est:
             e["note"] = d.held[n]
@@ -128,7 +130,7 @@ def identified_dict(d: Identification) -> dict[str, Any]:
     est = dict(zip(iv.names, iv.estimate, strict=True))
     out["study"]["name"] = identified_name(st.name)
     out["study"]["description"] = _description(d)
-    for n in ("beta", "kt", "B"):
+    for n in ("beta", "kt", "B", "spool_limit", "valve_rate_limit"):
         if n in est:
             out["plant"][n] = float(est[n])
     unc = out["uncertainty"]

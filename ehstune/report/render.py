@@ -109,7 +109,7 @@ def html_page(
     )
 
 
-def _md_text(s: str) -> str:
+def md_text(s: str) -> str:
     """HTML fragment → Markdown text (the few tags the blocks use)."""
     s = user_markdown(s)  # user strings: escaped for Markdown (report.escape)
     for a, b in (("<b>", "**"), ("</b>", "**"), ("<code>", "`"), ("</code>", "`")):
@@ -117,26 +117,32 @@ def _md_text(s: str) -> str:
     return html.unescape(s)
 
 
-def to_markdown(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
-    """The Markdown twin; figures are linked as the PNG files beside it."""
-    out = [f"# ehstune report: {d.name}", ""]
+def markdown_page(title: str, blocks: list[Block], figs: dict[str, Path]) -> str:
+    """A page's blocks as Markdown under the heading ``title``; figures are linked as the
+    PNG files beside it (the study report's and the identification report's twin)."""
+    out = [f"# {title}", ""]
     for b in blocks:
         if b.kind == "h2":
             out += [f"## {b.text}", ""]
         elif b.kind == "p":
-            out += [_md_text(b.text), ""]
+            out += [md_text(b.text), ""]
         elif b.kind in ("ul", "note"):
             pre = "> " if b.kind == "note" else ""
-            out += [f"{pre}- {_md_text(i)}" for i in b.items] + [""]
+            out += [f"{pre}- {md_text(i)}" for i in b.items] + [""]
         elif b.kind == "table":
-            cells = [[_md_text(c).replace("|", "\\|") for c in r] for r in b.rows]
+            cells = [[md_text(c).replace("|", "\\|") for c in r] for r in b.rows]
             out.append("| " + " | ".join(b.header) + " |")
             out.append("|" + "---|" * len(b.header))
             out += ["| " + " | ".join(r) + " |" for r in cells]
             out.append("")
         elif b.kind == "img" and b.key in figs:
-            out += [f"![{_md_text(b.text)}]({figs[b.key].name})", ""]
+            out += [f"![{md_text(b.text)}]({figs[b.key].name})", ""]
     return "\n".join(out)
+
+
+def to_markdown(d: ReportData, blocks: list[Block], figs: dict[str, Path]) -> str:
+    """The study report's Markdown twin."""
+    return markdown_page(f"ehstune report: {d.name}", blocks, figs)
 
 
 #: The files of a report (with its PNG figures and the worst-case caches it may write).
