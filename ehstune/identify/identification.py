@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
 from ..study import Study
-from .estimate import Fit, Problem, channel_sigma, first_states, solve
+from .estimate import Fit, Problem, channel_sigma, solve
 from .intervals import Intervals, gauss_newton
 from .logs import RigLog
 from .model import CHANNELS, PARAMETER_NAMES, PARAMETERS, VALVE_LIMITS, PlantModel
@@ -34,7 +34,7 @@ from .valve_limits import scan_limits
 #: see :mod:`ehstune.identify.intervals`); the pressures' residuals are taken as white.
 THETA_WINDOW_S = 0.01
 #: Rounds of the valve limits' scan (:func:`_start_limits`).
-LIMIT_SCAN_ROUNDS = 3
+LIMIT_SCAN_ROUNDS = 1
 #: Fallback scale of a parameter whose study value is 0.
 _FALLBACK_SCALE = {"B": 40.0, "friction": 50.0, "leakage_scale": 1.0}
 
@@ -46,7 +46,7 @@ class IdentifyOptions(BaseModel):
 
     estimate: list[str] | None = None  # None: every parameter the model has
     segment_s: float = Field(0.1, gt=0.0, le=10.0, allow_inf_nan=False)  # s
-    max_iter: int = Field(30, ge=1, le=1000)  # Levenberg–Marquardt iterations per fit
+    max_iter: int = Field(100, ge=1, le=1000)  # Levenberg–Marquardt iterations per fit
     max_rel_halfwidth: float = Field(1.0, gt=0.0, allow_inf_nan=False)  # not identifiable above
     weak_rel_halfwidth: float = Field(0.25, gt=0.0, allow_inf_nan=False)  # "poorly excited"
     min_fit_percent: float = Field(80.0, le=100.0, allow_inf_nan=False)  # θ fit warning
@@ -298,17 +298,20 @@ def _start_limits(
     opts: IdentifyOptions,
     lower: dict[str, float],
 ) -> tuple[tuple[str, ...], dict[str, float], list[np.ndarray] | None]:
-    """Scan the free valve limits (:func:`~ehstune.identify.valve_limits.scan_limits`) at
-    the start values, first with the first-guess segment states, then (``LIMIT_SCAN_ROUNDS``
-    in all) with the states fitted at the last scan's limits: the free names left (a limit
-    the logs do not show is dropped), the start values (the scan's, in ``scale`` too) and
-    the segment states."""
+    """Start values of the free valve limits: fit the other free parameters with the
+    limits held at the study's values (none when it has none), then scan the limits
+    (:func:`~ehstune.identify.valve_limits.scan_limits`) at that fit's parameters and
+    segment states and refit the states at the scan's best (``LIMIT_SCAN_ROUNDS`` times).
+    Scanning at the study's guesses instead let a limit just below the valve's peak absorb
+    the model's error. Returns the free names left (a limit the logs do not show is
+    dropped), the start values (the scan's, in ``scale`` too) and the segment states."""
     lims = {n: lower[n] for n in free if n in VALVE_LIMITS}
-    values = dict(values)
-    states = None
+    rest = tuple(n for n in free if n not in VALVE_LIMITS)
+    fit = solve(_problem(study, logs, rest, values, scale, sigma, opts), None, opts.max_iter, lower)
+    values, states = dict(fit.values), fit.states
     for _ in range(LIMIT_SCAN_ROUNDS):
         pb = _problem(study, logs, (), values, scale, sigma, opts)
-        found = scan_limits(pb, lims, first_states(pb) if states is None else states)
+        found = scan_limits(pb, lims, states)
         values.update({n: x for n, x in found.items() if x is not None})
         states = solve(_problem(study, logs, (), values, scale, sigma, opts), states).states
     for n, x in found.items():

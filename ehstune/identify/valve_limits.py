@@ -30,8 +30,8 @@ from .estimate import Problem, cost
 #: stop, 0 for the rate limit) to the unlimited valve's peak excursion.
 #: Finer grids after the first, and their points a side.
 ZOOM_LEVELS = 4
-ZOOM_POINTS = 9
-SCAN_FRACTIONS: tuple[float, ...] = tuple(np.round(np.linspace(0.0, 0.95, 20), 4))
+ZOOM_POINTS = 7
+SCAN_FRACTIONS: tuple[float, ...] = tuple(np.round(np.linspace(0.0, 0.96, 13), 4))
 
 
 def peak(pb: Problem, name: str) -> float:
