@@ -321,3 +321,32 @@ def test_lane_loops_are_vectorised(tmp_path: Path) -> None:
     # the valve's spool stops and rate limit (selects) keep it packed
     sqrt_l, div_l, arith_l, _ = counts["plant_lanes_lim"]
     assert sqrt_l >= 8 and div_l >= 4 and arith_l > 50
+
+
+def test_run_batch_loads_the_loop_before_it_runs(
+    fixed_set: Callable[..., ScenarioSet],
+) -> None:
+    """``on_load``: the compiled loop for the call's argument types is loaded (numba's cache
+    load or compile) before the run, and reported; the run itself then adds no overload, so
+    ``bench --study`` counts no compile as simulation. A second call loads nothing."""
+    from ehstune.controllers import get
+    from ehstune.sim import lawloops
+    from ehstune.sim.sensors import Sensors
+    from ehstune.sim.simulation import loop_flags
+
+    sset = fixed_set(PAPER_CASE)
+    sim = Simulation(duration=0.01, t_skip=0.0)
+    g = make_gains("bsmc", MODERATE["bsmc"])
+    fn = lawloops.loops(get("bsmc"), loop_flags(PlantParams(), Sensors(), sset)).batch
+    before = set(fn.overloads)
+    loads: list[tuple[float, float]] = []
+    first = run_batch(PlantParams(), [g], sset, sim, REF, on_load=lambda w, c: loads.append((w, c)))
+    added = set(fn.overloads) - before
+    assert len(added) == len(loads) <= 1  # loaded by an earlier test of this process: none
+    assert all(w >= 0.0 for w, _ in loads)
+    again: list[tuple[float, float]] = []
+    second = run_batch(
+        PlantParams(), [g], sset, sim, REF, on_load=lambda w, c: again.append((w, c))
+    )
+    assert again == [] and set(fn.overloads) - before == added
+    np.testing.assert_array_equal(first.metrics, second.metrics)
