@@ -276,7 +276,7 @@ def test_intervals_cover_the_truth() -> None:
     est, hit = [], []
     for seed in range(40):
         g = _as_log(simulate_log(st, TRUTH, seed=seed))
-        iv = identify(st, [g], [g]).intervals
+        iv = identify(st, [g]).intervals  # fit on the same log: no second solve
         est.append(iv.estimate)
         hit.append([lo <= TRUTH[n] <= hi for n, (lo, hi) in zip(iv.names, iv.ci95, strict=True)])
     e, h = np.array(est), np.array(hit)

@@ -27,8 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--resample",
         action="store_true",
-        help="decimate logs sampled faster than the study (integer ratio; anti-aliased FIR "
-        "for the measurements, interval mean for u) instead of refusing them",
+        help="bring logs sampled faster than the study by a whole factor to its sample time "
+        "(measurements at the study's instants, u averaged per interval) instead of "
+        "refusing them",
     )
     p.add_argument("--segment", type=float, default=0.1, help="segment length [s] (default 0.1)")
     p.add_argument(

@@ -15,8 +15,9 @@ column, so β, the leakage and the valve's dynamics show).
 The reference's amplitudes are scaled so that its peak speed needs at most
 :attr:`ExciteOptions.flow_share` of the valve's flow at half the supply pressure, and so
 that the stroke is respected. :func:`excite` then checks the experiment on the study's own
-model: the closed loop with the study's first controller (its paper gains) tracking the
-reference (the kernel's recorder), and the dither replayed open loop on top of that
+model: the closed loop with the study's controller that saturates least (its paper gains),
+or with the controller and gains the rig actually runs (``gains``, ``excite --gains``),
+tracking the reference (the kernel's recorder), and the dither replayed open loop on top of that
 loop's command, re-started from its state every 0.1 s. If the angle leaves
 ``stroke_share`` of the stroke, the spool or the command saturates on more than
 ``max_saturation`` of the samples, amplitudes are scaled by 0.7 and the check repeats.
@@ -34,7 +35,7 @@ import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.signal import max_len_seq
 
-from ..controllers import paper_gains
+from ..controllers import Gains, paper_gains
 from ..errors import ConfigError
 from ..fileio import atomic_path, check_output, ensure_dir
 from ..sim.reference import ChirpReference, Component, MultisineReference, Reference
@@ -73,8 +74,9 @@ class Experiment:
     reference: Reference
     kind: str
     seed: int
-    controller: str  # the study's controller whose closed loop checked it (paper gains)
+    controller: str  # the controller whose closed loop checked it
     check: dict[str, float]
+    given_gains: bool = False  # checked with the caller's gains (else the paper's)
 
 
 def _log_freqs(lo: float, hi: float, n: int) -> np.ndarray:
@@ -144,8 +146,11 @@ def _dither(
     return amp * d / np.max(np.abs(d))
 
 
-def _loop(st: Study) -> tuple[str, Trace]:
-    """The closed loop of the study's controller (paper gains) that saturates least."""
+def _loop(st: Study, gains: tuple[str, Gains] | None = None) -> tuple[str, Trace]:
+    """The closed loop of ``gains`` (controller, gains), or of the study's controller (paper
+    gains) that saturates least."""
+    if gains is not None:
+        return gains[0], study_trace(st, gains[1], st.scenario_set(), 0)
     best: tuple[float, str, Trace] | None = None
     for c in st.study.controllers:
         try:
@@ -168,10 +173,14 @@ def _loop(st: Study) -> tuple[str, Trace]:
 
 
 def _check(
-    study: Study, ref: Reference, dither: np.ndarray, duration: float
+    study: Study,
+    ref: Reference,
+    dither: np.ndarray,
+    duration: float,
+    gains: tuple[str, Gains] | None = None,
 ) -> tuple[str, dict[str, float]]:
     st = truth_study(study, {}, study.study.seed, duration, ref)
-    controller, tr = _loop(st)
+    controller, tr = _loop(st, gains)
     f = tr.frame
     n = len(f)
     u = f["u"].to_numpy()
@@ -198,10 +207,17 @@ def _check(
 
 
 def excite(
-    study: Study, kind: str, duration: float, seed: int = 0, options: ExciteOptions | None = None
+    study: Study,
+    kind: str,
+    duration: float,
+    seed: int = 0,
+    options: ExciteOptions | None = None,
+    gains: tuple[str, Gains] | None = None,
 ) -> Experiment:
     """An experiment of ``kind`` over ``duration`` s at the study's sample time, checked on
-    the study's model (see the module docstring); ConfigError when no amplitude passes."""
+    the study's model (see the module docstring) under the study's controllers with their
+    paper gains, or under ``gains`` = (controller, gains), the loop the rig runs;
+    ConfigError when no amplitude passes."""
     o = options or ExciteOptions()
     if kind not in KINDS:
         raise ConfigError("kind", f"must be one of {', '.join(KINDS)} (got {kind!r})")
@@ -213,7 +229,7 @@ def excite(
     for _ in range(o.attempts):
         ref = _reference(study, kind, duration, o, gain)
         d = _dither(study, kind, t, o, gain, seed)
-        controller, check = _check(study, ref, d, duration)
+        controller, check = _check(study, ref, d, duration, gains)
         if (
             not check["diverged"]
             and check["max_theta_share_of_stroke"] <= o.stroke_share
@@ -221,7 +237,8 @@ def excite(
         ):
             th = ref.evaluate(t)
             frame = pd.DataFrame({"t": t, "theta_ref": th[0], "omega_ref": th[1], "u_dither": d})
-            return Experiment(frame, ref, kind, seed, controller, {**check, "amplitude_gain": gain})
+            chk = {**check, "amplitude_gain": gain}
+            return Experiment(frame, ref, kind, seed, controller, chk, gains is not None)
         gain *= 0.7
     raise ConfigError(
         "duration",

@@ -2,14 +2,15 @@
 
 The estimated parameters start at the study's values (``[plant]`` β, kt, B; the middle of
 the ``[uncertainty]`` ranges for friction, leakage scale, valve bandwidth and damping) and
-are scaled by them. Parameters the model does not have (the valve's with ``valve_order``
-0, the damping with order 1) are not estimated. After a fit, a parameter whose 95 %
-interval is wider than ±``max_rel_halfwidth`` times its start value is not identifiable from
-these logs (a flat direction: never excited, or confounded with another): it is held at the
-study's value, reported as such, and the rest is fitted again. The fit per channel is
-measured on the validation logs with the estimates held and only the segment states free
-(the model "re-started from the measured state every 0.1 s", SPEC §12, with that state
-estimated from the measurements rather than taken raw, which would inject the sensor noise).
+are scaled by them. Parameters the model does not have (the valve's with ``valve_order`` 0,
+the damping with order 1) are not estimated. After a fit, a parameter whose 95 % interval is
+wider than ±``max_rel_halfwidth`` times its start value is not identifiable from these logs
+(a flat direction: never excited, or confounded with another): it is held at the study's
+value, reported as such, and the rest is fitted again. The fit per channel is measured on
+the validation logs with the estimates held and only the segment states free (the model "re-
+started from the measured state every 0.1 s", SPEC §12, with that state estimated from the
+measurements rather than taken raw, which would inject the sensor noise). Without validation
+logs it is the estimation fit's own prediction, whose segment states go with the estimates.
 """
 
 from __future__ import annotations
@@ -186,14 +187,17 @@ def validate_fit(
     for g in logs:
         pb = _problem(study, [g], (), values, scales(values), sigma, opts)
         f = solve(pb, max_iter=opts.max_iter)
-        pred = f.predictions[0]
-        fp = {
-            ch: fit_percent(measured(g, j), pred[:, j])
-            for j, ch in enumerate(CHANNELS)
-            if ch != "omega" and g.channel(ch) is not None
-        }
-        out.append(ChannelFit(g, fp, pred))
+        out.append(_channel_fit(g, f.predictions[0]))
     return tuple(out)
+
+
+def _channel_fit(g: RigLog, pred: np.ndarray) -> ChannelFit:
+    fp = {
+        ch: fit_percent(measured(g, j), pred[:, j])
+        for j, ch in enumerate(CHANNELS)
+        if ch != "omega" and g.channel(ch) is not None
+    }
+    return ChannelFit(g, fp, pred)
 
 
 def identify(
@@ -263,8 +267,10 @@ def identify(
         values = {**fit.values, worst: start[worst]}
         states = fit.states
     weak = tuple(n for n, r in rel.items() if r > opts.weak_rel_halfwidth)
-    val_logs = list(validation) if validation else list(logs)
-    vfit = validate_fit(study, fit.values, val_logs, sigma, opts)
+    if validation:
+        vfit = validate_fit(study, fit.values, list(validation), sigma, opts)
+    else:  # the estimation fit already has the states that go with its parameters
+        vfit = tuple(_channel_fit(g, p) for g, p in zip(logs, fit.predictions, strict=True))
     ident = Identification(
         study=study,
         logs=tuple(logs),
