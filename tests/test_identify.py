@@ -271,7 +271,8 @@ def test_intervals_cover_the_truth() -> None:
     """40 noise seeds of a 0.5 s closed-loop log (encoder quantisation, 1 bar pressure noise):
     each parameter's 95 % interval covers the truth in 85–100 % of the seeds, and the mean
     estimate is within 3 standard errors of the truth (no bias beyond the scatter).
-    Measured: coverage β 0.875, kt 0.90, B 0.90, F_c 0.875, κ_L 0.90 (~25 s CPU)."""
+    Measured: coverage β 0.875, kt 0.90, B 0.90, F_c 0.875, κ_L 0.90 (identify ~16 s CPU over
+    the 40 seeds, ~22 s before it stopped re-solving the same log for the fit)."""
     st = parse_study(read_toml_text(STUDY))
     est, hit = [], []
     for seed in range(40):
