@@ -51,8 +51,8 @@ NOT_OUTPUTS: set[tuple[str, str]] = {
     *{("sensitivity", d) for d in ("controller", "trial", "n", "seed")},
     *{("worst", d) for d in ("controller", "objective", "trial", "seed", "popsize", "maxiter",
                              "json")},
-    *{("identify", d) for d in ("study", "logs", "validate", "estimate", "segment")},
-    *{("excite", d) for d in ("study", "kind", "duration", "seed")},
+    *{("identify", d) for d in ("study", "logs", "validate", "estimate", "segment", "resample")},
+    *{("excite", d) for d in ("study", "kind", "duration", "seed", "gains", "controller")},
     # only reads the storage (that it never creates one is the storage's own test)
     *{("dashboard", d) for d in ("results", "storage", "host", "port")},
 }  # fmt: skip
