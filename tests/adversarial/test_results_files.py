@@ -172,6 +172,9 @@ def deployable(full_report: Any) -> tuple[str, ...]:
     return tuple(full_report.decision.worst)
 
 
+# slow: the first test of the module builds the full workspace and its report (450 s CPU on
+# a cold numba cache, 2026-12-25); marked so that the module starts first (tests/conftest.py)
+@pytest.mark.slow
 def test_the_full_workspace_has_every_file_and_section(full_report: Any) -> None:
     d = full_report.data
     st_ = d.study
