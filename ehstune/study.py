@@ -124,6 +124,9 @@ class Objectives(BaseModel):
     )
     aggregate: str = "max"
     hf_cutoff_hz: float = Field(50.0, gt=0.0, le=1e7, allow_inf_nan=False)  # f_c of hf_power
+    # "exclude": aggregate over the trackable scenarios only (flow ratio <= 1,
+    # ehstune.analysis.flowbudget.counted); "include": over all of them
+    untrackable: Literal["include", "exclude"] = "include"
 
     @model_validator(mode="after")
     def _check(self) -> Objectives:

@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 from synthetic_results import MODERATE
 
+from ehstune.analysis.flowbudget import flow_ratios
 from ehstune.controllers import make_gains
 from ehstune.decide.validation import (
     rail_reversal_rate,
@@ -24,7 +25,6 @@ from ehstune.decide.validationfile import VALIDATION_FILE, read_cache
 from ehstune.decide.valset import (
     MAX_CORNERS,
     SEED_TAG,
-    flow_ratios,
     n_corners,
     scenario_from_record,
     validation_seed,

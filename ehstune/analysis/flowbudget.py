@@ -4,18 +4,27 @@ At the reference's peak speed ω_p (a·w for a sine; θ = 0, zero acceleration) 
 displacement flow (1 + δ_f)·A·ω_p plus the leakage, at the load pressure that viscous and
 Coulomb friction need. When that demand exceeds what u_max passes, no command tracks the peak
 speed and the physical limit of :mod:`ehstune.analysis.limit` is above zero (SPEC §9).
+
+Such a scenario is *untrackable* (:func:`flow_ratios` above 1). The decision leaves it out of
+its validated numbers by default (``[requirements] untrackable``), and so does the tuning
+objective with ``[objectives] untrackable = "exclude"`` (:func:`counted`).
 """
 
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..errors import EhstuneError
 from ..sim.plant import PlantParams
 from ..sim.reference import Reference
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import true_plant
+
+if TYPE_CHECKING:
+    from ..study import Study
 
 
 def flow_demand(
@@ -52,3 +61,44 @@ def pick_scenario(
     """Index of the scenario with the largest peak-speed flow-demand ratio (the worst δ_f)."""
     ratios = [flow_demand(plant, ref, scen, i, duration)["ratio"] for i in range(len(scen))]
     return int(np.argmax(ratios))
+
+
+def flow_ratios(study: Study, scen: ScenarioSet) -> np.ndarray:
+    """Peak-speed flow-demand ratio of every scenario (S,); above 1: untrackable."""
+    dur = study.simulation.duration
+    return np.array(
+        [flow_demand(study.plant, study.reference, scen, i, dur)["ratio"] for i in range(len(scen))]
+    )
+
+
+def counted(study: Study, scen: ScenarioSet) -> np.ndarray | None:
+    """The scenarios the tuning objective aggregates over (S,) bool, or None for all of them
+    (``[objectives] untrackable = "include"``, the default: no flow ratio is computed).
+
+    With ``"exclude"`` a scenario counts when its flow ratio is at most 1; EhstuneError when
+    none of ``scen`` does (no scenario of the set is trackable).
+    """
+    if study.objectives.untrackable == "include":
+        return None
+    keep = flow_ratios(study, scen) <= 1.0
+    if not keep.any():
+        raise EhstuneError(
+            f'[objectives] untrackable = "exclude" leaves no scenario: all {len(scen)} '
+            "scenarios of the tuning set are untrackable (flow ratio above 1; see "
+            '`ehstune limit`); widen the box\'s trackable part or set untrackable = "include"'
+        )
+    return keep
+
+
+def objective_scenarios(study: Study, scen: ScenarioSet) -> dict[str, object]:
+    """``study.json``'s ``objective_scenarios``: which scenarios of the results' set ``scen``
+    the objectives aggregate over (flow ratio at most 1 with ``untrackable = "exclude"``,
+    every one with ``"include"``), and every scenario's flow ratio."""
+    ratio = flow_ratios(study, scen)
+    keep = ratio <= 1.0 if study.objectives.untrackable == "exclude" else np.ones(len(scen), bool)
+    return {
+        "untrackable": study.objectives.untrackable,
+        "counted": int(np.count_nonzero(keep)),
+        "excluded": [int(i) for i in np.flatnonzero(~keep)],
+        "flow_ratio": [round(float(r), 6) if math.isfinite(r) else None for r in ratio],
+    }

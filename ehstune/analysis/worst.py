@@ -37,6 +37,7 @@ from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study, parse_study
+from .flowbudget import flow_ratios
 
 #: Finite stand-in for +inf (a diverged run) inside the optimiser.
 DIVERGED_VALUE = 1e12
@@ -183,6 +184,7 @@ def find_worst(
     include_study: bool = True,
     scenarios: ScenarioSet | None = None,
     governor: Governor | None = None,
+    exclude_untrackable: bool = False,
 ) -> WorstResult:
     """Search the uncertainty box for the scenario maximising ``objective`` for ``gains``.
 
@@ -190,6 +192,10 @@ def find_worst(
     ``popsize``, ``maxiter``, ``seed`` or ``objective``); ``scenarios`` defaults to the
     study's set; ``governor`` (default the study's ``[governor]``) is the reference governor
     in front of the law (a stored trial's: :func:`ehstune.tune.recommended.trial_governor`).
+    With ``exclude_untrackable`` an untrackable scenario (flow ratio above 1,
+    :func:`ehstune.analysis.flowbudget.flow_ratios`) scores −1, below every metric, in the
+    search and in the study set, so the result is the worst trackable scenario (as the
+    decision's searches score them); a set with no trackable scenario reports −1 there.
     """
     opts = WorstOptions.of(
         objective=objective,
@@ -218,7 +224,10 @@ def find_worst(
             study.plant, [gains], s, study.simulation, study.reference,
             sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz, governor=gov,
         )  # fmt: skip
-        return res.metrics[0][:, col]
+        v = res.metrics[0][:, col]
+        if exclude_untrackable:
+            v = np.where(flow_ratios(study, s) > 1.0, -1.0, v)
+        return v
 
     def negative(x: np.ndarray) -> np.ndarray:  # x: (D, S) → (S,), minimised by DE
         v = values(box.scenarios(np.asarray(x).T, "worst"))

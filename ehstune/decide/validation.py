@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 from pydantic import ValidationError
 
+from ..analysis.flowbudget import flow_ratios
 from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError
 from ..requirements import Requirements, ValidationConfig, effective_requirements
@@ -53,7 +54,6 @@ from ..tune.recommended import trial_governor
 from .validationfile import KEY_COLUMNS, VALIDATION_FILE, empty_cache, read_cache, write_cache
 from .valset import (
     concat_sets,
-    flow_ratios,
     scenario_from_record,
     scenario_json,
     validation_scenarios,

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.flowbudget import flow_demand
+from ..analysis.flowbudget import flow_ratios
 from ..requirements import ValidationConfig
 from ..sim.factors import FactorBox, factor_box
 from ..sim.noise import noise_key
@@ -163,14 +163,6 @@ def scenario_from_record(rec: Mapping[str, Any], seed: int = 0, index: int = 0) 
         seed,
         fx,
         keys,
-    )
-
-
-def flow_ratios(study: Study, scen: ScenarioSet) -> np.ndarray:
-    """Peak-speed flow-demand ratio of every scenario (S,); above 1: untrackable."""
-    dur = study.simulation.duration
-    return np.array(
-        [flow_demand(study.plant, study.reference, scen, i, dur)["ratio"] for i in range(len(scen))]
     )
 
 

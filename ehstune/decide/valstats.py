@@ -9,10 +9,11 @@ import math
 import numpy as np
 import pandas as pd
 
+from ..analysis.flowbudget import flow_ratios
 from ..requirements import RAIL_REVERSAL
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..study import Study
-from .valset import flow_ratios, scenario_from_record
+from .valset import scenario_from_record
 
 #: Statistic columns of the validated frame, per metric (and the rail-reversal rate).
 STAT_NAMES: tuple[str, ...] = (*METRIC_NAMES, RAIL_REVERSAL)

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.optimize import differential_evolution
 from scipy.stats import qmc
 
+from ..analysis.flowbudget import flow_ratios
 from ..analysis.worst import DIVERGED_VALUE
 from ..controllers import Gains
 from ..requirements import Requirements, ValidationConfig
@@ -30,7 +31,7 @@ from ..sim.metrics import METRIC_NAMES
 from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study
-from .valset import flow_ratios, study_box
+from .valset import study_box
 
 
 def search_metrics(req: Requirements) -> tuple[str, ...]:

@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
+from ..analysis.flowbudget import counted
 from ..analysis.stability import SIMULATION_ONLY, PerturbationBounds, check_all, estimate_bounds
 from ..controllers import Gains, g_floor, get
 from ..errors import ConfigError
@@ -166,13 +167,15 @@ def evaluate_gains(
     study: Study, gains: Gains, scenarios: ScenarioSet, governor: Governor | None = None
 ) -> tuple[dict[str, float | None], bool]:
     """Aggregated metrics of ``gains`` (behind ``governor``, default the study's) over
-    ``scenarios`` (``None`` when diverged)."""
+    ``scenarios`` (``None`` when diverged), over the scenarios the tuning objective counts."""
     res = run_batch(
         study.plant, [gains], scenarios, study.simulation, study.reference,
         sensors=study.sensors, hf_cutoff_hz=study.objectives.hf_cutoff_hz,
         governor=study.governor if governor is None else governor,
     )  # fmt: skip
-    agg = aggregate(res.metrics[0].T, study.objectives.aggregate)
+    keep = counted(study, scenarios)  # the tuning objective's scenarios
+    m = res.metrics[0] if keep is None else res.metrics[0][keep]
+    agg = aggregate(m.T, study.objectives.aggregate)
     vals = {
         n: (float(agg[j]) if math.isfinite(agg[j]) else None) for j, n in enumerate(METRIC_NAMES)
     }

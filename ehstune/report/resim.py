@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..analysis.flowbudget import counted
 from ..controllers import Gains
 from ..sim.governor import OFF, Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
@@ -136,6 +137,7 @@ def resimulate(
     j = METRIC_NAMES.index(worst_metric)
     metrics, diverged, worst, stored, recomputed, phases = {}, {}, {}, {}, {}, {}
     govs = {c: trial_governor(st, rows[c]) for c in recs}
+    keep = counted(st, scen)  # the scenarios the stored values aggregate over
     off = {c: simulate_set(st, g, scen, OFF)[0] for c, g in recs.items() if govs[c].on}
     for c, g in recs.items():
         b = simulate_batch(st, g, scen, phases=True, governor=govs[c])
@@ -144,7 +146,9 @@ def resimulate(
             phases[c] = b.phases[0]
         worst[c] = int(np.argmax(np.where(np.isnan(metrics[c][:, j]), np.inf, metrics[c][:, j])))
         stored[c] = {m: float(rows[c][m]) for m in METRIC_NAMES if m in rows[c]}
-        agg = aggregate(metrics[c].T, st.objectives.aggregate)
+        agg = aggregate(
+            (metrics[c] if keep is None else metrics[c][keep]).T, st.objectives.aggregate
+        )
         recomputed[c] = {m: float(agg[k]) for k, m in enumerate(METRIC_NAMES)}
     # Scenarios to trace: the paper's case, then each controller's worst one (deduplicated).
     wanted: list[tuple[str, str, ScenarioSet, int]] = []

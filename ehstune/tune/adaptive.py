@@ -6,10 +6,12 @@ evaluated), the front of those trials (evaluated on the current set) gives the p
 ``worst_points`` (``best``: lowest first objective, ``knee``: the ``[report]`` rule's point);
 :func:`ehstune.analysis.worst.find_worst` searches the uncertainty box for each one's worst
 scenario on the study's first objective (seeded from the study seed, controller, replicate,
-search and point). A scenario worse than every scenario of the set is added (deduplicated,
-at most ``worst_max`` per optuna study). Each search is recorded, with the scenarios it
-added, in the optuna study's user attribute :data:`ADAPTIVE`, so a resumed run (or another
-machine) rebuilds the same set from the storage instead of searching again.
+search and point); with ``[objectives] untrackable = "exclude"`` the search scores untrackable
+points below every value, so it finds the worst trackable scenario. A scenario worse than
+every scenario of the set is added (deduplicated, at most ``worst_max`` per optuna study).
+Each search is recorded, with the scenarios it added, in the optuna study's user attribute
+:data:`ADAPTIVE`, so a resumed run (or another machine) rebuilds the same set from the
+storage instead of searching again.
 
 The set of one optuna study (controller, replicate) is the study's scenario set followed by
 the scenarios its searches added, in order. Trials evaluated on a smaller set are
@@ -231,6 +233,7 @@ def search(
         w = find_worst(
             study, c, gains, None, _seed(study, c, replicate, k, i), cfg.worst_popsize,
             cfg.worst_maxiter, True, scenarios, trial_governor(study, row),
+            study.objectives.untrackable == "exclude",
         )  # fmt: skip
         new = _row(w.scenario, study.simulation.effects, study.study.seed, len(scenarios) + i)
         fresh = w.source == "search" and _row_key(new) not in seen

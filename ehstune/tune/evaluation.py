@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..analysis.flowbudget import counted
 from ..analysis.stability import (
     PerturbationBounds,
     check_all,
@@ -78,7 +79,7 @@ def constraint_keys(study: Study, controller: str) -> list[str]:
 class Evaluation(NamedTuple):
     """The outcome of one gain set over the scenario set."""
 
-    metrics: dict[str, float]  # metric → aggregate over scenarios (+inf when diverged)
+    metrics: dict[str, float]  # metric → aggregate over counted scenarios (+inf: diverged)
     values: list[float]  # the study's objectives, finite (diverged_values when diverged)
     constraints: dict[str, float]  # name → value, ≤ 0 feasible; includes "divergence"
     margins: dict[str, float]  # check name → margin (positive when it holds)
@@ -107,7 +108,11 @@ def evaluate_batch(
 ) -> list[Evaluation]:
     """Simulate every gain set against every scenario in one kernel call and score them;
     ``governors``: the reference governor of each gain set (none: the study's); ``clock``
-    receives the time of the simulations and of the stability checks."""
+    receives the time of the simulations and of the stability checks.
+
+    The metrics and objectives aggregate over the scenarios that count
+    (:func:`ehstune.analysis.flowbudget.counted`: all of them unless ``[objectives]
+    untrackable = "exclude"``); divergence is judged on every scenario."""
     if not gains:
         return []
     mode = study.stability.constraint
@@ -119,7 +124,9 @@ def evaluate_batch(
     )  # fmt: skip
     t_sim, c_sim = time.perf_counter() - t0, time.process_time() - c0
     share = t_sim / len(gains)
-    agg = aggregate(np.moveaxis(res.metrics, 2, 1), study.objectives.aggregate)  # (G, 5)
+    keep = counted(study, scenarios)  # None: every scenario counts
+    kept = res.metrics if keep is None else res.metrics[:, keep]
+    agg = aggregate(np.moveaxis(kept, 2, 1), study.objectives.aggregate)  # (G, 5)
     out = []
     for i, g in enumerate(gains):
         checks = check_all(controller, g, bounds)
@@ -133,7 +140,8 @@ def evaluate_batch(
         metrics = {n: float(agg[i, j]) for j, n in enumerate(METRIC_NAMES)}
         values = [metrics[n] for n in study.objectives.names]
         if diverged or not all(math.isfinite(v) for v in values):
-            ok = res.metrics[i, ~res.diverged[i]]  # (S_ok, 5): the scenarios that finished
+            fin = ~res.diverged[i] if keep is None else keep & ~res.diverged[i]
+            ok = res.metrics[i, fin]  # (S_ok, 5): the counted scenarios that finished
             worst = dict(zip(METRIC_NAMES, ok.max(axis=0), strict=True)) if len(ok) else {}
             values = diverged_values(study, {k: float(v) for k, v in worst.items()})
         feasible = all(c <= 0.0 for c in cons_all.values())

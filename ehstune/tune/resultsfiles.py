@@ -92,6 +92,7 @@ def read_study_meta(path: Path) -> dict[str, Any]:
         ("controllers", list),
         ("replicates", int),
         ("replicate_seeds", dict),
+        ("objective_scenarios", dict),
         ("versions", dict),
         ("git_commit", str),
     )

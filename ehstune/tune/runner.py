@@ -29,6 +29,7 @@ from optuna.storages import BaseStorage
 from optuna.study import StudyDirection
 from optuna.trial import FrozenTrial
 
+from ..analysis.flowbudget import counted, objective_scenarios
 from ..analysis.stability import PerturbationBounds, estimate_study_bounds
 from ..controllers import get
 from ..credentials import redact_url
@@ -151,6 +152,8 @@ def evaluation_digest(study: Study, scenarios: ScenarioSet) -> str:
         cfg.pop(key, None)
     if not study.adaptive.on:  # studies tuned before [adaptive] keep their digest
         cfg.pop("adaptive", None)
+    if study.objectives.untrackable == "include":  # nor do those tuned before the option
+        cfg["objectives"].pop("untrackable", None)
     cfg["scenario_digest"] = scenarios.digest()
     return hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()
 
@@ -190,6 +193,8 @@ def _write(
         frame = fill_first_scenarios(frame, extra["adaptive"]["base_scenarios"])
     meta = build_meta(study, url, scenarios, bounds) | extra
     meta["replicate_seeds"] = replicate_seeds(study)
+    if study.objectives.untrackable == "exclude":
+        meta["objective_scenarios"] = objective_scenarios(study, scenarios)
     return write_results(out, study, frame, scenarios, meta)
 
 
@@ -248,6 +253,7 @@ def _tune_one(
     (controller → (complete, feasible), files written)."""
     target, seed, n_rep = study.study.trials, study.study.seed, study.study.replicates
     clock = clock if clock is not None else Clock()
+    counted(study, study.scenario_set())  # EhstuneError now when no scenario would count
     with storage_errors(url):
         storage = open_storage(url)
         scenarios = study.scenario_set()
