@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -14,6 +15,9 @@ from ehstune.analysis.flowbudget import counted, flow_ratios, objective_scenario
 from ehstune.analysis.stability import estimate_study_bounds
 from ehstune.analysis.worst import find_worst
 from ehstune.controllers import make_gains
+from ehstune.deploy.exportdir import export_from_gains
+from ehstune.deploy.gainsfile import load_gains_file
+from ehstune.deploy.verify import verify_export
 from ehstune.errors import EhstuneError
 from ehstune.sim.metrics import METRIC_NAMES, aggregate
 from ehstune.sim.simulation import run_batch
@@ -97,3 +101,21 @@ def test_the_worst_case_search_finds_a_trackable_scenario() -> None:
     assert flow_ratios(study, scenario_from_record(free.scenario))[0] > 1.0  # the box's worst
     assert flow_ratios(study, scenario_from_record(w.scenario))[0] <= 1.0
     assert 0.0 < w.value < free.value
+
+
+def test_export_records_it_and_verify_re_aggregates_the_same(tmp_path: Path) -> None:
+    study = make_study("exclude")
+    flat = tmp_path / "gains.json"
+    flat.write_text(json.dumps(MODERATE["bsmc"][0]))
+    export_from_gains(flat, "bsmc", tmp_path / "out", study=study)
+    gf = load_gains_file(tmp_path / "out" / "gains.json")
+    assert gf.evaluation.untrackable == "exclude"
+    (ev,) = evaluate_batch(study, "bsmc", [gf.law_gains()], study.scenario_set(),
+                           estimate_study_bounds(study))  # fmt: skip
+    assert gf.objectives.values["rms_error_deg"] == ev.metrics["rms_error_deg"]
+    rep = verify_export(tmp_path / "out", n_samples=200)
+    (obj,) = [c for c in rep.checks if c.name == "objectives"]
+    assert obj.status == "PASS", obj.detail
+    # off: no key in the file, so every earlier export keeps its checksum
+    export_from_gains(flat, "bsmc", tmp_path / "off", study=make_study())
+    assert "untrackable" not in (tmp_path / "off" / "gains.json").read_text()

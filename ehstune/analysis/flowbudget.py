@@ -63,12 +63,14 @@ def pick_scenario(
     return int(np.argmax(ratios))
 
 
+def ratios(plant: PlantParams, ref: Reference, scen: ScenarioSet, duration: float) -> np.ndarray:
+    """Peak-speed flow-demand ratio of every scenario (S,) over [0, ``duration``] [s]."""
+    return np.array([flow_demand(plant, ref, scen, i, duration)["ratio"] for i in range(len(scen))])
+
+
 def flow_ratios(study: Study, scen: ScenarioSet) -> np.ndarray:
-    """Peak-speed flow-demand ratio of every scenario (S,); above 1: untrackable."""
-    dur = study.simulation.duration
-    return np.array(
-        [flow_demand(study.plant, study.reference, scen, i, dur)["ratio"] for i in range(len(scen))]
-    )
+    """Peak-speed flow-demand ratio of every scenario (S,) of ``study``; above 1: untrackable."""
+    return ratios(study.plant, study.reference, scen, study.simulation.duration)
 
 
 def counted(study: Study, scen: ScenarioSet) -> np.ndarray | None:

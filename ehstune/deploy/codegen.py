@@ -166,7 +166,8 @@ def comment_block(gf: GainsFile) -> list[str]:
     for k, v in values.items():
         lines.append(f"  {k:<12} = {c_literal(v):<24} {unit.get(k, '')}")
     agg = gf.evaluation.aggregate
-    lines += ["", f"Objectives at export ({agg} over {gf.evaluation.n_scenarios} scenarios):"]
+    only = ", the trackable ones only" if gf.evaluation.untrackable else ""
+    lines += ["", f"Objectives at export ({agg} over {gf.evaluation.n_scenarios} scenarios{only}):"]
     for k, val in gf.objectives.values.items():
         lines.append(f"  {k:<15} = {'diverged' if val is None else f'{val:.6g}'}")
     lines += ["", "Stability margins at export (positive = condition holds):"]

@@ -85,8 +85,9 @@ class ExportSummary:
         lines += [f"  {p.name}" for p in self.files]
         vals = gf.objectives.values
         shown = ", ".join(f"{k}={'diverged' if v is None else f'{v:.4g}'}" for k, v in vals.items())
+        only = ", the trackable ones only" if gf.evaluation.untrackable else ""
         lines.append(f"objectives ({gf.evaluation.aggregate} over {gf.evaluation.n_scenarios}"
-                     f" scenarios): {shown}")  # fmt: skip
+                     f" scenarios{only}): {shown}")  # fmt: skip
         if gf.stability.margins:
             lines.append("margins: " + ", ".join(
                 f"{k} {'ok' if m.ok else 'FAILS'}" for k, m in gf.stability.margins.items()
@@ -235,6 +236,7 @@ def _seal(
                 or study.objectives.hf_cutoff_hz != 50.0
                 else {}
             ),
+            **({"untrackable": "exclude"} if study.objectives.untrackable == "exclude" else {}),
         },
         objectives={"names": list(study.objectives.names), "values": values, "diverged": diverged},
         stability=stability,

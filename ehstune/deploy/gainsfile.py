@@ -74,11 +74,15 @@ class Evaluation(BaseModel):
     # SPEC §10/§11; absent (None) in files of ideal studies, which keeps their checksums
     sensors: Sensors | None = None
     hf_cutoff_hz: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    # "exclude": the objectives count the scenarios with a flow ratio <= 1 only
+    # ([objectives] untrackable); absent (None): every scenario, which keeps older checksums
+    untrackable: Literal["exclude"] | None = None
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         d: dict[str, Any] = handler(self)
-        return {k: v for k, v in d.items() if not (k in ("sensors", "hf_cutoff_hz") and v is None)}
+        opt = ("sensors", "hf_cutoff_hz", "untrackable")
+        return {k: v for k, v in d.items() if not (k in opt and v is None)}
 
     def sensor_model(self) -> Sensors:
         return Sensors() if self.sensors is None else self.sensors

@@ -34,6 +34,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
+from ..analysis.flowbudget import ratios
 from ..controllers import get
 from ..errors import ConfigError
 from ..fileio import FileWriteError, atomic_write_text, check_output_dir, ensure_dir
@@ -172,7 +173,10 @@ def _check_objectives(gf: GainsFile, scen: ScenarioSet) -> tuple[Check, np.ndarr
         gf.plant, [gf.law_gains()], scen, ev.simulation, ev.reference,
         sensors=ev.sensor_model(), hf_cutoff_hz=ev.cutoff_hz(), governor=gf.governor,
     )  # fmt: skip
-    agg = aggregate(res.metrics[0].T, ev.aggregate)
+    m = res.metrics[0]
+    if ev.untrackable == "exclude":  # the scenarios the objectives counted at export
+        m = m[ratios(gf.plant, ev.reference, scen, ev.simulation.duration) <= 1.0]
+    agg = aggregate(m.T, ev.aggregate)
     vals = gf.objectives.values
     worst = max(_rel(float(agg[j]), vals[n]) for j, n in enumerate(METRIC_NAMES) if n in vals)
     ok = worst <= METRIC_RTOL and bool(res.diverged[0].any()) == gf.objectives.diverged
