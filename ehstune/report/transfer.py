@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..analysis.flowbudget import counted
 from ..errors import EhstuneError
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
@@ -231,15 +232,17 @@ def simulate_front(
     res: Results, controller: str, trials: list[int], study: Study, scen: ScenarioSet
 ) -> tuple[np.ndarray, np.ndarray]:
     """Trials ``trials`` of ``controller`` in ``res`` (each behind its trial's governor) on
-    ``study``'s loop over ``scen``, in one batch: aggregates (n, M) and diverged counts (n,)."""
+    ``study``'s loop over ``scen``, in one batch: aggregates (n, M) over the scenarios its
+    objectives count (:func:`ehstune.analysis.flowbudget.counted`) and diverged counts (n,)."""
     gains = [trial_gains(res, controller, n)[1] for n in trials]
     govs = [trial_row_governor(res, controller, n) for n in trials]
     b = run_batch(
         study.plant, gains, scen, study.simulation, study.reference, sensors=study.sensors,
         hf_cutoff_hz=study.objectives.hf_cutoff_hz, governor=govs,
     )  # fmt: skip
-    spec = study.objectives.aggregate
-    agg = np.array([aggregate(b.metrics[k].T, spec) for k in range(len(trials))], dtype=float)
+    spec, keep = study.objectives.aggregate, counted(study, scen)  # the objective's scenarios
+    m = b.metrics if keep is None else b.metrics[:, keep]
+    agg = np.array([aggregate(m[k].T, spec) for k in range(len(trials))], dtype=float)
     return agg.reshape(len(trials), len(METRIC_NAMES)), b.diverged.sum(axis=1)
 
 
