@@ -266,26 +266,51 @@ def test_excite_writes_a_checked_experiment(rig: Path) -> None:
     assert "max_theta_share_of_stroke" in res.stdout
 
 
-@pytest.mark.slow
-def test_intervals_cover_the_truth() -> None:
-    """40 noise seeds of a 0.5 s closed-loop log (encoder quantisation, 1 bar pressure noise):
-    each parameter's 95 % interval covers the truth in 85–100 % of the seeds, and the mean
-    estimate is within 3 standard errors of the truth (no bias beyond the scatter).
-    Measured: coverage β 0.875, kt 0.90, B 0.90, F_c 0.875, κ_L 0.90 (identify ~16 s CPU over
-    the 40 seeds, ~22 s before it stopped re-solving the same log for the fit)."""
-    st = parse_study(read_toml_text(STUDY))
+def _check_coverage(
+    study: str, truth: dict[str, float], seeds: int = 40, duration: float | None = None
+) -> None:
+    """``seeds`` noise seeds of a closed-loop log of ``study``'s actuator with the plant
+    ``truth``: each parameter's 95 % interval covers the truth in 85–100 % of the seeds, and
+    the mean estimate is within 3 standard errors of the truth (no bias beyond the scatter)."""
+    st = parse_study(read_toml_text(study))
     est, hit = [], []
-    for seed in range(40):
-        g = _as_log(simulate_log(st, TRUTH, seed=seed))
+    for seed in range(seeds):
+        g = _as_log(simulate_log(st, truth, seed=seed, duration=duration))
         iv = identify(st, [g]).intervals  # fit on the same log: no second solve
         est.append(iv.estimate)
-        hit.append([lo <= TRUTH[n] <= hi for n, (lo, hi) in zip(iv.names, iv.ci95, strict=True)])
+        hit.append([lo <= truth[n] <= hi for n, (lo, hi) in zip(iv.names, iv.ci95, strict=True)])
     e, h = np.array(est), np.array(hit)
-    assert iv.names == tuple(TRUTH)
+    assert iv.names == tuple(truth)
     for j, n in enumerate(iv.names):
         assert 0.85 <= h[:, j].mean() <= 1.0, (n, h[:, j].mean())
         se = e[:, j].std(ddof=1) / math.sqrt(len(e))
-        assert abs(e[:, j].mean() - TRUTH[n]) < 3.0 * se, n
+        assert abs(e[:, j].mean() - truth[n]) < 3.0 * se, (n, (e[:, j].mean() - truth[n]) / se)
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth() -> None:
+    """40 noise seeds of a 0.5 s closed-loop log (encoder quantisation, 1 bar pressure noise),
+    ideal valve (valve_order 0): coverage and bias as in :func:`_check_coverage`.
+    Measured: coverage β 0.875, kt 0.875, B 0.875, F_c 0.90, κ_L 0.875, each mean within
+    0.7 standard errors of the truth (identify ~34 s CPU over the 40 seeds)."""
+    _check_coverage(STUDY, TRUTH)
+
+
+#: The study of the coverage test with a second-order valve (SPEC §10) whose bandwidth and
+#: damping start at 200 Hz and 0.7, and the plant: a 180 Hz valve with ζ = 0.55.
+VALVE_STUDY = STUDY.replace("[sensors]", "[plant]\nvalve_order = 2\n\n[sensors]").replace(
+    "delta_f = [-0.2, 0.2]", "delta_f = [-0.2, 0.2]\nvalve_bandwidth = 200.0\nvalve_damping = 0.7"
+)
+VALVE_TRUTH = {**TRUTH, "valve_bandwidth": 180.0, "valve_damping": 0.55}
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth_with_a_second_order_valve() -> None:
+    """The coverage test with a second-order valve, every parameter estimated (the valve's
+    bandwidth and damping too), on 0.3 s logs to keep it cheap. Measured: coverage β 0.90,
+    kt 0.90, B 0.95, F_c 0.925, κ_L 0.875, valve_bandwidth 0.95, valve_damping 0.925, each
+    mean within 1.3 standard errors of the truth (identify ~17 s CPU over the 40 seeds)."""
+    _check_coverage(VALVE_STUDY, VALVE_TRUTH, duration=0.3)
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="needs headless chromium")

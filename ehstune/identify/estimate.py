@@ -9,9 +9,18 @@ the study's values. The measured state is only the first guess of that state: re
 from the noisy measurement itself would put the sensor noise into the model's input (errors
 in variables), bias the estimate and make the intervals too narrow. The decision variables
 are the parameters divided by their start values (the study's) and the scaled segment
-states; the Jacobian is by finite differences with its sparsity given (a segment's residuals
-depend on the parameters and its own state only), so one Jacobian costs about (parameters +
-states per segment) simulations.
+states; the Jacobian is by finite differences (the minmod of the forward and backward ones,
+because the friction's sign makes the model jump: :func:`_jacobian`) with its sparsity given
+(a segment's residuals depend on the parameters and its own state only), so one Jacobian
+costs about 2 × (parameters + states per segment) simulations.
+
+Two guards keep a fit out of local minima, both measured on a second-order valve (40 noise
+seeds, 0.5 s logs). A segment whose pressure state was pushed onto its bound stays there (the
+model's clamp holds a pressure at Pr whatever its start, so that state's column is zero);
+after the fit each segment is offered the end of its predecessor's run as its start
+(:func:`_continuity_restart`), and the fit resumes when that lowers the cost. A fit whose
+cost is far above the noise's (``FAILED_FIT_COST``) is tried again from a fit on 0.02 s
+segments, and the lower cost is kept.
 
 The valve's state (x_v, ẋ_v) at each segment's start is not a decision variable: the valve
 is driven by the logged ``u`` alone and forgets its own start within milliseconds, so its
@@ -52,8 +61,32 @@ from .segments import (
 
 #: Residual of a sample whose prediction is not finite (diverged segment), in noise units.
 DIVERGED_RESIDUAL = 1e6
-#: Relative forward-difference step of the Jacobian (variables are scaled to about 1).
-FD_STEP = 1e-7
+#: Relative finite-difference step of the Jacobian (variables are scaled to about 1).
+FD_STEP = 1e-6
+#: Initial Levenberg–Marquardt damping (relative to JᵀJ's diagonal). The first step starts
+#: from segment states guessed from the measurements, whose cost is ~10⁵ times the noise's;
+#: an almost undamped Gauss–Newton step from there (1e-4) threw the parameters far off (F_c
+#: to 2.8× its start on a second-order valve) and pressure states onto their bounds, where
+#: the fit then stalled at 2–3× the truth's cost (2 of 40 seeds, intervals 5 σ off).
+INIT_LAMBDA = 1.0
+#: Rounds of :func:`_continuity_restart` after the fit (each followed by a refit).
+RESTART_ROUNDS = 2
+#: A segment's restart is taken when it lowers its cost by this share of its residuals.
+RESTART_MARGIN = 0.1
+#: A fit from the guessed states whose cost is above this many times its degrees of
+#: freedom (1 when the study's noise figures are right) is taken as a local minimum and
+#: tried again from a fit on segments of ``SHORT_SEGMENT_S``; the lower cost is kept.
+FAILED_FIT_COST = 1.25
+#: Segment length [s] of that fit: a parameter error has no time to make the run drift, so
+#: it converges from the study's values where 0.1 s segments stalled (B 37 % off at 39×
+#: the noise's cost, second-order valve, seed 14).
+SHORT_SEGMENT_S = 0.02
+#: The valve's run (:meth:`PlantModel.valve_run`) depends on these parameters only: a
+#: Jacobian column of β, kt, B, F_c, κ_L or a state reuses it (:func:`valve_guess`).
+VALVE_KEYS = ("valve_bandwidth", "valve_damping", "spool_limit", "valve_rate_limit")
+_VALVE_CACHE: dict[
+    tuple[int, int, tuple[float, ...]], tuple[np.ndarray, PlantModel, np.ndarray]
+] = {}
 #: Smallest noise level per channel used as a weight when the study's sensors are exact.
 SIGMA_FLOOR: dict[str, float] = {"theta": 1e-6, "omega": 1e-3, "p1": 1e3, "p2": 1e3}
 
@@ -176,9 +209,23 @@ def _jacobian(
     offs: list[int],
     fun: Callable[[np.ndarray], np.ndarray],
 ) -> sp.csr_matrix:
-    """Forward-difference Jacobian (m, n_z): one simulation per free parameter and one per
+    """Finite-difference Jacobian (m, n_z): two simulations per free parameter and two per
     state component (that component of every segment perturbed at once; a segment's
-    residuals see only its own state)."""
+    residuals see only its own state).
+
+    Each entry is the minmod of the forward and the backward difference (the one of smaller
+    magnitude, 0 when they disagree in sign), not the forward difference. The model is not
+    smooth: the Coulomb friction F_c·sgn(ω) is evaluated in each RK4 stage, so the one-step
+    map jumps (by up to ~h·F_c in ω, h the RK4 step) when a perturbation moves a stage's ω
+    across 0, and every later sample of that segment jumps with it. A difference that
+    straddles such a jump gets jump/step in its column, a spike of a few samples that held
+    60 % of the column's norm (β and valve_bandwidth, second-order valve, seed 15). The
+    spike inflates JᵀJ in that direction, so the interval came out too narrow
+    (valve_damping's σ 2.8× too small) and the Levenberg–Marquardt steps pointed the wrong
+    way (fits crawling to the iteration limit). A jump lies on one side of the point only,
+    so the minmod drops it, and where the model is smooth the two differences agree to
+    O(step). With friction 0 (no sgn) the columns had no spikes at all; with the minmod the
+    standard errors agree to 4 digits between steps of 1e-7 and 1e-6."""
     n_z, npar, ns = z.size, len(pb.free), pb.n_dec
     seg_of_row = []
     for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
@@ -188,22 +235,26 @@ def _jacobian(
     m = r0.size
     rows, cols, data = [], [], []
     ar = np.arange(m)
+
+    def diff(idx: np.ndarray, h: np.ndarray) -> np.ndarray:
+        zp, zm = z.copy(), z.copy()
+        zp[idx] += h
+        zm[idx] -= h
+        fwd, bwd = fun(zp) - r0, r0 - fun(zm)
+        return np.where(fwd * bwd > 0.0, np.sign(fwd) * np.minimum(np.abs(fwd), np.abs(bwd)), 0.0)
+
     for j in range(npar):
         h = FD_STEP * max(abs(z[j]), 1.0)
-        zz = z.copy()
-        zz[j] += h
         rows.append(ar)
         cols.append(np.full(m, j))
-        data.append((fun(zz) - r0) / h)
+        data.append(diff(np.array([j]), np.array([h])) / h)
     for i in range(ns):
         idx = np.arange(npar + i, n_z, ns)
         hs = FD_STEP * np.maximum(np.abs(z[idx]), 1.0)
-        zz = z.copy()
-        zz[idx] += hs
         col = base + i
         rows.append(ar)
         cols.append(col)
-        data.append((fun(zz) - r0) / hs[(col - npar - i) // ns])
+        data.append(diff(idx, hs) / hs[(col - npar - i) // ns])
     return sp.csr_matrix(
         (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(m, n_z)
     )
@@ -222,7 +273,7 @@ def _levenberg_marquardt(
     couple to everything, a segment's states only to themselves), so each damped step is a
     sparse LU: linear in the number of segments, where a dense solve is cubic."""
     r = fun(z)
-    cost, lam, nfev = float(r @ r), 1e-4, 1
+    cost, lam, nfev = float(r @ r), INIT_LAMBDA, 1
     J = jac(z, r)
     status = "maximum number of iterations reached"
     for _ in range(max_iter):
@@ -260,6 +311,75 @@ def _levenberg_marquardt(
     return z, r, J, nfev, status
 
 
+def _segment_costs(pb: Problem, r: np.ndarray, starts: list[np.ndarray]) -> list[np.ndarray]:
+    """Sum of the squared weighted residuals of each segment (all channels), per log (S,)."""
+    out, r0 = [], 0
+    for g, s, chs in zip(pb.logs, starts, pb.channels(), strict=True):
+        rr = r[r0 : r0 + g.n * len(chs)].reshape(len(chs), g.n)
+        r0 += g.n * len(chs)
+        out.append(np.add.reduceat((rr * rr).sum(axis=0), s[:-1]))
+    return out
+
+
+def _continuity_restart(
+    pb: Problem, z: np.ndarray, r: np.ndarray, starts: list[np.ndarray], offs: list[int]
+) -> np.ndarray | None:
+    """Decision vector with the stuck segments' states replaced, or None when none is stuck.
+
+    Segment s's candidate start (θ, ω, P1, P2) is segment s − 1's prediction at its end, at
+    the current parameters: the segments are contiguous, so at a converged fit that state is
+    within the noise of the truth. A segment is replaced when its candidate's cost is lower
+    than its own by more than ``RESTART_MARGIN`` times its number of residuals; the segments
+    are taken in order, so a replaced segment's end seeds the next one."""
+    vals, xs = _unpack(pb, z, starts, offs)
+    seg_cost = _segment_costs(pb, r, starts)
+    out = z.copy()
+    sc = pb.state_scale()
+    changed = False
+    for g, s, x, off, cs, chs in zip(
+        pb.logs, starts, xs, offs, seg_cost, pb.channels(), strict=True
+    ):
+        x = x.copy()
+        for k in range(1, s.size - 1):
+            a, b, c = int(s[k - 1]), int(s[k]), int(s[k + 1])
+            prev = pb.model.simulate(vals, g.u[a : b + 1], np.array([0, b + 1 - a]), x[k - 1 : k])
+            cand = x[k].copy()
+            cand[:4] = prev[-1]
+            if not np.isfinite(cand).all():
+                continue
+            y = pb.model.simulate(vals, g.u[b:c], np.array([0, c - b]), cand[None, :])
+            cc = 0.0
+            for ch in chs:
+                rc = (measured(g, ch)[b:c] - y[:, ch]) / pb.sigma[CHANNELS[ch]]
+                cc += float(rc @ rc) if np.isfinite(rc).all() else math.inf
+            if cc < cs[k] - RESTART_MARGIN * (c - b) * len(chs):
+                x[k] = cand
+                changed = True
+        zs = sc.to_scaled(x).ravel()
+        lo, hi = sc.bounds(s.size - 1)
+        out[off : off + zs.size] = np.clip(zs, lo, hi)
+    return out if changed else None
+
+
+def _restarts(  # type: ignore[no-untyped-def]
+    pb: Problem, got, fun, jac, lo: np.ndarray, hi: np.ndarray, max_iter: int
+):
+    """``got`` (z, r, J, nfev, status of a fit) after up to ``RESTART_ROUNDS`` rounds of
+    :func:`_continuity_restart`, each refitted and kept when it lowers the cost."""
+    z, r, J, nfev, status = got
+    starts, offs, _ = _layout(pb)
+    for _ in range(RESTART_ROUNDS):
+        zr = _continuity_restart(pb, z, r, starts, offs)
+        if zr is None:
+            break
+        z2, r2, J2, nf2, st2 = _levenberg_marquardt(fun, jac, zr, lo, hi, max_iter)
+        nfev += nf2
+        if float(r2 @ r2) >= float(r @ r):
+            break
+        z, r, J, status = z2, r2, J2, st2
+    return z, r, J, nfev, status
+
+
 def cost(pb: Problem, states: list[np.ndarray]) -> float:
     """Sum of the squared weighted residuals of ``pb`` with its parameters ``pb.values`` and
     the segment states ``states`` (per log (S, 6), physical) held: one simulation."""
@@ -275,7 +395,15 @@ def valve_guess(x: np.ndarray, pb: Problem, log: RigLog, starts: np.ndarray) -> 
     rate-limited spool lags a ±u_max switching command by milliseconds."""
     if pb.model.valve_order == 0:
         return x
-    run = pb.model.valve_run(pb.values, log.u)
+    key = (id(log.u), id(pb.model), tuple(pb.values.get(n, math.inf) for n in VALVE_KEYS))
+    hit = _VALVE_CACHE.get(key)
+    if hit is not None and hit[0] is log.u and hit[1] is pb.model:
+        run = hit[2]
+    else:
+        run = pb.model.valve_run(pb.values, log.u)
+        if len(_VALVE_CACHE) > 64:
+            _VALVE_CACHE.clear()
+        _VALVE_CACHE[key] = (log.u, pb.model, run)
     x[:, 4:6] = run[starts[:-1], :2]
     return x
 
@@ -301,6 +429,7 @@ def solve(
     t0 = time.perf_counter()
     starts, offs, _n_z = _layout(pb)
     sc = pb.state_scale()
+    x0_given = x0
     if x0 is None:
         x0 = first_states(pb)
     z0 = np.concatenate(
@@ -322,6 +451,27 @@ def solve(
         return _jacobian(pb, z, r, starts, offs, fun)
 
     z, r, J, nfev, status = _levenberg_marquardt(fun, jac, z0, lo, hi, max_iter)
+    z, r, J, nfev, status = _restarts(pb, (z, r, J, nfev, status), fun, jac, lo, hi, max_iter)
+    if (
+        x0_given is None
+        and pb.free
+        and float(r @ r) > FAILED_FIT_COST * max(r.size - z.size, 1)
+        and pb.segment_s > 1.5 * SHORT_SEGMENT_S
+    ):
+        # Far above the noise: a local minimum. Start again from a fit on short segments.
+        short = replace(pb, segment_s=SHORT_SEGMENT_S)
+        pre = solve(short, None, max_iter, lower)
+        ss = short.starts()
+        zs = np.concatenate(
+            [np.array([pre.values[n] / pb.scale[n] for n in pb.free])]
+            + [sc.to_scaled(x[np.searchsorted(q, s[:-1])]).ravel()
+               for s, q, x in zip(starts, ss, pre.states, strict=True)]
+        )  # fmt: skip
+        z2, r2, J2, nf2, st2 = _levenberg_marquardt(fun, jac, np.clip(zs, lo, hi), lo, hi, max_iter)
+        got = _restarts(pb, (z2, r2, J2, nf2, st2), fun, jac, lo, hi, max_iter)
+        nfev += got[3] + pre.nfev
+        if float(got[1] @ got[1]) < float(r @ r):
+            z, r, J, _, status = got
     vals, xs = _unpack(pb, z, starts, offs)
     preds = _predict(pb, vals, xs, starts)
     return Fit(

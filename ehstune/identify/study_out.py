@@ -91,8 +91,9 @@ def identification_record(d: Identification) -> dict[str, Any]:
         "warnings": list(d.warnings),
         "uncertainty_widening": UNCERTAINTY_WIDENING,
         "method": {
-            "estimator": "segment-wise output error, Levenberg-Marquardt, forward-difference "
-            "Jacobian over the compiled RK4 plant (ehstune.identify)",
+            "estimator": "segment-wise output error, Levenberg-Marquardt, finite-difference "
+            "Jacobian (minmod of forward and backward) over the compiled RK4 plant "
+            "(ehstune.identify)",
             "segment_s": d.options.segment_s,
             "interval": "Gauss-Newton sandwich covariance, per-channel residual variance, "
             f"z = {Z95:.4f}",
