@@ -291,8 +291,8 @@ def _check_coverage(
 def test_intervals_cover_the_truth() -> None:
     """40 noise seeds of a 0.5 s closed-loop log (encoder quantisation, 1 bar pressure noise),
     ideal valve (valve_order 0): coverage and bias as in :func:`_check_coverage`.
-    Measured: coverage β 0.875, kt 0.875, B 0.875, F_c 0.90, κ_L 0.875, each mean within
-    0.7 standard errors of the truth (identify ~34 s CPU over the 40 seeds)."""
+    Measured: coverage β 0.925, kt 0.925, B 0.90, F_c 0.90, κ_L 0.925, each mean within
+    0.7 standard errors of the truth (~30 s CPU with the simulations)."""
     _check_coverage(STUDY, TRUTH)
 
 
@@ -307,9 +307,9 @@ VALVE_TRUTH = {**TRUTH, "valve_bandwidth": 180.0, "valve_damping": 0.55}
 @pytest.mark.slow
 def test_intervals_cover_the_truth_with_a_second_order_valve() -> None:
     """The coverage test with a second-order valve, every parameter estimated (the valve's
-    bandwidth and damping too), on 0.3 s logs to keep it cheap. Measured: coverage β 0.90,
-    kt 0.90, B 0.95, F_c 0.925, κ_L 0.875, valve_bandwidth 0.95, valve_damping 0.925, each
-    mean within 1.3 standard errors of the truth (identify ~17 s CPU over the 40 seeds)."""
+    bandwidth and damping too), on 0.3 s logs to keep it cheap. Measured: coverage β 0.925,
+    kt 0.90, B 1.00, F_c 0.975, κ_L 0.925, valve_bandwidth 0.975, valve_damping 0.95, each
+    mean within 1.3 standard errors of the truth (~19 s CPU with the simulations)."""
     _check_coverage(VALVE_STUDY, VALVE_TRUTH, duration=0.3)
 
 

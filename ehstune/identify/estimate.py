@@ -148,6 +148,19 @@ class Fit:
     nfev: int
     status: str
     elapsed_s: float
+    #: (m,) first state column of each residual row's segment (its states are that column
+    #: and the next ``n_dec`` − 1): the sparsity of ``jac`` beyond the parameters' columns.
+    seg_col: np.ndarray | None = None
+    n_dec: int = 4
+
+
+def segment_columns(pb: Problem, starts: list[np.ndarray], offs: list[int]) -> np.ndarray:
+    """(m,) first state column of each residual row's segment (see :attr:`Fit.seg_col`)."""
+    out = []
+    for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
+        seg = off + (np.searchsorted(s, np.arange(g.n), side="right") - 1) * pb.n_dec
+        out += [seg] * len(chs)
+    return np.concatenate(out)
 
 
 def _layout(pb: Problem) -> tuple[list[np.ndarray], list[int], int]:
@@ -227,11 +240,7 @@ def _jacobian(
     O(step). With friction 0 (no sgn) the columns had no spikes at all; with the minmod the
     standard errors agree to 4 digits between steps of 1e-7 and 1e-6."""
     n_z, npar, ns = z.size, len(pb.free), pb.n_dec
-    seg_of_row = []
-    for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
-        seg = off + (np.searchsorted(s, np.arange(g.n), side="right") - 1) * ns
-        seg_of_row += [seg] * len(chs)
-    base = np.concatenate(seg_of_row)
+    base = segment_columns(pb, starts, offs)
     m = r0.size
     rows, cols, data = [], [], []
     ar = np.arange(m)
@@ -485,4 +494,6 @@ def solve(
         nfev=nfev,
         status=status,
         elapsed_s=time.perf_counter() - t0,
+        seg_col=segment_columns(pb, starts, offs),
+        n_dec=pb.n_dec,
     )

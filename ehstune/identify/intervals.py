@@ -10,10 +10,24 @@ sensor floored, a noisier rig than the study says). The encoder's quantisation e
 not white: where θ turns round it stays within one count for many samples, so θ's
 residuals get a window (:data:`~ehstune.identify.identification.THETA_WINDOW_S`); without
 it the intervals of the friction were too narrow on quantised logs (70 % coverage where
-95 % was due, 10 seeds). Only the parameters' rows of H⁻¹ are needed (p × n), so S is
-formed for the parameters alone. That block, scaled back to SI, gives the standard
-errors, the intervals estimate ± 1.96·σ and the correlation matrix; the segment states are
-nuisance variables, marginalised out by taking the block. The eigenvalues of the scaled
+95 % was due, 10 seeds, measured with the forward-difference Jacobian whose spikes
+:func:`~ehstune.identify.estimate._jacobian` describes).
+
+The window's lagged terms are formed from the fitted residuals r̂ = (I − c)·e, c = J H⁻¹ Jᵀ,
+not from the noise e. Each segment's free states take the slow part of θ out of its
+residuals, so the lagged products of the score come out negative where the noise has none,
+and the window shrank the intervals instead of widening them: coverage of kt with a
+first-order valve was 0.90 with no window, 0.82 with 10 ms and 0.75 with 30 ms (40 seeds).
+:func:`_projection_lag_terms` adds back what that projection takes off the lagged terms
+when the noise is white (residual variance × Σ_l w_l Σ_k a_k a_{k−l}ᵀ c_{k,k−l}), so the
+window now adds only the correlation the residuals have beyond the fit's own: with it, the
+10 ms and 30 ms windows give the intervals of no window to within a few percent on these
+logs (their quantisation error is close to white). This needs H⁻¹'s blocks of neighbouring
+segments, so H⁻¹ is formed whole (n × n) when a window is set; otherwise only the
+parameters' rows (p × n) are, and S is formed for the parameters alone. The parameters'
+block of the sandwich, scaled back to SI, gives the standard errors, the intervals
+estimate ± 1.96·σ and the correlation matrix; the segment states are nuisance variables,
+marginalised out by taking the block. The eigenvalues of the scaled
 parameters' information (the inverse of that block, each parameter divided by its start
 value) show flat directions.
 """
@@ -32,6 +46,9 @@ from .estimate import Fit
 #: A parameter whose Jacobian column (weighted residuals per unit of the scaled parameter,
 #: i.e. per 100 % change) has a norm below this is flat: the logs do not depend on it.
 FLAT_COLUMN = 1e-3
+#: Add :func:`_projection_lag_terms` to a windowed channel's long-run covariance (False:
+#: the plain Newey–West sum of the fitted residuals' score, for comparison).
+PROJECTION_CORRECTION = True
 #: Two-sided 95 % quantile of the normal distribution.
 Z95 = 1.959963984540054
 
@@ -76,9 +93,9 @@ class Intervals:
         }
 
 
-def _parameter_rows(h: sp.csr_matrix, p: int) -> np.ndarray:
-    """The first ``p`` rows (p, n) of H⁻¹, H (n, n) sparse symmetric: a sparse LU of the
-    Jacobi-scaled D⁻¹HD⁻¹ (D = √diag H) solved for p unit vectors. The scaling matters: a
+def _inverse_columns(h: sp.csr_matrix, cols: np.ndarray) -> np.ndarray:
+    """The columns ``cols`` (n, len(cols)) of H⁻¹, H (n, n) sparse symmetric: a sparse LU of
+    the Jacobi-scaled D⁻¹HD⁻¹ (D = √diag H) solved for unit vectors. The scaling matters: a
     parameter the logs pin very tightly (a valve limit the spool sits at) has a curvature
     many decades above the others', and an unscaled inverse loses its variance to rounding.
     A singular H (an exactly flat direction) falls back to the pseudo-inverse."""
@@ -86,15 +103,20 @@ def _parameter_rows(h: sp.csr_matrix, p: int) -> np.ndarray:
     d = np.sqrt(np.maximum(h.diagonal(), 1e-300))
     dinv = sp.diags(1.0 / d)
     hs = (dinv @ h @ dinv).tocsc()
-    e = np.zeros((n, p))
-    e[np.arange(p), np.arange(p)] = 1.0
+    e = np.zeros((n, cols.size))
+    e[cols, np.arange(cols.size)] = 1.0
     try:
         x = spla.splu(hs).solve(e)
         if not np.isfinite(x).all():
             raise RuntimeError("not finite")
     except (RuntimeError, ValueError):
         x = np.linalg.pinv(hs.toarray()) @ e
-    return (x / d[:, None]).T / d[None, :p].T
+    return x / d[:, None] / d[None, cols]
+
+
+def _parameter_rows(h: sp.csr_matrix, p: int) -> np.ndarray:
+    """The first ``p`` rows (p, n) of H⁻¹ (:func:`_inverse_columns`, H symmetric)."""
+    return _inverse_columns(h, np.arange(p)).T
 
 
 def _inverse(h: np.ndarray) -> np.ndarray:
@@ -120,6 +142,48 @@ def _long_run(g: np.ndarray, lags: int) -> np.ndarray:
     return s
 
 
+def _projection_lag_terms(
+    fit: Fit, hinv: np.ndarray, a: np.ndarray, blk: np.ndarray, lags: int, p: int
+) -> np.ndarray:
+    """Σ_{l=1..L} w_l·(C_l + C_lᵀ), C_l = Σ_k a_k a_{k−l}ᵀ·c_{k,k−l}, over the rows ``blk`` of
+    one log and channel: c = J H⁻¹ Jᵀ is the fit's projection (the residuals are
+    r̂ = (I − c)·e), w_l the Bartlett weights, ``hinv`` (n_z, n_z) H⁻¹. Times the residual
+    variance it is what the projection takes off the lagged terms of :func:`_long_run` when
+    the noise is white, so adding it back unbiases them. A row's Jacobian has the
+    parameters' columns and its segment's states only, so c of two rows takes H⁻¹'s block
+    of the two segments; rows more than a segment apart (a window longer than a segment)
+    are left out."""
+    ns = fit.n_dec
+    assert fit.seg_col is not None
+    base = fit.seg_col[blk]
+    cols = np.concatenate(
+        [np.broadcast_to(np.arange(p), (blk.size, p)), base[:, None] + np.arange(ns)], axis=1
+    )  # (n, q) the columns of each row
+    jr = fit.jac[blk]
+    jc = np.asarray(jr[np.arange(blk.size)[:, None], cols].todense())  # (n, q) their values
+    seg_ids, first = np.unique(base, return_index=True)
+    seg = np.searchsorted(seg_ids, base)
+    u_same = np.empty_like(jc)  # J_k·H⁻¹[cols_k, cols_k]
+    u_prev = np.zeros_like(jc)  # J_k·H⁻¹[cols_k, cols of the previous segment]
+    for i, f0 in enumerate(first):
+        rows = seg == i
+        ck = cols[f0]
+        u_same[rows] = jc[rows] @ hinv[np.ix_(ck, ck)]
+        if i > 0:
+            u_prev[rows] = jc[rows] @ hinv[np.ix_(ck, cols[first[i - 1]])]
+    out = np.zeros((p, p))
+    for lag in range(1, min(lags, blk.size - 1) + 1):
+        d = seg[lag:] - seg[:-lag]
+        c = np.where(
+            d == 0,
+            np.einsum("ij,ij->i", u_same[lag:], jc[:-lag]),
+            np.where(d == 1, np.einsum("ij,ij->i", u_prev[lag:], jc[:-lag]), 0.0),
+        )
+        cl = (a[blk[lag:]] * c[:, None]).T @ a[blk[:-lag]]
+        out += (1.0 - lag / (lags + 1.0)) * (cl + cl.T)
+    return out
+
+
 def gauss_newton(
     fit: Fit,
     names: tuple[str, ...],
@@ -136,18 +200,22 @@ def gauss_newton(
     h = (J.T @ J).tocsr()
     col = np.sqrt(h.diagonal()[:p])
     flat = tuple(n for n, c in zip(names, col, strict=True) if not c > FLAT_COLUMN)
-    hi_p = _parameter_rows(h, p) if p else np.zeros((0, n_z))
+    windowed = p and fit.seg_col is not None and any(v > 0 for v in (lags or {}).values())
+    hinv = _inverse_columns(h, np.arange(n_z)) if windowed else None
+    hi_p = (hinv[:p] if hinv is not None else _parameter_rows(h, p)) if p else np.zeros((0, n_z))
     a = np.asarray(J @ hi_p.T)  # (m, p): each row's weight in the parameters' step
     cov_scaled = np.zeros((p, p))
     res_std: dict[str, float] = {}
     for ch, rows in fit.rows.items():
         rc = fit.residual[rows]
-        res_std[ch] = float(
-            np.sqrt(float(rc @ rc) / max(rows.size - n_z * rows.size / m, 1.0)) * sigma[ch]
-        )
+        var = float(rc @ rc) / max(rows.size - n_z * rows.size / m, 1.0)  # whitened
+        res_std[ch] = float(np.sqrt(var) * sigma[ch])
+        lag = (lags or {}).get(ch, 0)
         for blk in _blocks(rows):
             g = a[blk] * fit.residual[blk][:, None]
-            cov_scaled += _long_run(g, (lags or {}).get(ch, 0))
+            cov_scaled += _long_run(g, lag)
+            if lag > 0 and hinv is not None and PROJECTION_CORRECTION:
+                cov_scaled += var * _projection_lag_terms(fit, hinv, a, blk, lag, p)
     cov_scaled *= m / max(m - n_z, 1)
     s = np.array([scale[n] for n in names])
     ev, evec = np.linalg.eigh(_inverse(cov_scaled)) if p else (np.zeros(0), np.zeros((0, 0)))
