@@ -309,7 +309,7 @@ def test_intervals_cover_the_truth_with_a_second_order_valve() -> None:
     """The coverage test with a second-order valve, every parameter estimated (the valve's
     bandwidth and damping too), on 0.3 s logs to keep it cheap. Measured: coverage β 0.925,
     kt 0.90, B 1.00, F_c 0.975, κ_L 0.925, valve_bandwidth 0.975, valve_damping 0.95, each
-    mean within 1.3 standard errors of the truth (~19 s CPU with the simulations)."""
+    mean within 1.3 standard errors of the truth (~20 s CPU with the simulations)."""
     _check_coverage(VALVE_STUDY, VALVE_TRUTH, duration=0.3)
 
 
