@@ -42,25 +42,26 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .logs import RigLog
-from .model import CHANNELS, PlantModel
-from .segments import (
-    StateScale,
-    fill_mid_pressure,
-    guess_states,
-    measured,
-    segment_starts,
-    used_channels,
+from .model import CHANNELS
+from .problem import (
+    Fit,
+    Problem,
+    first_states,
+    layout,
+    predict,
+    residual,
+    residual_rows,
+    segment_columns,
+    unpack,
 )
+from .segments import measured
 
-#: Residual of a sample whose prediction is not finite (diverged segment), in noise units.
-DIVERGED_RESIDUAL = 1e6
 #: Relative finite-difference step of the Jacobian (variables are scaled to about 1).
 FD_STEP = 1e-6
 #: Initial Levenberg–Marquardt damping (relative to JᵀJ's diagonal). The first step starts
@@ -81,137 +82,6 @@ FAILED_FIT_COST = 1.25
 #: it converges from the study's values where 0.1 s segments stalled (B 37 % off at 39×
 #: the noise's cost, second-order valve, seed 14).
 SHORT_SEGMENT_S = 0.02
-#: The valve's run (:meth:`PlantModel.valve_run`) depends on these parameters only: a
-#: Jacobian column of β, kt, B, F_c, κ_L or a state reuses it (:func:`valve_guess`).
-VALVE_KEYS = ("valve_bandwidth", "valve_damping", "spool_limit", "valve_rate_limit")
-_VALVE_CACHE: dict[
-    tuple[int, int, tuple[float, ...]], tuple[np.ndarray, PlantModel, np.ndarray]
-] = {}
-#: Smallest noise level per channel used as a weight when the study's sensors are exact.
-SIGMA_FLOOR: dict[str, float] = {"theta": 1e-6, "omega": 1e-3, "p1": 1e3, "p2": 1e3}
-
-
-def channel_sigma(
-    encoder_resolution: float, theta_noise: float, omega_noise: float, pressure_noise: float
-) -> dict[str, float]:
-    """Noise level [SI] of each channel (see the module docstring), floored."""
-    s = {
-        "theta": math.sqrt(encoder_resolution**2 / 12.0 + theta_noise**2),
-        "omega": omega_noise,
-        "p1": pressure_noise,
-        "p2": pressure_noise,
-    }
-    return {k: max(v, SIGMA_FLOOR[k]) for k, v in s.items()}
-
-
-@dataclass(frozen=True)
-class Problem:
-    """One least-squares problem: the model, the logs, which parameters are free."""
-
-    model: PlantModel
-    logs: tuple[RigLog, ...]
-    free: tuple[str, ...]  # estimated parameters (may be empty: states only)
-    values: dict[str, float]  # every parameter's value (the free ones: the start)
-    scale: dict[str, float]  # divisor of each free parameter
-    sigma: dict[str, float]  # weight of each channel [SI]
-    segment_s: float
-    use_omega: bool
-    valve_free: bool = False  # the valve's segment states free (else the valve run's)
-
-    @property
-    def n_dec(self) -> int:
-        """Decision states per segment: θ, ω, P1, P2 (and x_v, ẋ_v with ``valve_free``)."""
-        return self.model.n_state if self.valve_free else 4
-
-    def starts(self) -> list[np.ndarray]:
-        return [segment_starts(g.n, g.ts, self.segment_s) for g in self.logs]
-
-    def state_scale(self) -> StateScale:
-        wv = 2.0 * math.pi * self.values["valve_bandwidth"]
-        return StateScale.of(self.model, wv, self.n_dec)
-
-    def channels(self) -> list[tuple[int, ...]]:
-        return [used_channels(g, self.use_omega) for g in self.logs]
-
-
-@dataclass(frozen=True)
-class Fit:
-    """Solution of a :class:`Problem`: the parameters, the segment states, the Jacobian."""
-
-    values: dict[str, float]  # every parameter, the free ones estimated
-    states: list[np.ndarray]  # per log, (S, 6) physical initial states
-    predictions: list[np.ndarray]  # per log, (n, 4) θ, ω, P1, P2
-    jac: sp.csr_matrix  # (m, n_z) whitened Jacobian at the solution (sparse)
-    residual: np.ndarray  # (m,) whitened residuals
-    rows: dict[str, np.ndarray]  # channel → row indices of ``residual``
-    n_free: int
-    nfev: int
-    status: str
-    elapsed_s: float
-    #: (m,) first state column of each residual row's segment (its states are that column
-    #: and the next ``n_dec`` − 1): the sparsity of ``jac`` beyond the parameters' columns.
-    seg_col: np.ndarray | None = None
-    n_dec: int = 4
-
-
-def segment_columns(pb: Problem, starts: list[np.ndarray], offs: list[int]) -> np.ndarray:
-    """(m,) first state column of each residual row's segment (see :attr:`Fit.seg_col`)."""
-    out = []
-    for g, s, off, chs in zip(pb.logs, starts, offs, pb.channels(), strict=True):
-        seg = off + (np.searchsorted(s, np.arange(g.n), side="right") - 1) * pb.n_dec
-        out += [seg] * len(chs)
-    return np.concatenate(out)
-
-
-def _layout(pb: Problem) -> tuple[list[np.ndarray], list[int], int]:
-    starts = pb.starts()
-    offs, n = [], len(pb.free)
-    for s in starts:
-        offs.append(n)
-        n += (s.size - 1) * pb.n_dec
-    return starts, offs, n
-
-
-def _unpack(pb: Problem, z: np.ndarray, starts: list[np.ndarray], offs: list[int]):  # type: ignore[no-untyped-def]
-    vals = dict(pb.values)
-    for j, name in enumerate(pb.free):
-        vals[name] = float(z[j]) * pb.scale[name]
-    sc = pb.state_scale()
-    xs = [
-        sc.to_physical(z[off : off + (s.size - 1) * sc.n_state].reshape(-1, sc.n_state))
-        for s, off in zip(starts, offs, strict=True)
-    ]
-    if not pb.valve_free:
-        xs = [
-            valve_guess(x, replace(pb, values=vals), g, s)
-            for x, g, s in zip(xs, pb.logs, starts, strict=True)
-        ]
-    return vals, xs
-
-
-def _predict(
-    pb: Problem, vals: dict[str, float], xs: list[np.ndarray], starts: list[np.ndarray]
-) -> list[np.ndarray]:
-    return [pb.model.simulate(vals, g.u, s, x) for g, s, x in zip(pb.logs, starts, xs, strict=True)]
-
-
-def _residual(pb: Problem, preds: list[np.ndarray]) -> np.ndarray:
-    out = []
-    for g, yhat, chs in zip(pb.logs, preds, pb.channels(), strict=True):
-        for ch in chs:
-            r = (measured(g, ch) - yhat[:, ch]) / pb.sigma[CHANNELS[ch]]
-            out.append(np.where(np.isfinite(r), r, DIVERGED_RESIDUAL))
-    return np.concatenate(out)
-
-
-def _rows(pb: Problem) -> dict[str, np.ndarray]:
-    rows: dict[str, list[np.ndarray]] = {}
-    r0 = 0
-    for g, chs in zip(pb.logs, pb.channels(), strict=True):
-        for ch in chs:
-            rows.setdefault(CHANNELS[ch], []).append(np.arange(r0, r0 + g.n))
-            r0 += g.n
-    return {k: np.concatenate(v) for k, v in rows.items()}
 
 
 def _jacobian(
@@ -340,7 +210,7 @@ def _continuity_restart(
     within the noise of the truth. A segment is replaced when its candidate's cost is lower
     than its own by more than ``RESTART_MARGIN`` times its number of residuals; the segments
     are taken in order, so a replaced segment's end seeds the next one."""
-    vals, xs = _unpack(pb, z, starts, offs)
+    vals, xs = unpack(pb, z, starts, offs)
     seg_cost = _segment_costs(pb, r, starts)
     out = z.copy()
     sc = pb.state_scale()
@@ -376,7 +246,7 @@ def _restarts(  # type: ignore[no-untyped-def]
     """``got`` (z, r, J, nfev, status of a fit) after up to ``RESTART_ROUNDS`` rounds of
     :func:`_continuity_restart`, each refitted and kept when it lowers the cost."""
     z, r, J, nfev, status = got
-    starts, offs, _ = _layout(pb)
+    starts, offs, _ = layout(pb)
     for _ in range(RESTART_ROUNDS):
         zr = _continuity_restart(pb, z, r, starts, offs)
         if zr is None:
@@ -389,43 +259,6 @@ def _restarts(  # type: ignore[no-untyped-def]
     return z, r, J, nfev, status
 
 
-def cost(pb: Problem, states: list[np.ndarray]) -> float:
-    """Sum of the squared weighted residuals of ``pb`` with its parameters ``pb.values`` and
-    the segment states ``states`` (per log (S, 6), physical) held: one simulation."""
-    starts = pb.starts()
-    r = _residual(pb, _predict(pb, pb.values, states, starts))
-    return float(r @ r)
-
-
-def valve_guess(x: np.ndarray, pb: Problem, log: RigLog, starts: np.ndarray) -> np.ndarray:
-    """The first guess of each segment's valve state (x_v, ẋ_v) in ``x`` (S, 6): the valve
-    alone driven by the log's ``u`` from rest, at the start parameters (the valve does not
-    depend on the hydraulics). Far better than x_v = u when the command chatters: a slow or
-    rate-limited spool lags a ±u_max switching command by milliseconds."""
-    if pb.model.valve_order == 0:
-        return x
-    key = (id(log.u), id(pb.model), tuple(pb.values.get(n, math.inf) for n in VALVE_KEYS))
-    hit = _VALVE_CACHE.get(key)
-    if hit is not None and hit[0] is log.u and hit[1] is pb.model:
-        run = hit[2]
-    else:
-        run = pb.model.valve_run(pb.values, log.u)
-        if len(_VALVE_CACHE) > 64:
-            _VALVE_CACHE.clear()
-        _VALVE_CACHE[key] = (log.u, pb.model, run)
-    x[:, 4:6] = run[starts[:-1], :2]
-    return x
-
-
-def first_states(pb: Problem) -> list[np.ndarray]:
-    """The first guess of every segment's initial state, per log (S, 6) physical."""
-    sc = pb.state_scale()
-    return [
-        valve_guess(fill_mid_pressure(guess_states(g, s), sc, g), pb, g, s)
-        for g, s in zip(pb.logs, pb.starts(), strict=True)
-    ]
-
-
 def solve(
     pb: Problem,
     x0: list[np.ndarray] | None = None,
@@ -436,7 +269,7 @@ def solve(
     log (S, 6); None: guessed from the measurements). ``lower``: lower bounds of the free
     parameters [SI] (default 0)."""
     t0 = time.perf_counter()
-    starts, offs, _n_z = _layout(pb)
+    starts, offs, _n_z = layout(pb)
     sc = pb.state_scale()
     x0_given = x0
     if x0 is None:
@@ -453,8 +286,8 @@ def solve(
     z0 = np.clip(z0, lo, hi)
 
     def fun(z: np.ndarray) -> np.ndarray:
-        vals, xs = _unpack(pb, z, starts, offs)
-        return _residual(pb, _predict(pb, vals, xs, starts))
+        vals, xs = unpack(pb, z, starts, offs)
+        return residual(pb, predict(pb, vals, xs, starts))
 
     def jac(z: np.ndarray, r: np.ndarray) -> sp.csr_matrix:
         return _jacobian(pb, z, r, starts, offs, fun)
@@ -481,15 +314,15 @@ def solve(
         nfev += got[3] + pre.nfev
         if float(got[1] @ got[1]) < float(r @ r):
             z, r, J, _, status = got
-    vals, xs = _unpack(pb, z, starts, offs)
-    preds = _predict(pb, vals, xs, starts)
+    vals, xs = unpack(pb, z, starts, offs)
+    preds = predict(pb, vals, xs, starts)
     return Fit(
         values=vals,
         states=xs,
         predictions=preds,
         jac=J,
         residual=r,
-        rows=_rows(pb),
+        rows=residual_rows(pb),
         n_free=len(pb.free),
         nfev=nfev,
         status=status,

@@ -24,10 +24,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
 from ..study import Study
-from .estimate import Fit, Problem, channel_sigma, solve
+from .estimate import solve
 from .intervals import Intervals, gauss_newton
 from .logs import RigLog
 from .model import CHANNELS, PARAMETER_NAMES, PARAMETERS, VALVE_LIMITS, PlantModel
+from .problem import Fit, Problem, channel_sigma
 from .segments import fit_percent, measured
 from .valve_limits import scan_limits
 

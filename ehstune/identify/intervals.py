@@ -41,7 +41,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .estimate import Fit
+from .problem import Fit
 
 #: A parameter whose Jacobian column (weighted residuals per unit of the scaled parameter,
 #: i.e. per 100 % change) has a norm below this is flat: the logs do not depend on it.

@@ -4,7 +4,7 @@ A log is cut into segments of ``segment_s`` seconds (the last one takes the rema
 segment's initial state is a free variable of the fit, first guessed from the measurements:
 θ measured, ω logged or the slope of θ over the segment's first 5 ms, P1/P2 measured (the
 mid pressure when not logged), x_v = u, ẋ_v = 0 (replaced by the valve run from rest in
-:func:`ehstune.identify.estimate.valve_guess`). The states are scaled for the solver:
+:func:`ehstune.identify.problem.valve_guess`). The states are scaled for the solver:
 θ [rad] and ω [rad/s] as they are, pressures as (P − Pm)/Ph with Pm, Ph the mid pressure and
 half the supply span, x_v [V], ẋ_v/ω_v [V].
 """

@@ -24,7 +24,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from .estimate import Problem, cost
+from .problem import Problem, cost
 
 #: Grid of the scan, as fractions of the way from the lowest admissible limit (u_max for the
 #: stop, 0 for the rate limit) to the unlimited valve's peak excursion.
