@@ -332,11 +332,12 @@ class Study(BaseModel):
     def name(self) -> str:
         return self.study.name
 
-    def effective_requirements(self) -> Requirements:
-        """``[requirements]`` with every default filled (:func:`effective_requirements`)."""
+    def effective_requirements(self, requirements: Requirements | None = None) -> Requirements:
+        """``requirements`` (default the study's ``[requirements]``) with every default filled
+        from this study (:func:`effective_requirements`)."""
         r = self.report
         return effective_requirements(
-            self.requirements,
+            self.requirements if requirements is None else requirements,
             list(self.objectives.names),
             r.max_saturation,
             r.max_rail_reversal_hz,

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ..controllers import Gains
-from ..requirements import RAIL_REVERSAL, Requirements, effective_requirements
+from ..requirements import RAIL_REVERSAL, Requirements
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES
 from ..sim.plant import RELATIVE_FIELDS, PlantParams
@@ -162,11 +162,7 @@ def margins(
     if gains.kind != controller:
         raise ValueError(f"gains are for {gains.kind}, not {controller}")
     rec = json.loads(scenario_record) if isinstance(scenario_record, str) else dict(scenario_record)
-    r = study.report
-    req = effective_requirements(
-        requirements, list(study.objectives.names), r.max_saturation, r.max_rail_reversal_hz,
-        r.tie_tolerance, study.sensors.encoder_resolution,
-    )  # fmt: skip
+    req = study.effective_requirements(requirements)
     chk = _Checker(study, gains, governor, req.limits or {})
     base = scenario_from_record(rec)
     first = chk.failures(base)[0]

@@ -44,7 +44,7 @@ from pydantic import ValidationError
 from ..analysis.flowbudget import flow_ratios
 from ..controllers import REGISTRY, Gains, get
 from ..errors import ConfigError
-from ..requirements import Requirements, ValidationConfig, effective_requirements
+from ..requirements import Requirements, ValidationConfig
 from ..sim.governor import Governor
 from ..sim.metrics import METRIC_NAMES, aggregate
 from ..sim.scenarios import ScenarioSet
@@ -286,11 +286,7 @@ def validate(
     from the study); ``cache`` is the results directory of ``validation.parquet`` (None: no
     cache); ``searches=False`` runs no worst-case search: every candidate's numbers are over
     the set alone (``searched`` False), whatever searched rows the cache holds."""
-    r = study.report
-    req = effective_requirements(
-        requirements, list(study.objectives.names), r.max_saturation, r.max_rail_reversal_hz,
-        r.tie_tolerance, study.sensors.encoder_resolution,
-    )  # fmt: skip
+    req = study.effective_requirements(requirements)
     cands = candidates.reset_index(drop=True)
     for col in ("controller", "trial"):
         if col not in cands.columns:
