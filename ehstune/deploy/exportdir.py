@@ -46,6 +46,7 @@ from ..sim.scenarios import ScenarioSet
 from ..sim.simulation import run_batch
 from ..study import Study, parse_study
 from ..tune.recommended import trial_governor
+from ..tune.records import study_name
 from ..tune.results import _git_commit, load_results
 from ..tune.resultsfiles import ResultsError, read_scenarios
 from .codegen import C_FILES, write_sources
@@ -61,9 +62,7 @@ from .gainsfile import (
     write_gains_file,
 )
 from .manifest import MANIFEST_FILE, ExportError, check_replaceable, manifest_text
-from .pick import decided_point as decided_point  # the picks live in .pick
-from .pick import parse_pick, pick_point
-from .pick import pick_trial as pick_trial
+from .pick import decided_point, parse_pick, pick_point
 
 SCENARIOS_FILE = "scenarios.parquet"
 #: The files of an export besides its manifest; EXPORT_FILES adds the manifest (written last).
@@ -332,9 +331,11 @@ def export_from_results(
                 f"{res.path}: {controller} trial {number}{at}: {name} re-simulates to {v!r}, "
                 f"stored {stored!r} (results from another code version or scenario set?)"
             )
-    # = tune.records.study_name(study, controller, rep): "/r<R>" for a replicate
-    study_name = f"{res.study.name}/{controller}" + (f"/r{rep}" if rep else "")
-    prov = {"study": res.study.name, "controller_study": study_name, "trial": number}
+    prov = {
+        "study": res.study.name,
+        "controller_study": study_name(res.study, controller, rep),
+        "trial": number,
+    }
     bounds = res.meta.get("bounds")
     stab = (
         stability_at_export(controller, gains, PerturbationBounds.from_dict(bounds))

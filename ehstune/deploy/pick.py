@@ -119,8 +119,3 @@ def pick_point(results: Results, controller: str, pick: str) -> tuple[int, int]:
         return recommend(trials, objectives, results.study.report), rep
     except NoFeasibleTrial as err:
         raise ExportError(f"{results.path}: {controller}: {err}") from None
-
-
-def pick_trial(results: Results, controller: str, pick: str) -> int:
-    """Trial number of ``controller`` chosen by ``pick`` (see :func:`pick_point`)."""
-    return pick_point(results, controller, pick)[0]
