@@ -59,8 +59,7 @@ def pick_scenario(
     plant: PlantParams, ref: Reference, scen: ScenarioSet, duration: float = 10.0
 ) -> int:
     """Index of the scenario with the largest peak-speed flow-demand ratio (the worst δ_f)."""
-    ratios = [flow_demand(plant, ref, scen, i, duration)["ratio"] for i in range(len(scen))]
-    return int(np.argmax(ratios))
+    return int(np.argmax(ratios(plant, ref, scen, duration)))
 
 
 def ratios(plant: PlantParams, ref: Reference, scen: ScenarioSet, duration: float) -> np.ndarray:
