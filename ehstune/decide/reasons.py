@@ -29,6 +29,11 @@ def none_reason(cands: Sequence[CandidateVerdict]) -> str:
     )
 
 
+def or_list(items: Sequence[str]) -> str:
+    """``a``, ``a or b``, ``a, b or c``."""
+    return ", ".join(items[:-1]) + (" or " if len(items) > 1 else "") + items[-1]
+
+
 def _bands(req: Requirements, spread: str | None) -> str:
     """The equivalence bands of rule 4, as the reason names them (``spread``: the replicate
     spread's text, None with one replicate)."""
@@ -37,7 +42,7 @@ def _bands(req: Requirements, spread: str | None) -> str:
         out.append(f"the resolution ({float(req.resolution or 0):.3g})")
     if spread is not None:
         out.append(f"the replicate spread ({spread})")
-    return ", ".join(out[:-1]) + (" or " if len(out) > 1 else "") + out[-1]
+    return or_list(out)
 
 
 def reason(

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..controllers import REGISTRY, get
+from ..decide.reasons import or_list
 from ..sim.governor import SEARCHABLE as GOV_SEARCHABLE
 from ..sim.metrics import METRICS
 from .blocks import Block, _h, _p, _table
@@ -250,9 +251,8 @@ def _validated_headline(v: DeployDecision) -> str:
         bands.append("the resolution")
     if v.replicates.count > 1:
         bands.append("the replicate spread")
-    inside = ", ".join(bands[:-1]) + (" or " if len(bands) > 1 else "") + bands[-1]
     return (
-        f"{what} ({val}): <b>equivalent</b> to {html.escape(eq)} (inside {inside}); chosen "
+        f"{what} ({val}): <b>equivalent</b> to {html.escape(eq)} (inside {or_list(bands)}); chosen "
         f"among them by the {by}.{once}"
     )
 
