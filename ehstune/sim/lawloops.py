@@ -425,9 +425,15 @@ def _shared_source(kind: str, values: tuple[int | bool, ...], cache: bool = True
 @cache
 def _shared_name(kind: str, values: tuple[int | bool, ...]) -> str:
     text = _shared_source(kind, values)
-    deps = _sources_digest(_INLINED)
-    tag = hashlib.sha256(f"{text}{numba.__version__}{deps}".encode()).hexdigest()[:16]
+    tag = _tag(text, _sources_digest(_INLINED))
     return f"_ehstune_{kind}_{'_'.join(str(int(v)) for v in values)}_{tag}"
+
+
+def _tag(text: str, deps: str) -> str:
+    """The name tag of a generated module: its source, numba's version and the sources it
+    inlines (``deps``), so that an edit to any of them is a new module (numba's cache does
+    not see them)."""
+    return hashlib.sha256(f"{text}{numba.__version__}{deps}".encode()).hexdigest()[:16]
 
 
 def _load_generated(mod_name: str, text: str) -> ModuleType | None:
@@ -476,9 +482,7 @@ def _loops(spec: ControllerSpec, flags: LoopFlags) -> ModuleType:
     shared = [(k, *_shared(k, v)) for k, v in _shared_keys(flags)]
     on_disk = all(disk for _, _, disk in shared)
     text = source(spec, flags=flags)
-    deps = _dependency_digest(spec)
-    tag = hashlib.sha256(f"{text}{numba.__version__}{deps}".encode()).hexdigest()[:16]
-    mod_name = f"_ehstune_loops_{spec.name}_{tag}"
+    mod_name = f"_ehstune_loops_{spec.name}_{_tag(text, _dependency_digest(spec))}"
     if on_disk and _law_import(spec.law) is not None:
         mod = _load_generated(mod_name, text)
         if mod is not None:
