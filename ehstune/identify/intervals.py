@@ -23,7 +23,8 @@ when the noise is white (residual variance × Σ_l w_l Σ_k a_k a_{k−l}ᵀ c_{
 window now adds only the correlation the residuals have beyond the fit's own: with it, the
 10 ms and 30 ms windows give the intervals of no window to within a few percent on these
 logs (their quantisation error is close to white). This needs H⁻¹'s blocks of neighbouring
-segments, so H⁻¹ is formed whole (n × n) when a window is set; otherwise only the
+segments: with a window those blocks of H⁻¹ are solved for, a group of segments at a time
+(:func:`_neighbour_blocks`, memory linear in the number of segments); otherwise only the
 parameters' rows (p × n) are, and S is formed for the parameters alone. The parameters'
 block of the sandwich, scaled back to SI, gives the standard errors, the intervals
 estimate ± 1.96·σ and the correlation matrix; the segment states are nuisance variables,
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -93,30 +95,69 @@ class Intervals:
         }
 
 
-def _inverse_columns(h: sp.csr_matrix, cols: np.ndarray) -> np.ndarray:
-    """The columns ``cols`` (n, len(cols)) of H⁻¹, H (n, n) sparse symmetric: a sparse LU of
-    the Jacobi-scaled D⁻¹HD⁻¹ (D = √diag H) solved for unit vectors. The scaling matters: a
-    parameter the logs pin very tightly (a valve limit the spool sits at) has a curvature
-    many decades above the others', and an unscaled inverse loses its variance to rounding.
-    A singular H (an exactly flat direction) falls back to the pseudo-inverse."""
-    n = h.shape[0]
-    d = np.sqrt(np.maximum(h.diagonal(), 1e-300))
-    dinv = sp.diags(1.0 / d)
-    hs = (dinv @ h @ dinv).tocsc()
-    e = np.zeros((n, cols.size))
-    e[cols, np.arange(cols.size)] = 1.0
-    try:
-        x = spla.splu(hs).solve(e)
-        if not np.isfinite(x).all():
-            raise RuntimeError("not finite")
-    except (RuntimeError, ValueError):
-        x = np.linalg.pinv(hs.toarray()) @ e
-    return x / d[:, None] / d[None, cols]
+class _Inverse:
+    """Columns of H⁻¹, H (n, n) sparse symmetric, from one sparse LU of the Jacobi-scaled
+    D⁻¹HD⁻¹ (D = √diag H) solved for unit vectors. The scaling matters: a parameter the logs
+    pin very tightly (a valve limit the spool sits at) has a curvature many decades above the
+    others', and an unscaled inverse loses its variance to rounding. A singular H (an exactly
+    flat direction) falls back to the pseudo-inverse."""
+
+    def __init__(self, h: sp.csr_matrix) -> None:
+        self.n = h.shape[0]
+        self.d = np.sqrt(np.maximum(h.diagonal(), 1e-300))
+        dinv = sp.diags(1.0 / self.d)
+        self.hs = (dinv @ h @ dinv).tocsc()
+        try:
+            self.lu: Any = spla.splu(self.hs)
+        except (RuntimeError, ValueError):
+            self.lu = None
+        self.pinv: np.ndarray | None = None
+
+    def columns(self, cols: np.ndarray) -> np.ndarray:
+        """H⁻¹[:, cols] (n, len(cols))."""
+        e = np.zeros((self.n, cols.size))
+        e[cols, np.arange(cols.size)] = 1.0
+        x = self.lu.solve(e) if self.lu is not None else None
+        if x is None or not np.isfinite(x).all():
+            if self.pinv is None:
+                self.pinv = np.linalg.pinv(self.hs.toarray())
+            x = self.pinv @ e
+        return x / self.d[:, None] / self.d[None, cols]
 
 
-def _parameter_rows(h: sp.csr_matrix, p: int) -> np.ndarray:
-    """The first ``p`` rows (p, n) of H⁻¹ (:func:`_inverse_columns`, H symmetric)."""
-    return _inverse_columns(h, np.arange(p)).T
+#: Segments whose columns of H⁻¹ are solved for at once by :func:`_neighbour_blocks`.
+SEGMENTS_PER_SOLVE = 64
+
+
+def _neighbour_blocks(inv: _Inverse, p: int, ns: int) -> sp.csr_matrix:
+    """H⁻¹ where the windowed covariance reads it, as a sparse (n, n): the parameters'
+    columns whole, and of each segment's columns (``p + j·ns`` … for segment j, in order
+    across the logs) the parameters' rows and the rows of the segment and its neighbours.
+    Solved in groups of :data:`SEGMENTS_PER_SOLVE` segments, so memory grows with the number
+    of segments, not with its square (a dense H⁻¹ of a 10-minute log cut into 0.1 s segments
+    would hold 24 000² numbers)."""
+    n = inv.n
+    n_seg = (n - p) // ns
+    rows_l, cols_l, vals_l = [], [], []
+    par = inv.columns(np.arange(p))
+    for c in range(p):
+        rows_l.append(np.arange(n))
+        cols_l.append(np.full(n, c))
+        vals_l.append(par[:, c])
+    for j0 in range(0, n_seg, SEGMENTS_PER_SOLVE):
+        j1 = min(j0 + SEGMENTS_PER_SOLVE, n_seg)
+        cols = np.arange(p + j0 * ns, p + j1 * ns)
+        x = inv.columns(cols)
+        for k, col in enumerate(cols):
+            j = int(col - p) // ns
+            near = np.arange(p + max(j - 1, 0) * ns, p + min(j + 2, n_seg) * ns)
+            rows = np.concatenate([np.arange(p), near])
+            rows_l.append(rows)
+            cols_l.append(np.full(rows.size, col))
+            vals_l.append(x[rows, k])
+    return sp.csr_matrix(
+        (np.concatenate(vals_l), (np.concatenate(rows_l), np.concatenate(cols_l))), shape=(n, n)
+    )
 
 
 def _inverse(h: np.ndarray) -> np.ndarray:
@@ -143,11 +184,12 @@ def _long_run(g: np.ndarray, lags: int) -> np.ndarray:
 
 
 def _projection_lag_terms(
-    fit: Fit, hinv: np.ndarray, a: np.ndarray, blk: np.ndarray, lags: int, p: int
+    fit: Fit, hinv: sp.csr_matrix, a: np.ndarray, blk: np.ndarray, lags: int, p: int
 ) -> np.ndarray:
     """Σ_{l=1..L} w_l·(C_l + C_lᵀ), C_l = Σ_k a_k a_{k−l}ᵀ·c_{k,k−l}, over the rows ``blk`` of
     one log and channel: c = J H⁻¹ Jᵀ is the fit's projection (the residuals are
-    r̂ = (I − c)·e), w_l the Bartlett weights, ``hinv`` (n_z, n_z) H⁻¹. Times the residual
+    r̂ = (I − c)·e), w_l the Bartlett weights, ``hinv`` (n_z, n_z) H⁻¹'s blocks
+    (:func:`_neighbour_blocks`). Times the residual
     variance it is what the projection takes off the lagged terms of :func:`_long_run` when
     the noise is white, so adding it back unbiases them. A row's Jacobian has the
     parameters' columns and its segment's states only, so c of two rows takes H⁻¹'s block
@@ -168,9 +210,9 @@ def _projection_lag_terms(
     for i, f0 in enumerate(first):
         rows = seg == i
         ck = cols[f0]
-        u_same[rows] = jc[rows] @ hinv[np.ix_(ck, ck)]
+        u_same[rows] = jc[rows] @ hinv[np.ix_(ck, ck)].toarray()
         if i > 0:
-            u_prev[rows] = jc[rows] @ hinv[np.ix_(ck, cols[first[i - 1]])]
+            u_prev[rows] = jc[rows] @ hinv[np.ix_(ck, cols[first[i - 1]])].toarray()
     out = np.zeros((p, p))
     for lag in range(1, min(lags, blk.size - 1) + 1):
         d = seg[lag:] - seg[:-lag]
@@ -201,8 +243,14 @@ def gauss_newton(
     col = np.sqrt(h.diagonal()[:p])
     flat = tuple(n for n, c in zip(names, col, strict=True) if not c > FLAT_COLUMN)
     windowed = p and fit.seg_col is not None and any(v > 0 for v in (lags or {}).values())
-    hinv = _inverse_columns(h, np.arange(n_z)) if windowed else None
-    hi_p = (hinv[:p] if hinv is not None else _parameter_rows(h, p)) if p else np.zeros((0, n_z))
+    inv = _Inverse(h) if p else None
+    hinv = _neighbour_blocks(inv, p, fit.n_dec) if inv is not None and windowed else None
+    if inv is None:
+        hi_p = np.zeros((0, n_z))
+    elif hinv is not None:
+        hi_p = hinv[:p].toarray()  # the parameters' rows of every column solved
+    else:
+        hi_p = inv.columns(np.arange(p)).T  # H symmetric: the parameters' columns
     a = np.asarray(J @ hi_p.T)  # (m, p): each row's weight in the parameters' step
     cov_scaled = np.zeros((p, p))
     res_std: dict[str, float] = {}
